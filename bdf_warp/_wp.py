@@ -1,0 +1,76 @@
+"""Warp initialisation and torch <-> Warp plumbing shared by the orchestration modules."""
+from __future__ import annotations
+
+import os
+import threading
+
+import torch
+import warp as wp
+
+_init_lock = threading.Lock()
+_initialised = False
+
+
+def init_warp() -> None:
+    """Initialise Warp once, quietly, honouring ``WARP_CACHE_PATH`` when it is set."""
+    global _initialised
+    if _initialised:
+        return
+    with _init_lock:
+        if _initialised:
+            return
+        wp.config.quiet = True
+        cache = os.environ.get("WARP_CACHE_PATH")
+        if cache:
+            wp.config.kernel_cache_dir = cache
+        wp.init()
+        _initialised = True
+
+
+def warp_device(device: torch.device) -> str:
+    """Map a torch device to a Warp device string (``"cpu"`` or ``"cuda:N"``)."""
+    init_warp()
+    device = torch.device(device)
+    if device.type == "cuda":
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        return f"cuda:{index}"
+    if device.type == "cpu":
+        return "cpu"
+    raise ValueError(f"bdf_warp runs on 'cpu' or 'cuda' devices, got {device}")
+
+
+def stream_for(device: torch.device):
+    """Warp stream wrapping torch's current stream on ``device`` (None on the CPU)."""
+    if torch.device(device).type != "cuda":
+        return None
+    return wp.stream_from_torch(torch.cuda.current_stream(device))
+
+
+def wa(t: torch.Tensor, dtype=None):
+    """Zero-copy Warp view of a contiguous torch tensor."""
+    if not t.is_contiguous():
+        raise ValueError("internal error: Warp views need contiguous tensors")
+    return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
+
+
+class on_device:
+    """Context manager: Warp's default device and (on CUDA) torch's current stream."""
+
+    def __init__(self, device: torch.device):
+        self.device = torch.device(device)
+        self._ctx = []
+
+    def __enter__(self):
+        init_warp()
+        self._ctx = [wp.ScopedDevice(warp_device(self.device))]
+        s = stream_for(self.device)
+        if s is not None:
+            self._ctx.append(wp.ScopedStream(s))
+        for c in self._ctx:
+            c.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        for c in reversed(self._ctx):
+            c.__exit__(*exc)
+        return False

@@ -1,0 +1,134 @@
+"""The sparse BDF voxel grid (TRELLIS.2 O-Voxel layout plus three BDF values)."""
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+GRID_FIELDS = ("coords", "dual", "intersected", "bdf", "split")
+GRID_FORMAT_VERSION = 1
+
+
+@dataclass
+class BDFGrid:
+    """A sparse voxel grid in TRELLIS.2's flexible-dual-grid convention with BDF values.
+
+    All per-voxel tensors share the first dimension ``N`` and live on one device.
+
+    Attributes:
+        coords: Tensor (N, 3) int32. Voxel indices ``(i, j, k)``, lexicographically sorted.
+        dual: Tensor (N, 3) float32. Dual vertex as an offset inside the voxel, in [0, 1].
+        intersected: Tensor (N, 3) bool. The x/y/z grid edge at the voxel's max corner
+            ``(i+1, j+1, k+1)`` is crossed by the surface.
+        bdf: Tensor (N, 3) float32. BDF at the crossing of each owned edge: in [1/3, 1]
+            where intersected, 0 elsewhere; exactly 1.0 on the edge matched to each vertex.
+        split: Tensor (N, 1) float32. Positive quad-split weights: a DC quad over voxels
+            ``(v0, v1, v2, v3)`` uses diagonal 0-2 when ``w0*w2 > w1*w3``.
+        resolution: int. Voxels per axis ``R``.
+        aabb: Tensor (2, 3) float32 (CPU). The cube ``[lo, hi]`` that is split into ``R^3`` voxels.
+        report: dict. Counts from the encoder (see ``bdf_warp.encode``).
+    """
+
+    coords: torch.Tensor
+    dual: torch.Tensor
+    intersected: torch.Tensor
+    bdf: torch.Tensor
+    split: torch.Tensor
+    resolution: int
+    aabb: torch.Tensor
+    report: dict = field(default_factory=dict)
+
+    # -- basic protocol -----------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.coords.shape[0])
+
+    def __repr__(self) -> str:
+        return (f"BDFGrid(N={len(self)}, resolution={self.resolution}, device={self.device}, "
+                f"intersected_edges={int(self.intersected.sum())})")
+
+    @property
+    def device(self) -> torch.device:
+        return self.coords.device
+
+    @property
+    def voxel_size(self) -> torch.Tensor:
+        """Tensor (3,) float32 on the CPU: ``(hi - lo) / R`` per axis."""
+        return (self.aabb[1] - self.aabb[0]) / self.resolution
+
+    def to(self, device: Any) -> "BDFGrid":
+        """Return a copy with every per-voxel tensor on ``device`` (aabb stays on the CPU)."""
+        device = torch.device(device)
+        return BDFGrid(*(getattr(self, f).to(device) for f in GRID_FIELDS),
+                       resolution=self.resolution, aabb=self.aabb.clone(), report=dict(self.report))
+
+    def dual_world(self) -> torch.Tensor:
+        """Tensor (N, 3) float32: dual vertices in world coordinates (aabb applied)."""
+        lo = self.aabb[0].to(self.device)
+        return lo + (self.coords.float() + self.dual) * self.voxel_size.to(self.device)
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` if the fields are inconsistent (shapes, dtypes, ranges)."""
+        n = len(self)
+        expect = {"coords": (torch.int32, 3), "dual": (torch.float32, 3),
+                  "intersected": (torch.bool, 3), "bdf": (torch.float32, 3), "split": (torch.float32, 1)}
+        for name, (dtype, width) in expect.items():
+            t = getattr(self, name)
+            if not isinstance(t, torch.Tensor):
+                raise TypeError(f"BDFGrid.{name} must be a torch.Tensor, got {type(t).__name__}")
+            if t.dtype != dtype or t.dim() != 2 or t.shape[1] != width or t.shape[0] != n:
+                raise ValueError(f"BDFGrid.{name} must be ({n}, {width}) {dtype}, "
+                                 f"got {tuple(t.shape)} {t.dtype}")
+            if t.device != self.device:
+                raise ValueError(f"BDFGrid.{name} is on {t.device} but coords are on {self.device}")
+        if not isinstance(self.resolution, int) or self.resolution < 1:
+            raise ValueError(f"BDFGrid.resolution must be a positive int, got {self.resolution!r}")
+        if tuple(self.aabb.shape) != (2, 3):
+            raise ValueError(f"BDFGrid.aabb must be (2, 3), got {tuple(self.aabb.shape)}")
+        if n and (int(self.coords.min()) < 0 or int(self.coords.max()) >= self.resolution):
+            raise ValueError(f"BDFGrid.coords must lie in [0, {self.resolution}), "
+                             f"got [{int(self.coords.min())}, {int(self.coords.max())}]")
+
+    # -- persistence ----------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the grid to ``path`` (.npz). The write is atomic: temp file + rename."""
+        path = os.fspath(path)
+        arrays = {f: getattr(self, f).detach().cpu().numpy() for f in GRID_FIELDS}
+        arrays["resolution"] = np.int64(self.resolution)
+        arrays["aabb"] = self.aabb.detach().cpu().numpy().astype(np.float32)
+        arrays["format_version"] = np.int64(GRID_FORMAT_VERSION)
+        arrays["report_keys"] = np.array(list(self.report.keys()), dtype=str)
+        arrays["report_values"] = np.array([float(v) for v in self.report.values()], dtype=np.float64)
+        directory = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=directory)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: Any = "cpu") -> "BDFGrid":
+        """Read a grid written by :meth:`save` onto ``device``."""
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"no grid file at {path!r}")
+        with np.load(path, allow_pickle=False) as z:
+            missing = [f for f in GRID_FIELDS + ("resolution", "aabb") if f not in z]
+            if missing:
+                raise ValueError(f"{path!r} is not a BDFGrid file: missing {missing}")
+            tensors = [torch.from_numpy(np.ascontiguousarray(z[f])).to(device) for f in GRID_FIELDS]
+            report = {}
+            if "report_keys" in z:
+                report = {str(k): (int(v) if float(v).is_integer() else float(v))
+                          for k, v in zip(z["report_keys"], z["report_values"])}
+            grid = cls(*tensors, resolution=int(z["resolution"]),
+                       aabb=torch.from_numpy(z["aabb"].astype(np.float32)), report=report)
+        grid.validate()
+        return grid
