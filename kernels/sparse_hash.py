@@ -1,0 +1,127 @@
+"""Sparse voxel hashing: 64-bit coordinate keys, sort + unique, and binary-search lookup.
+
+Warp has no hash map, so a sparse grid is a sorted array of 64-bit keys; lookups are
+binary searches (O(log N), branch-light, deterministic on every device).
+"""
+import numpy as np
+import warp as wp
+
+AXIS_BITS = 21                      # 21 bits an axis: R <= 2_097_151
+AXIS_MASK = (1 << AXIS_BITS) - 1
+KEY_BITS = 3 * AXIS_BITS            # keys use bits [0, 63)
+INVALID = -1
+
+
+@wp.func
+def voxel_key(i: wp.int32, j: wp.int32, k: wp.int32) -> wp.int64:
+    """Pack voxel indices into one key whose integer order is lexicographic (i, j, k)."""
+    return (wp.int64(i) << wp.int64(42)) | (wp.int64(j) << wp.int64(21)) | wp.int64(k)
+
+
+@wp.func
+def key_coord(key: wp.int64, axis: int) -> wp.int32:
+    """Unpack one axis of a voxel key."""
+    shift = wp.int64((2 - axis) * 21)
+    return wp.int32((key >> shift) & wp.int64(2097151))
+
+
+@wp.func
+def find_key(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64) -> int:
+    """Index of ``key`` in the sorted ``keys[0:n]``, or -1."""
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < n:
+        if keys[lo] == key:
+            return lo
+    return -1
+
+
+@wp.func
+def find_voxel(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
+               resolution: wp.int32) -> int:
+    """Index of voxel (i, j, k) in the sorted key array, or -1 (also when out of the grid)."""
+    if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
+        return -1
+    return find_key(keys, n, voxel_key(i, j, k))
+
+
+@wp.kernel
+def sparse_keys_from_coords_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64)):
+    """Key of every voxel row of ``coords`` (N, 3)."""
+    t = wp.tid()
+    keys[t] = voxel_key(coords[t, 0], coords[t, 1], coords[t, 2])
+
+
+@wp.kernel
+def sparse_coords_from_keys_kernel(keys: wp.array(dtype=wp.int64), coords: wp.array2d(dtype=wp.int32)):
+    """Inverse of ``sparse_keys_from_coords_kernel``."""
+    t = wp.tid()
+    key = keys[t]
+    coords[t, 0] = key_coord(key, 0)
+    coords[t, 1] = key_coord(key, 1)
+    coords[t, 2] = key_coord(key, 2)
+
+
+@wp.kernel
+def sparse_lookup_kernel(keys: wp.array(dtype=wp.int64), n: int, queries: wp.array(dtype=wp.int64),
+                         out: wp.array(dtype=wp.int32)):
+    """out[t] = index of queries[t] in sorted keys[0:n], or -1."""
+    t = wp.tid()
+    out[t] = wp.int32(find_key(keys, n, queries[t]))
+
+
+@wp.kernel
+def sparse_run_start_kernel(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32)):
+    """flags[t] = 1 where a run of equal sorted keys starts."""
+    t = wp.tid()
+    if t == 0:
+        flags[t] = 1
+    elif keys[t] != keys[t - 1]:
+        flags[t] = 1
+    else:
+        flags[t] = 0
+
+
+@wp.kernel
+def sparse_compact_runs_kernel(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32),
+                               offsets: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64),
+                               run_start: wp.array(dtype=wp.int32)):
+    """Write each run's key and its first position (exclusive-scan offsets)."""
+    t = wp.tid()
+    if flags[t] == 1:
+        o = offsets[t]
+        unique[o] = keys[t]
+        run_start[o] = t
+
+
+def sort_pairs(keys: wp.array, values: wp.array, count: int, key_bits: int = KEY_BITS) -> None:
+    """Stable radix sort of ``(keys, values)[0:count]``; both need room for ``2 * count``."""
+    if count > 0:
+        wp.utils.radix_sort_pairs(keys, values, count, 0, key_bits)
+
+
+def unique_sorted(keys: wp.array, count: int):
+    """Runs of equal keys in the sorted ``keys[0:count]``.
+
+    Returns ``(unique_keys, run_start, n_unique)``: ``run_start[u]`` is the first position
+    of run ``u`` (``run_start[n_unique]`` is ``count``). ``n_unique`` is a host int: the one
+    host sync of a count -> scan -> write pipeline.
+    """
+    device = keys.device
+    if count == 0:
+        return wp.empty(0, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.int32, device=device), 0
+    flags = wp.empty(count, dtype=wp.int32, device=device)
+    offsets = wp.empty(count, dtype=wp.int32, device=device)
+    wp.launch(sparse_run_start_kernel, count, [keys, flags], device=device)
+    wp.utils.array_scan(flags, offsets, inclusive=False)
+    n_unique = int(offsets[count - 1:count].numpy()[0] + flags[count - 1:count].numpy()[0])
+    unique = wp.empty(n_unique, dtype=wp.int64, device=device)
+    run_start = wp.full(n_unique + 1, count, dtype=wp.int32, device=device)
+    wp.launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start], device=device)
+    return unique, run_start, n_unique
