@@ -1,0 +1,391 @@
+"""Encode orchestration: mesh tensors -> BDFGrid, stage by stage (docs/encoding.md).
+
+    validate -> frame (float32 shift, as TRELLIS.2) -> crossings (kernels.intersect)
+      -> edges + voxels (kernels.hermite) -> vertex peaks (kernels.peaks)
+      -> QEF dual vertices (kernels.qef) -> split weights (kernels.split)
+
+Torch owns every output buffer; Warp kernels write into zero-copy views on torch's current
+stream, so CUDA inputs never visit the host (only a handful of scalar sizes do).
+"""
+from __future__ import annotations
+
+import os
+import time
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+import torch
+import warp as wp
+
+from . import validate as V
+from ._wp import init_warp, on_device, wa
+from .grid import BDFGrid
+from .kernels import hermite as K_hermite
+from .kernels import intersect as K_intersect
+from .kernels import peaks as K_peaks
+from .kernels import qef as K_qef
+from .kernels import sparse_hash as K_hash
+from .kernels import split as K_split
+
+BYTES_PER_CROSSING = 300      # crossing records + sort scratch + voxel keys (measured budget)
+BYTES_PER_FACE = 96
+BYTES_PER_VERTEX = 48
+
+
+class InsufficientMemoryError(ValueError):
+    """The encode would not fit in the device's free memory; the message gives the estimate."""
+
+
+def normalize(vertices: Any) -> Any:
+    """TRELLIS.2's normalisation: ``(v - bbox_centre) * 0.99999 / max_extent``, in float32.
+
+    Args:
+        vertices: Tensor or ndarray (V, 3) float. Same type and device are returned, float32.
+
+    Returns:
+        Normalised vertices (V, 3) float32, inside ``[-0.5, 0.5]^3``; pair them with
+        ``aabb = [[-0.5]*3, [0.5]*3]`` to reproduce TRELLIS.2's grids exactly.
+    """
+    is_numpy = isinstance(vertices, np.ndarray)
+    v = V.as_tensor(vertices, "vertices", None).float()
+    V.check_vertices(v)
+    lo = v.min(dim=0).values
+    hi = v.max(dim=0).values
+    centre = (lo + hi) / 2
+    extent = (hi - lo).max()
+    if float(extent) == 0.0:
+        raise ValueError("cannot normalise a mesh whose bounding box has zero extent")
+    out = (v - centre) * 0.99999 / extent
+    return out.cpu().numpy() if is_numpy else out
+
+
+def default_aabb(lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.ndarray:
+    """Smallest cube around [lo, hi], centred, grown by one voxel on each side."""
+    extent = float((hi - lo).max())
+    if extent <= 0.0:
+        extent = 1.0
+    side = extent * resolution / (resolution - 2) if resolution > 2 else extent * 3.0
+    centre = (lo.astype(np.float64) + hi.astype(np.float64)) / 2
+    return np.stack([centre - side / 2, centre + side / 2]).astype(np.float32)
+
+
+def estimate_crossings(v: torch.Tensor, f: torch.Tensor, h: float) -> float:
+    """Expected number of lattice-line crossings: projected face areas / h^2, plus row ends."""
+    p = v.double()[f.long()]
+    cross = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area_proj = 0.5 * cross.abs().sum()
+    span = (p.max(dim=1).values - p.min(dim=1).values).sum()
+    return float(area_proj) / (h * h) + 3.0 * float(span) / h + 3.0 * f.shape[0]
+
+
+def available_bytes(device: torch.device) -> int:
+    """Free memory on ``device`` (CUDA: driver free; CPU: MemAvailable)."""
+    if device.type == "cuda":
+        free, _total = torch.cuda.mem_get_info(device)
+        return int(free)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+
+
+def estimate_encode_bytes(v: torch.Tensor, f: torch.Tensor, resolution: int, h: float) -> int:
+    """Peak bytes the encoder will allocate on the device for this mesh and resolution."""
+    c = estimate_crossings(v, f, h)
+    return int(c * BYTES_PER_CROSSING + f.shape[0] * BYTES_PER_FACE + v.shape[0] * BYTES_PER_VERTEX)
+
+
+class _Timer:
+    """Per-stage wall time with device sync; a no-op unless a dict is given."""
+
+    def __init__(self, out: dict | None, device: torch.device):
+        self.out = out
+        self.device = device
+
+    @contextmanager
+    def __call__(self, name: str):
+        if self.out is None:
+            yield
+            return
+        self._sync()
+        t0 = time.perf_counter()
+        yield
+        self._sync()
+        self.out[name] = self.out.get(name, 0.0) + time.perf_counter() - t0
+
+    def _sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        else:
+            wp.synchronize_device("cpu")
+
+
+def _scan_total(counts: wp.array, offsets: wp.array) -> int:
+    """Exclusive scan of ``counts`` into ``offsets[:n]`` with the total in ``offsets[n]``."""
+    n = counts.shape[0]
+    if n == 0:
+        return 0
+    wp.utils.array_scan(counts, offsets[1:], inclusive=True)
+    return int(offsets[n:n + 1].numpy()[0])
+
+
+def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, device: Any = None, *,
+           face_weight: float = 1.0, boundary_weight: float = 0.2, regularization_weight: float = 1e-2,
+           split_rounds: int = 8, timings: dict | None = None) -> BDFGrid:
+    """Encode a triangle mesh as a sparse BDF voxel grid (TRELLIS.2 O-Voxel layout + BDF).
+
+    Args:
+        vertices: Tensor or ndarray (V, 3) float32/float64. Torch tensors are read in place on
+            their device (no host round trip on CUDA).
+        faces: Tensor or ndarray (F, 3) int32/int64, indices into ``vertices``.
+        resolution: int R in [2, 1048575]: the grid has R^3 voxels.
+        aabb: None (the smallest cube around the mesh, centred, grown by one voxel per side) or
+            (2, 3) ``[lo, hi]``; it must contain the mesh. ``grid.aabb`` records the cube used.
+        device: Optional torch device to run on; defaults to the device of ``vertices``
+            (numpy input runs on the CPU).
+        face_weight, boundary_weight, regularization_weight: QEF weights (TRELLIS.2's data
+            toolkit values by default).
+        split_rounds: voting rounds for the split weights (0 disables: all weights 1).
+        timings: optional dict that receives per-stage seconds (with device syncs).
+
+    Returns:
+        BDFGrid on the chosen device: coords (N, 3) int32 sorted lexicographically, dual (N, 3)
+        float32, intersected (N, 3) bool, bdf (N, 3) float32, split (N, 1) float32, and a
+        ``report`` dict: faces, vertices, welded_vertices, degenerate_faces, crossings, edges,
+        multi_crossed_edges, voxels, lost_vertices, shared_peaks, unused_vertices,
+        boundary_segments, split_agreement.
+
+    Raises:
+        TypeError / ValueError: bad input, naming the problem and the offending index.
+        InsufficientMemoryError: the estimated memory exceeds what the device has free.
+    """
+    if device is None:
+        device = vertices.device if isinstance(vertices, torch.Tensor) else torch.device("cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    v_in = V.as_tensor(vertices, "vertices", device)
+    f_in = V.as_tensor(faces, "faces", device)
+    V.check_vertices(v_in)
+    V.check_faces(f_in, v_in.shape[0])
+    R = V.check_resolution(resolution)
+    v32 = v_in.float().contiguous()
+    f32 = f_in.int().contiguous()
+    lo_mesh = v32.min(dim=0).values.cpu().numpy()
+    hi_mesh = v32.max(dim=0).values.cpu().numpy()
+    if aabb is None:
+        aabb = default_aabb(lo_mesh, hi_mesh, R)
+    box = V.check_aabb(aabb, lo_mesh, hi_mesh)
+    h32 = (box[1] - box[0]) / R                      # float32, as TRELLIS.2
+    need = estimate_encode_bytes(v32, f32, R, float(h32.min()))
+    have = available_bytes(device)
+    if need > have:
+        raise InsufficientMemoryError(
+            f"encoding {f32.shape[0]} faces at resolution {R} needs about {need / 2**30:.2f} GiB on "
+            f"{device} but only {have / 2**30:.2f} GiB is free; lower the resolution or split the mesh")
+    init_warp()
+    timer = _Timer(timings, device)
+    with on_device(device):
+        return _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
+                                 regularization_weight, split_rounds)
+
+
+def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
+                      regularization_weight, split_rounds) -> BDFGrid:
+    wdev = wa(v32).device
+    n_faces = f32.shape[0]
+    h = wp.vec3d(*[float(x) for x in h32.tolist()])
+    with timer("frame"):
+        q = (v32 - box[0].to(device)).contiguous()          # float32 shift, as TRELLIS.2
+        points = wa(q, dtype=wp.vec3f)
+        faces_w = wa(f32)
+        # weld by exact float32 position: UV/normal seams are one vertex to the codec
+        _uniq, weld = torch.unique(v32, dim=0, return_inverse=True)
+        n_welded = int(_uniq.shape[0])
+        weld = weld.int().contiguous()
+
+    # -- crossings -----------------------------------------------------------------------
+    with timer("intersect"):
+        degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
+        row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
+        wp.launch(K_intersect.intersect_count_rows_kernel, n_faces,
+                  [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
+        row_offsets = torch.zeros(3 * n_faces + 1, dtype=torch.int32, device=device)
+        n_rows = _scan_total(wa(row_counts), wa(row_offsets))
+        row_pair = torch.empty(n_rows, dtype=torch.int32, device=device)
+        row_y = torch.empty_like(row_pair)
+        row_col0 = torch.empty_like(row_pair)
+        row_ncols = torch.empty_like(row_pair)
+        if n_rows:
+            wp.launch(K_intersect.intersect_write_rows_kernel, 3 * n_faces,
+                      [points, faces_w, h, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0),
+                       wa(row_ncols)])
+        col_offsets = torch.zeros(n_rows + 1, dtype=torch.int32, device=device)
+        n_cand = _scan_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
+        hits = torch.empty(n_cand, dtype=torch.int32, device=device)
+        if n_cand:
+            wp.launch(K_intersect.intersect_test_kernel, n_cand,
+                      [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0),
+                       wa(hits)])
+        hit_offsets = torch.zeros(n_cand + 1, dtype=torch.int32, device=device)
+        n_cross = _scan_total(wa(hits), wa(hit_offsets)) if n_cand else 0
+        cr_face = torch.empty(n_cross, dtype=torch.int32, device=device)
+        cr_axis = torch.empty(n_cross, dtype=torch.int32, device=device)
+        cr_voxel = torch.empty((n_cross, 3), dtype=torch.int32, device=device)
+        cr_point = torch.empty((n_cross, 3), dtype=torch.float64, device=device)
+        cr_weights = torch.empty((n_cross, 3), dtype=torch.float64, device=device)
+        cr_bdf = torch.empty(n_cross, dtype=torch.float32, device=device)
+        cr_key = torch.empty(2 * max(n_cross, 1), dtype=torch.int64, device=device)
+        if n_cross:
+            wp.launch(K_intersect.intersect_write_kernel, n_cand,
+                      [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0),
+                       wa(hits), wa(hit_offsets), wa(cr_face), wa(cr_axis), wa(cr_voxel, wp.vec3i),
+                       wa(cr_point, wp.vec3d), wa(cr_weights, wp.vec3d), wa(cr_bdf), wa(cr_key)])
+        del row_pair, row_y, row_col0, row_ncols, col_offsets, hits, hit_offsets
+
+    n_degenerate = int(degenerate.sum())
+    report = {"faces": n_faces, "vertices": int(v32.shape[0]), "welded_vertices": n_welded,
+              "degenerate_faces": n_degenerate, "crossings": n_cross}
+    if n_cross == 0:
+        grid = _empty_grid(R, box, device)
+        used = _used_welded(f32, degenerate, weld, n_welded)
+        report.update(edges=0, multi_crossed_edges=0, voxels=0, lost_vertices=int(used.sum()), shared_peaks=0,
+                      unused_vertices=n_welded - int(used.sum()), boundary_segments=0, split_agreement=1.0)
+        grid.report = report
+        return grid
+
+    # -- edges and voxels ----------------------------------------------------------------
+    with timer("hermite"):
+        order = torch.arange(2 * n_cross, dtype=torch.int32, device=device)
+        key_bits = int(np.ceil(np.log2(3.0 * R ** 3 + 1)))
+        K_hash.sort_pairs(wa(cr_key), wa(order), n_cross, key_bits)
+        edge_keys, edge_run, n_edges = K_hash.unique_sorted(wa(cr_key), n_cross)
+        edge_kept = torch.empty(n_edges, dtype=torch.int32, device=device)
+        edge_multi = torch.empty(n_edges, dtype=torch.int32, device=device)
+        cr_edge = torch.empty(n_cross, dtype=torch.int32, device=device)
+        wp.launch(K_hermite.hermite_pick_kernel, n_edges,
+                  [edge_run, wa(order), wa(cr_bdf), wa(cr_face), wa(edge_kept), wa(edge_multi), wa(cr_edge)])
+        vkeys = torch.empty(8 * n_cross, dtype=torch.int64, device=device)
+        wp.launch(K_hermite.hermite_voxel_keys_kernel, n_cross, [wa(cr_voxel, wp.vec3i), wa(cr_axis), wa(vkeys)])
+        scratch = torch.empty(8 * n_cross, dtype=torch.int32, device=device)
+        K_hash.sort_pairs(wa(vkeys), wa(scratch), 4 * n_cross)
+        del scratch
+        voxel_keys, _run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_cross)
+        del vkeys, _run
+        coords = torch.empty((n_vox, 3), dtype=torch.int32, device=device)
+        wp.launch(K_hash.sparse_coords_from_keys_kernel, n_vox, [voxel_keys, wa(coords)])
+        intersected = torch.zeros((n_vox, 3), dtype=torch.bool, device=device)
+        bdf = torch.zeros((n_vox, 3), dtype=torch.float32, device=device)
+        edge_voxel = torch.empty(n_edges, dtype=torch.int32, device=device)
+        edge_axis = torch.empty(n_edges, dtype=torch.int32, device=device)
+        wp.launch(K_hermite.hermite_write_edges_kernel, n_edges,
+                  [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), wa(cr_bdf), voxel_keys, n_vox,
+                   wa(intersected), wa(bdf), wa(edge_voxel), wa(edge_axis)])
+
+    # -- vertex peaks ----------------------------------------------------------------------
+    with timer("peaks"):
+        best = torch.full((n_welded,), K_peaks.NO_PEAK, dtype=torch.int64, device=device)
+        inv_voxel = 1.0 / float(h32.max())
+        wp.launch(K_peaks.peaks_candidates_kernel, n_cross,
+                  [wa(cr_face), wa(cr_point, wp.vec3d), wa(cr_edge), faces_w, points, wa(weld), inv_voxel,
+                   wa(best)])
+        votes = torch.zeros(n_edges, dtype=torch.int32, device=device)
+        wp.launch(K_peaks.peaks_count_kernel, n_welded, [wa(best), wa(votes)])
+        used = _used_welded(f32, degenerate, weld, n_welded)
+        counts = torch.zeros(3, dtype=torch.int32, device=device)
+        wp.launch(K_peaks.peaks_write_kernel, n_welded,
+                  [wa(best), wa(votes), wa(edge_voxel), wa(edge_axis), wa(used), wa(bdf), wa(counts)])
+
+    # -- QEF dual vertices -------------------------------------------------------------------
+    with timer("qef"):
+        mesh = wp.Mesh(points=points, indices=faces_w.flatten())
+        seg_a, seg_b = _boundary_segments(q, f32)
+        n_seg = int(seg_a.shape[0])
+        rec_voxel = torch.empty(0, dtype=torch.int32, device=device)
+        rec_seg = torch.empty(0, dtype=torch.int32, device=device)
+        n_rec = 0
+        if boundary_weight > 0 and n_seg:
+            seg_counts = torch.empty(n_seg, dtype=torch.int32, device=device)
+            unused = torch.empty(1, dtype=torch.int32, device=device)
+            wp.launch(K_qef.qef_boundary_count_kernel, n_seg,
+                      [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h, voxel_keys, n_vox, R, wa(unused),
+                       wa(seg_counts)])
+            seg_offsets = torch.zeros(n_seg + 1, dtype=torch.int32, device=device)
+            n_rec = _scan_total(wa(seg_counts), wa(seg_offsets))
+            rec_voxel = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
+            rec_seg = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
+            if n_rec:
+                wp.launch(K_qef.qef_boundary_write_kernel, n_seg,
+                          [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h, voxel_keys, n_vox, R, wa(seg_offsets),
+                           wa(rec_voxel), wa(rec_seg)])
+                K_hash.sort_pairs(wa(rec_voxel), wa(rec_seg), n_rec, 32)
+        dual = torch.empty((n_vox, 3), dtype=torch.float32, device=device)
+        wp.launch(K_qef.qef_solve_kernel, n_vox,
+                  [voxel_keys, n_vox, R, h, edge_keys, n_edges, edge_run, wa(order), wa(cr_face),
+                   wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), mesh.id,
+                   wa(rec_voxel), wa(rec_seg), n_rec, wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d),
+                   float(face_weight), float(boundary_weight), float(regularization_weight), wa(dual)])
+
+    # -- split weights ---------------------------------------------------------------------
+    with timer("split"):
+        split = torch.ones((n_vox, 1), dtype=torch.float32, device=device)
+        agreement = 1.0
+        if split_rounds > 0:
+            quads = torch.empty((n_edges, 4), dtype=torch.int32, device=device)
+            pref = torch.empty(n_edges, dtype=torch.int32, device=device)
+            wp.launch(K_split.split_quads_kernel, n_edges,
+                      [wa(edge_voxel), wa(edge_axis), wa(coords), voxel_keys, n_vox, wa(dual),
+                       wp.vec3f(*h32.tolist()), mesh.id, wa(quads, wp.vec4i), wa(pref)])
+            nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
+            for _ in range(split_rounds):
+                nxt = nvotes.clone()
+                wp.launch(K_split.split_vote_kernel, n_edges, [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(nxt)])
+                nvotes = nxt
+            agree = torch.zeros(1, dtype=torch.int32, device=device)
+            wp.launch(K_split.split_agreement_kernel, n_edges, [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(agree)])
+            wp.launch(K_split.split_write_kernel, n_vox, [wa(nvotes), wa(split)])
+            agreement = float(agree.item()) / n_edges
+
+    lost, shared, unused_v = (int(x) for x in counts.tolist())
+    report.update(edges=n_edges, multi_crossed_edges=int(edge_multi.sum()), voxels=n_vox, lost_vertices=lost,
+                  shared_peaks=shared, unused_vertices=unused_v, boundary_segments=n_seg,
+                  split_agreement=round(agreement, 6))
+    return BDFGrid(coords=coords, dual=dual, intersected=intersected, bdf=bdf, split=split, resolution=R,
+                   aabb=box.clone(), report=report)
+
+
+def _used_welded(f32: torch.Tensor, degenerate: torch.Tensor, weld: torch.Tensor, n_welded: int) -> torch.Tensor:
+    """(W,) int32: 1 for welded vertices referenced by a non-degenerate face."""
+    used = torch.zeros(n_welded, dtype=torch.int32, device=f32.device)
+    ok = f32[degenerate == 0].long()
+    if ok.numel():
+        used[weld.long()[ok.reshape(-1)]] = 1
+    return used
+
+
+def _boundary_segments(q: torch.Tensor, f32: torch.Tensor):
+    """Endpoints (S, 3) float64 of face edges used by exactly one face (by index, as TRELLIS.2)."""
+    f = f32.long()
+    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], dim=0)
+    e = torch.sort(e, dim=1).values
+    n = q.shape[0]
+    key = e[:, 0] * n + e[:, 1]
+    uniq, counts = torch.unique(key, return_counts=True)
+    b = uniq[counts == 1]
+    i, j = b // n, b % n
+    qd = q.double()
+    return qd[i].contiguous(), qd[j].contiguous()
+
+
+def _empty_grid(R: int, box: torch.Tensor, device: torch.device) -> BDFGrid:
+    return BDFGrid(coords=torch.empty((0, 3), dtype=torch.int32, device=device),
+                   dual=torch.empty((0, 3), dtype=torch.float32, device=device),
+                   intersected=torch.empty((0, 3), dtype=torch.bool, device=device),
+                   bdf=torch.empty((0, 3), dtype=torch.float32, device=device),
+                   split=torch.empty((0, 1), dtype=torch.float32, device=device),
+                   resolution=R, aabb=box.clone())

@@ -1,0 +1,163 @@
+"""Decoder stage 2: the dual graph of the DC quads (node = quad, edge = shared quad side).
+
+A quad side is a pair of face-adjacent voxels (p, p + e_d). The quads that contain that pair as
+adjacent corners are exactly the intersected edges of the square face between the two voxels:
+with b = d+1, c = d+2 (mod 3) those are the b-edges of p and p - e_c and the c-edges of p and
+p - e_b. A manifold surface crosses a square face 0 or 2 times, so a side is shared by 0 or 2
+quads; 1 means an open boundary and 3-4 a non-manifold side, where every pair is connected (and
+counted) rather than guessed. Two distinct quads share at most one side, so no edge repeats.
+
+The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sort of 64-bit
+(u << 32 | v) keys makes the layout deterministic on every device.
+"""
+import warp as wp
+
+from .sparse_hash import find_voxel, sort_pairs
+
+# stats slots
+STAT_BOUNDARY = 0       # sides used by exactly one quad
+STAT_NONMANIFOLD = 1    # sides used by 3 or 4 quads
+STAT_SLOTS = 2
+
+LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
+
+
+@wp.func
+def dual_side_quads(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+                    resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32), p: int, d: int) -> wp.vec4i:
+    """Quads (or -1) on the 4 edges of the square face between voxel p and p + e_d."""
+    b = (d + 1) % 3
+    c = (d + 2) % 3
+    out = wp.vec4i(-1, -1, -1, -1)
+    i = coords[p, 0]
+    j = coords[p, 1]
+    k = coords[p, 2]
+    out[0] = quad_of_edge[3 * p + b]
+    out[1] = quad_of_edge[3 * p + c]
+    ob = wp.vec3i(0, 0, 0)
+    ob[b] = 1
+    oc = wp.vec3i(0, 0, 0)
+    oc[c] = 1
+    pc = find_voxel(keys, n, i - oc[0], j - oc[1], k - oc[2], resolution)
+    if pc >= 0:
+        out[2] = quad_of_edge[3 * pc + b]
+    pb = find_voxel(keys, n, i - ob[0], j - ob[1], k - ob[2], resolution)
+    if pb >= 0:
+        out[3] = quad_of_edge[3 * pb + c]
+    return out
+
+
+@wp.func
+def dual_side_count(s: wp.vec4i) -> int:
+    """Number of quads on a side."""
+    m = int(0)
+    for t in range(4):
+        if s[t] >= 0:
+            m += 1
+    return m
+
+
+@wp.kernel
+def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+                            resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
+                            counts: wp.array(dtype=wp.int32), stats: wp.array(dtype=wp.int32)):
+    """counts[3p+d] = directed graph edges (2 per quad pair) from the side between p and p + e_d."""
+    t = wp.tid()
+    p = t // 3
+    d = t - 3 * p
+    counts[t] = 0
+    o = wp.vec3i(0, 0, 0)
+    o[d] = 1
+    if find_voxel(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution) < 0:
+        return
+    m = dual_side_count(dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d))
+    counts[t] = m * (m - 1)
+    if m == 1:
+        wp.atomic_add(stats, STAT_BOUNDARY, 1)
+    elif m > 2:
+        wp.atomic_add(stats, STAT_NONMANIFOLD, 1)
+
+
+@wp.kernel
+def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+                            resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
+                            counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                            edge_keys: wp.array(dtype=wp.int64)):
+    """Write both directions of every quad pair on a side as (u << 32 | v) keys."""
+    t = wp.tid()
+    if counts[t] == 0:
+        return
+    p = t // 3
+    d = t - 3 * p
+    s = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
+    o = offsets[t]
+    for x in range(4):
+        for y in range(4):
+            if x != y and s[x] >= 0 and s[y] >= 0:
+                edge_keys[o] = (wp.int64(s[x]) << wp.int64(32)) | wp.int64(s[y])
+                o += 1
+
+
+@wp.kernel
+def dual_graph_csr_kernel(edge_keys: wp.array(dtype=wp.int64), ne: int, row: wp.array(dtype=wp.int32)):
+    """CSR row starts from sorted keys: row[u] = first key of node u (binary search)."""
+    u = wp.tid()
+    target = wp.int64(u) << wp.int64(32)
+    lo = int(0)
+    hi = ne
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if edge_keys[mid] < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    row[u] = wp.int32(lo)
+
+
+@wp.kernel
+def dual_graph_col_kernel(edge_keys: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int32)):
+    """col[e] = low 32 bits of the sorted key e."""
+    e = wp.tid()
+    col[e] = wp.int32(edge_keys[e] & LOW32)
+
+
+def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int) -> dict:
+    """Dual graph of the quads in CSR form.
+
+    Args:
+        coords: wp.array2d (N, 3) int32, sorted voxel coords.
+        keys: wp.array (N,) int64 sorted voxel keys.
+        quad_of_edge: wp.array (3N,) int32 quad id per (voxel, axis) or -1.
+        resolution: R.
+        nq: number of quads (nodes).
+
+    Returns:
+        dict with ``row`` (nq+1,) int32, ``col`` (E,) int32 (both directions of every edge,
+        sorted by (row, col)), ``ne`` (host int, directed edges), ``boundary_sides`` and
+        ``nonmanifold_sides`` (host ints).
+    """
+    n = coords.shape[0]
+    dev = coords.device
+    m = 3 * n
+    stats = wp.zeros(STAT_SLOTS, dtype=wp.int32, device=dev)
+    ne = 0
+    if m and nq:
+        counts = wp.empty(m, dtype=wp.int32, device=dev)
+        offsets = wp.empty(m, dtype=wp.int32, device=dev)
+        wp.launch(dual_graph_count_kernel, m, [coords, keys, n, resolution, quad_of_edge, counts, stats], device=dev)
+        wp.utils.array_scan(counts, offsets, inclusive=False)
+        ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])
+    edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
+    if ne:
+        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, counts, offsets,
+                                               edge_keys], device=dev)
+        perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
+        sort_pairs(edge_keys, perm, ne, key_bits=63)
+    row = wp.empty(nq + 1, dtype=wp.int32, device=dev)
+    col = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
+    wp.launch(dual_graph_csr_kernel, nq + 1, [edge_keys, ne, row], device=dev)
+    if ne:
+        wp.launch(dual_graph_col_kernel, ne, [edge_keys, col], device=dev)
+    st = stats.numpy()
+    return dict(row=row, col=col, ne=ne, boundary_sides=int(st[STAT_BOUNDARY]),
+                nonmanifold_sides=int(st[STAT_NONMANIFOLD]))

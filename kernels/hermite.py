@@ -1,0 +1,62 @@
+"""Hermite data per edge: dedup crossings per grid edge, build the voxel set, write flags and BDF.
+
+Crossings arrive sorted by edge key, so each edge's crossings are one run; one thread per
+run picks the kept crossing deterministically (largest BDF, then smallest face index).
+"""
+import warp as wp
+
+from .sparse_hash import find_key, voxel_key
+
+
+@wp.kernel
+def hermite_pick_kernel(run_start: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+                        cross_bdf: wp.array(dtype=wp.float32), cross_face: wp.array(dtype=wp.int32),
+                        edge_kept: wp.array(dtype=wp.int32), edge_multi: wp.array(dtype=wp.int32),
+                        cross_edge: wp.array(dtype=wp.int32)):
+    """Per edge: the kept crossing, whether several faces cross it, and each crossing's edge."""
+    u = wp.tid()
+    first = run_start[u]
+    last = run_start[u + 1]
+    best = order[first]
+    for p in range(first, last):
+        c = order[p]
+        cross_edge[c] = u
+        better = cross_bdf[c] > cross_bdf[best] or (cross_bdf[c] == cross_bdf[best] and cross_face[c] < cross_face[best])
+        if better:
+            best = c
+    edge_kept[u] = best
+    edge_multi[u] = wp.where(last - first > 1, 1, 0)
+
+
+@wp.kernel
+def hermite_voxel_keys_kernel(cross_voxel: wp.array(dtype=wp.vec3i), cross_axis: wp.array(dtype=wp.int32),
+                              keys: wp.array(dtype=wp.int64)):
+    """The four voxels around each crossing's edge (the DC quad's corners)."""
+    c = wp.tid()
+    v = cross_voxel[c]
+    a = cross_axis[c]
+    b = (a + 1) % 3
+    cc = (a + 2) % 3
+    for d in range(4):
+        w = v
+        w[b] = w[b] + (d & 1)
+        w[cc] = w[cc] + (d >> 1)
+        keys[4 * c + d] = voxel_key(w[0], w[1], w[2])
+
+
+@wp.kernel
+def hermite_write_edges_kernel(edge_kept: wp.array(dtype=wp.int32), cross_voxel: wp.array(dtype=wp.vec3i),
+                               cross_axis: wp.array(dtype=wp.int32), cross_bdf: wp.array(dtype=wp.float32),
+                               voxel_keys: wp.array(dtype=wp.int64), n_voxels: int,
+                               intersected: wp.array2d(dtype=wp.bool), bdf: wp.array2d(dtype=wp.float32),
+                               edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array(dtype=wp.int32)):
+    """Flag each edge on its owning voxel and store the kept crossing's BDF."""
+    u = wp.tid()
+    c = edge_kept[u]
+    v = cross_voxel[c]
+    a = cross_axis[c]
+    vi = find_key(voxel_keys, n_voxels, voxel_key(v[0], v[1], v[2]))
+    intersected[vi, a] = True
+    bdf[vi, a] = cross_bdf[c]
+    edge_voxel[u] = wp.int32(vi)
+    edge_axis[u] = a

@@ -1,0 +1,356 @@
+"""QEF dual vertices (docs/encoding.md §5): intersection, face, boundary and regularisation terms.
+
+Each voxel *gathers* its terms in a fixed order (its 12 cube edges, its BVH face candidates,
+its sorted boundary records), so sums are bit-identical run to run without float atomics.
+"""
+import warp as wp
+
+from .sparse_hash import find_key, voxel_key
+
+
+@wp.func
+def to_d(p: wp.vec3f) -> wp.vec3d:
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+
+
+@wp.func
+def face_plane(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32), f: int) -> wp.vec4d:
+    """(n, -n.v0) of a face, n the unit normal (TRELLIS.2: n = (v1-v0) x (v2-v1))."""
+    v0 = to_d(points[faces[f, 0]])
+    v1 = to_d(points[faces[f, 1]])
+    v2 = to_d(points[faces[f, 2]])
+    n = wp.cross(v1 - v0, v2 - v1)
+    ln = wp.length(n)
+    if ln > wp.float64(0.0):
+        n = n / ln
+    return wp.vec4d(n[0], n[1], n[2], -wp.dot(n, v0))
+
+
+@wp.func
+def outer4(p: wp.vec4d) -> wp.mat44d:
+    return wp.outer(p, p)
+
+
+@wp.func
+def edge_key(i: int, j: int, k: int, a: int, resolution: int) -> wp.int64:
+    rr = wp.int64(resolution)
+    return ((wp.int64(i) * rr + wp.int64(j)) * rr + wp.int64(k)) * wp.int64(3) + wp.int64(a)
+
+
+@wp.func
+def plane_box_ok(n: wp.vec3d, v0: wp.vec3d, p: wp.vec3d, h: wp.vec3d) -> bool:
+    """Does the face's plane pass through the box [p, p + h]?"""
+    zero = wp.float64(0.0)
+    c = wp.vec3d(wp.where(n[0] > zero, h[0], zero), wp.where(n[1] > zero, h[1], zero),
+                 wp.where(n[2] > zero, h[2], zero))
+    d1 = wp.dot(n, c - v0)
+    d2 = wp.dot(n, (h - c) - v0)
+    np_ = wp.dot(n, p)
+    return (np_ + d1) * (np_ + d2) <= zero
+
+
+@wp.func
+def edge2d_ok(ex: wp.float64, ey: wp.float64, vx: wp.float64, vy: wp.float64, px: wp.float64, py: wp.float64,
+              hx: wp.float64, hy: wp.float64, mul: wp.float64) -> bool:
+    """One 2D edge test of the projected box against the projected face (Schwarz-Seidel)."""
+    zero = wp.float64(0.0)
+    nx = -mul * ey
+    ny = mul * ex
+    d = -(nx * vx + ny * vy) + wp.max(nx, zero) * hx + wp.max(ny, zero) * hy
+    return nx * px + ny * py + d >= zero
+
+
+@wp.func
+def face_box_overlap(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, p: wp.vec3d, h: wp.vec3d) -> bool:
+    """Triangle / box [p, p + h] overlap: plane test plus the three 2D projection tests."""
+    e0 = v1 - v0
+    e1 = v2 - v1
+    e2 = v0 - v2
+    n = wp.cross(e0, e1)
+    ln = wp.length(n)
+    if ln == wp.float64(0.0):
+        return False
+    n = n / ln
+    if not plane_box_ok(n, v0, p, h):
+        return False
+    one = wp.float64(1.0)
+    zero = wp.float64(0.0)
+    mxy = wp.where(n[2] < zero, -one, one)
+    myz = wp.where(n[0] < zero, -one, one)
+    mzx = wp.where(n[1] < zero, -one, one)
+    ok = edge2d_ok(e0[0], e0[1], v0[0], v0[1], p[0], p[1], h[0], h[1], mxy)
+    ok = ok and edge2d_ok(e1[0], e1[1], v1[0], v1[1], p[0], p[1], h[0], h[1], mxy)
+    ok = ok and edge2d_ok(e2[0], e2[1], v2[0], v2[1], p[0], p[1], h[0], h[1], mxy)
+    ok = ok and edge2d_ok(e0[1], e0[2], v0[1], v0[2], p[1], p[2], h[1], h[2], myz)
+    ok = ok and edge2d_ok(e1[1], e1[2], v1[1], v1[2], p[1], p[2], h[1], h[2], myz)
+    ok = ok and edge2d_ok(e2[1], e2[2], v2[1], v2[2], p[1], p[2], h[1], h[2], myz)
+    ok = ok and edge2d_ok(e0[2], e0[0], v0[2], v0[0], p[2], p[0], h[2], h[0], mzx)
+    ok = ok and edge2d_ok(e1[2], e1[0], v1[2], v1[0], p[2], p[0], h[2], h[0], mzx)
+    ok = ok and edge2d_ok(e2[2], e2[0], v2[2], v2[0], p[2], p[0], h[2], h[0], mzx)
+    return ok
+
+
+@wp.func
+def dda_start(p: wp.vec3d, h: wp.vec3d) -> wp.vec3i:
+    return wp.vec3i(int(wp.floor(p[0] / h[0])), int(wp.floor(p[1] / h[1])), int(wp.floor(p[2] / h[2])))
+
+
+@wp.func
+def dda_axis(tmax: wp.vec3d) -> int:
+    """TRELLIS.2's choice of the next axis to step along (ties go to the later axis)."""
+    if tmax[0] < tmax[1]:
+        return wp.where(tmax[0] < tmax[2], 0, 2)
+    return wp.where(tmax[1] < tmax[2], 1, 2)
+
+
+@wp.func
+def voxel_index(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, v: wp.vec3i, resolution: int) -> int:
+    if v[0] < 0 or v[1] < 0 or v[2] < 0 or v[0] >= resolution or v[1] >= resolution or v[2] >= resolution:
+        return -1
+    return find_key(voxel_keys, n_voxels, voxel_key(v[0], v[1], v[2]))
+
+
+@wp.func
+def dda_walk(seg_a: wp.vec3d, seg_b: wp.vec3d, h: wp.vec3d, voxel_keys: wp.array(dtype=wp.int64),
+             n_voxels: int, resolution: int, out_voxel: wp.array(dtype=wp.int32), out_seg: wp.array(dtype=wp.int32),
+             seg: int, base: int, write: bool) -> int:
+    """Walk the voxels a boundary segment passes; count (and optionally write) existing ones."""
+    d = seg_b - seg_a
+    length = wp.length(d)
+    if length < wp.float64(1e-6):
+        return 0
+    d = d / length
+    cur = dda_start(seg_a, h)
+    step = wp.vec3i(wp.where(d[0] > wp.float64(0.0), 1, -1), wp.where(d[1] > wp.float64(0.0), 1, -1),
+                    wp.where(d[2] > wp.float64(0.0), 1, -1))
+    inf = wp.float64(1e300)
+    tmax = wp.vec3d(inf, inf, inf)
+    tdelta = wp.vec3d(inf, inf, inf)
+    for ax in range(3):
+        if d[ax] != wp.float64(0.0):
+            border = h[ax] * wp.float64(cur[ax] + wp.where(step[ax] > 0, 1, 0))
+            tmax[ax] = (border - seg_a[ax]) / d[ax]
+            tdelta[ax] = h[ax] / wp.abs(d[ax])
+    count = int(0)
+    vi = voxel_index(voxel_keys, n_voxels, cur, resolution)
+    if vi >= 0:
+        if write:
+            out_voxel[base + count] = wp.int32(vi)
+            out_seg[base + count] = wp.int32(seg)
+        count += 1
+    for _it in range(6 * resolution + 6):
+        ax = dda_axis(tmax)
+        if tmax[ax] > length:
+            break
+        cur[ax] = cur[ax] + step[ax]
+        tmax[ax] = tmax[ax] + tdelta[ax]
+        vi = voxel_index(voxel_keys, n_voxels, cur, resolution)
+        if vi >= 0:
+            if write:
+                out_voxel[base + count] = wp.int32(vi)
+                out_seg[base + count] = wp.int32(seg)
+            count += 1
+    return count
+
+
+@wp.kernel
+def qef_boundary_count_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
+                              voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
+                              unused: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """Existing voxels each boundary segment passes through."""
+    s = wp.tid()
+    counts[s] = wp.int32(dda_walk(seg_a[s], seg_b[s], h, voxel_keys, n_voxels, resolution, unused, unused, s, 0, False))
+
+
+@wp.kernel
+def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
+                              voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
+                              offsets: wp.array(dtype=wp.int32), rec_voxel: wp.array(dtype=wp.int32),
+                              rec_seg: wp.array(dtype=wp.int32)):
+    """(voxel, segment) records of the boundary term."""
+    s = wp.tid()
+    dda_walk(seg_a[s], seg_b[s], h, voxel_keys, n_voxels, resolution, rec_voxel, rec_seg, s, offsets[s], True)
+
+
+@wp.func
+def lower_bound32(a: wp.array(dtype=wp.int32), n: int, v: int) -> int:
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if int(a[mid]) < v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
+def quad_err(q: wp.mat44d, p: wp.vec3d) -> wp.float64:
+    x = wp.vec4d(p[0], p[1], p[2], wp.float64(1.0))
+    return wp.dot(x, q * x)
+
+
+@wp.func
+def in_box(p: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d) -> bool:
+    return p[0] >= lo[0] and p[0] <= hi[0] and p[1] >= lo[1] and p[1] <= hi[1] and p[2] >= lo[2] and p[2] <= hi[2]
+
+
+@wp.func
+def finite3(p: wp.vec3d) -> bool:
+    return wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])
+
+
+@wp.func
+def solve_constrained(q: wp.mat44d, lo: wp.vec3d, hi: wp.vec3d, fallback: wp.vec3d) -> wp.vec3d:
+    """TRELLIS.2's solve: free minimum if inside the box, else best of faces, edges, corners."""
+    a = wp.mat33d(q[0, 0], q[0, 1], q[0, 2], q[1, 0], q[1, 1], q[1, 2], q[2, 0], q[2, 1], q[2, 2])
+    b = wp.vec3d(-q[0, 3], -q[1, 3], -q[2, 3])
+    x = fallback
+    if wp.abs(wp.determinant(a)) > wp.float64(0.0):
+        x = wp.inverse(a) * b
+    if finite3(x) and in_box(x, lo, hi):
+        return x
+    best = wp.float64(1e300)
+    res = wp.vec3d()
+    found = False
+    # one coordinate fixed on a box face, the other two free (2x2 solve)
+    for fixed in range(3):
+        a1 = (fixed + 1) % 3
+        a2 = (fixed + 2) % 3
+        m = wp.mat22d(q[a1, a1], q[a1, a2], q[a2, a1], q[a2, a2])
+        det = wp.determinant(m)
+        for side in range(2):
+            val = wp.where(side == 0, lo[fixed], hi[fixed])
+            rhs = wp.vec2d(-(q[a1, fixed] * val + q[a1, 3]), -(q[a2, fixed] * val + q[a2, 3]))
+            if det != wp.float64(0.0):
+                s = wp.inverse(m) * rhs
+                if s[0] >= lo[a1] and s[0] <= hi[a1] and s[1] >= lo[a2] and s[1] <= hi[a2]:
+                    p = wp.vec3d()
+                    p[fixed] = val
+                    p[a1] = s[0]
+                    p[a2] = s[1]
+                    e = quad_err(q, p)
+                    if e < best:
+                        best = e
+                        res = p
+                        found = True
+    # two coordinates fixed on a box edge, one free (1D solve)
+    for free in range(3):
+        a1 = (free + 1) % 3
+        a2 = (free + 2) % 3
+        qa = q[free, free]
+        for corner in range(4):
+            c1 = wp.where((corner & 1) == 0, lo[a1], hi[a1])
+            c2 = wp.where((corner & 2) == 0, lo[a2], hi[a2])
+            if qa != wp.float64(0.0):
+                t = -(q[free, a1] * c1 + q[free, a2] * c2 + q[free, 3]) / qa
+                if t >= lo[free] and t <= hi[free]:
+                    p = wp.vec3d()
+                    p[free] = t
+                    p[a1] = c1
+                    p[a2] = c2
+                    e = quad_err(q, p)
+                    if e < best:
+                        best = e
+                        res = p
+                        found = True
+    for corner in range(8):
+        p = wp.vec3d(wp.where((corner & 1) == 0, lo[0], hi[0]), wp.where((corner & 2) == 0, lo[1], hi[1]),
+                     wp.where((corner & 4) == 0, lo[2], hi[2]))
+        e = quad_err(q, p)
+        if e < best:
+            best = e
+            res = p
+            found = True
+    if not found:
+        res = wp.vec3d(wp.clamp(fallback[0], lo[0], hi[0]), wp.clamp(fallback[1], lo[1], hi[1]),
+                       wp.clamp(fallback[2], lo[2], hi[2]))
+    return res
+
+
+@wp.kernel
+def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int, h: wp.vec3d,
+                     edge_keys: wp.array(dtype=wp.int64), n_edges: int, run_start: wp.array(dtype=wp.int32),
+                     order: wp.array(dtype=wp.int32), cross_face: wp.array(dtype=wp.int32),
+                     cross_point: wp.array(dtype=wp.vec3d),
+                     points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
+                     degenerate: wp.array(dtype=wp.int32), mesh: wp.uint64,
+                     rec_voxel: wp.array(dtype=wp.int32), rec_seg: wp.array(dtype=wp.int32), n_rec: int,
+                     seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d),
+                     face_weight: wp.float64, boundary_weight: wp.float64, regularization_weight: wp.float64,
+                     dual: wp.array2d(dtype=wp.float32)):
+    """Accumulate every QEF term of one voxel in a fixed order and solve for its dual vertex."""
+    vi = wp.tid()
+    key = voxel_keys[vi]
+    v = wp.vec3i(int((key >> wp.int64(42)) & wp.int64(2097151)), int((key >> wp.int64(21)) & wp.int64(2097151)),
+                 int(key & wp.int64(2097151)))
+    q = wp.mat44d()
+    mean = wp.vec3d()
+    cnt = wp.float64(0.0)
+    # intersection term: crossings on the 12 edges of this voxel's cube
+    for a in range(3):
+        b = (a + 1) % 3
+        c = (a + 2) % 3
+        for d in range(4):
+            o = v
+            o[b] = o[b] - (d & 1)
+            o[c] = o[c] - (d >> 1)
+            if o[b] >= 0 and o[c] >= 0:
+                u = find_key(edge_keys, n_edges, edge_key(o[0], o[1], o[2], a, resolution))
+                if u >= 0:
+                    for p in range(run_start[u], run_start[u + 1]):
+                        cr = order[p]
+                        q += outer4(face_plane(points, faces, cross_face[cr]))
+                        mean += cross_point[cr]
+                        cnt += wp.float64(1.0)
+    lo = wp.vec3d(wp.float64(v[0]) * h[0], wp.float64(v[1]) * h[1], wp.float64(v[2]) * h[2])
+    hi = lo + h
+    # face term: faces overlapping the voxel box (BVH candidates, exact float64 test)
+    if face_weight > wp.float64(0.0):
+        pad = wp.float64(1e-3) * h
+        lo_f = wp.vec3f(wp.float32(lo[0] - pad[0]), wp.float32(lo[1] - pad[1]), wp.float32(lo[2] - pad[2]))
+        hi_f = wp.vec3f(wp.float32(hi[0] + pad[0]), wp.float32(hi[1] + pad[1]), wp.float32(hi[2] + pad[2]))
+        query = wp.mesh_query_aabb(mesh, lo_f, hi_f)
+        f = int(0)
+        while wp.mesh_query_aabb_next(query, f):
+            if degenerate[f] == 0:
+                v0 = to_d(points[faces[f, 0]])
+                v1 = to_d(points[faces[f, 1]])
+                v2 = to_d(points[faces[f, 2]])
+                if face_box_overlap(v0, v1, v2, lo, h):
+                    q += face_weight * outer4(face_plane(points, faces, f))
+    # boundary term: sorted (voxel, segment) records
+    if n_rec > 0:
+        r = lower_bound32(rec_voxel, n_rec, vi)
+        while r < n_rec:
+            if int(rec_voxel[r]) != vi:
+                break
+            s = int(rec_seg[r])
+            pa = seg_a[s]
+            dv = seg_b[s] - pa
+            dv = dv / wp.length(dv)
+            am = wp.identity(n=3, dtype=wp.float64) - wp.outer(dv, dv)
+            bv = -(am * pa)
+            cc = wp.dot(pa, am * pa)
+            qb = wp.mat44d(am[0, 0], am[0, 1], am[0, 2], bv[0],
+                           am[1, 0], am[1, 1], am[1, 2], bv[1],
+                           am[2, 0], am[2, 1], am[2, 2], bv[2],
+                           bv[0], bv[1], bv[2], cc)
+            q += boundary_weight * qb
+            r += 1
+    centre = wp.float64(0.5) * (lo + hi)
+    fallback = centre
+    if cnt > wp.float64(0.0):
+        m = mean / cnt
+        fallback = m
+        if regularization_weight > wp.float64(0.0):
+            w = regularization_weight * cnt
+            qr = wp.mat44d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0), -m[0],
+                           wp.float64(0.0), wp.float64(1.0), wp.float64(0.0), -m[1],
+                           wp.float64(0.0), wp.float64(0.0), wp.float64(1.0), -m[2],
+                           -m[0], -m[1], -m[2], wp.dot(m, m))
+            q += w * qr
+    x = solve_constrained(q, lo, hi, fallback)
+    for ax in range(3):
+        dual[vi, ax] = wp.float32(wp.clamp((x[ax] - lo[ax]) / h[ax], wp.float64(0.0), wp.float64(1.0)))

@@ -1,0 +1,125 @@
+"""Split weights (docs/encoding.md §6): per-voxel weights whose products pick each DC quad's diagonal.
+
+Each quad prefers the diagonal whose midpoint lies closer to the input surface (BVH closest
+point). Integer votes then nudge the four corner weights of every quad that picks wrongly;
+integer atomics are order-independent, so the result is deterministic on every device.
+"""
+import warp as wp
+
+from .sparse_hash import find_key, voxel_key
+
+
+@wp.func
+def quad_corner_offset(a: int, corner: int) -> wp.vec3i:
+    """TRELLIS.2's corner order of the quad around an axis-``a`` edge."""
+    o = wp.vec3i(0, 0, 0)
+    b = (a + 1) % 3
+    c = (a + 2) % 3
+    if a == 1:
+        # y-edge: (0,0,0), (1,0,0), (1,0,1), (0,0,1) -> first step along x (= c), then z (= b)
+        b = 2
+        c = 0
+    if a == 2:
+        # z-edge: (0,0,0), (0,1,0), (1,1,0), (1,0,0) -> first y (= c), then x (= b)
+        b = 0
+        c = 1
+    if a == 0:
+        # x-edge: (0,0,0), (0,0,1), (0,1,1), (0,1,0) -> first z (= c), then y (= b)
+        b = 1
+        c = 2
+    if corner == 1:
+        o[c] = 1
+    elif corner == 2:
+        o[b] = 1
+        o[c] = 1
+    elif corner == 3:
+        o[b] = 1
+    return o
+
+
+@wp.kernel
+def split_quads_kernel(edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array(dtype=wp.int32),
+                       coords: wp.array2d(dtype=wp.int32), voxel_keys: wp.array(dtype=wp.int64), n_voxels: int,
+                       dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64,
+                       quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32)):
+    """Corners of each edge's DC quad and its preferred diagonal (+1: 0-2, -1: 1-3, 0: tie)."""
+    u = wp.tid()
+    vi = int(edge_voxel[u])
+    a = int(edge_axis[u])
+    base = wp.vec3i(coords[vi, 0], coords[vi, 1], coords[vi, 2])
+    corners = wp.vec4i()
+    pos0 = wp.vec3f()
+    pos1 = wp.vec3f()
+    pos2 = wp.vec3f()
+    pos3 = wp.vec3f()
+    for k in range(4):
+        c = base + quad_corner_offset(a, k)
+        idx = find_key(voxel_keys, n_voxels, voxel_key(c[0], c[1], c[2]))
+        corners[k] = idx
+        p = wp.vec3f(wp.cw_mul(wp.vec3f(float(c[0]) + dual[idx, 0], float(c[1]) + dual[idx, 1],
+                                        float(c[2]) + dual[idx, 2]), h))
+        if k == 0:
+            pos0 = p
+        elif k == 1:
+            pos1 = p
+        elif k == 2:
+            pos2 = p
+        else:
+            pos3 = p
+    quads[u] = corners
+    m02 = 0.5 * (pos0 + pos2)
+    m13 = 0.5 * (pos1 + pos3)
+    big = 1.0e30
+    r02 = wp.mesh_query_point_no_sign(mesh, m02, big)
+    r13 = wp.mesh_query_point_no_sign(mesh, m13, big)
+    d02 = big
+    d13 = big
+    if r02.result:
+        d02 = wp.length(wp.mesh_eval_position(mesh, r02.face, r02.u, r02.v) - m02)
+    if r13.result:
+        d13 = wp.length(wp.mesh_eval_position(mesh, r13.face, r13.u, r13.v) - m13)
+    pref = int(0)
+    if d02 < d13:
+        pref = 1
+    elif d13 < d02:
+        pref = -1
+    preference[u] = pref
+
+
+@wp.func
+def quad_choice(votes: wp.array(dtype=wp.int32), q: wp.vec4i) -> int:
+    """+1 when decode_dc takes diagonal 0-2 (w0*w2 > w1*w3), else -1."""
+    s02 = votes[q[0]] + votes[q[2]]
+    s13 = votes[q[1]] + votes[q[3]]
+    return wp.where(s02 > s13, 1, -1)
+
+
+@wp.kernel
+def split_vote_kernel(quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32),
+                      votes: wp.array(dtype=wp.int32), next_votes: wp.array(dtype=wp.int32)):
+    """One voting round: wrong quads push their preferred corners up and the others down."""
+    u = wp.tid()
+    pref = preference[u]
+    q = quads[u]
+    if pref != 0 and quad_choice(votes, q) != pref:
+        wp.atomic_add(next_votes, q[0], pref)
+        wp.atomic_add(next_votes, q[2], pref)
+        wp.atomic_add(next_votes, q[1], -pref)
+        wp.atomic_add(next_votes, q[3], -pref)
+
+
+@wp.kernel
+def split_agreement_kernel(quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32),
+                           votes: wp.array(dtype=wp.int32), agree: wp.array(dtype=wp.int32)):
+    """Count quads whose final diagonal is their preference (ties count as agreeing)."""
+    u = wp.tid()
+    pref = preference[u]
+    if pref == 0 or quad_choice(votes, quads[u]) == pref:
+        wp.atomic_add(agree, 0, 1)
+
+
+@wp.kernel
+def split_write_kernel(votes: wp.array(dtype=wp.int32), split: wp.array2d(dtype=wp.float32)):
+    """split = 2^(votes / 4): positive, and products compare like vote sums."""
+    v = wp.tid()
+    split[v, 0] = wp.pow(2.0, float(votes[v]) * 0.25)
