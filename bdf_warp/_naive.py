@@ -45,6 +45,15 @@ QUAD_OFFSETS = np.array([
 ], dtype=np.int64)
 
 
+
+def _cross(u, v):
+    """Cross product over the last axis (explicit components; np.cross is slow on tiny arrays)."""
+    u = np.asarray(u, np.float64)
+    v = np.asarray(v, np.float64)
+    return np.stack([u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1],
+                     u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2],
+                     u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], axis=-1)
+
 # ----------------------------------------------------------------------------------------
 # §1 Frame
 # ----------------------------------------------------------------------------------------
@@ -84,7 +93,7 @@ def degenerate_faces_naive(Q, faces):
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     T = Q[faces]
-    n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    n = _cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
     return np.all(n == 0.0, axis=1)
 
 
@@ -415,7 +424,7 @@ def vertex_peaks_naive(vertices, faces, crossings, resolution, aabb, degenerate=
 def _face_planes(Q, faces):
     """Per face the plane ``p = (n, -n·Q0)`` with the float64 unit normal. Returns (F, 4)."""
     T = Q[faces]
-    n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    n = _cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
     ln = np.sqrt((n * n).sum(axis=1, keepdims=True))
     with np.errstate(invalid="ignore", divide="ignore"):
         n = n / ln
@@ -434,22 +443,17 @@ def _tri_box_overlap(T, lo, hi):
     Returns:
         (M,) bool.
     """
-    ok = np.all((T.min(axis=0) <= hi) & (T.max(axis=0) >= lo), axis=1)
-    e = [T[1] - T[0], T[2] - T[1], T[0] - T[2]]
-    axes = [np.cross(e[0], e[1])]
-    for k in range(3):
-        for j in range(3):
-            u = np.zeros(3)
-            u[j] = 1.0
-            axes.append(np.cross(e[k], u))
-    for L in axes:
-        if not np.any(L != 0):
-            continue  # edge parallel to this box axis: no information
-        tp = T @ L
-        bmin = np.where(L >= 0, lo, hi) @ L
-        bmax = np.where(L >= 0, hi, lo) @ L
-        ok &= (tp.min() <= bmax) & (bmin <= tp.max())
-    return ok
+    e = np.stack([T[1] - T[0], T[2] - T[1], T[0] - T[2]])          # (3 edges, 3)
+    eye = np.eye(3)
+    axes = np.concatenate([_cross(e[0], e[1])[None],                  # plane normal
+                           _cross(e[:, None, :], eye[None, :, :]).reshape(9, 3),  # edge x axis
+                           eye])                                       # box faces
+    axes = axes[np.any(axes != 0, axis=1)]   # an edge parallel to a box axis gives nothing
+    tp = T @ axes.T                                                    # (3, L)
+    # the box's extent along L: the corner picks lo or hi by the sign of each component
+    bmin = lo @ np.maximum(axes, 0).T + hi @ np.minimum(axes, 0).T     # (M, L)
+    bmax = hi @ np.maximum(axes, 0).T + lo @ np.minimum(axes, 0).T
+    return np.all((tp.min(axis=0) <= bmax) & (bmin <= tp.max(axis=0)), axis=1)
 
 
 def _dda_voxels(p0, p1, H):
@@ -541,7 +545,7 @@ def _solve_constrained(M, lo, hi):
 
 def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_weight=1.0,
                    boundary_weight=0.2, regularization_weight=1e-2, degenerate=None,
-                   return_quadrics=False):
+                   return_quadrics=False, face_candidates="closed"):
     """Dual vertices by TRELLIS.2's QEF (contract §5).
 
     Args:
@@ -551,6 +555,10 @@ def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_we
         face_weight, boundary_weight, regularization_weight: floats.
         degenerate: optional (F,) bool mask.
         return_quadrics: also return the accumulated quadrics before regularisation.
+        face_candidates: ``"closed"`` (the contract: closed voxel boxes, touching counts) or
+            ``"trellis"`` (TRELLIS.2's bounding-box prefilter, which drops a voxel whose top
+            face only touches the triangle's bounding box; not the contract, kept to
+            measure the difference).
 
     Returns:
         dual (N, 3) float32 offsets in [0, 1]; with ``return_quadrics`` a tuple
@@ -588,9 +596,16 @@ def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_we
         for f in good:
             T = Q[faces[f]]
             tmin, tmax = T.min(axis=0), T.max(axis=0)
-            # voxel v's closed box [vH, (v+1)H] can touch [tmin, tmax] only for these v
-            vlo = np.maximum(np.floor(tmin / H).astype(np.int64) - 1, 0)
-            vhi = np.minimum(np.floor(tmax / H).astype(np.int64) + 1, R - 1)
+            if face_candidates == "trellis":
+                # TRELLIS.2's prefilter: v in [trunc(tmin/H), trunc(tmax/H + 1)), i.e. the
+                # box is half-open at its top in the bounding-box test.
+                vlo = np.maximum(np.floor(tmin / H).astype(np.int64), 0)
+                vhi = np.minimum(np.floor(tmax / H).astype(np.int64), R - 1)
+            else:
+                # closed boxes: v's box [vH, (v+1)H] can touch [tmin, tmax] only for these v
+                # (the exact closed test below then decides)
+                vlo = np.maximum(np.floor(tmin / H).astype(np.int64) - 1, 0)
+                vhi = np.minimum(np.floor(tmax / H).astype(np.int64) + 1, R - 1)
             if np.any(vhi < vlo):
                 continue
             cand = np.arange(i_start[vlo[0]], i_start[vhi[0] + 1])
@@ -685,11 +700,11 @@ def _point_triangle_dist2(p, T):
     """
     a, b, c = T
     ab, ac = b - a, c - a
-    n = np.cross(ab, ac)
+    n = _cross(ab, ac)
     nn = n @ n
     ap = p - a
-    beta = np.cross(ap, ac) @ n / nn
-    gamma = np.cross(ab, ap) @ n / nn
+    beta = _cross(ap, ac) @ n / nn
+    gamma = _cross(ab, ap) @ n / nn
     inside = (beta >= 0) & (gamma >= 0) & (beta + gamma <= 1)
     dplane = (ap @ n) ** 2 / nn
     best = np.where(inside, dplane, np.inf)

@@ -164,6 +164,21 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
         TypeError / ValueError: bad input, naming the problem and the offending index.
         InsufficientMemoryError: the estimated memory exceeds what the device has free.
     """
+    v32, f32, R, box, h32, device = _prepare(vertices, faces, resolution, aabb, device)
+    need = estimate_encode_bytes(v32, f32, R, float(h32.min()))
+    have = available_bytes(device)
+    if need > have:
+        raise InsufficientMemoryError(
+            f"encoding {f32.shape[0]} faces at resolution {R} needs about {need / 2**30:.2f} GiB on "
+            f"{device} but only {have / 2**30:.2f} GiB is free; lower the resolution or split the mesh")
+    timer = _Timer(timings, device)
+    with on_device(device):
+        return _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
+                                 regularization_weight, split_rounds)
+
+
+def _prepare(vertices, faces, resolution, aabb, device):
+    """Validate and move inputs: (v32 (V,3) f32, f32 (F,3) i32, R, aabb (2,3) CPU f32, h (3,) f32, device)."""
     if device is None:
         device = vertices.device if isinstance(vertices, torch.Tensor) else torch.device("cpu")
     device = torch.device(device)
@@ -182,17 +197,8 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
         aabb = default_aabb(lo_mesh, hi_mesh, R)
     box = V.check_aabb(aabb, lo_mesh, hi_mesh)
     h32 = (box[1] - box[0]) / R                      # float32, as TRELLIS.2
-    need = estimate_encode_bytes(v32, f32, R, float(h32.min()))
-    have = available_bytes(device)
-    if need > have:
-        raise InsufficientMemoryError(
-            f"encoding {f32.shape[0]} faces at resolution {R} needs about {need / 2**30:.2f} GiB on "
-            f"{device} but only {have / 2**30:.2f} GiB is free; lower the resolution or split the mesh")
     init_warp()
-    timer = _Timer(timings, device)
-    with on_device(device):
-        return _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
-                                 regularization_weight, split_rounds)
+    return v32, f32, R, box, h32, device
 
 
 def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
@@ -211,42 +217,12 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
 
     # -- crossings -----------------------------------------------------------------------
     with timer("intersect"):
-        degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
-        row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
-        wp.launch(K_intersect.intersect_count_rows_kernel, n_faces,
-                  [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
-        row_offsets = torch.zeros(3 * n_faces + 1, dtype=torch.int32, device=device)
-        n_rows = _scan_total(wa(row_counts), wa(row_offsets))
-        row_pair = torch.empty(n_rows, dtype=torch.int32, device=device)
-        row_y = torch.empty_like(row_pair)
-        row_col0 = torch.empty_like(row_pair)
-        row_ncols = torch.empty_like(row_pair)
-        if n_rows:
-            wp.launch(K_intersect.intersect_write_rows_kernel, 3 * n_faces,
-                      [points, faces_w, h, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0),
-                       wa(row_ncols)])
-        col_offsets = torch.zeros(n_rows + 1, dtype=torch.int32, device=device)
-        n_cand = _scan_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
-        hits = torch.empty(n_cand, dtype=torch.int32, device=device)
-        if n_cand:
-            wp.launch(K_intersect.intersect_test_kernel, n_cand,
-                      [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0),
-                       wa(hits)])
-        hit_offsets = torch.zeros(n_cand + 1, dtype=torch.int32, device=device)
-        n_cross = _scan_total(wa(hits), wa(hit_offsets)) if n_cand else 0
-        cr_face = torch.empty(n_cross, dtype=torch.int32, device=device)
-        cr_axis = torch.empty(n_cross, dtype=torch.int32, device=device)
-        cr_voxel = torch.empty((n_cross, 3), dtype=torch.int32, device=device)
-        cr_point = torch.empty((n_cross, 3), dtype=torch.float64, device=device)
-        cr_weights = torch.empty((n_cross, 3), dtype=torch.float64, device=device)
-        cr_bdf = torch.empty(n_cross, dtype=torch.float32, device=device)
-        cr_key = torch.empty(2 * max(n_cross, 1), dtype=torch.int64, device=device)
-        if n_cross:
-            wp.launch(K_intersect.intersect_write_kernel, n_cand,
-                      [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0),
-                       wa(hits), wa(hit_offsets), wa(cr_face), wa(cr_axis), wa(cr_voxel, wp.vec3i),
-                       wa(cr_point, wp.vec3d), wa(cr_weights, wp.vec3d), wa(cr_bdf), wa(cr_key)])
-        del row_pair, row_y, row_col0, row_ncols, col_offsets, hits, hit_offsets
+        cr = _crossings(points, faces_w, h, R, n_faces, device)
+    degenerate = cr["degenerate"]
+    n_cross = int(cr["face"].shape[0])
+    cr_face, cr_axis, cr_voxel, cr_point, cr_bdf = cr["face"], cr["axis"], cr["voxel"], cr["point"], cr["bdf"]
+    cr_key = torch.empty(2 * max(n_cross, 1), dtype=torch.int64, device=device)
+    cr_key[:n_cross] = cr["edge_key"]
 
     n_degenerate = int(degenerate.sum())
     report = {"faces": n_faces, "vertices": int(v32.shape[0]), "welded_vertices": n_welded,
@@ -357,6 +333,68 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
                   split_agreement=round(agreement, 6))
     return BDFGrid(coords=coords, dual=dual, intersected=intersected, bdf=bdf, split=split, resolution=R,
                    aabb=box.clone(), report=report)
+
+
+def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -> dict:
+    """Run kernels.intersect: count rows -> scan -> rows -> scan -> test -> scan -> write."""
+    degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
+    row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
+    wp.launch(K_intersect.intersect_count_rows_kernel, n_faces,
+              [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
+    row_offsets = torch.zeros(3 * n_faces + 1, dtype=torch.int32, device=device)
+    n_rows = _scan_total(wa(row_counts), wa(row_offsets))
+    row_pair = torch.empty(n_rows, dtype=torch.int32, device=device)
+    row_y = torch.empty_like(row_pair)
+    row_col0 = torch.empty_like(row_pair)
+    row_ncols = torch.empty_like(row_pair)
+    if n_rows:
+        wp.launch(K_intersect.intersect_write_rows_kernel, 3 * n_faces,
+                  [points, faces_w, h, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0), wa(row_ncols)])
+    col_offsets = torch.zeros(n_rows + 1, dtype=torch.int32, device=device)
+    n_cand = _scan_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
+    hits = torch.empty(n_cand, dtype=torch.int32, device=device)
+    row_args = [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0)]
+    if n_cand:
+        wp.launch(K_intersect.intersect_test_kernel, n_cand, row_args + [wa(hits)])
+    hit_offsets = torch.zeros(n_cand + 1, dtype=torch.int32, device=device)
+    n_cross = _scan_total(wa(hits), wa(hit_offsets)) if n_cand else 0
+    out = {
+        "degenerate": degenerate,
+        "face": torch.empty(n_cross, dtype=torch.int32, device=device),
+        "axis": torch.empty(n_cross, dtype=torch.int32, device=device),
+        "voxel": torch.empty((n_cross, 3), dtype=torch.int32, device=device),
+        "point": torch.empty((n_cross, 3), dtype=torch.float64, device=device),
+        "weights": torch.empty((n_cross, 3), dtype=torch.float64, device=device),
+        "bdf": torch.empty(n_cross, dtype=torch.float32, device=device),
+        "edge_key": torch.empty(n_cross, dtype=torch.int64, device=device),
+        "rows": n_rows, "candidates": n_cand,
+    }
+    if n_cross:
+        wp.launch(K_intersect.intersect_write_kernel, n_cand,
+                  row_args + [wa(hits), wa(hit_offsets), wa(out["face"]), wa(out["axis"]),
+                              wa(out["voxel"], wp.vec3i), wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d),
+                              wa(out["bdf"]), wa(out["edge_key"])])
+    return out
+
+
+def crossings(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, device: Any = None) -> dict:
+    """The Hermite data of the encoder: every (lattice line, face) crossing, before dedup.
+
+    Same arguments as :func:`encode`. Returns a dict of tensors on the device, one row per
+    crossing, sorted by (edge key, face): ``face`` (C,) int32, ``axis`` (C,) int32,
+    ``voxel`` (C, 3) int32 (the voxel owning the crossed edge), ``point`` (C, 3) float64
+    (world-relative, add ``aabb[0]`` for world), ``weights`` (C, 3) float64 barycentrics,
+    ``bdf`` (C,) float32, ``edge_key`` (C,) int64; plus ``aabb`` (2, 3) and ``degenerate`` (F,).
+    """
+    v32, f32, R, box, h32, device = _prepare(vertices, faces, resolution, aabb, device)
+    with on_device(device):
+        q = (v32 - box[0].to(device)).contiguous()
+        h = wp.vec3d(*[float(x) for x in h32.tolist()])
+        cr = _crossings(wa(q, dtype=wp.vec3f), wa(f32), h, R, f32.shape[0], device)
+        order = torch.sort(cr["edge_key"], stable=True).indices
+    out = {k: (t[order] if isinstance(t, torch.Tensor) and k != "degenerate" else t) for k, t in cr.items()}
+    out["aabb"] = box
+    return out
 
 
 def _used_welded(f32: torch.Tensor, degenerate: torch.Tensor, weld: torch.Tensor, n_welded: int) -> torch.Tensor:

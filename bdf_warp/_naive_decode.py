@@ -1,0 +1,168 @@
+"""Naive numpy/scipy references for the decoder, used by tests (like pytorch3d's ``_naive``).
+
+* :func:`dual_graph_naive` - DC quads and their dual graph from a grid, in plain numpy.
+* :func:`flood_fill_naive` - the paper's flood fill: scipy Dijkstra from a super source
+  (``min_only=True``) with weights w(u, v) = exp(alpha (f(v) - f(u))), owners by predecessor
+  tracking (Algorithm 1 of the paper's appendix).
+* :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+# TRELLIS.2 corner order per edge axis (docs/encoding.md section 6)
+QUAD_OFFSETS = {
+    0: ((0, 0, 0), (0, 0, 1), (0, 1, 1), (0, 1, 0)),
+    1: ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1)),
+    2: ((0, 0, 0), (0, 1, 0), (1, 1, 0), (1, 0, 0)),
+}
+
+
+def _np(x):
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def dc_quads_naive(coords, intersected):
+    """Quads in the decoder's order (voxel-major, then axis).
+
+    Returns ``(quad_vox (Q, 4) int64, quad_edge (Q,) int64 = 3 * voxel + axis)``.
+    """
+    coords = _np(coords).astype(np.int64)
+    inter = _np(intersected).astype(bool)
+    index = {tuple(c): i for i, c in enumerate(coords)}
+    vox, edges = [], []
+    for v, a in zip(*np.nonzero(inter)):
+        ids = [index.get(tuple(coords[v] + np.array(o)), -1) for o in QUAD_OFFSETS[int(a)]]
+        if min(ids) >= 0:
+            vox.append(ids)
+            edges.append(3 * v + a)
+    return np.array(vox, np.int64).reshape(-1, 4), np.array(edges, np.int64)
+
+
+def dual_graph_naive(quad_vox):
+    """Undirected dual-graph edges (E, 2) int64 (u < v): quads sharing a side (adjacent corners)."""
+    sides = {}
+    for q, vs in enumerate(np.asarray(quad_vox)):
+        for i in range(4):
+            key = tuple(sorted((int(vs[i]), int(vs[(i + 1) % 4]))))
+            sides.setdefault(key, []).append(q)
+    edges = set()
+    for qs in sides.values():
+        for i in range(len(qs)):
+            for j in range(i + 1, len(qs)):
+                edges.add((min(qs[i], qs[j]), max(qs[i], qs[j])))
+    return np.array(sorted(edges), np.int64).reshape(-1, 2)
+
+
+def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
+    """Multi-source flood fill with scipy's Dijkstra.
+
+    Args:
+        n_nodes: number of nodes Q.
+        edges: (E, 2) int undirected edges.
+        f: (Q,) float node BDF values.
+        seeds: (S,) int seed node ids; seed index s is the owner label.
+        alpha: weight sharpness.
+
+    Returns:
+        ``(dist (Q,) float64, owner (Q,) int64)``; unreached nodes have inf and -1. Weights are
+        computed in float32 as the Warp kernels do, distances accumulate in float64.
+    """
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    f = np.asarray(f, np.float32)
+    seeds = np.asarray(seeds, np.int64)
+    u, v = edges[:, 0], edges[:, 1]
+    w_uv = np.exp(np.float32(alpha) * (f[v] - f[u])).astype(np.float32)
+    w_vu = np.exp(np.float32(alpha) * (f[u] - f[v])).astype(np.float32)
+    rows = np.concatenate([u, v])
+    cols = np.concatenate([v, u])
+    data = np.concatenate([w_uv, w_vu]).astype(np.float64)
+    g = sp.csr_matrix((data, (rows, cols)), shape=(n_nodes, n_nodes))
+    if len(seeds) == 0:
+        return np.full(n_nodes, np.inf), np.full(n_nodes, -1, np.int64)
+    # min_only=True is the super source: one Dijkstra from all seeds at once
+    dist, pred, sources = dijkstra(g, directed=True, indices=seeds, min_only=True,
+                                   return_predecessors=True)
+    seed_index = np.full(n_nodes, -1, np.int64)
+    seed_index[seeds] = np.arange(len(seeds))
+    # owners by predecessor tracking, nodes in order of distance (Algorithm 1)
+    owner = np.full(n_nodes, -1, np.int64)
+    owner[seeds] = np.arange(len(seeds))
+    for node in np.argsort(dist, kind="stable"):
+        if not np.isfinite(dist[node]):
+            break
+        p = pred[node]
+        if p >= 0 and owner[node] < 0:
+            owner[node] = owner[p]
+    # scipy's own source labels must agree with the predecessor walk
+    src = np.where(sources >= 0, seed_index[np.maximum(sources, 0)], -1)
+    if not np.array_equal(src, owner):
+        raise AssertionError("internal error: predecessor owners disagree with scipy's sources")
+    return dist, owner
+
+
+def weld(vertices, faces):
+    """Weld vertices by exact float32 position; drop faces that collapse. Returns (v, f)."""
+    v = np.asarray(vertices, np.float32)
+    uniq, inv = np.unique(v, axis=0, return_inverse=True)
+    f = inv.reshape(-1)[np.asarray(faces, np.int64)]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    return uniq, f[keep]
+
+
+def face_scores(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads, voxel: float):
+    """Face recall and precision of DESIGN.md.
+
+    Each output vertex snaps to its nearest reference vertex within 1.5 voxels; a triangle is
+    recovered when its snapped ids form a reference triangle; a quad when one of its diagonals
+    splits it into two reference triangles.
+
+    Returns:
+        dict with ``recall``, ``precision``, ``ref_faces``, ``out_faces``.
+    """
+    rv, rf = weld(ref_vertices, ref_faces)
+    gt = set(map(tuple, np.sort(rf, 1)))
+    ov = np.asarray(out_vertices, np.float64).reshape(-1, 3)
+    tris = np.asarray(out_triangles, np.int64).reshape(-1, 3)
+    quads = np.asarray(out_quads, np.int64).reshape(-1, 4)
+    if len(ov):
+        d, idx = cKDTree(rv).query(ov)
+    else:
+        d, idx = np.zeros(0), np.zeros(0, np.int64)
+    snap = np.where(d <= 1.5 * voxel, idx, -1)
+    found, good = set(), 0
+    for t in tris:
+        s = snap[t]
+        key = tuple(sorted(s))
+        if (s >= 0).all() and key in gt:
+            found.add(key)
+            good += 1
+    for qd in quads:
+        s = snap[qd]
+        if (s < 0).any():
+            continue
+        for a, b in (((0, 1, 2), (0, 2, 3)), ((0, 1, 3), (1, 2, 3))):
+            k1, k2 = tuple(sorted(s[list(a)])), tuple(sorted(s[list(b)]))
+            if k1 in gt and k2 in gt:
+                found.update((k1, k2))
+                good += 1
+                break
+    n_out = len(tris) + len(quads)
+    return dict(recall=len(found) / max(len(gt), 1), precision=good / max(n_out, 1),
+                ref_faces=len(gt), out_faces=n_out)
+
+
+def vertex_fscore(ref_vertices, out_vertices, tau: float) -> float:
+    """Vertex F-score at distance ``tau`` (both directions, nearest neighbours)."""
+    rv = np.unique(np.asarray(ref_vertices, np.float32), axis=0).astype(np.float64)
+    ov = np.asarray(out_vertices, np.float64).reshape(-1, 3)
+    if len(ov) == 0 or len(rv) == 0:
+        return 0.0
+    d_out, _ = cKDTree(rv).query(ov)
+    d_ref, _ = cKDTree(ov).query(rv)
+    p = float((d_out <= tau).mean())
+    r = float((d_ref <= tau).mean())
+    return 0.0 if p + r == 0 else 2 * p * r / (p + r)
