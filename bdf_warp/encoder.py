@@ -246,13 +246,17 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
         cr_edge = torch.empty(n_cross, dtype=torch.int32, device=device)
         wp.launch(K_hermite.hermite_pick_kernel, n_edges,
                   [edge_run, wa(order), wa(cr_bdf), wa(cr_face), wa(edge_kept), wa(edge_multi), wa(cr_edge)])
-        vkeys = torch.empty(8 * n_cross, dtype=torch.int64, device=device)
-        wp.launch(K_hermite.hermite_voxel_keys_kernel, n_cross, [wa(cr_voxel, wp.vec3i), wa(cr_axis), wa(vkeys)])
-        scratch = torch.empty(8 * n_cross, dtype=torch.int32, device=device)
-        K_hash.sort_pairs(wa(vkeys), wa(scratch), 4 * n_cross)
+        vkeys = torch.empty(8 * n_edges, dtype=torch.int64, device=device)
+        wp.launch(K_hermite.hermite_voxel_keys_kernel, n_edges,
+                  [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), R, wa(vkeys)])
+        scratch = torch.empty(8 * n_edges, dtype=torch.int32, device=device)
+        K_hash.sort_pairs(wa(vkeys), wa(scratch), 4 * n_edges, int(np.ceil(np.log2(float(R) ** 3 + 1))))
         del scratch
-        voxel_keys, _run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_cross)
+        linear_keys, _run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_edges)
         del vkeys, _run
+        voxel_keys = wp.empty(n_vox, dtype=wp.int64, device=wdev)
+        wp.launch(K_hermite.hermite_pack_keys_kernel, n_vox, [linear_keys, R, voxel_keys])
+        del linear_keys
         coords = torch.empty((n_vox, 3), dtype=torch.int32, device=device)
         wp.launch(K_hash.sparse_coords_from_keys_kernel, n_vox, [voxel_keys, wa(coords)])
         intersected = torch.zeros((n_vox, 3), dtype=torch.bool, device=device)
@@ -316,7 +320,7 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
             pref = torch.empty(n_edges, dtype=torch.int32, device=device)
             wp.launch(K_split.split_quads_kernel, n_edges,
                       [wa(edge_voxel), wa(edge_axis), wa(coords), voxel_keys, n_vox, wa(dual),
-                       wp.vec3f(*h32.tolist()), mesh.id, wa(quads, wp.vec4i), wa(pref)])
+                       wp.vec3f(*h32.tolist()), mesh.id, 3.0 * float(h32.max()), wa(quads, wp.vec4i), wa(pref)])
             nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
             for _ in range(split_rounds):
                 nxt = nvotes.clone()

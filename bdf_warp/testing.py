@@ -6,8 +6,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-#: ``../shared`` beside the repository, when present (benchmarks and optional tests use it)
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+import os
+
+#: ``../shared`` beside the repository, when present (benchmarks and optional tests use it);
+#: ``BDF_WARP_SHARED`` overrides the location.
+SHARED = Path(os.environ.get("BDF_WARP_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 
 
 def devices() -> list[str]:

@@ -29,10 +29,15 @@ def hermite_pick_kernel(run_start: wp.array(dtype=wp.int32), order: wp.array(dty
 
 
 @wp.kernel
-def hermite_voxel_keys_kernel(cross_voxel: wp.array(dtype=wp.vec3i), cross_axis: wp.array(dtype=wp.int32),
-                              keys: wp.array(dtype=wp.int64)):
-    """The four voxels around each crossing's edge (the DC quad's corners)."""
-    c = wp.tid()
+def hermite_voxel_keys_kernel(edge_kept: wp.array(dtype=wp.int32), cross_voxel: wp.array(dtype=wp.vec3i),
+                              cross_axis: wp.array(dtype=wp.int32), resolution: int, keys: wp.array(dtype=wp.int64)):
+    """Linear keys ((i*R + j)*R + k) of the four voxels around each edge (its DC quad's corners).
+
+    Linear keys need only 3*log2(R) bits, so the radix sort makes fewer passes than with
+    packed 21-bit keys; ``hermite_pack_keys_kernel`` converts the unique ones afterwards.
+    """
+    u = wp.tid()
+    c = edge_kept[u]
     v = cross_voxel[c]
     a = cross_axis[c]
     b = (a + 1) % 3
@@ -41,7 +46,20 @@ def hermite_voxel_keys_kernel(cross_voxel: wp.array(dtype=wp.vec3i), cross_axis:
         w = v
         w[b] = w[b] + (d & 1)
         w[cc] = w[cc] + (d >> 1)
-        keys[4 * c + d] = voxel_key(w[0], w[1], w[2])
+        rr = wp.int64(resolution)
+        keys[4 * u + d] = (wp.int64(w[0]) * rr + wp.int64(w[1])) * rr + wp.int64(w[2])
+
+
+@wp.kernel
+def hermite_pack_keys_kernel(linear: wp.array(dtype=wp.int64), resolution: int, keys: wp.array(dtype=wp.int64)):
+    """Linear voxel keys -> sparse_hash's packed keys (same order)."""
+    t = wp.tid()
+    rr = wp.int64(resolution)
+    lin = linear[t]
+    k = lin % rr
+    j = (lin // rr) % rr
+    i = lin // (rr * rr)
+    keys[t] = voxel_key(wp.int32(i), wp.int32(j), wp.int32(k))
 
 
 @wp.kernel

@@ -40,7 +40,7 @@ def quad_corner_offset(a: int, corner: int) -> wp.vec3i:
 @wp.kernel
 def split_quads_kernel(edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array(dtype=wp.int32),
                        coords: wp.array2d(dtype=wp.int32), voxel_keys: wp.array(dtype=wp.int64), n_voxels: int,
-                       dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64,
+                       dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64, max_dist: float,
                        quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32)):
     """Corners of each edge's DC quad and its preferred diagonal (+1: 0-2, -1: 1-3, 0: tie)."""
     u = wp.tid()
@@ -69,9 +69,10 @@ def split_quads_kernel(edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array
     quads[u] = corners
     m02 = 0.5 * (pos0 + pos2)
     m13 = 0.5 * (pos1 + pos3)
+    # diagonal midpoints lie within ~2 voxels of the surface; a bounded query keeps the BVH walk short
     big = 1.0e30
-    r02 = wp.mesh_query_point_no_sign(mesh, m02, big)
-    r13 = wp.mesh_query_point_no_sign(mesh, m13, big)
+    r02 = wp.mesh_query_point_no_sign(mesh, m02, max_dist)
+    r13 = wp.mesh_query_point_no_sign(mesh, m13, max_dist)
     d02 = big
     d13 = big
     if r02.result:

@@ -25,6 +25,9 @@ INF_LABEL = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 NO_BUCKET = wp.constant(2147483647)
 BUCKET_CAP = wp.constant(2.0e9)
+# alpha * (f(v) - f(u)) is clamped to [-EXP_CLAMP, EXP_CLAMP] so that large alphas cannot
+# overflow float32 (e^40 ~ 2e17: a million such hops still fit) nor underflow to a zero weight.
+EXP_CLAMP = 40.0
 
 CTRL_COND = 0
 CTRL_BUCKET = 1
@@ -56,11 +59,11 @@ def sssp_bucket(label: wp.int64, inv_delta: wp.float32) -> int:
 @wp.kernel
 def sssp_weights_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
                         f: wp.array(dtype=wp.float32), alpha: wp.float32, w: wp.array(dtype=wp.float32)):
-    """w[e] = exp(alpha * (f[col[e]] - f[u])) for every CSR entry e of row u."""
+    """w[e] = exp(clamp(alpha * (f[col[e]] - f[u]), -EXP_CLAMP, EXP_CLAMP)) for CSR entries e of row u."""
     u = wp.tid()
     fu = f[u]
     for e in range(row[u], row[u + 1]):
-        w[e] = wp.exp(alpha * (f[col[e]] - fu))
+        w[e] = wp.exp(wp.clamp(alpha * (f[col[e]] - fu), -EXP_CLAMP, EXP_CLAMP))
 
 
 @wp.kernel

@@ -1,0 +1,85 @@
+"""Benchmark plumbing: mesh loading, timing (median after warm-up, CUDA-synchronised), machine info."""
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+from bdf_warp.testing import SHARED
+
+MESHES = SHARED / "meshes"
+
+
+def load_mesh(path: str | Path):
+    """Welded, unit-cube-normalised (vertices (V,3) float32, faces (F,3) int64) from any trimesh format."""
+    import trimesh
+    m = trimesh.load(str(path), force="mesh", process=False)
+    m.merge_vertices(merge_tex=True, merge_norm=True)
+    v = np.asarray(m.vertices, dtype=np.float64)
+    lo, hi = v.min(0), v.max(0)
+    v = (v - (lo + hi) / 2) / (hi - lo).max()
+    return v.astype(np.float32), np.asarray(m.faces, dtype=np.int64)
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_call(fn, device: torch.device, repeats: int, warmup: int = 1) -> dict:
+    """Median/min seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs.
+
+    CUDA is timed with CUDA events around the call (plus a final sync), not bare host clocks.
+    """
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end) / 1000.0)
+        else:
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+
+
+def machine_info() -> dict:
+    import warp as wp
+    info = {"python": platform.python_version(), "platform": platform.platform(), "torch": torch.__version__,
+            "warp": wp.__version__, "cpu": platform.processor() or platform.machine()}
+    try:
+        import os
+        info["cpu_count"] = os.cpu_count()
+    except Exception:
+        pass
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+        info["cuda_runtime"] = torch.version.cuda
+        try:
+            import subprocess
+            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                                            capture_output=True, text=True, timeout=20).stdout.strip()
+        except Exception:
+            pass
+    return info
+
+
+def write_results(name: str, payload: dict, markdown: str, out_dir: Path | None = None) -> Path:
+    out_dir = Path(out_dir) if out_dir else RESULTS
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{name}.json").write_text(json.dumps(payload, indent=1, default=float))
+    (out_dir / f"{name}.md").write_text(markdown)
+    return out_dir / f"{name}.json"
