@@ -1,0 +1,200 @@
+"""The ``bdf-warp`` command line: demo, encode, decode, roundtrip.
+
+Exit codes: 0 success, 1 the work failed (bad mesh, decode error), 2 usage errors (missing
+file, unsupported format, unwritable output).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+OUT_MESH_SUFFIXES = (".obj", ".ply", ".glb", ".stl", ".off")
+
+
+class UsageError(Exception):
+    """Bad paths or formats: exit code 2."""
+
+
+def _device(name: str | None):
+    import torch
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError("--device cuda was asked for but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def _check_input(path: str, suffixes=MESH_SUFFIXES) -> None:
+    if not os.path.exists(path):
+        raise UsageError(f"no such file: {path}")
+    if not path.lower().endswith(suffixes):
+        raise UsageError(f"unsupported format {os.path.splitext(path)[1]!r} for {path}; use one of {', '.join(suffixes)}")
+
+
+def _check_output(path: str, suffixes) -> None:
+    if not path.lower().endswith(suffixes):
+        raise UsageError(f"unsupported output format for {path}; use one of {', '.join(suffixes)}")
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    if not os.access(folder, os.W_OK):
+        raise UsageError(f"cannot write to {folder}")
+
+
+def load_mesh(path: str):
+    """(vertices (V,3) float32, faces (F,3) int64) of any mesh file trimesh reads (scenes are merged)."""
+    import numpy as np
+    import trimesh
+    try:
+        m = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types for broken files
+        raise ValueError(f"could not read {path}: {e}") from e
+    if not hasattr(m, "faces") or len(m.faces) == 0:
+        raise ValueError(f"{path} contains no triangles")
+    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
+
+
+def save_mesh(mesh, path: str) -> None:
+    _check_output(path, OUT_MESH_SUFFIXES)
+    mesh.to_trimesh().export(path)
+
+
+def _print_table(rows: dict) -> None:
+    width = max(len(k) for k in rows)
+    for k, v in rows.items():
+        print(f"  {k:<{width}}  {v:.6g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+
+
+def roundtrip(vertices, faces, resolution: int, device, out_mesh: str | None = None,
+              out_png: str | None = None, title: str = "") -> dict:
+    """encode -> decode -> metrics (-> mesh file, picture). Returns the metrics dict."""
+    import torch
+
+    import bdf_warp
+    from bdf_warp import metrics
+    v = torch.from_numpy(vertices).to(device)
+    f = torch.from_numpy(faces).to(device)
+    bdf_warp.encode(v, f, resolution=resolution)          # warm-up: kernel compile/load
+    t0 = time.perf_counter()
+    grid = bdf_warp.encode(v, f, resolution=resolution)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t_enc = time.perf_counter() - t0
+    bdf_warp.decode(grid)
+    t0 = time.perf_counter()
+    mesh = bdf_warp.decode(grid)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t_dec = time.perf_counter() - t0
+    res = metrics.compare(vertices, faces, mesh.vertices, mesh.triangles, mesh.quads,
+                          voxel_size=float(grid.voxel_size.max()))
+    res = {"device": str(device), "resolution": resolution, "voxels": len(grid), "encode_ms": t_enc * 1e3,
+           "decode_ms": t_dec * 1e3, **res}
+    if out_mesh:
+        save_mesh(mesh, out_mesh)
+    if out_png:
+        from bdf_warp import render
+        render.render_roundtrip(vertices, faces, grid, mesh, out_png, title=title)
+    return res
+
+
+def cmd_demo(args) -> int:
+    from bdf_warp import data
+    device = _device(args.device)
+    vertices, faces = load_mesh(data.path(args.mesh))
+    os.makedirs(args.out, exist_ok=True)
+    out_mesh = os.path.join(args.out, f"{args.mesh}_decoded.glb")
+    out_png = os.path.join(args.out, f"{args.mesh}_roundtrip.png")
+    print(f"bdf-warp demo: bundled CC0 mesh '{args.mesh}' ({len(faces)} faces) at {args.res}^3 on {device}")
+    res = roundtrip(vertices, faces, args.res, device, out_mesh, out_png, title=f"{args.mesh} @ {args.res}^3")
+    _print_table(res)
+    print(f"wrote {out_mesh}\nwrote {out_png}")
+    return 0
+
+
+def cmd_encode(args) -> int:
+    import torch
+
+    import bdf_warp
+    _check_input(args.mesh)
+    _check_output(args.output, (".npz",))
+    v, f = load_mesh(args.mesh)
+    device = _device(args.device)
+    grid = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res)
+    grid.save(args.output)
+    print(f"{args.mesh}: {len(grid)} voxels, {grid.report['edges']} intersected edges -> {args.output}")
+    _print_table(grid.report)
+    return 0
+
+
+def cmd_decode(args) -> int:
+    import bdf_warp
+    _check_input(args.grid, (".npz",))
+    _check_output(args.output, OUT_MESH_SUFFIXES)
+    grid = bdf_warp.BDFGrid.load(args.grid, device=_device(args.device))
+    mesh = bdf_warp.decode_dc(grid) if args.dc else bdf_warp.decode(grid)
+    save_mesh(mesh, args.output)
+    print(f"{args.grid}: {len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles, "
+          f"{len(mesh.quads)} quads -> {args.output}")
+    return 0
+
+
+def cmd_roundtrip(args) -> int:
+    _check_input(args.mesh)
+    if args.output:
+        _check_output(args.output, OUT_MESH_SUFFIXES)
+    v, f = load_mesh(args.mesh)
+    res = roundtrip(v, f, args.res, _device(args.device), args.output, args.png, title=os.path.basename(args.mesh))
+    print(f"{args.mesh} ({len(f)} faces)")
+    _print_table(res)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bdf-warp", description="Barycentric Dominance Field mesh codec (NVIDIA Warp).")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="encode and decode a bundled real mesh, print metrics, write a mesh and a picture")
+    d.add_argument("--mesh", default="spaceship_bob", help="bundled mesh name (spaceship_bob, fox, block_coin, flag)")
+    d.add_argument("--res", type=int, default=256, help="grid resolution (default 256)")
+    d.add_argument("--device", default="auto", help="cpu, cuda or auto (CUDA when present)")
+    d.add_argument("--out", default="out", help="output folder (default ./out)")
+    d.set_defaults(func=cmd_demo)
+    e = sub.add_parser("encode", help="mesh file -> grid .npz")
+    e.add_argument("mesh")
+    e.add_argument("-o", "--output", required=True, help="output .npz")
+    e.add_argument("--res", type=int, default=512)
+    e.add_argument("--device", default="auto")
+    e.set_defaults(func=cmd_encode)
+    c = sub.add_parser("decode", help="grid .npz -> mesh file (.obj/.ply/.glb/.stl/.off)")
+    c.add_argument("grid")
+    c.add_argument("-o", "--output", required=True)
+    c.add_argument("--dc", action="store_true", help="write the dense Dual Contouring mesh instead")
+    c.add_argument("--device", default="auto")
+    c.set_defaults(func=cmd_decode)
+    r = sub.add_parser("roundtrip", help="encode + decode a mesh and print the metrics table")
+    r.add_argument("mesh")
+    r.add_argument("--res", type=int, default=512)
+    r.add_argument("-o", "--output", default=None, help="write the decoded mesh here")
+    r.add_argument("--png", default=None, help="write a picture here")
+    r.add_argument("--device", default="auto")
+    r.set_defaults(func=cmd_roundtrip)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UsageError as e:
+        print(f"bdf-warp: error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, TypeError) as e:
+        print(f"bdf-warp: failed: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""Quality metrics of a decoded mesh against the original (DESIGN.md "Measuring").
+
+Surface: Chamfer distance (sum of the mean squared nearest distances both ways), Hausdorff
+distance and |normal consistency| over 30 000 area-sampled points per mesh. Vertices: F-score
+at 0.5/1/2/3 voxel lengths. Topology: face recall/precision after snapping output vertices to
+original ones within 1.5 voxels. Both meshes are welded by position first and put in the unit
+cube of the *original* mesh, so an offset in the output is measured, not normalised away.
+
+Inputs are torch tensors or numpy arrays on any device; nearest-neighbour queries run on the
+CPU with scipy's cKDTree (exact, and fast enough for 30k points).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+F_SCORE_VOXELS = (0.5, 1.0, 2.0, 3.0)
+
+
+def _np(x: Any, dtype=None) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    return x.astype(dtype) if dtype is not None else x
+
+
+def weld(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices at identical positions; drop faces that become degenerate by index.
+
+    Args:
+        vertices: (V, 3) float. faces: (F, k) int (k = 3 or 4).
+    Returns:
+        (vertices (W, 3) float64, faces (F', k) int64) with W <= V.
+    """
+    v = _np(vertices, np.float64)
+    f = _np(faces, np.int64)
+    if len(v) == 0:
+        return v.reshape(0, 3), f.reshape(0, f.shape[1] if f.ndim == 2 else 3)
+    uniq, inv = np.unique(v, axis=0, return_inverse=True)
+    f = inv.reshape(-1)[f] if len(f) else f
+    if len(f):
+        ok = np.ones(len(f), bool)
+        for a in range(f.shape[1]):
+            for b in range(a + 1, f.shape[1]):
+                ok &= f[:, a] != f[:, b]
+        f = f[ok]
+    return uniq, f
+
+
+def unit_cube_transform(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre, scale) mapping the bounding box of ``vertices`` into the unit cube."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    extent = float((hi - lo).max())
+    return (lo + hi) / 2, 1.0 / extent if extent > 0 else 1.0
+
+
+def sample_surface(vertices: np.ndarray, triangles: np.ndarray, n: int, seed: int = 0):
+    """(points (n, 3), normals (n, 3)) sampled uniformly by area."""
+    rng = np.random.default_rng(seed)
+    p = vertices[triangles]
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    if len(triangles) == 0 or area.sum() <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    idx = rng.choice(len(triangles), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    pts = np.einsum("nk,nkd->nd", w, p[idx])
+    nrm = cross[idx] / np.maximum(area[idx, None], 1e-30)
+    return pts, nrm
+
+
+def triangulate(triangles: np.ndarray, quads: np.ndarray | None) -> np.ndarray:
+    if quads is None or len(quads) == 0:
+        return triangles.reshape(-1, 3)
+    q = quads.reshape(-1, 4)
+    return np.concatenate([triangles.reshape(-1, 3), q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+
+def surface_metrics(ref_v, ref_f, out_v, out_f, n_points: int = 30000, seed: int = 0) -> dict:
+    """Chamfer (sum of mean squared nearest distances both ways), Hausdorff and |NC|.
+
+    Both vertex sets must already be in the same (unit-cube) frame.
+    """
+    from scipy.spatial import cKDTree
+    pa, na = sample_surface(ref_v, ref_f, n_points, seed)
+    pb, nb = sample_surface(out_v, out_f, n_points, seed + 1)
+    if len(pa) == 0 or len(pb) == 0:
+        return {"cd": float("inf"), "hd": float("inf"), "nc": 0.0}
+    da, ia = cKDTree(pb).query(pa)
+    db, ib = cKDTree(pa).query(pb)
+    nc = 0.5 * (np.abs((na * nb[ia]).sum(1)).mean() + np.abs((nb * na[ib]).sum(1)).mean())
+    return {"cd": float((da ** 2).mean() + (db ** 2).mean()), "hd": float(max(da.max(), db.max())), "nc": float(nc)}
+
+
+def vertex_fscores(ref_v, out_v, voxel: float, taus=F_SCORE_VOXELS) -> dict:
+    """F-score of output vertices against original vertices at ``tau * voxel`` for each tau."""
+    from scipy.spatial import cKDTree
+    out = {}
+    if len(out_v) == 0 or len(ref_v) == 0:
+        return {f"f@{t:g}v": 0.0 for t in taus}
+    d_out, _ = cKDTree(ref_v).query(out_v)
+    d_ref, _ = cKDTree(out_v).query(ref_v)
+    for t in taus:
+        p = float((d_out <= t * voxel).mean())
+        r = float((d_ref <= t * voxel).mean())
+        out[f"f@{t:g}v"] = 2 * p * r / (p + r) if p + r > 0 else 0.0
+    return out
+
+
+def face_metrics(ref_v, ref_f, out_v, out_tris, out_quads, voxel: float, snap_voxels: float = 1.5) -> dict:
+    """Face recall and precision (DESIGN.md): snap output vertices to original ones within
+    ``snap_voxels``; a quad counts when one of its diagonals gives two original triangles."""
+    from scipy.spatial import cKDTree
+    gt = {tuple(t) for t in np.sort(ref_f, axis=1)}
+    n_out = len(out_tris) + (0 if out_quads is None else len(out_quads))
+    if len(out_v) == 0 or not gt:
+        return {"face_recall": 0.0, "face_precision": 0.0 if n_out else 1.0, "faces_out": n_out, "faces_ref": len(gt)}
+    d, idx = cKDTree(ref_v).query(out_v)
+    snapped = np.where(d <= snap_voxels * voxel, idx, -1)
+    hit, good = set(), 0
+    for t in out_tris:
+        s = snapped[t]
+        key = tuple(sorted(s))
+        if (s >= 0).all() and key in gt:
+            hit.add(key)
+            good += 1
+    if out_quads is not None:
+        for q in out_quads:
+            s = snapped[q]
+            if (s < 0).any():
+                continue
+            for a, b in (((0, 1, 2), (0, 2, 3)), ((0, 1, 3), (1, 2, 3))):
+                ka, kb = tuple(sorted(s[list(a)])), tuple(sorted(s[list(b)]))
+                if ka in gt and kb in gt:
+                    hit.update((ka, kb))
+                    good += 1
+                    break
+    return {"face_recall": len(hit) / len(gt), "face_precision": good / n_out if n_out else 1.0,
+            "faces_out": n_out, "faces_ref": len(gt)}
+
+
+def topology_metrics(vertices: np.ndarray, triangles: np.ndarray) -> dict:
+    """Counts of boundary edges, non-manifold edges and connected components."""
+    if len(triangles) == 0:
+        return {"boundary_edges": 0, "nonmanifold_edges": 0, "components": 0}
+    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    n = len(vertices)
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    used = np.unique(triangles)
+    _, labels = connected_components(g, directed=False)
+    return {"boundary_edges": int((counts == 1).sum()), "nonmanifold_edges": int((counts > 2).sum()),
+            "components": int(len(np.unique(labels[used])))}
+
+
+def compare(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads=None, voxel_size: float | None = None,
+            n_points: int = 30000, seed: int = 0) -> dict:
+    """All metrics of an output mesh against the original, as a flat dict of floats.
+
+    Args:
+        ref_vertices: (V, 3) float, ref_faces: (F, 3) int — the original mesh (world units).
+        out_vertices: (V', 3) float, out_triangles: (T, 3) int, out_quads: optional (Q, 4) int.
+        voxel_size: the grid's voxel length in world units (for F-scores and face snapping).
+    Returns:
+        dict with cd, hd, nc, f@0.5v ... f@3v, face_recall, face_precision, faces_out, faces_ref,
+        vertices_out, vertices_ref, quad_share, boundary_edges, nonmanifold_edges, components.
+    """
+    rv, rf = weld(ref_vertices, ref_faces)
+    ov, ot = weld(out_vertices, _np(out_triangles, np.int64).reshape(-1, 3))
+    # the quads must use the same welded indexing as the triangles
+    oq = None
+    if out_quads is not None and len(out_quads):
+        ov_all = _np(out_vertices, np.float64)
+        uniq, inv = np.unique(ov_all, axis=0, return_inverse=True)
+        ov = uniq
+        ot = inv.reshape(-1)[_np(out_triangles, np.int64).reshape(-1, 3)] if len(out_triangles) else ot
+        oq = inv.reshape(-1)[_np(out_quads, np.int64).reshape(-1, 4)]
+    centre, scale = unit_cube_transform(rv)
+    rv_n = (rv - centre) * scale
+    ov_n = (ov - centre) * scale
+    voxel = (voxel_size or 1.0) * scale
+    res = surface_metrics(rv_n, rf, ov_n, triangulate(ot, oq), n_points, seed)
+    res.update(vertex_fscores(rv_n, ov_n, voxel))
+    res.update(face_metrics(rv_n, rf, ov_n, ot, oq, voxel))
+    res.update(topology_metrics(ov_n, triangulate(ot, oq)))
+    n_faces = len(ot) + (0 if oq is None else len(oq))
+    res.update(vertices_out=int(len(ov)), vertices_ref=int(len(rv)),
+               quad_share=(0.0 if oq is None else len(oq) / max(n_faces, 1)),
+               face_count_ratio=n_faces / max(len(rf), 1))
+    return res

@@ -1,0 +1,99 @@
+"""Headless pictures with pyvista (imported lazily): the BDF field and wireframes side by side."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+QUAD_OFFSETS = {0: [(0, 0, 0), (0, 0, 1), (0, 1, 1), (0, 1, 0)],
+                1: [(0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1)],
+                2: [(0, 0, 0), (0, 1, 0), (1, 1, 0), (1, 0, 0)]}
+
+
+def dc_quads_with_bdf(grid):
+    """(points (N, 3), quads (Q, 4), bdf (Q,)) of the grid's DC surface, in numpy (for pictures)."""
+    coords = grid.coords.cpu().numpy().astype(np.int64)
+    points = grid.dual_world().cpu().numpy()
+    inter = grid.intersected.cpu().numpy()
+    bdf = grid.bdf.cpu().numpy()
+    r = grid.resolution + 2
+    keys = (coords[:, 0] * r + coords[:, 1]) * r + coords[:, 2]
+    quads, values = [], []
+    for a in range(3):
+        rows = np.nonzero(inter[:, a])[0]
+        if not len(rows):
+            continue
+        corners = []
+        for o in QUAD_OFFSETS[a]:
+            c = coords[rows] + np.array(o)
+            k = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+            idx = np.searchsorted(keys, k)
+            idx = np.minimum(idx, len(keys) - 1)
+            ok = keys[idx] == k
+            corners.append(np.where(ok, idx, -1))
+        corners = np.stack(corners, 1)
+        good = (corners >= 0).all(1)
+        quads.append(corners[good])
+        values.append(bdf[rows[good], a])
+    if not quads:
+        return points, np.zeros((0, 4), np.int64), np.zeros(0, np.float32)
+    return points, np.concatenate(quads), np.concatenate(values)
+
+
+def _pv_faces(faces: np.ndarray) -> np.ndarray:
+    k = faces.shape[1]
+    return np.hstack([np.full((len(faces), 1), k), faces]).astype(np.int64).ravel()
+
+
+def _pyvista():
+    import pyvista as pv
+    pv.OFF_SCREEN = True
+    return pv
+
+
+def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", window=(1800, 620)) -> str:
+    """Three panels: the original wireframe, the BDF field on the DC surface (with contour
+    lines at 0.5 and 0.75), and the decoded native mesh's wireframe. Writes a PNG."""
+    pv = _pyvista()
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    pts, quads, bdf = dc_quads_with_bdf(grid)
+    p = pv.Plotter(shape=(1, 3), off_screen=True, window_size=window, border=False)
+    original = pv.PolyData(v, _pv_faces(f))
+    p.subplot(0, 0)
+    p.add_text(f"original: {len(f)} faces", font_size=10)
+    p.add_mesh(original, color="#d8d8d8", show_edges=True, edge_color="#303030", line_width=0.6)
+    p.subplot(0, 1)
+    p.add_text(f"BDF field on {len(quads)} DC quads", font_size=10)
+    if len(quads):
+        dc = pv.PolyData(pts.astype(np.float64), _pv_faces(quads))
+        dc.cell_data["BDF"] = bdf
+        p.add_mesh(dc, scalars="BDF", cmap="turbo", clim=(1 / 3, 1.0), show_scalar_bar=True,
+                   scalar_bar_args={"title": "BDF", "vertical": True})
+        try:
+            lines = dc.cell_data_to_point_data().contour(isosurfaces=[0.5, 0.75], scalars="BDF")
+            if lines.n_points:
+                p.add_mesh(lines, color="black", line_width=1.5)
+        except Exception:   # contouring is decoration; never fail the picture for it
+            pass
+    p.subplot(0, 2)
+    tris = mesh.triangles.cpu().numpy()
+    qd = mesh.quads.cpu().numpy()
+    p.add_text(f"decoded: {len(tris)} tris + {len(qd)} quads", font_size=10)
+    if len(tris) or len(qd):
+        cells = []
+        if len(tris):
+            cells.append(_pv_faces(tris))
+        if len(qd):
+            cells.append(_pv_faces(qd))
+        out = pv.PolyData(mesh.vertices.cpu().numpy().astype(np.float64), np.concatenate(cells))
+        p.add_mesh(out, color="#9cc3e6", show_edges=True, edge_color="#1b3a5c", line_width=0.6)
+    p.link_views()
+    p.view_isometric()
+    if title:
+        p.subplot(0, 0)
+        p.add_text(title, position="lower_left", font_size=9)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    p.screenshot(path)
+    p.close()
+    return path
