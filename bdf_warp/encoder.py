@@ -23,6 +23,7 @@ from ._wp import init_warp, on_device, wa
 from .grid import BDFGrid
 from .kernels import hermite as K_hermite
 from .kernels import intersect as K_intersect
+from .kernels import intersect_bvh as K_bvh
 from .kernels import peaks as K_peaks
 from .kernels import qef as K_qef
 from .kernels import sparse_hash as K_hash
@@ -136,7 +137,7 @@ def _scan_total(counts: wp.array, offsets: wp.array) -> int:
 
 def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, device: Any = None, *,
            face_weight: float = 1.0, boundary_weight: float = 0.2, regularization_weight: float = 1e-2,
-           split_rounds: int = 8, timings: dict | None = None) -> BDFGrid:
+           split_rounds: int = 8, method: str = "scan", timings: dict | None = None) -> BDFGrid:
     """Encode a triangle mesh as a sparse BDF voxel grid (TRELLIS.2 O-Voxel layout + BDF).
 
     Args:
@@ -151,6 +152,9 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
         face_weight, boundary_weight, regularization_weight: QEF weights (TRELLIS.2's data
             toolkit values by default).
         split_rounds: voting rounds for the split weights (0 disables: all weights 1).
+        method: ``"scan"`` (row-split triangle scan, the default: faster, see benchmarks) or
+            ``"bvh"`` (one thread per lattice line, candidates from a ``wp.Mesh`` BVH). Both
+            apply the same exact test and give identical grids.
         timings: optional dict that receives per-stage seconds (with device syncs).
 
     Returns:
@@ -164,6 +168,8 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
         TypeError / ValueError: bad input, naming the problem and the offending index.
         InsufficientMemoryError: the estimated memory exceeds what the device has free.
     """
+    if method not in ("scan", "bvh"):
+        raise ValueError(f"method must be 'scan' or 'bvh', got {method!r}")
     v32, f32, R, box, h32, device = _prepare(vertices, faces, resolution, aabb, device)
     need = estimate_encode_bytes(v32, f32, R, float(h32.min()))
     have = available_bytes(device)
@@ -174,7 +180,7 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
     timer = _Timer(timings, device)
     with on_device(device):
         return _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
-                                 regularization_weight, split_rounds)
+                                 regularization_weight, split_rounds, method)
 
 
 def _prepare(vertices, faces, resolution, aabb, device):
@@ -202,7 +208,7 @@ def _prepare(vertices, faces, resolution, aabb, device):
 
 
 def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
-                      regularization_weight, split_rounds) -> BDFGrid:
+                      regularization_weight, split_rounds, method="scan") -> BDFGrid:
     wdev = wa(v32).device
     n_faces = f32.shape[0]
     h = wp.vec3d(*[float(x) for x in h32.tolist()])
@@ -217,7 +223,10 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
 
     # -- crossings -----------------------------------------------------------------------
     with timer("intersect"):
-        cr = _crossings(points, faces_w, h, R, n_faces, device)
+        if method == "bvh":
+            cr = _crossings_bvh(q, points, faces_w, h, R, n_faces, device)
+        else:
+            cr = _crossings(points, faces_w, h, R, n_faces, device)
     degenerate = cr["degenerate"]
     n_cross = int(cr["face"].shape[0])
     cr_face, cr_axis, cr_voxel, cr_point, cr_bdf = cr["face"], cr["axis"], cr["voxel"], cr["point"], cr["bdf"]
@@ -362,7 +371,58 @@ def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -
         wp.launch(K_intersect.intersect_test_kernel, n_cand, row_args + [wa(hits)])
     hit_offsets = torch.zeros(n_cand + 1, dtype=torch.int32, device=device)
     n_cross = _scan_total(wa(hits), wa(hit_offsets)) if n_cand else 0
-    out = {
+    out = _crossing_buffers(n_cross, degenerate, device)
+    out.update(rows=n_rows, candidates=n_cand)
+    if n_cross:
+        wp.launch(K_intersect.intersect_write_kernel, n_cand,
+                  row_args + [wa(hits), wa(hit_offsets), wa(out["face"]), wa(out["axis"]),
+                              wa(out["voxel"], wp.vec3i), wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d),
+                              wa(out["bdf"]), wa(out["edge_key"])])
+    return out
+
+
+def _crossings_bvh(q, points, faces_w, h, R: int, n_faces: int, device: torch.device) -> dict:
+    """Run kernels.intersect_bvh: one thread per lattice line in the mesh's box, BVH candidates."""
+    degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
+    row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
+    wp.launch(K_intersect.intersect_count_rows_kernel, n_faces, [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
+    del row_counts
+    qmin = q.min(dim=0).values.double().cpu().numpy()
+    qmax = q.max(dim=0).values.double().cpu().numpy()
+    hv = np.array([h[0], h[1], h[2]], dtype=np.float64)
+    x0, y0, nx, ny = [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]
+    for a in range(3):
+        for first, count, ax in ((x0, nx, (a + 1) % 3), (y0, ny, (a + 2) % 3)):
+            lo = max(int(np.floor(qmin[ax] / hv[ax])) - 1, 0)
+            hi = min(int(np.ceil(qmax[ax] / hv[ax])), R - 2)
+            first[a], count[a] = lo, max(hi - lo + 1, 0)
+    per_axis = [nx[a] * ny[a] for a in range(3)]
+    n_lines = sum(per_axis)
+    mesh = wp.Mesh(points=points, indices=faces_w.flatten())
+    extent = wp.vec3d(*[float(x) for x in qmax])
+    geom = [mesh.id, points, faces_w, wa(degenerate), h, R, wp.vec3i(*per_axis), wp.vec3i(*nx), wp.vec3i(*x0),
+            wp.vec3i(*y0), extent]
+    counts = torch.empty(n_lines, dtype=torch.int32, device=device)
+    if n_lines:
+        wp.launch(K_bvh.intersect_bvh_count_kernel, n_lines, geom + [wa(counts)])
+    offsets = torch.zeros(n_lines + 1, dtype=torch.int32, device=device)
+    n_cross = _scan_total(wa(counts), wa(offsets)) if n_lines else 0
+    out = _crossing_buffers(n_cross, degenerate, device)
+    if n_cross:
+        wp.launch(K_bvh.intersect_bvh_write_kernel, n_lines,
+                  geom + [wa(offsets), wa(out["face"]), wa(out["axis"]), wa(out["voxel"], wp.vec3i),
+                          wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d), wa(out["bdf"]), wa(out["edge_key"])])
+        # the scan emits crossings face by face; match its order so both variants are bit-identical
+        order = torch.sort(out["face"], stable=True).indices
+        for k in ("face", "axis", "voxel", "point", "weights", "bdf", "edge_key"):
+            out[k] = out[k][order].contiguous()
+    out["lines"] = n_lines
+    return out
+
+
+def _crossing_buffers(n_cross: int, degenerate: torch.Tensor, device: torch.device) -> dict:
+    """Empty crossing records (see :func:`crossings`)."""
+    return {
         "degenerate": degenerate,
         "face": torch.empty(n_cross, dtype=torch.int32, device=device),
         "axis": torch.empty(n_cross, dtype=torch.int32, device=device),
@@ -371,14 +431,7 @@ def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -
         "weights": torch.empty((n_cross, 3), dtype=torch.float64, device=device),
         "bdf": torch.empty(n_cross, dtype=torch.float32, device=device),
         "edge_key": torch.empty(n_cross, dtype=torch.int64, device=device),
-        "rows": n_rows, "candidates": n_cand,
     }
-    if n_cross:
-        wp.launch(K_intersect.intersect_write_kernel, n_cand,
-                  row_args + [wa(hits), wa(hit_offsets), wa(out["face"]), wa(out["axis"]),
-                              wa(out["voxel"], wp.vec3i), wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d),
-                              wa(out["bdf"]), wa(out["edge_key"])])
-    return out
 
 
 def crossings(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, device: Any = None) -> dict:

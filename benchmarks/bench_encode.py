@@ -40,6 +40,7 @@ def main(argv=None):
     ap.add_argument("--resolutions", nargs="+", type=int, default=None)
     ap.add_argument("--naive", action="store_true", help="also time the numpy reference (slow)")
     ap.add_argument("--name", default="encode")
+    ap.add_argument("--no-bvh", action="store_true", help="skip the BVH intersection variant")
     args = ap.parse_args(argv)
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     resolutions = args.resolutions or ([64, 128] if args.quick else [256, 512, 1024])
@@ -66,7 +67,13 @@ def main(argv=None):
                 stages = {}
                 grid = bdf_warp.encode(v, f, resolution=R, timings=stages)
                 row[dev_name] = {**t, "stages": stages, "voxels": len(grid), "crossings": grid.report["crossings"]}
-                print(f"{tier:>10} R={R:<5} {dev_name:<5} {t['median_s'] * 1e3:9.2f} ms  voxels={len(grid)}", flush=True)
+                if not args.no_bvh:
+                    tb = time_call(lambda: bdf_warp.encode(v, f, resolution=R, method="bvh"), dev, repeats=reps)
+                    sb = {}
+                    bdf_warp.encode(v, f, resolution=R, method="bvh", timings=sb)
+                    row[dev_name]["bvh"] = {**tb, "stages": sb}
+                print(f"{tier:>10} R={R:<5} {dev_name:<5} {t['median_s'] * 1e3:9.2f} ms  voxels={len(grid)}"
+                      + ("" if args.no_bvh else f"  bvh {row[dev_name]['bvh']['median_s'] * 1e3:9.2f} ms"), flush=True)
             if args.naive:
                 from bdf_warp import _naive
                 import numpy as np
@@ -78,13 +85,16 @@ def main(argv=None):
             rows.append(row)
     payload = {"machine": machine_info(), "compile_first_call_s": compile_s, "rows": rows,
                "command": "python -m benchmarks.bench_encode " + " ".join(argv or [])}
-    md = ["| mesh | faces | R | voxels | " + " | ".join(f"{d} ms" for d in devices) +
+    cols = [f"{d} ms" for d in devices] + ([] if args.no_bvh else [f"{d} bvh ms" for d in devices])
+    md = ["| mesh | faces | R | voxels | " + " | ".join(cols) +
           (" | CPU/CUDA |" if "cuda" in devices and "cpu" in devices else " |") +
           (" numpy ref s | ref/fastest |" if args.naive else "")]
     md.append("|" + "---|" * (md[0].count("|") - 1))
     for r in rows:
         cells = [r["mesh"], str(r["faces"]), str(r["resolution"]), str(r[devices[0]]["voxels"])]
         cells += [f"{r[d]['median_s'] * 1e3:.2f}" for d in devices]
+        if not args.no_bvh:
+            cells += [f"{r[d]['bvh']['median_s'] * 1e3:.2f}" for d in devices]
         if "cuda" in devices and "cpu" in devices:
             cells.append(f"{r['cpu']['median_s'] / r['cuda']['median_s']:.0f}x")
         if args.naive:

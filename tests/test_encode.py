@@ -299,3 +299,15 @@ def test_trellis2_compatibility(fname, device):
     assert np.median(diff) < 2e-3
     assert np.quantile(diff, 0.95) < 0.05
     assert np.quantile(diff, 0.99) < 0.15
+
+
+@pytest.mark.parametrize("name", ["spaceship_bob", "flag"])
+def test_bvh_and_scan_variants_are_identical(name, device):
+    v, f = load_bundled(name)
+    v, f = torch.from_numpy(v).to(device), torch.from_numpy(f).to(device)
+    a = bdf_warp.encode(v, f, resolution=80, method="scan")
+    b = bdf_warp.encode(v, f, resolution=80, method="bvh")
+    for field in ("coords", "dual", "intersected", "bdf", "split"):
+        assert torch.equal(getattr(a, field), getattr(b, field)), field
+    with pytest.raises(ValueError, match="method must be"):
+        bdf_warp.encode(v, f, resolution=16, method="dense")
