@@ -25,7 +25,18 @@ Stage functions (all numpy in, numpy out; every one can be called on its own):
 * :func:`split_naive` -- split weights by integer votes (§6).
 * :func:`encode_naive` -- everything, returning the per-voxel fields and a report.
 
-Choices the contract leaves open are marked "Contract gap:" in the code below.
+Choices the contract leaves open are marked "Contract gap:" in the code below:
+welding on float32(v); ``unused_vertices`` and ``welded_vertices`` count welded vertices;
+a vertex farther than 1 voxel from every crossing still marks its nearest edge (and is
+counted lost); equal diagonal distances give no split preference; the face term uses
+closed boxes and the full separating-axis test (``face_candidates="trellis"`` gives
+TRELLIS.2's half-open bounding-box prefilter instead).
+
+Compatibility with TRELLIS.2 (``tests/test_naive_reference.py``, ``../shared/ovoxel``, R=128
+and 256): the sets of intersected edges and of voxels are identical on all eight grids;
+dual offsets differ by a median of 2e-4 to 7e-4 voxel, which is TRELLIS.2's float32 QEF
+(for a voxel whose planes are all coplanar the exact minimiser is the mean crossing point;
+this module returns it to 1e-7, TRELLIS.2 misses it by the same 2e-4 median).
 """
 from __future__ import annotations
 
@@ -36,6 +47,10 @@ __all__ = [
     "edges_naive", "voxels_naive", "vertex_peaks_naive", "qef_dual_naive", "quads_naive",
     "point_triangle_distance_naive", "split_naive", "encode_naive", "QUAD_OFFSETS",
 ]
+
+# Peak distances are quantised to floor(min(d, 2047) * 2^20) (contract §4).
+PEAK_DIST_SCALE = 1048576.0
+PEAK_DIST_CLAMP = 2047.0
 
 # DC quad corner offsets per edge axis, relative to the owner voxel (contract §6).
 QUAD_OFFSETS = np.array([
@@ -226,7 +241,7 @@ def _crossings_axis(Q, faces, fids, R, H, a):
     P = np.empty((len(cr), 3))
     P[:, b] = x; P[:, c] = yy; P[:, a] = z
     ep = np.maximum(e, 0.0)
-    w = ep / ep.sum(axis=1, keepdims=True)  # w_k from the edge opposite slot k
+    w = ep / (ep[:, 0] + ep[:, 1] + ep[:, 2])[:, None]   # w_k from the edge opposite slot k
     return {"voxel": vox, "face": fids[cf].astype(np.int64), "point": P, "weights": w}
 
 
@@ -360,8 +375,10 @@ def vertex_peaks_naive(vertices, faces, crossings, resolution, aabb, degenerate=
         dict with ``weld`` (V,) int64 welded id per input vertex, ``n_welded`` int (all
         distinct float32 positions), ``used`` (W,) bool welded vertex referenced by a
         non-degenerate face, ``edge_key`` (W,) int64 chosen edge key (-1 if none),
-        ``distance`` (W,) float64 distance in voxels (inf if none), ``peak_keys`` sorted
-        unique int64 edge keys that get BDF 1.0, ``lost``, ``shared``, ``unused`` ints.
+        ``qdist`` (W,) int64 quantised distance ``floor(min(d, 2047) * 2^20)`` (int64 max if
+        none), ``distance`` (W,) float64 ``qdist / 2^20`` in voxels (inf if none),
+        ``peak_keys`` sorted unique int64 edge keys that get BDF 1.0, ``lost``, ``shared``,
+        ``unused`` ints (welded vertices).
     """
     R = int(resolution)
     fr = frame_naive(vertices, aabb, R)
@@ -390,45 +407,54 @@ def vertex_peaks_naive(vertices, faces, crossings, resolution, aabb, degenerate=
     C = len(crossings["face"])
     key = edge_keys_naive(crossings["voxel"], crossings["axis"], R)
     best_key = np.full(W, -1, np.int64)
-    best_d = np.full(W, np.inf)
+    best_q = np.full(W, np.iinfo(np.int64).max, np.int64)
     if C:
         fvid = faces[crossings["face"]]                         # (C, 3)
         cand_w = weld[fvid].reshape(-1)
         diff = crossings["point"][:, None, :] - Q[fvid]          # (C, 3, 3)
         d = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
                     + diff[..., 2] * diff[..., 2]) / hmax
-        d = d.reshape(-1)
+        # quantised distance (the kernels pack it with the edge into a 64-bit atomic-min key)
+        qd = np.floor(np.minimum(d.reshape(-1), PEAK_DIST_CLAMP) * PEAK_DIST_SCALE).astype(np.int64)
         ck = np.repeat(key, 3)
-        o = np.lexsort((ck, d, cand_w))                          # nearest, ties: smaller key
+        o = np.lexsort((ck, qd, cand_w))                         # nearest, ties: smaller key
         wsorted = cand_w[o]
         first = np.ones(len(o), bool)
         first[1:] = wsorted[1:] != wsorted[:-1]
         best_key[wsorted[first]] = ck[o][first]
-        best_d[wsorted[first]] = d[o][first]
+        best_q[wsorted[first]] = qd[o][first]
     has = best_key >= 0
-    lost = int((used & (~has | (best_d > 1.0))).sum())
+    # lost: no candidate, or the (quantised) nearest candidate is farther than 1 voxel
+    lost = int((used & (~has | (best_q > int(PEAK_DIST_SCALE)))).sum())
     # Contract gap: a vertex whose nearest crossing is farther than 1 voxel still marks its
     # edge (the contract says every welded vertex takes its nearest candidate); it is
     # only counted as lost.
     chosen = best_key[has]
     uk, cnt = np.unique(chosen, return_counts=True)
     shared = int(cnt[cnt > 1].sum())
-    unused = int((~vused).sum())
-    return {"weld": weld, "n_welded": W, "used": used, "edge_key": best_key, "distance": best_d,
-            "peak_keys": uk, "lost": lost, "shared": shared, "unused": unused}
+    # Contract gap: "vertices referenced by no non-degenerate face" counted as welded
+    # vertices (as bdf_warp.encode does), not as input indices.
+    unused = int((~used).sum())
+    dist = np.where(has, best_q / PEAK_DIST_SCALE, np.inf)
+    return {"weld": weld, "n_welded": W, "used": used, "edge_key": best_key, "qdist": best_q,
+            "distance": dist, "peak_keys": uk, "lost": lost, "shared": shared, "unused": unused}
 
 
 # ----------------------------------------------------------------------------------------
 # §5 QEF
 # ----------------------------------------------------------------------------------------
 def _face_planes(Q, faces):
-    """Per face the plane ``p = (n, -n·Q0)`` with the float64 unit normal. Returns (F, 4)."""
+    """Per face the plane ``p = (n, -n·Q0)`` with the float64 unit normal. Returns (F, 4).
+
+    ``n`` is normalised ``(Q1 - Q0) x (Q2 - Q1)``, TRELLIS.2's form (mathematically the same
+    as the degeneracy test's cross product); a zero normal stays zero.
+    """
     T = Q[faces]
-    n = _cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
-    ln = np.sqrt((n * n).sum(axis=1, keepdims=True))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n = n / ln
-    return np.concatenate([n, -(n * T[:, 0]).sum(axis=1, keepdims=True)], axis=1)
+    n = _cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 1])
+    ln = np.sqrt(n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2])[:, None]
+    n = n / np.where(ln > 0, ln, 1.0)
+    d = -(n[:, 0] * T[:, 0, 0] + n[:, 1] * T[:, 0, 1] + n[:, 2] * T[:, 0, 2])
+    return np.concatenate([n, d[:, None]], axis=1)
 
 
 def _tri_box_overlap(T, lo, hi):
@@ -766,9 +792,8 @@ def split_naive(vertices, faces, resolution, aabb, coords, dual, edge_voxel, edg
 
     Each DC quad prefers the diagonal whose midpoint (of its two dual vertices, in the
     world-relative frame, float64) is nearer to the input surface (exact point-triangle
-    distance over all non-degenerate faces). Contract gap: on equal distances the
-    preference is diagonal 1-3 (0-2 only when strictly nearer), which is also the choice
-    of all-zero votes.
+    distance over all non-degenerate faces). Contract gap: on equal distances a quad has
+    no preference: it never votes and counts as agreeing (as ``kernels/split.py``).
 
     Args:
         vertices, faces, resolution, aabb: as :func:`encode_naive`.
@@ -776,8 +801,9 @@ def split_naive(vertices, faces, resolution, aabb, coords, dual, edge_voxel, edg
         edge_voxel: (E, 3) int, edge_axis: (E,) int: the intersected edges.
         split_rounds: int number of vote rounds.
         degenerate: optional (F,) bool mask.
-        return_details: also return a dict with ``quads``, ``prefer02``, ``votes``,
-            ``d02``, ``d13``.
+        return_details: also return a dict with ``quads`` (E, 4) int64, ``preference``
+            (E,) int64 (+1: 0-2, -1: 1-3, 0: tie), ``votes`` (N,) int64, ``d02``, ``d13``
+            (E,) float64.
 
     Returns:
         ``(split (N, 1) float32, agreement float)`` (plus details when asked).
@@ -797,29 +823,30 @@ def split_naive(vertices, faces, resolution, aabb, coords, dual, edge_voxel, edg
     m13 = (world[quads[:, 1]] + world[quads[:, 3]]) * 0.5
     dist = point_triangle_distance_naive(np.concatenate([m02, m13]), tris, hint=3.0 * float(H.max()))
     d02, d13 = dist[:len(quads)], dist[len(quads):]
-    prefer02 = d02 < d13
+    # +1: diagonal 0-2 is nearer, -1: 1-3 is nearer, 0: equal distances (no preference).
+    preference = np.where(d02 < d13, 1, np.where(d13 < d02, -1, 0)).astype(np.int64)
+
+    def choice(votes):
+        """+1 where the weights pick diagonal 0-2 (``n0 + n2 > n1 + n3``), else -1."""
+        return np.where(votes[quads[:, 0]] + votes[quads[:, 2]] > votes[quads[:, 1]] + votes[quads[:, 3]], 1, -1)
 
     votes = np.zeros(N, np.int64)
     for _ in range(int(split_rounds)):
-        # Jacobi rounds: every quad reads the votes of the previous round, as the atomic
-        # kernel does.
-        choice02 = votes[quads[:, 0]] + votes[quads[:, 2]] > votes[quads[:, 1]] + votes[quads[:, 3]]
-        wrong = choice02 != prefer02
+        # Jacobi rounds: every quad reads the votes of the previous round (the kernel adds
+        # into a second buffer with integer atomics).
+        wrong = (preference != 0) & (choice(votes) != preference)
         if not np.any(wrong):
             break
-        q = quads[wrong]
-        p = prefer02[wrong]
-        plus = np.where(p[:, None], q[:, [0, 2]], q[:, [1, 3]])
-        minus = np.where(p[:, None], q[:, [1, 3]], q[:, [0, 2]])
+        q, p = quads[wrong], preference[wrong]
         delta = np.zeros(N, np.int64)
-        np.add.at(delta, plus.reshape(-1), 1)
-        np.add.at(delta, minus.reshape(-1), -1)
+        for k, sign in ((0, 1), (2, 1), (1, -1), (3, -1)):
+            np.add.at(delta, q[:, k], sign * p)
         votes += delta
-    choice02 = votes[quads[:, 0]] + votes[quads[:, 2]] > votes[quads[:, 1]] + votes[quads[:, 3]]
-    agreement = float((choice02 == prefer02).mean()) if len(quads) else 1.0
+    agree = (preference == 0) | (choice(votes) == preference)
+    agreement = float(agree.mean()) if len(quads) else 1.0
     split = np.power(2.0, votes / 4.0).astype(np.float32).reshape(N, 1)
     if return_details:
-        return split, agreement, {"quads": quads, "prefer02": prefer02, "votes": votes,
+        return split, agreement, {"quads": quads, "preference": preference, "votes": votes,
                                   "d02": d02, "d13": d13}
     return split, agreement
 
@@ -881,6 +908,7 @@ def encode_naive(vertices, faces, resolution, aabb, face_weight=1.0, boundary_we
         "unused_vertices": pk["unused"],
         "voxels": int(N),
         "crossings": int(len(cr["face"])),
+        "edges": int(len(ed["key"])),
         # Contract gap: counted over all input vertices (distinct float32 positions).
         "welded_vertices": int(pk["n_welded"]),
         "split_agreement": agreement,

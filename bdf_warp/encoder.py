@@ -32,6 +32,7 @@ from .kernels import split as K_split
 BYTES_PER_CROSSING = 300      # crossing records + sort scratch + voxel keys (measured budget)
 BYTES_PER_FACE = 96
 BYTES_PER_VERTEX = 48
+SPLIT_TIE_VOXELS = 1e-4      # |d02 - d13| below this: no diagonal preference (docs/encoding.md §6)
 
 
 class InsufficientMemoryError(ValueError):
@@ -329,7 +330,8 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
             pref = torch.empty(n_edges, dtype=torch.int32, device=device)
             wp.launch(K_split.split_quads_kernel, n_edges,
                       [wa(edge_voxel), wa(edge_axis), wa(coords), voxel_keys, n_vox, wa(dual),
-                       wp.vec3f(*h32.tolist()), mesh.id, 3.0 * float(h32.max()), wa(quads, wp.vec4i), wa(pref)])
+                       wp.vec3f(*h32.tolist()), mesh.id, 3.0 * float(h32.max()), SPLIT_TIE_VOXELS * float(h32.max()),
+                       wa(quads, wp.vec4i), wa(pref)])
             nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
             for _ in range(split_rounds):
                 nxt = nvotes.clone()

@@ -46,6 +46,13 @@ def lerp1(xa: wp.float64, xb: wp.float64, x: wp.float64, za: wp.float64, zb: wp.
 
 
 @wp.func
+def lattice(idx: int, h: wp.float64) -> wp.float64:
+    """Position of lattice line ``idx`` (the max corner of cell ``idx - 1``): TRELLIS.2 multiplies
+    in float32 (int times float voxel size) before widening to double."""
+    return wp.float64(wp.float32(idx) * wp.float32(h))
+
+
+@wp.func
 def clamp_index(v: wp.float64, r: int) -> int:
     """C++ ``clamp(int(v), 0, R-1)`` (truncation, as TRELLIS.2)."""
     return wp.clamp(int(v), 0, r - 1)
@@ -133,7 +140,7 @@ def sorted_by_y(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d) -> wp.mat33d:
 @wp.func
 def row_span(t: wp.mat33d, y_idx: int, mid: int, hc: wp.float64) -> wp.vec4d:
     """(X3, Z3, X4, Z4) of the row's span, X3 <= X4, by TRELLIS.2's half-triangle lerps."""
-    y = wp.float64(y_idx + 1) * hc
+    y = lattice(y_idx + 1, hc)
     t0 = wp.vec3d(t[0, 0], t[0, 1], t[0, 2])
     t1 = wp.vec3d(t[1, 0], t[1, 1], t[1, 2])
     t2 = wp.vec3d(t[2, 0], t[2, 1], t[2, 2])
@@ -238,8 +245,8 @@ def evaluate_candidate(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype
     p2 = proj(face_points(points, faces, f, 2), a)
     hb = h[(a + 1) % 3]
     hc = h[(a + 2) % 3]
-    x = wp.float64(x_idx + 1) * hb
-    y = wp.float64(y_idx + 1) * hc
+    x = lattice(x_idx + 1, hb)
+    y = lattice(y_idx + 1, hc)
     w = inside_weights(p0, p1, p2, x, y)
     zero = wp.float64(0.0)
     if w[3] == zero:
@@ -294,8 +301,8 @@ def intersect_write_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(d
     p0 = proj(face_points(points, faces, f, 0), a)
     p1 = proj(face_points(points, faces, f, 1), a)
     p2 = proj(face_points(points, faces, f, 2), a)
-    x = wp.float64(x_idx + 1) * h[b]
-    y = wp.float64(y_idx + 1) * h[c]
+    x = lattice(x_idx + 1, h[b])
+    y = lattice(y_idx + 1, h[c])
     w = inside_weights(p0, p1, p2, x, y)
     z_idx = int(res[1])
     voxel = wp.vec3i()

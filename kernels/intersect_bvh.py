@@ -7,7 +7,7 @@ crossings. Count -> scan -> write, like the scan.
 """
 import warp as wp
 
-from .intersect import evaluate_candidate, face_points, inside_weights, proj
+from .intersect import evaluate_candidate, face_points, inside_weights, lattice, proj
 
 
 @wp.func
@@ -44,8 +44,8 @@ def intersect_bvh_count_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3f)
     t = wp.tid()
     line = line_of(t, lines_per_axis, nx, x0, y0)
     a = line[0]
-    x = wp.float64(line[1] + 1) * h[(a + 1) % 3]
-    y = wp.float64(line[2] + 1) * h[(a + 2) % 3]
+    x = lattice(line[1] + 1, h[(a + 1) % 3])
+    y = lattice(line[2] + 1, h[(a + 2) % 3])
     pad = wp.float64(1e-3) * h[a]
     query = wp.mesh_query_aabb(mesh, line_box(a, x, y, extent[a], pad, True), line_box(a, x, y, extent[a], pad, False))
     f = int(0)
@@ -73,8 +73,8 @@ def intersect_bvh_write_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3f)
     a = line[0]
     b = (a + 1) % 3
     c = (a + 2) % 3
-    x = wp.float64(line[1] + 1) * h[b]
-    y = wp.float64(line[2] + 1) * h[c]
+    x = lattice(line[1] + 1, h[b])
+    y = lattice(line[2] + 1, h[c])
     pad = wp.float64(1e-3) * h[a]
     query = wp.mesh_query_aabb(mesh, line_box(a, x, y, extent[a], pad, True), line_box(a, x, y, extent[a], pad, False))
     f = int(0)

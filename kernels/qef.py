@@ -91,6 +91,23 @@ def face_box_overlap(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, p: wp.vec3d, h: w
 
 
 @wp.func
+def in_face_voxel_range(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32), f: int,
+                        v: wp.vec3i, h: wp.vec3d) -> bool:
+    """TRELLIS.2's candidate voxels of a face: int(min/h) <= v < int(max/h + 1), in float32."""
+    a = points[faces[f, 0]]
+    b = points[faces[f, 1]]
+    c = points[faces[f, 2]]
+    ok = True
+    for ax in range(3):
+        hf = wp.float32(h[ax])
+        lo = int(wp.min(a[ax], wp.min(b[ax], c[ax])) / hf)
+        hi = int(wp.max(a[ax], wp.max(b[ax], c[ax])) / hf + wp.float32(1.0))
+        if v[ax] < lo or v[ax] >= hi:
+            ok = False
+    return ok
+
+
+@wp.func
 def dda_start(p: wp.vec3d, h: wp.vec3d) -> wp.vec3i:
     return wp.vec3i(int(wp.floor(p[0] / h[0])), int(wp.floor(p[1] / h[1])), int(wp.floor(p[2] / h[2])))
 
@@ -314,7 +331,7 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
         query = wp.mesh_query_aabb(mesh, lo_f, hi_f)
         f = int(0)
         while wp.mesh_query_aabb_next(query, f):
-            if degenerate[f] == 0:
+            if degenerate[f] == 0 and in_face_voxel_range(points, faces, f, v, h):
                 v0 = to_d(points[faces[f, 0]])
                 v1 = to_d(points[faces[f, 1]])
                 v2 = to_d(points[faces[f, 2]])

@@ -41,6 +41,7 @@ def quad_corner_offset(a: int, corner: int) -> wp.vec3i:
 def split_quads_kernel(edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array(dtype=wp.int32),
                        coords: wp.array2d(dtype=wp.int32), voxel_keys: wp.array(dtype=wp.int64), n_voxels: int,
                        dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64, max_dist: float,
+                       tie: float,
                        quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32)):
     """Corners of each edge's DC quad and its preferred diagonal (+1: 0-2, -1: 1-3, 0: tie)."""
     u = wp.tid()
@@ -79,10 +80,11 @@ def split_quads_kernel(edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array
         d02 = wp.length(wp.mesh_eval_position(mesh, r02.face, r02.u, r02.v) - m02)
     if r13.result:
         d13 = wp.length(wp.mesh_eval_position(mesh, r13.face, r13.u, r13.v) - m13)
+    # near-ties (flat regions) carry no preference: float noise would decide them
     pref = int(0)
-    if d02 < d13:
+    if d02 < d13 - tie:
         pref = 1
-    elif d13 < d02:
+    elif d13 < d02 - tie:
         pref = -1
     preference[u] = pref
 

@@ -294,11 +294,10 @@ def test_trellis2_compatibility(fname, device):
     assert np.array_equal(grid.coords.cpu().numpy(), rc[order]), "voxel sets differ"
     assert np.array_equal(grid.intersected.cpu().numpy(), ref["intersected"][order]), "intersected edges differ"
     diff = np.abs(grid.dual.cpu().numpy() - ref["offsets"][order]).max(axis=1)
-    # TRELLIS.2 solves its QEF in float32; ours is float64. Measured: median <= 7.2e-4 voxel,
-    # 99th percentile <= 0.11 (touching-face decisions near symmetry planes), on all 8 files.
-    assert np.median(diff) < 2e-3
-    assert np.quantile(diff, 0.95) < 0.05
-    assert np.quantile(diff, 0.99) < 0.15
+    # TRELLIS.2 solves its QEF in float32; ours is float64. Measured on all 8 files:
+    # median <= 7.1e-4 voxel, 99th percentile <= 5.9e-3 voxel.
+    assert np.median(diff) < 1e-3
+    assert np.quantile(diff, 0.99) < 1e-2
 
 
 @pytest.mark.parametrize("name", ["spaceship_bob", "flag"])
