@@ -101,7 +101,7 @@ def roundtrip(vertices, faces, resolution: int, device, out_mesh: str | None = N
 
 
 def cmd_demo(args) -> int:
-    from bdf_warp import data
+    from bdf_warp import assets as data
     device = _device(args.device)
     vertices, faces = load_mesh(data.path(args.mesh))
     os.makedirs(args.out, exist_ok=True)

@@ -19,10 +19,10 @@ def devices() -> list[str]:
 
 
 def load_bundled(name: str):
-    """(vertices (V, 3) float32, faces (F, 3) int64) of a bundled CC0 mesh (see ``bdf_warp.data``)."""
+    """(vertices (V, 3) float32, faces (F, 3) int64) of a bundled CC0 mesh (see ``bdf_warp.assets``)."""
     import trimesh
 
-    from . import data
+    from . import assets as data
     m = trimesh.load(data.path(name), process=False, force="mesh")
     return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
 

@@ -28,7 +28,7 @@ def pick_meshes(quick: bool):
     if MESHES.is_dir():
         tiers = TIERS[:2] if quick else TIERS
         return [(t, str(MESHES / p)) for t, p in tiers if (MESHES / p).exists()]
-    from bdf_warp import data
+    from bdf_warp import assets as data
     return [("1k", data.path("spaceship_bob")), ("2k", data.path("fox"))]
 
 

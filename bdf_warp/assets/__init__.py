@@ -1,4 +1,4 @@
-"""Small CC0 meshes bundled with bdf_warp, for the demo, the tests and examples."""
+"""Small CC0 meshes bundled with bdf_warp (geometry only), for the demo, the tests and examples."""
 from __future__ import annotations
 
 import os
