@@ -41,6 +41,7 @@ def main(argv=None):
     ap.add_argument("--naive", action="store_true", help="also time the numpy reference (slow)")
     ap.add_argument("--name", default="encode")
     ap.add_argument("--no-bvh", action="store_true", help="skip the BVH intersection variant")
+    ap.add_argument("--cpu-max-res", type=int, default=None, help="skip Warp-CPU runs above this resolution")
     args = ap.parse_args(argv)
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     resolutions = args.resolutions or ([64, 128] if args.quick else [256, 512, 1024])
@@ -59,6 +60,8 @@ def main(argv=None):
             row = {"mesh": os.path.basename(path), "tier": tier, "faces": int(len(f_np)), "resolution": R}
             for dev_name in devices:
                 dev = torch.device(dev_name)
+                if dev.type == "cpu" and args.cpu_max_res and R > args.cpu_max_res:
+                    continue
                 v = torch.from_numpy(v_np).to(dev)
                 f = torch.from_numpy(f_np).to(dev)
                 big = dev.type == "cpu" and len(f_np) * R > 30_000 * 1024
@@ -82,7 +85,8 @@ def main(argv=None):
                 _naive.encode_naive(v_np, f_np, R, aabb)
                 row["numpy_reference_s"] = time.perf_counter() - t0
                 print(f"{'':>10} numpy reference {row['numpy_reference_s']:.2f} s", flush=True)
-            rows.append(row)
+            if any(d in row for d in devices):
+                rows.append(row)
     payload = {"machine": machine_info(), "compile_first_call_s": compile_s, "rows": rows,
                "command": "python -m benchmarks.bench_encode " + " ".join(argv or [])}
     cols = [f"{d} ms" for d in devices] + ([] if args.no_bvh else [f"{d} bvh ms" for d in devices])
@@ -91,14 +95,19 @@ def main(argv=None):
           (" numpy ref s | ref/fastest |" if args.naive else "")]
     md.append("|" + "---|" * (md[0].count("|") - 1))
     for r in rows:
-        cells = [r["mesh"], str(r["faces"]), str(r["resolution"]), str(r[devices[0]]["voxels"])]
-        cells += [f"{r[d]['median_s'] * 1e3:.2f}" for d in devices]
+        first = next(d for d in devices if d in r)
+        cells = [r["mesh"], str(r["faces"]), str(r["resolution"]), str(r[first]["voxels"])]
+        def ms(d, bvh=False):
+            if d not in r:
+                return "-"
+            return f"{(r[d]['bvh'] if bvh else r[d])['median_s'] * 1e3:.2f}"
+        cells += [ms(d) for d in devices]
         if not args.no_bvh:
-            cells += [f"{r[d]['bvh']['median_s'] * 1e3:.2f}" for d in devices]
+            cells += [ms(d, True) for d in devices]
         if "cuda" in devices and "cpu" in devices:
-            cells.append(f"{r['cpu']['median_s'] / r['cuda']['median_s']:.0f}x")
+            cells.append(f"{r['cpu']['median_s'] / r['cuda']['median_s']:.0f}x" if "cpu" in r else "-")
         if args.naive:
-            best = min(r[d]["median_s"] for d in devices)
+            best = min(r[d]["median_s"] for d in devices if d in r)
             cells += [f"{r['numpy_reference_s']:.2f}", f"{r['numpy_reference_s'] / best:.0f}x"]
         md.append("| " + " | ".join(cells) + " |")
     info = payload["machine"]
