@@ -256,26 +256,29 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
         cr_edge = torch.empty(n_cross, dtype=torch.int32, device=device)
         wp.launch(K_hermite.hermite_pick_kernel, n_edges,
                   [edge_run, wa(order), wa(cr_bdf), wa(cr_face), wa(edge_kept), wa(edge_multi), wa(cr_edge)])
+        # the four voxels of every edge's quad; values 4*edge + d survive the sort, so each
+        # voxel's run lists the quads it belongs to (used by QEF and split, no lookups)
         vkeys = torch.empty(8 * n_edges, dtype=torch.int64, device=device)
         wp.launch(K_hermite.hermite_voxel_keys_kernel, n_edges,
                   [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), R, wa(vkeys)])
-        scratch = torch.empty(8 * n_edges, dtype=torch.int32, device=device)
-        K_hash.sort_pairs(wa(vkeys), wa(scratch), 4 * n_edges, int(np.ceil(np.log2(float(R) ** 3 + 1))))
-        del scratch
-        linear_keys, _run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_edges)
-        del vkeys, _run
+        entries = torch.arange(8 * n_edges, dtype=torch.int32, device=device)
+        K_hash.sort_pairs(wa(vkeys), wa(entries), 4 * n_edges, int(np.ceil(np.log2(float(R) ** 3 + 1))))
+        linear_keys, voxel_run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_edges)
+        del vkeys
         voxel_keys = wp.empty(n_vox, dtype=wp.int64, device=wdev)
         wp.launch(K_hermite.hermite_pack_keys_kernel, n_vox, [linear_keys, R, voxel_keys])
         del linear_keys
         coords = torch.empty((n_vox, 3), dtype=torch.int32, device=device)
         wp.launch(K_hash.sparse_coords_from_keys_kernel, n_vox, [voxel_keys, wa(coords)])
+        quads = torch.empty((n_edges, 4), dtype=torch.int32, device=device)
+        wp.launch(K_hermite.hermite_voxel_runs_kernel, n_vox, [voxel_run, wa(entries), wa(quads)])
         intersected = torch.zeros((n_vox, 3), dtype=torch.bool, device=device)
         bdf = torch.zeros((n_vox, 3), dtype=torch.float32, device=device)
         edge_voxel = torch.empty(n_edges, dtype=torch.int32, device=device)
         edge_axis = torch.empty(n_edges, dtype=torch.int32, device=device)
         wp.launch(K_hermite.hermite_write_edges_kernel, n_edges,
-                  [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), wa(cr_bdf), voxel_keys, n_vox,
-                   wa(intersected), wa(bdf), wa(edge_voxel), wa(edge_axis)])
+                  [wa(edge_kept), wa(cr_axis), wa(cr_bdf), wa(quads), wa(intersected), wa(bdf), wa(edge_voxel),
+                   wa(edge_axis)])
 
     # -- vertex peaks ----------------------------------------------------------------------
     with timer("peaks"):
@@ -301,22 +304,21 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
         n_rec = 0
         if boundary_weight > 0 and n_seg:
             seg_counts = torch.empty(n_seg, dtype=torch.int32, device=device)
-            unused = torch.empty(1, dtype=torch.int32, device=device)
-            wp.launch(K_qef.qef_boundary_count_kernel, n_seg,
-                      [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h, voxel_keys, n_vox, R, wa(unused),
-                       wa(seg_counts)])
+            wp.launch(K_qef.qef_boundary_count_kernel, n_seg, [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h,
+                                                              wa(seg_counts)])
             seg_offsets = torch.zeros(n_seg + 1, dtype=torch.int32, device=device)
             n_rec = _scan_total(wa(seg_counts), wa(seg_offsets))
             rec_voxel = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             rec_seg = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             if n_rec:
-                wp.launch(K_qef.qef_boundary_write_kernel, n_seg,
+                wp.launch(K_qef.qef_boundary_write_kernel, n_rec,
                           [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h, voxel_keys, n_vox, R, wa(seg_offsets),
-                           wa(rec_voxel), wa(rec_seg)])
+                           n_seg, wa(rec_voxel), wa(rec_seg)])
+                # stable sort by voxel: each voxel's boundary records in segment order (-1 first)
                 K_hash.sort_pairs(wa(rec_voxel), wa(rec_seg), n_rec, 32)
         dual = torch.empty((n_vox, 3), dtype=torch.float32, device=device)
         wp.launch(K_qef.qef_solve_kernel, n_vox,
-                  [voxel_keys, n_vox, R, h, edge_keys, n_edges, edge_run, wa(order), wa(cr_face),
+                  [voxel_keys, n_vox, R, h, voxel_run, wa(entries), edge_run, wa(order), wa(cr_face),
                    wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), mesh.id,
                    wa(rec_voxel), wa(rec_seg), n_rec, wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d),
                    float(face_weight), float(boundary_weight), float(regularization_weight), wa(dual)])
@@ -326,12 +328,10 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
         split = torch.ones((n_vox, 1), dtype=torch.float32, device=device)
         agreement = 1.0
         if split_rounds > 0:
-            quads = torch.empty((n_edges, 4), dtype=torch.int32, device=device)
             pref = torch.empty(n_edges, dtype=torch.int32, device=device)
-            wp.launch(K_split.split_quads_kernel, n_edges,
-                      [wa(edge_voxel), wa(edge_axis), wa(coords), voxel_keys, n_vox, wa(dual),
-                       wp.vec3f(*h32.tolist()), mesh.id, 3.0 * float(h32.max()), SPLIT_TIE_VOXELS * float(h32.max()),
-                       wa(quads, wp.vec4i), wa(pref)])
+            wp.launch(K_split.split_preference_kernel, n_edges,
+                      [wa(quads, wp.vec4i), wa(coords), wa(dual), wp.vec3f(*h32.tolist()), mesh.id,
+                       3.0 * float(h32.max()), SPLIT_TIE_VOXELS * float(h32.max()), wa(pref)])
             nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
             for _ in range(split_rounds):
                 nxt = nvotes.clone()

@@ -5,7 +5,7 @@ run picks the kept crossing deterministically (largest BDF, then smallest face i
 """
 import warp as wp
 
-from .sparse_hash import find_key, voxel_key
+from .sparse_hash import voxel_key
 
 
 @wp.kernel
@@ -63,18 +63,38 @@ def hermite_pack_keys_kernel(linear: wp.array(dtype=wp.int64), resolution: int, 
 
 
 @wp.kernel
-def hermite_write_edges_kernel(edge_kept: wp.array(dtype=wp.int32), cross_voxel: wp.array(dtype=wp.vec3i),
-                               cross_axis: wp.array(dtype=wp.int32), cross_bdf: wp.array(dtype=wp.float32),
-                               voxel_keys: wp.array(dtype=wp.int64), n_voxels: int,
+def hermite_voxel_runs_kernel(run_start: wp.array(dtype=wp.int32), entries: wp.array(dtype=wp.int32),
+                              quads: wp.array2d(dtype=wp.int32)):
+    """Per voxel, its sorted (edge, corner) entries give every DC quad's corner indices.
+
+    ``entries`` holds ``4 * edge + d`` (d: bit 0 = +b, bit 1 = +c) in voxel order; TRELLIS.2's
+    corner order around the edge is d = 0, 2, 3, 1, so no binary search is needed anywhere.
+    """
+    vi = wp.tid()
+    for p in range(run_start[vi], run_start[vi + 1]):
+        e = entries[p]
+        d = e & 3
+        corner = int(0)
+        if d == 2:
+            corner = 1
+        elif d == 3:
+            corner = 2
+        elif d == 1:
+            corner = 3
+        quads[e >> 2, corner] = wp.int32(vi)
+
+
+@wp.kernel
+def hermite_write_edges_kernel(edge_kept: wp.array(dtype=wp.int32), cross_axis: wp.array(dtype=wp.int32),
+                               cross_bdf: wp.array(dtype=wp.float32), quads: wp.array2d(dtype=wp.int32),
                                intersected: wp.array2d(dtype=wp.bool), bdf: wp.array2d(dtype=wp.float32),
                                edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array(dtype=wp.int32)):
-    """Flag each edge on its owning voxel and store the kept crossing's BDF."""
+    """Flag each edge on its owning voxel (quad corner 0) and store the kept crossing's BDF."""
     u = wp.tid()
     c = edge_kept[u]
-    v = cross_voxel[c]
     a = cross_axis[c]
-    vi = find_key(voxel_keys, n_voxels, voxel_key(v[0], v[1], v[2]))
+    vi = quads[u, 0]
     intersected[vi, a] = True
     bdf[vi, a] = cross_bdf[c]
-    edge_voxel[u] = wp.int32(vi)
+    edge_voxel[u] = vi
     edge_axis[u] = a

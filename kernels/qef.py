@@ -108,19 +108,6 @@ def in_face_voxel_range(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtyp
 
 
 @wp.func
-def dda_start(p: wp.vec3d, h: wp.vec3d) -> wp.vec3i:
-    return wp.vec3i(int(wp.floor(p[0] / h[0])), int(wp.floor(p[1] / h[1])), int(wp.floor(p[2] / h[2])))
-
-
-@wp.func
-def dda_axis(tmax: wp.vec3d) -> int:
-    """TRELLIS.2's choice of the next axis to step along (ties go to the later axis)."""
-    if tmax[0] < tmax[1]:
-        return wp.where(tmax[0] < tmax[2], 0, 2)
-    return wp.where(tmax[1] < tmax[2], 1, 2)
-
-
-@wp.func
 def voxel_index(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, v: wp.vec3i, resolution: int) -> int:
     if v[0] < 0 or v[1] < 0 or v[2] < 0 or v[0] >= resolution or v[1] >= resolution or v[2] >= resolution:
         return -1
@@ -128,65 +115,85 @@ def voxel_index(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, v: wp.vec3i
 
 
 @wp.func
-def dda_walk(seg_a: wp.vec3d, seg_b: wp.vec3d, h: wp.vec3d, voxel_keys: wp.array(dtype=wp.int64),
-             n_voxels: int, resolution: int, out_voxel: wp.array(dtype=wp.int32), out_seg: wp.array(dtype=wp.int32),
-             seg: int, base: int, write: bool) -> int:
-    """Walk the voxels a boundary segment passes; count (and optionally write) existing ones."""
-    d = seg_b - seg_a
-    length = wp.length(d)
-    if length < wp.float64(1e-6):
-        return 0
-    d = d / length
-    cur = dda_start(seg_a, h)
-    step = wp.vec3i(wp.where(d[0] > wp.float64(0.0), 1, -1), wp.where(d[1] > wp.float64(0.0), 1, -1),
-                    wp.where(d[2] > wp.float64(0.0), 1, -1))
-    inf = wp.float64(1e300)
-    tmax = wp.vec3d(inf, inf, inf)
-    tdelta = wp.vec3d(inf, inf, inf)
+def seg_cells(seg_a: wp.vec3d, seg_b: wp.vec3d, h: wp.vec3d) -> wp.vec3i:
+    """Lattice planes a boundary segment crosses along each axis."""
+    n = wp.vec3i()
     for ax in range(3):
-        if d[ax] != wp.float64(0.0):
-            border = h[ax] * wp.float64(cur[ax] + wp.where(step[ax] > 0, 1, 0))
-            tmax[ax] = (border - seg_a[ax]) / d[ax]
-            tdelta[ax] = h[ax] / wp.abs(d[ax])
-    count = int(0)
-    vi = voxel_index(voxel_keys, n_voxels, cur, resolution)
-    if vi >= 0:
-        if write:
-            out_voxel[base + count] = wp.int32(vi)
-            out_seg[base + count] = wp.int32(seg)
-        count += 1
-    for _it in range(6 * resolution + 6):
-        ax = dda_axis(tmax)
-        if tmax[ax] > length:
-            break
-        cur[ax] = cur[ax] + step[ax]
-        tmax[ax] = tmax[ax] + tdelta[ax]
-        vi = voxel_index(voxel_keys, n_voxels, cur, resolution)
-        if vi >= 0:
-            if write:
-                out_voxel[base + count] = wp.int32(vi)
-                out_seg[base + count] = wp.int32(seg)
-            count += 1
-    return count
+        n[ax] = wp.abs(int(wp.floor(seg_b[ax] / h[ax])) - int(wp.floor(seg_a[ax] / h[ax])))
+    return n
 
 
 @wp.kernel
 def qef_boundary_count_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
-                              voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
-                              unused: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
-    """Existing voxels each boundary segment passes through."""
+                              counts: wp.array(dtype=wp.int32)):
+    """Voxels a boundary segment passes: its start voxel plus one per lattice plane it crosses."""
     s = wp.tid()
-    counts[s] = wp.int32(dda_walk(seg_a[s], seg_b[s], h, voxel_keys, n_voxels, resolution, unused, unused, s, 0, False))
+    a = seg_a[s]
+    b = seg_b[s]
+    if wp.length(b - a) < wp.float64(1e-6):
+        counts[s] = 0
+        return
+    n = seg_cells(a, b, h)
+    counts[s] = 1 + n[0] + n[1] + n[2]
+
+
+@wp.func
+def find_slot(offsets: wp.array(dtype=wp.int32), n: int, t: int) -> int:
+    """Segment s with offsets[s] <= t < offsets[s + 1]."""
+    lo = int(0)
+    hi = n
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 @wp.kernel
 def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
                               voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
-                              offsets: wp.array(dtype=wp.int32), rec_voxel: wp.array(dtype=wp.int32),
-                              rec_seg: wp.array(dtype=wp.int32)):
-    """(voxel, segment) records of the boundary term."""
-    s = wp.tid()
-    dda_walk(seg_a[s], seg_b[s], h, voxel_keys, n_voxels, resolution, rec_voxel, rec_seg, s, offsets[s], True)
+                              offsets: wp.array(dtype=wp.int32), n_seg: int,
+                              rec_voxel: wp.array(dtype=wp.int32), rec_seg: wp.array(dtype=wp.int32)):
+    """One thread per (segment, visited voxel): the voxel entered at each plane crossing.
+
+    A DDA walk is serial in the segment's length (long CAD edges stall a GPU warp); the set
+    of voxels it visits is the start voxel plus the voxel entered at each crossed plane,
+    which every thread can compute on its own. Missing voxels get -1 (sorted first).
+    """
+    t = wp.tid()
+    s = find_slot(offsets, n_seg, t)
+    j = t - offsets[s]
+    a = seg_a[s]
+    b = seg_b[s]
+    d = b - a
+    cur = wp.vec3i(int(wp.floor(a[0] / h[0])), int(wp.floor(a[1] / h[1])), int(wp.floor(a[2] / h[2])))
+    if j > 0:
+        n = seg_cells(a, b, h)
+        k = j - 1
+        ax = int(0)
+        if k >= n[0]:
+            k -= n[0]
+            ax = 1
+            if k >= n[1]:
+                k -= n[1]
+                ax = 2
+        plane = cur[ax] + 1 + k
+        entered = plane
+        if d[ax] < wp.float64(0.0):
+            plane = cur[ax] - k
+            entered = plane - 1
+        tt = (wp.float64(plane) * h[ax] - a[ax]) / d[ax]
+        p = a + tt * d
+        for o in range(3):
+            if o == ax:
+                cur[o] = entered
+            else:
+                cur[o] = int(wp.floor(p[o] / h[o]))
+    vi = voxel_index(voxel_keys, n_voxels, cur, resolution)
+    rec_voxel[t] = wp.int32(vi)
+    rec_seg[t] = wp.int32(s)
 
 
 @wp.func
@@ -288,7 +295,8 @@ def solve_constrained(q: wp.mat44d, lo: wp.vec3d, hi: wp.vec3d, fallback: wp.vec
 
 @wp.kernel
 def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int, h: wp.vec3d,
-                     edge_keys: wp.array(dtype=wp.int64), n_edges: int, run_start: wp.array(dtype=wp.int32),
+                     voxel_run: wp.array(dtype=wp.int32), voxel_entries: wp.array(dtype=wp.int32),
+                     run_start: wp.array(dtype=wp.int32),
                      order: wp.array(dtype=wp.int32), cross_face: wp.array(dtype=wp.int32),
                      cross_point: wp.array(dtype=wp.vec3d),
                      points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
@@ -305,22 +313,14 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
     q = wp.mat44d()
     mean = wp.vec3d()
     cnt = wp.float64(0.0)
-    # intersection term: crossings on the 12 edges of this voxel's cube
-    for a in range(3):
-        b = (a + 1) % 3
-        c = (a + 2) % 3
-        for d in range(4):
-            o = v
-            o[b] = o[b] - (d & 1)
-            o[c] = o[c] - (d >> 1)
-            if o[b] >= 0 and o[c] >= 0:
-                u = find_key(edge_keys, n_edges, edge_key(o[0], o[1], o[2], a, resolution))
-                if u >= 0:
-                    for p in range(run_start[u], run_start[u + 1]):
-                        cr = order[p]
-                        q += outer4(face_plane(points, faces, cross_face[cr]))
-                        mean += cross_point[cr]
-                        cnt += wp.float64(1.0)
+    # intersection term: crossings on the edges of this voxel's cube (its sorted quad entries)
+    for e in range(voxel_run[vi], voxel_run[vi + 1]):
+        u = voxel_entries[e] >> 2
+        for p in range(run_start[u], run_start[u + 1]):
+            cr = order[p]
+            q += outer4(face_plane(points, faces, cross_face[cr]))
+            mean += cross_point[cr]
+            cnt += wp.float64(1.0)
     lo = wp.vec3d(wp.float64(v[0]) * h[0], wp.float64(v[1]) * h[1], wp.float64(v[2]) * h[2])
     hi = lo + h
     # face term: faces overlapping the voxel box (BVH candidates, exact float64 test)

@@ -6,72 +6,28 @@ integer atomics are order-independent, so the result is deterministic on every d
 """
 import warp as wp
 
-from .sparse_hash import find_key, voxel_key
-
-
-@wp.func
-def quad_corner_offset(a: int, corner: int) -> wp.vec3i:
-    """TRELLIS.2's corner order of the quad around an axis-``a`` edge."""
-    o = wp.vec3i(0, 0, 0)
-    b = (a + 1) % 3
-    c = (a + 2) % 3
-    if a == 1:
-        # y-edge: (0,0,0), (1,0,0), (1,0,1), (0,0,1) -> first step along x (= c), then z (= b)
-        b = 2
-        c = 0
-    if a == 2:
-        # z-edge: (0,0,0), (0,1,0), (1,1,0), (1,0,0) -> first y (= c), then x (= b)
-        b = 0
-        c = 1
-    if a == 0:
-        # x-edge: (0,0,0), (0,0,1), (0,1,1), (0,1,0) -> first z (= c), then y (= b)
-        b = 1
-        c = 2
-    if corner == 1:
-        o[c] = 1
-    elif corner == 2:
-        o[b] = 1
-        o[c] = 1
-    elif corner == 3:
-        o[b] = 1
-    return o
 
 
 @wp.kernel
-def split_quads_kernel(edge_voxel: wp.array(dtype=wp.int32), edge_axis: wp.array(dtype=wp.int32),
-                       coords: wp.array2d(dtype=wp.int32), voxel_keys: wp.array(dtype=wp.int64), n_voxels: int,
-                       dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64, max_dist: float,
-                       tie: float,
-                       quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32)):
-    """Corners of each edge's DC quad and its preferred diagonal (+1: 0-2, -1: 1-3, 0: tie)."""
+def split_preference_kernel(quads: wp.array(dtype=wp.vec4i), coords: wp.array2d(dtype=wp.int32),
+                            dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64, max_dist: float,
+                            tie: float, preference: wp.array(dtype=wp.int32)):
+    """Preferred diagonal of each DC quad (+1: 0-2, -1: 1-3, 0: no preference)."""
     u = wp.tid()
-    vi = int(edge_voxel[u])
-    a = int(edge_axis[u])
-    base = wp.vec3i(coords[vi, 0], coords[vi, 1], coords[vi, 2])
-    corners = wp.vec4i()
-    pos0 = wp.vec3f()
-    pos1 = wp.vec3f()
-    pos2 = wp.vec3f()
-    pos3 = wp.vec3f()
+    q = quads[u]
+    pos = wp.mat44f()
+    m02 = wp.vec3f()
+    m13 = wp.vec3f()
     for k in range(4):
-        c = base + quad_corner_offset(a, k)
-        idx = find_key(voxel_keys, n_voxels, voxel_key(c[0], c[1], c[2]))
-        corners[k] = idx
-        p = wp.vec3f(wp.cw_mul(wp.vec3f(float(c[0]) + dual[idx, 0], float(c[1]) + dual[idx, 1],
-                                        float(c[2]) + dual[idx, 2]), h))
-        if k == 0:
-            pos0 = p
-        elif k == 1:
-            pos1 = p
-        elif k == 2:
-            pos2 = p
+        vi = q[k]
+        p = wp.cw_mul(wp.vec3f(float(coords[vi, 0]) + dual[vi, 0], float(coords[vi, 1]) + dual[vi, 1],
+                               float(coords[vi, 2]) + dual[vi, 2]), h)
+        if k == 0 or k == 2:
+            m02 += 0.5 * p
         else:
-            pos3 = p
-    quads[u] = corners
-    m02 = 0.5 * (pos0 + pos2)
-    m13 = 0.5 * (pos1 + pos3)
-    # diagonal midpoints lie within ~2 voxels of the surface; a bounded query keeps the BVH walk short
+            m13 += 0.5 * p
     big = 1.0e30
+    # diagonal midpoints lie within ~2 voxels of the surface; a bounded query keeps the BVH walk short
     r02 = wp.mesh_query_point_no_sign(mesh, m02, max_dist)
     r13 = wp.mesh_query_point_no_sign(mesh, m13, max_dist)
     d02 = big
