@@ -87,7 +87,7 @@ def surface_metrics(ref_v, ref_f, out_v, out_f, n_points: int = 30000, seed: int
     """
     from scipy.spatial import cKDTree
     pa, na = sample_surface(ref_v, ref_f, n_points, seed)
-    pb, nb = sample_surface(out_v, out_f, n_points, seed + 1)
+    pb, nb = sample_surface(out_v, out_f, n_points, seed)   # same stream: identical meshes give 0
     if len(pa) == 0 or len(pb) == 0:
         return {"cd": float("inf"), "hd": float("inf"), "nc": 0.0}
     da, ia = cKDTree(pb).query(pa)

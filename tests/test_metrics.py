@@ -1,0 +1,75 @@
+"""Metrics against brute-force numpy computations and known values."""
+import numpy as np
+import torch
+
+from bdf_warp import metrics
+from bdf_warp.testing import load_bundled, square_patch, tetrahedron
+
+
+def brute_nearest(a, b):
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return d.min(1), d.argmin(1)
+
+
+def test_surface_metrics_match_brute_force():
+    v, f = tetrahedron()
+    w = v * 1.03 + 0.01
+    res = metrics.surface_metrics(v.astype(np.float64), f, w.astype(np.float64), f, n_points=600, seed=3)
+    pa, na = metrics.sample_surface(v.astype(np.float64), f, 600, 3)
+    pb, nb = metrics.sample_surface(w.astype(np.float64), f, 600, 3)
+    da, ia = brute_nearest(pa, pb)
+    db, ib = brute_nearest(pb, pa)
+    assert np.isclose(res["cd"], (da ** 2).mean() + (db ** 2).mean())
+    assert np.isclose(res["hd"], max(da.max(), db.max()))
+    nc = 0.5 * (np.abs((na * nb[ia]).sum(1)).mean() + np.abs((nb * na[ib]).sum(1)).mean())
+    assert np.isclose(res["nc"], nc)
+
+
+def test_identical_meshes():
+    v, f = load_bundled("fox")
+    res = metrics.compare(v, f, torch.from_numpy(v), torch.from_numpy(f), voxel_size=0.01, n_points=5000)
+    assert res["cd"] < 1e-12 and res["hd"] < 1e-6 and res["nc"] > 0.999999
+    assert all(res[f"f@{t:g}v"] == 1.0 for t in metrics.F_SCORE_VOXELS)
+    assert res["face_recall"] == 1.0 and res["face_precision"] == 1.0
+
+
+def test_shifted_patch_gives_the_exact_shift():
+    v, f = square_patch(4)
+    delta = 0.01
+    w = v + np.array([0, 0, delta], np.float32)
+    extent = (v.max(0) - v.min(0)).max()
+    res = metrics.compare(v, f, w, f, voxel_size=delta * 1.5, n_points=4000)
+    d = delta / extent                        # metrics live in the original's unit cube
+    assert np.isclose(res["hd"], d, rtol=1e-4)
+    assert np.isclose(res["cd"], 2 * d * d, rtol=1e-4)
+    assert res["nc"] > 0.999999
+    # the shift is 2/3 voxel: F-score 0 at 0.5 voxel, 1 from 1 voxel on
+    assert res["f@0.5v"] == 0.0 and res["f@1v"] == 1.0 and res["f@3v"] == 1.0
+    # within 1.5 voxels every vertex snaps back: all faces recovered
+    assert res["face_recall"] == 1.0
+
+
+def test_face_metrics_quads_and_misses():
+    v, f = square_patch(1)                    # 4 vertices, triangles (0,1,3), (0,3,2)
+    ref_v = v.astype(np.float64)
+    quad = np.array([[0, 1, 3, 2]])
+    res = metrics.face_metrics(ref_v, f, ref_v, np.zeros((0, 3), int), quad, voxel=0.01)
+    assert res["face_recall"] == 1.0 and res["face_precision"] == 1.0
+    wrong = np.array([[0, 1, 2]])
+    res = metrics.face_metrics(ref_v, f, ref_v, wrong, None, voxel=0.01)
+    assert res["face_recall"] == 0.0 and res["face_precision"] == 0.0
+
+
+def test_topology_counts():
+    v, f = square_patch(2)
+    top = metrics.topology_metrics(v, f)
+    assert top["boundary_edges"] == 8 and top["nonmanifold_edges"] == 0 and top["components"] == 1
+    v2, f2 = tetrahedron()
+    assert metrics.topology_metrics(v2, f2)["boundary_edges"] == 0
+
+
+def test_weld_merges_seams():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0]], np.float32)
+    f = np.array([[0, 1, 2], [3, 4, 2]])
+    wv, wf = metrics.weld(v, f)
+    assert len(wv) == 4 and wf.shape == (2, 3) and len(np.unique(wf)) == 4
