@@ -152,6 +152,44 @@ def cmd_roundtrip(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    from bdf_warp import evaluate
+    for s in args.sources:
+        if not os.path.exists(s):
+            raise UsageError(f"no such file or folder: {s}")
+    if args.out:
+        _check_output(args.out, (".md",))
+    rows = evaluate.run(args.sources, args.res, args.noise, args.out, _device(args.device),
+                        None if args.baseline == "none" else args.baseline, n_points=args.points)
+    for s in evaluate.summarize(rows):
+        print(" ".join(f"{k}={evaluate._fmt(v)}" for k, v in s.items()))
+    failed = sum("error" in r for r in rows)
+    print(f"{len(rows)} rows, {failed} failed" + (f"; wrote {args.out} (+ .csv, .json)" if args.out else ""))
+    return 0
+
+
+def cmd_render(args) -> int:
+    import torch
+
+    import bdf_warp
+    from bdf_warp import render
+    _check_output(args.output, (".png",))
+    device = _device(args.device)
+    if args.input.lower().endswith(".npz"):
+        _check_input(args.input, (".npz",))
+        grid = bdf_warp.BDFGrid.load(args.input, device=device)
+        mesh = bdf_warp.decode(grid)
+        v = f = None
+    else:
+        _check_input(args.input)
+        v, f = load_mesh(args.input)
+        grid = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res)
+        mesh = bdf_warp.decode(grid)
+    render.render_roundtrip(v, f, grid, mesh, args.output, title=os.path.basename(args.input))
+    print(f"wrote {args.output}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bdf-warp", description="Barycentric Dominance Field mesh codec (NVIDIA Warp).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -180,6 +218,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--png", default=None, help="write a picture here")
     r.add_argument("--device", default="auto")
     r.set_defaults(func=cmd_roundtrip)
+    ev = sub.add_parser("eval", help="evaluate meshes/folders: one row per mesh x resolution x noise, plus a summary")
+    ev.add_argument("sources", nargs="+", help="mesh files or folders (searched recursively)")
+    ev.add_argument("--res", nargs="+", type=int, default=[256])
+    ev.add_argument("--noise", nargs="+", type=float, default=[0.0], help="Gaussian sigma added to the BDF")
+    ev.add_argument("--baseline", choices=["none", "decimate"], default="none",
+                    help="decimate: also score the dense DC mesh decimated to the BDF face count")
+    ev.add_argument("--points", type=int, default=30000, help="surface samples per mesh for CD/HD/NC")
+    ev.add_argument("--out", default=None, help="report .md (a .csv and a .json are written beside it)")
+    ev.add_argument("--device", default="auto")
+    ev.set_defaults(func=cmd_eval)
+    rd = sub.add_parser("render", help="picture of a mesh or grid: BDF field with contours and wireframes")
+    rd.add_argument("input", help="mesh file or grid .npz")
+    rd.add_argument("-o", "--output", required=True, help="output .png")
+    rd.add_argument("--res", type=int, default=256, help="resolution when the input is a mesh")
+    rd.add_argument("--device", default="auto")
+    rd.set_defaults(func=cmd_render)
+    from . import preprocess; preprocess.add_cli(sub)
     return p
 
 

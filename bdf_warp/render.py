@@ -55,9 +55,12 @@ def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", wi
     """Three panels: the original wireframe, the BDF field on the DC surface (with contour
     lines at 0.5 and 0.75), and the decoded native mesh's wireframe. Writes a PNG."""
     pv = _pyvista()
+    pts, quads, bdf = dc_quads_with_bdf(grid)
+    if vertices is None:   # a grid without its source mesh: show the dense DC surface instead
+        vertices, faces = pts, np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]) if len(quads) else \
+            np.zeros((0, 3), np.int64)
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    pts, quads, bdf = dc_quads_with_bdf(grid)
     p = pv.Plotter(shape=(1, 3), off_screen=True, window_size=window, border=False)
     original = pv.PolyData(v, _pv_faces(f))
     p.subplot(0, 0)
@@ -69,11 +72,12 @@ def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", wi
         dc = pv.PolyData(pts.astype(np.float64), _pv_faces(quads))
         dc.cell_data["BDF"] = bdf
         p.add_mesh(dc, scalars="BDF", cmap="turbo", clim=(1 / 3, 1.0), show_scalar_bar=True,
-                   scalar_bar_args={"title": "BDF", "vertical": True})
+                   scalar_bar_args={"title": "BDF", "vertical": True, "position_x": 0.86, "position_y": 0.1,
+                                    "height": 0.6, "width": 0.06})
         try:
             lines = dc.cell_data_to_point_data().contour(isosurfaces=[0.5, 0.75], scalars="BDF")
             if lines.n_points:
-                p.add_mesh(lines, color="black", line_width=1.5)
+                p.add_mesh(lines, color="black", line_width=0.8)
         except Exception:   # contouring is decoration; never fail the picture for it
             pass
     p.subplot(0, 2)
@@ -90,6 +94,7 @@ def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", wi
         p.add_mesh(out, color="#9cc3e6", show_edges=True, edge_color="#1b3a5c", line_width=0.6)
     p.link_views()
     p.view_isometric()
+    p.camera.zoom(1.35)
     if title:
         p.subplot(0, 0)
         p.add_text(title, position="lower_left", font_size=9)

@@ -1,0 +1,220 @@
+"""Evaluation over mesh folders: encode -> (noise) -> decode -> metrics, beside the dense DC mesh
+and the dense-DC-then-decimate baseline. Markdown, CSV and JSON reports; a mesh that fails is a
+row with its error, never the end of the run.
+
+    bdf-warp eval ../shared/meshes --res 256 512 --noise 0 0.05 --baseline decimate --out report.md
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+SUMMARY_KEYS = ("face_recall", "face_precision", "f@0.5v", "f@1v", "f@2v", "f@3v", "cd", "hd", "nc")
+
+
+def find_meshes(sources) -> list[Path]:
+    """Mesh files in the given files/folders (recursively), sorted."""
+    out = []
+    for s in sources:
+        p = Path(s)
+        if p.is_dir():
+            out += sorted(q for q in p.rglob("*") if q.suffix.lower() in MESH_SUFFIXES)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise FileNotFoundError(f"no such file or folder: {s}")
+    return out
+
+
+def load_normalized(path) -> tuple[np.ndarray, np.ndarray]:
+    """Welded mesh in the unit cube centred at 0: (vertices (V,3) float32, faces (F,3) int64)."""
+    import trimesh
+    m = trimesh.load(str(path), force="mesh", process=False)
+    if not hasattr(m, "faces") or len(m.faces) == 0:
+        raise ValueError(f"{path} contains no triangles")
+    m.merge_vertices(merge_tex=True, merge_norm=True)   # seams are one vertex to the codec
+    v = np.asarray(m.vertices, dtype=np.float64)
+    if not np.isfinite(v).all():
+        raise ValueError(f"{path} has non-finite vertex coordinates")
+    lo, hi = v.min(0), v.max(0)
+    v = (v - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-30)
+    return v.astype(np.float32), np.asarray(m.faces, dtype=np.int64)
+
+
+def add_bdf_noise(grid, sigma: float, seed: int = 0):
+    """Copy of ``grid`` with N(0, sigma) added to the BDF of intersected edges, clamped to [0, 1]."""
+    if sigma <= 0:
+        return grid
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    noise = (torch.randn(grid.bdf.shape, generator=g) * sigma).to(grid.device)
+    bdf = torch.where(grid.intersected, (grid.bdf + noise).clamp(0.0, 1.0), torch.zeros_like(grid.bdf))
+    from .grid import BDFGrid
+    return BDFGrid(grid.coords, grid.dual, grid.intersected, bdf, grid.split, grid.resolution, grid.aabb,
+                   dict(grid.report))
+
+
+def decimate(vertices: np.ndarray, triangles: np.ndarray, target_faces: int):
+    """Quadric decimation (VTK through pyvista) of a triangle mesh to about ``target_faces``."""
+    import pyvista as pv
+    if len(triangles) <= target_faces or target_faces <= 0:
+        return vertices, triangles
+    cells = np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel()
+    mesh = pv.PolyData(vertices.astype(np.float64), cells)
+    out = mesh.decimate(1.0 - target_faces / len(triangles))
+    faces = out.faces.reshape(-1, 4)[:, 1:]
+    return np.asarray(out.points, np.float32), np.asarray(faces, np.int64)
+
+
+def diagnose(vertices: np.ndarray, faces: np.ndarray, voxel: float, report: dict) -> str:
+    """Why a mesh may fall short: sub-voxel faces, vertices no grid edge reaches, crowded edges."""
+    p = vertices[faces]
+    longest = np.max(np.linalg.norm(p - p[:, [1, 2, 0]], axis=2), axis=1)
+    small = float((longest < voxel).mean())
+    why = []
+    if small > 0.01:
+        why.append(f"{small:.0%} of faces smaller than a voxel")
+    if report.get("lost_vertices"):
+        why.append(f"{report['lost_vertices']} vertices > 1 voxel from any crossing")
+    if report.get("shared_peaks"):
+        why.append(f"{report['shared_peaks']} vertices share a peak edge")
+    if report.get("multi_crossed_edges", 0) > 0.01 * max(report.get("edges", 1), 1):
+        why.append(f"{report['multi_crossed_edges']} edges crossed by several faces (thin parts / self-intersections)")
+    return "; ".join(why)
+
+
+def evaluate_mesh(path, resolution: int, noise: float = 0.0, device=None, baseline: str | None = None,
+                  seed: int = 0, n_points: int = 30000) -> dict:
+    """One evaluation row (see module docstring). Raises on failure; :func:`run` catches."""
+    import bdf_warp
+    from . import metrics
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    v, f = load_normalized(path)
+    vt, ft = torch.from_numpy(v).to(device), torch.from_numpy(f).to(device)
+    t0 = time.perf_counter()
+    grid = bdf_warp.encode(vt, ft, resolution=resolution)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t_enc = time.perf_counter() - t0
+    voxel = float(grid.voxel_size.max())
+    noisy = add_bdf_noise(grid, noise, seed)
+    t0 = time.perf_counter()
+    mesh = bdf_warp.decode(noisy)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t_dec = time.perf_counter() - t0
+    row = {"mesh": str(path), "faces": int(len(f)), "resolution": resolution, "noise": noise,
+           "device": str(device), "voxels": len(grid), "encode_ms": t_enc * 1e3, "decode_ms": t_dec * 1e3}
+    row.update(metrics.compare(v, f, mesh.vertices, mesh.triangles, mesh.quads, voxel_size=voxel, n_points=n_points))
+    dc = bdf_warp.decode_dc(grid)
+    dcm = metrics.compare(v, f, dc.vertices, dc.triangles, None, voxel_size=voxel, n_points=n_points)
+    row.update({f"dc_{k}": dcm[k] for k in ("cd", "hd", "nc", "faces_out")})
+    if baseline == "decimate":
+        target = int(row["faces_out"] + row.get("quad_share", 0) * row["faces_out"])
+        dv, df = decimate(dc.vertices.cpu().numpy(), dc.triangles.cpu().numpy(), max(target, 4))
+        dm = metrics.compare(v, f, dv, df, None, voxel_size=voxel, n_points=n_points)
+        row.update({f"dec_{k}": dm[k] for k in ("cd", "hd", "nc", "faces_out", "boundary_edges",
+                                                "nonmanifold_edges", "components", "face_recall")})
+    row["why"] = diagnose(v, f, voxel, grid.report)
+    row["lost_vertices"] = grid.report.get("lost_vertices", 0)
+    return row
+
+
+class Progress:
+    """A small progress bar with ETA on stderr (no dependency)."""
+
+    def __init__(self, total: int, label: str = "", stream=sys.stderr):
+        self.total, self.label, self.stream, self.done, self.t0 = total, label, stream, 0, time.perf_counter()
+
+    def step(self, note: str = "") -> None:
+        self.done += 1
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done)
+        width = 28
+        fill = int(width * self.done / max(self.total, 1))
+        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
+                          f"{el:5.0f}s eta {eta:5.0f}s {note[:40]:<40}")
+        if self.done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def run(sources, resolutions=(256,), noises=(0.0,), out: str | None = None, device=None,
+        baseline: str | None = None, n_points: int = 30000) -> list[dict]:
+    """Evaluate every mesh x resolution x noise; write ``out`` (.md) plus .csv and .json beside it."""
+    paths = find_meshes(sources)
+    jobs = [(p, r, s) for p in paths for r in resolutions for s in noises]
+    bar = Progress(len(jobs), "eval")
+    rows = []
+    for p, r, s in jobs:
+        try:
+            row = evaluate_mesh(p, r, s, device, baseline, n_points=n_points)
+        except Exception as e:  # a failing mesh is a row with its error, never the end of the run
+            row = {"mesh": str(p), "resolution": r, "noise": s, "error": f"{type(e).__name__}: {e}"}
+            if os.environ.get("BDF_WARP_DEBUG"):
+                traceback.print_exc()
+        rows.append(row)
+        bar.step(Path(p).name)
+    if out:
+        write_reports(rows, out)
+    return rows
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Mean of the summary metrics per (resolution, noise) over rows without errors."""
+    groups = {}
+    for r in rows:
+        if "error" in r:
+            continue
+        groups.setdefault((r["resolution"], r["noise"]), []).append(r)
+    out = []
+    for (res, noise), rs in sorted(groups.items()):
+        s = {"resolution": res, "noise": noise, "meshes": len(rs)}
+        for k in SUMMARY_KEYS + ("dc_cd", "dec_cd", "dec_hd", "dec_nc", "dec_face_recall"):
+            vals = [r[k] for r in rs if k in r and r[k] is not None and math.isfinite(r[k])]
+            if vals:
+                s[k] = float(np.mean(vals))
+        out.append(s)
+    return out
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_reports(rows: list[dict], out: str) -> None:
+    base = os.path.splitext(out)[0]
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    summary = summarize(rows)
+    with open(base + ".json", "w") as fh:
+        json.dump({"rows": rows, "summary": summary}, fh, indent=1, default=float)
+    keys = sorted({k for r in rows for k in r})
+    with open(base + ".csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    cols = ["mesh", "faces", "resolution", "noise", "face_recall", "face_precision", "f@0.5v", "f@1v", "cd",
+            "dc_cd", "hd", "nc", "dec_cd", "dec_hd", "dec_nc", "decode_ms", "why"]
+    cols = [c for c in cols if any(c in r for r in rows)]
+    lines = ["# bdf_warp evaluation", "", "## Summary (mean over meshes without errors)", ""]
+    scols = ["resolution", "noise", "meshes"] + [k for k in SUMMARY_KEYS + ("dc_cd", "dec_cd", "dec_hd", "dec_nc")
+                                                if any(k in s for s in summary)]
+    lines += ["| " + " | ".join(scols) + " |", "|" + "---|" * len(scols)]
+    lines += ["| " + " | ".join(_fmt(s.get(c, "")) for c in scols) + " |" for s in summary]
+    lines += ["", "## Per mesh", "", "| " + " | ".join(cols) + " | error |", "|" + "---|" * (len(cols) + 1)]
+    for r in rows:
+        cells = [_fmt(os.path.relpath(r[c]) if c == "mesh" and c in r else r.get(c, "")) for c in cols]
+        lines.append("| " + " | ".join(cells) + f" | {r.get('error', '')} |")
+    with open(out, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
