@@ -45,15 +45,8 @@ def _check_output(path: str, suffixes) -> None:
 
 def load_mesh(path: str):
     """(vertices (V,3) float32, faces (F,3) int64) of any mesh file trimesh reads (scenes are merged)."""
-    import numpy as np
-    import trimesh
-    try:
-        m = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types for broken files
-        raise ValueError(f"could not read {path}: {e}") from e
-    if not hasattr(m, "faces") or len(m.faces) == 0:
-        raise ValueError(f"{path} contains no triangles")
-    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
+    from bdf_warp.io import load_mesh as _load
+    return _load(path)
 
 
 def save_mesh(mesh, path: str) -> None:

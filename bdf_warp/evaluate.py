@@ -38,17 +38,8 @@ def find_meshes(sources) -> list[Path]:
 
 def load_normalized(path) -> tuple[np.ndarray, np.ndarray]:
     """Welded mesh in the unit cube centred at 0: (vertices (V,3) float32, faces (F,3) int64)."""
-    import trimesh
-    m = trimesh.load(str(path), force="mesh", process=False)
-    if not hasattr(m, "faces") or len(m.faces) == 0:
-        raise ValueError(f"{path} contains no triangles")
-    m.merge_vertices(merge_tex=True, merge_norm=True)   # seams are one vertex to the codec
-    v = np.asarray(m.vertices, dtype=np.float64)
-    if not np.isfinite(v).all():
-        raise ValueError(f"{path} has non-finite vertex coordinates")
-    lo, hi = v.min(0), v.max(0)
-    v = (v - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-30)
-    return v.astype(np.float32), np.asarray(m.faces, dtype=np.int64)
+    from .io import load_mesh
+    return load_mesh(path, weld=True, normalize=True)
 
 
 def add_bdf_noise(grid, sigma: float, seed: int = 0):

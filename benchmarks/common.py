@@ -18,13 +18,8 @@ MESHES = SHARED / "meshes"
 
 def load_mesh(path: str | Path):
     """Welded, unit-cube-normalised (vertices (V,3) float32, faces (F,3) int64) from any trimesh format."""
-    import trimesh
-    m = trimesh.load(str(path), force="mesh", process=False)
-    m.merge_vertices(merge_tex=True, merge_norm=True)
-    v = np.asarray(m.vertices, dtype=np.float64)
-    lo, hi = v.min(0), v.max(0)
-    v = (v - (lo + hi) / 2) / (hi - lo).max()
-    return v.astype(np.float32), np.asarray(m.faces, dtype=np.int64)
+    from bdf_warp.io import load_mesh as _load
+    return _load(path, weld=True, normalize=True)
 
 
 def sync(device: torch.device) -> None:
