@@ -5,7 +5,9 @@ style). It is numpy only (no torch, no warp) and follows the contract to the let
 tests can compare the fast path field by field:
 
 * float32 frame: ``lo, hi, h`` and ``q = float32(v - lo)`` in float32 arithmetic;
-* float64 everything else, evaluated on ``Q = float64(q)``, ``H = float64(h)``;
+* float64 everything else, evaluated on ``Q = float64(q)``, ``H = float64(h)``, except
+  TRELLIS.2's two float32 spots: lattice line positions ``float64(float32(idx) * h)`` and
+  the face term's candidate range ``int(min q / h) <= v < int(max q / h + 1)``;
 * TRELLIS.2's row / column scan with its exact ``lerp`` formula and clamps, plus the
   watertight inside test with canonical edge functions and top-right ownership;
 * BDF dedup (largest BDF, ties to smallest face), vertex peaks, QEF with intersection /
@@ -14,7 +16,9 @@ tests can compare the fast path field by field:
 Stage functions (all numpy in, numpy out; every one can be called on its own):
 
 * :func:`frame_naive` -- the float32 frame and float64 working copies (contract §1).
-* :func:`degenerate_faces_naive` -- mask of faces skipped everywhere (§1).
+* :func:`degenerate_faces_naive` -- mask of degenerate faces: no crossings, face term or
+  vertex candidates, but still counted for boundary edges (§1).
+* :func:`lattice_naive` -- lattice line positions (§2).
 * :func:`crossings_naive` -- every crossing of a lattice line with a face (§2).
 * :func:`edges_naive` -- per-edge dedup of the crossings (§3).
 * :func:`voxels_naive` -- the sorted voxel set (§3).
@@ -28,15 +32,26 @@ Stage functions (all numpy in, numpy out; every one can be called on its own):
 Choices the contract leaves open are marked "Contract gap:" in the code below:
 welding on float32(v); ``unused_vertices`` and ``welded_vertices`` count welded vertices;
 a vertex farther than 1 voxel from every crossing still marks its nearest edge (and is
-counted lost); equal diagonal distances give no split preference; the face term uses
-closed boxes and the full separating-axis test (``face_candidates="trellis"`` gives
-TRELLIS.2's half-open bounding-box prefilter instead).
+counted lost). The face term's triangle / box test is the plane test plus the three 2D
+edge tests (one-sided, Schwarz-Seidel style) in float64, evaluated at the box corners
+themselves; the bounding-box part is only the float32 candidate range (as the contract
+says), never redone in float64. ``face_candidates="closed"`` (every voxel whose closed
+box touches the face, the contract before it adopted TRELLIS.2's range) is kept to measure
+the difference.
 
 Compatibility with TRELLIS.2 (``tests/test_naive_reference.py``, ``../shared/ovoxel``, R=128
-and 256): the sets of intersected edges and of voxels are identical on all eight grids;
-dual offsets differ by a median of 2e-4 to 7e-4 voxel, which is TRELLIS.2's float32 QEF
-(for a voxel whose planes are all coplanar the exact minimiser is the mean crossing point;
-this module returns it to 1e-7, TRELLIS.2 misses it by the same 2e-4 median).
+and 256, all with power-of-two ``h``): the sets of intersected edges and of voxels are
+identical on all eight grids; dual offsets differ by a median of 2e-4 to 7e-4 voxel (99.1
+to 99.8% within 1e-2 voxel), which is TRELLIS.2's float32 QEF (for a voxel whose planes are
+all coplanar the exact minimiser is the mean crossing point; this module returns it to
+1e-7, TRELLIS.2 misses it by the same 2e-4 median).
+
+Agreement with the Warp encoder (``tests/test_encode_vs_naive.py``): crossings, voxels,
+flags, BDF and report counts are identical (on CUDA only with FMA contraction off); dual
+vertices are identical to ~1e-7 voxel except where a face touches a voxel box exactly (the
+kernels' plane / edge tests round those either way) and, since the kernels' boundary term
+stopped walking a DDA, where a boundary edge meets lattice planes in a tie; split weights
+differ only through the kernels' float32 BVH distances.
 """
 from __future__ import annotations
 
@@ -51,6 +66,9 @@ __all__ = [
 # Peak distances are quantised to floor(min(d, 2047) * 2^20) (contract §4).
 PEAK_DIST_SCALE = 1048576.0
 PEAK_DIST_CLAMP = 2047.0
+
+# Split: diagonal distances closer than this (in voxels, max(H)) carry no preference (§6).
+SPLIT_TIE_VOXELS = 1e-4
 
 # DC quad corner offsets per edge axis, relative to the owner voxel (contract §6).
 QUAD_OFFSETS = np.array([
@@ -127,6 +145,21 @@ def _lerp(ta, tb, t, A, B):
     return np.where(ta == tb, A, out)
 
 
+def lattice_naive(idx, h):
+    """Position of lattice line ``idx`` (the max corner of cell ``idx - 1``), contract §2.
+
+    ``float64(float32(idx) * h)``: TRELLIS.2 multiplies the integer by its float32 voxel size
+    in float32 before widening (equal to ``idx * H`` in float64 when ``h`` is a power of two).
+
+    Args:
+        idx: int array (lattice indices, ``< 2^24`` so ``float32(idx)`` is exact).
+        h: float32 (or float64 holding a float32 value) voxel size along the axis.
+    Returns:
+        float64 array.
+    """
+    return (np.asarray(idx).astype(np.float32) * np.float32(h)).astype(np.float64)
+
+
 def _clamp_floor(x, R):
     """``clamp(floor(x), 0, R-1)`` as int64 (clamped in float first so huge values are safe)."""
     return np.clip(np.floor(x), 0, R - 1).astype(np.int64)
@@ -200,7 +233,7 @@ def _crossings_axis(Q, faces, fids, R, H, a):
     st = np.concatenate(row_p); e3 = np.concatenate(row_q); e4 = np.concatenate(row_r)
     if len(rf) == 0:
         return empty
-    y = (yi + 1).astype(np.float64) * Hc
+    y = lattice_naive(yi + 1, Hc)                          # float32 product, widened
 
     # ---- row span -------------------------------------------------------------------------
     Ys, Y3, Y4 = Y[rf, st], Y[rf, e3], Y[rf, e4]
@@ -217,7 +250,7 @@ def _crossings_axis(Q, faces, fids, R, H, a):
     cr = np.repeat(np.arange(len(rf)), cnt)
     first = np.repeat(np.cumsum(cnt) - cnt, cnt)
     xi = c_lo[cr] + (np.arange(cnt.sum()) - first)
-    x = (xi + 1).astype(np.float64) * Hb
+    x = lattice_naive(xi + 1, Hb)
     yy = y[cr]
     cf = rf[cr]
 
@@ -457,29 +490,82 @@ def _face_planes(Q, faces):
     return np.concatenate([n, d[:, None]], axis=1)
 
 
-def _tri_box_overlap(T, lo, hi):
-    """Closed triangle / closed box overlap (separating axes), float64.
+def _tri_box_overlap(T, lo, hi, bbox_test=False):
+    """Closed triangle / closed box overlap test of the contract's face term (§5), float64.
 
-    The plane test plus the 9 edge tests (which are the three axis-aligned 2D projected
-    edge tests); the 3 box-face axes are the caller's bounding-box prefilter, done here
-    too for clarity. Touching counts as overlap.
+    The plane test (the box's extent along the face normal contains the face's) plus the
+    three axis-aligned 2D edge tests: in each of the xy, yz and zx projections, every edge's
+    half-plane (oriented toward the projected interior by the sign of the normal's dropped
+    component) must contain at least one box corner. Touching counts as overlap.
+
+    These tests alone are exact only for boxes that also touch the triangle's bounding box.
+    In the contract that is the caller's job, done by TRELLIS.2's float32 candidate range,
+    *not* redone here in float64 (so a box that float32 rounding puts into the range while
+    it lies 1e-7 voxel beyond the face's float64 bounding box still counts, as TRELLIS.2 and
+    the kernels do). ``bbox_test=True`` adds the three box-face axes in float64 (the exact
+    test, for callers with a wider candidate set).
 
     Args:
         T: (3, 3) triangle vertices. lo, hi: (M, 3) box corners.
+        bbox_test: also require the closed float64 bounding boxes to overlap.
     Returns:
         (M,) bool.
     """
-    e = np.stack([T[1] - T[0], T[2] - T[1], T[0] - T[2]])          # (3 edges, 3)
-    eye = np.eye(3)
-    axes = np.concatenate([_cross(e[0], e[1])[None],                  # plane normal
-                           _cross(e[:, None, :], eye[None, :, :]).reshape(9, 3),  # edge x axis
-                           eye])                                       # box faces
-    axes = axes[np.any(axes != 0, axis=1)]   # an edge parallel to a box axis gives nothing
-    tp = T @ axes.T                                                    # (3, L)
-    # the box's extent along L: the corner picks lo or hi by the sign of each component
-    bmin = lo @ np.maximum(axes, 0).T + hi @ np.minimum(axes, 0).T     # (M, L)
-    bmax = hi @ np.maximum(axes, 0).T + lo @ np.minimum(axes, 0).T
-    return np.all((tp.min(axis=0) <= bmax) & (bmin <= tp.max(axis=0)), axis=1)
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    n = _cross(T[1] - T[0], T[2] - T[1])
+
+    def dot3(a, b):   # (a0 b0 + a1 b1) + a2 b2: the kernels' summation order, not BLAS's
+        return (a[..., 0] * b[0] + a[..., 1] * b[1]) + a[..., 2] * b[2]
+    # plane: the box's extent along n (corners picked by the signs of n) meets the face's
+    tp = dot3(T, n)
+    npos, nneg = np.maximum(n, 0), np.minimum(n, 0)
+    bmin = dot3(lo, npos) + dot3(hi, nneg)
+    bmax = dot3(hi, npos) + dot3(lo, nneg)
+    ok = (tp.min() <= bmax) & (bmin <= tp.max())
+    for k in range(3):                                  # projection dropping axis k
+        i, j = (k + 1) % 3, (k + 2) % 3
+        s = -1.0 if n[k] < 0 else 1.0                   # orientation of the projected face
+        for u in range(3):                              # edge u -> u+1 in face order
+            a, b = T[u], T[(u + 1) % 3]
+            # inward edge function E(p) = s * ((b - a) x (p - a))_k = gi * p_i + gj * p_j + c
+            gi, gj = -s * (b[j] - a[j]), s * (b[i] - a[i])
+            c = -(gi * a[i] + gj * a[j])
+            # its largest value over the projected box (the corner picked by the gradient)
+            emax = (gi * np.where(gi > 0, hi[:, i], lo[:, i]) + gj * np.where(gj > 0, hi[:, j], lo[:, j]) + c)
+            ok &= emax >= 0
+    if bbox_test:
+        ok &= np.all((T.min(axis=0) <= hi) & (lo <= T.max(axis=0)), axis=1)
+    return ok
+
+
+def _plane_voxels(p0, p1, H):
+    """Voxels a boundary segment passes (contract §5): the start voxel plus, for every lattice
+    plane it crosses, the voxel entered there, in float64 with the kernels' formulas.
+
+    Along axis ``k`` the segment crosses ``|floor(p1_k/H_k) - floor(p0_k/H_k)|`` planes; at the
+    crossing with plane ``m`` (``t = (m H_k - p0_k) / d_k``, ``d = p1 - p0``) the entered voxel
+    has index ``m`` (moving up) or ``m - 1`` (moving down) along ``k`` and ``floor(p(t)/H)``
+    along the others. This is TRELLIS.2's DDA walk computed per crossing, in parallel; they
+    differ only where a segment passes exactly through a lattice edge or corner.
+    Returns a list of (3,) int tuples (may leave the grid; the caller filters; may repeat).
+    """
+    d = p1 - p0
+    cur = np.floor(p0 / H).astype(np.int64)
+    n = np.abs(np.floor(p1 / H).astype(np.int64) - cur)
+    out = [tuple(cur)]
+    for ax in range(3):
+        for k in range(int(n[ax])):
+            if d[ax] >= 0:
+                plane, entered = cur[ax] + 1 + k, cur[ax] + 1 + k
+            else:
+                plane, entered = cur[ax] - k, cur[ax] - k - 1
+            t = (float(plane) * H[ax] - p0[ax]) / d[ax]
+            p = p0 + t * d
+            v = np.floor(p / H).astype(np.int64)
+            v[ax] = entered
+            out.append(tuple(v))
+    return out
 
 
 def _dda_voxels(p0, p1, H):
@@ -571,7 +657,7 @@ def _solve_constrained(M, lo, hi):
 
 def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_weight=1.0,
                    boundary_weight=0.2, regularization_weight=1e-2, degenerate=None,
-                   return_quadrics=False, face_candidates="closed"):
+                   return_quadrics=False, face_candidates="trellis"):
     """Dual vertices by TRELLIS.2's QEF (contract §5).
 
     Args:
@@ -581,10 +667,12 @@ def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_we
         face_weight, boundary_weight, regularization_weight: floats.
         degenerate: optional (F,) bool mask.
         return_quadrics: also return the accumulated quadrics before regularisation.
-        face_candidates: ``"closed"`` (the contract: closed voxel boxes, touching counts) or
-            ``"trellis"`` (TRELLIS.2's bounding-box prefilter, which drops a voxel whose top
-            face only touches the triangle's bounding box; not the contract, kept to
-            measure the difference).
+        face_candidates: ``"trellis"`` (the contract: TRELLIS.2's float32 bounding-box range
+            ``int(min q / h) <= v < int(max q / h + 1)``, which drops a voxel whose top face
+            only touches the triangle's bounding box) or ``"closed"`` (every voxel whose closed
+            box touches the triangle; the contract before TRELLIS.2's range was adopted, not
+            the contract now, kept to measure the difference). Both then apply the closed
+            triangle / box test in float64.
 
     Returns:
         dual (N, 3) float32 offsets in [0, 1]; with ``return_quadrics`` a tuple
@@ -616,22 +704,27 @@ def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_we
         np.add.at(cnt, idx.reshape(-1), 1)
 
     good = np.nonzero(~degenerate)[0]
-    # Face term: every existing voxel whose closed box overlaps the face.
+    # Face term: candidate voxels from the face's bounding box, then the closed float64
+    # triangle / box test on each existing candidate.
+    if face_candidates not in ("trellis", "closed"):
+        raise ValueError(f"face_candidates must be 'trellis' or 'closed', got {face_candidates!r}")
     if face_weight != 0 and N:
+        q32, h32 = fr["q"], fr["h"]
         i_start = np.searchsorted(coords[:, 0], np.arange(R + 1))          # rows of each i
         for f in good:
             T = Q[faces[f]]
-            tmin, tmax = T.min(axis=0), T.max(axis=0)
             if face_candidates == "trellis":
-                # TRELLIS.2's prefilter: v in [trunc(tmin/H), trunc(tmax/H + 1)), i.e. the
-                # box is half-open at its top in the bounding-box test.
-                vlo = np.maximum(np.floor(tmin / H).astype(np.int64), 0)
-                vhi = np.minimum(np.floor(tmax / H).astype(np.int64), R - 1)
+                # TRELLIS.2's range, float32 arithmetic on q and h, C++ int() truncation:
+                # int(min q / h) <= v < int(max q / h + 1); vhi is inclusive.
+                t32 = q32[faces[f]]
+                vlo = np.trunc(t32.min(axis=0) / h32).astype(np.int64)
+                vhi = np.trunc(t32.max(axis=0) / h32 + np.float32(1.0)).astype(np.int64) - 1
             else:
                 # closed boxes: v's box [vH, (v+1)H] can touch [tmin, tmax] only for these v
                 # (the exact closed test below then decides)
-                vlo = np.maximum(np.floor(tmin / H).astype(np.int64) - 1, 0)
-                vhi = np.minimum(np.floor(tmax / H).astype(np.int64) + 1, R - 1)
+                vlo = np.floor(T.min(axis=0) / H).astype(np.int64) - 1
+                vhi = np.floor(T.max(axis=0) / H).astype(np.int64) + 1
+            vlo, vhi = np.maximum(vlo, 0), np.minimum(vhi, R - 1)
             if np.any(vhi < vlo):
                 continue
             cand = np.arange(i_start[vlo[0]], i_start[vhi[0] + 1])
@@ -642,13 +735,13 @@ def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_we
                 continue
             blo = cc * H
             bhi = (cc + 1) * H
-            hit = _tri_box_overlap(T, blo, bhi)
+            hit = _tri_box_overlap(T, blo, bhi, bbox_test=(face_candidates == "closed"))
             M[cand[hit]] += face_weight * PP[f]
 
-    # Boundary term: face edges {i, j} (by index) used by exactly one non-degenerate face.
-    if boundary_weight != 0 and N and len(good):
-        gf = faces[good]
-        ed = np.concatenate([gf[:, [0, 1]], gf[:, [1, 2]], gf[:, [2, 0]]])
+    # Boundary term: face edges {i, j} (by index) used by exactly one face. Degenerate faces
+    # count here too (contract §1, as TRELLIS.2): they only decide which edges are boundary.
+    if boundary_weight != 0 and N and len(faces):
+        ed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
         ed = np.sort(ed, axis=1)
         ue, ec = np.unique(ed, axis=0, return_counts=True)
         for i, j in ue[ec == 1]:
@@ -664,12 +757,12 @@ def qef_dual_naive(vertices, faces, resolution, aabb, coords, crossings, face_we
             B[:3, 3] = -Aq
             B[3, :3] = -Aq
             B[3, 3] = p0 @ Aq
-            vis = np.array(_dda_voxels(p0, p1, H), np.int64)
+            vis = np.array(_plane_voxels(p0, p1, H), np.int64)
             inside = np.all((vis >= 0) & (vis < R), axis=1)
             idx = _lookup(vkeys, _voxel_keys(vis[inside], R))
             idx = idx[idx >= 0]
-            # A DDA walk visits each voxel at most once, so plain indexing is enough.
-            M[idx] += boundary_weight * B
+            # add.at: a voxel listed twice (exact lattice-edge ties) counts twice, as in the kernel
+            np.add.at(M, idx, boundary_weight * B)
 
     M_acc = M.copy() if return_quadrics else None
     # Regularisation toward the mean crossing point, weighted by the crossing count.
@@ -787,13 +880,14 @@ def point_triangle_distance_naive(points, triangles, hint=None):
 
 
 def split_naive(vertices, faces, resolution, aabb, coords, dual, edge_voxel, edge_axis,
-                split_rounds=8, degenerate=None, return_details=False):
+                split_rounds=8, degenerate=None, return_details=False, distances=None):
     """Split weights by integer diagonal votes (contract §6).
 
     Each DC quad prefers the diagonal whose midpoint (of its two dual vertices, in the
     world-relative frame, float64) is nearer to the input surface (exact point-triangle
-    distance over all non-degenerate faces). Contract gap: on equal distances a quad has
-    no preference: it never votes and counts as agreeing (as ``kernels/split.py``).
+    distance over all non-degenerate faces) by more than ``1e-4`` voxel (``max(H)``).
+    Otherwise (``|d02 - d13| <= 1e-4`` voxel: flat regions) the quad has no preference: it
+    never votes and counts as agreeing.
 
     Args:
         vertices, faces, resolution, aabb: as :func:`encode_naive`.
@@ -802,8 +896,11 @@ def split_naive(vertices, faces, resolution, aabb, coords, dual, edge_voxel, edg
         split_rounds: int number of vote rounds.
         degenerate: optional (F,) bool mask.
         return_details: also return a dict with ``quads`` (E, 4) int64, ``preference``
-            (E,) int64 (+1: 0-2, -1: 1-3, 0: tie), ``votes`` (N,) int64, ``d02``, ``d13``
+            (E,) int64 (+1: 0-2, -1: 1-3, 0: no preference), ``votes`` (N,) int64, ``d02``, ``d13``
             (E,) float64.
+        distances: optional ``(d02, d13)`` (E,) arrays of midpoint-to-surface distances
+            (world-relative units) to use instead of the exact float64 ones, e.g. the kernels'
+            float32 BVH distances, to check the vote rounds on their own.
 
     Returns:
         ``(split (N, 1) float32, agreement float)`` (plus details when asked).
@@ -818,13 +915,17 @@ def split_naive(vertices, faces, resolution, aabb, coords, dual, edge_voxel, edg
     N = len(coords)
     quads = quads_naive(coords, edge_voxel, edge_axis, R)
     world = (coords + np.asarray(dual, np.float32).astype(np.float64)) * H   # world-relative
-    tris = Q[faces[~np.asarray(degenerate, bool)]]
-    m02 = (world[quads[:, 0]] + world[quads[:, 2]]) * 0.5
-    m13 = (world[quads[:, 1]] + world[quads[:, 3]]) * 0.5
-    dist = point_triangle_distance_naive(np.concatenate([m02, m13]), tris, hint=3.0 * float(H.max()))
-    d02, d13 = dist[:len(quads)], dist[len(quads):]
-    # +1: diagonal 0-2 is nearer, -1: 1-3 is nearer, 0: equal distances (no preference).
-    preference = np.where(d02 < d13, 1, np.where(d13 < d02, -1, 0)).astype(np.int64)
+    if distances is None:
+        tris = Q[faces[~np.asarray(degenerate, bool)]]
+        m02 = (world[quads[:, 0]] + world[quads[:, 2]]) * 0.5
+        m13 = (world[quads[:, 1]] + world[quads[:, 3]]) * 0.5
+        dist = point_triangle_distance_naive(np.concatenate([m02, m13]), tris, hint=3.0 * float(H.max()))
+        d02, d13 = dist[:len(quads)], dist[len(quads):]
+    else:
+        d02, d13 = (np.asarray(d, np.float64).reshape(len(quads)) for d in distances)
+    # +1: diagonal 0-2 is nearer, -1: 1-3 is nearer, 0: within the tie tolerance.
+    tie = SPLIT_TIE_VOXELS * float(H.max())
+    preference = np.where(d13 - d02 > tie, 1, np.where(d02 - d13 > tie, -1, 0)).astype(np.int64)
 
     def choice(votes):
         """+1 where the weights pick diagonal 0-2 (``n0 + n2 > n1 + n3``), else -1."""

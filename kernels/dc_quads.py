@@ -111,16 +111,33 @@ def dc_dual_world(coords: wp.array2d(dtype=wp.int32), dual: wp.array2d(dtype=wp.
 
 @wp.kernel
 def dc_quads_geometry_kernel(coords: wp.array2d(dtype=wp.int32), dual: wp.array2d(dtype=wp.float32),
-                             quad_vox: wp.array2d(dtype=wp.int32), lo: wp.vec3, h: wp.vec3,
-                             center: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3)):
-    """Quad centre (mean of its 4 dual vertices, world) and area normal in corner order 0-1-2-3."""
+                             quad_vox: wp.array2d(dtype=wp.int32), quad_edge: wp.array(dtype=wp.int32),
+                             lo: wp.vec3, h: wp.vec3, center: wp.array(dtype=wp.vec3),
+                             normal: wp.array(dtype=wp.vec3), crossing: wp.array(dtype=wp.vec3)):
+    """Quad centre (mean of its 4 dual vertices), area normal (corner order) and crossing estimate."""
     q = wp.tid()
     p0 = dc_dual_world(coords, dual, quad_vox[q, 0], lo, h)
     p1 = dc_dual_world(coords, dual, quad_vox[q, 1], lo, h)
     p2 = dc_dual_world(coords, dual, quad_vox[q, 2], lo, h)
     p3 = dc_dual_world(coords, dual, quad_vox[q, 3], lo, h)
-    center[q] = (p0 + p1 + p2 + p3) * 0.25
-    normal[q] = 0.5 * wp.cross(p2 - p0, p3 - p1)
+    c = (p0 + p1 + p2 + p3) * 0.25
+    n = 0.5 * wp.cross(p2 - p0, p3 - p1)
+    center[q] = c
+    normal[q] = n
+    # Where the edge line meets the plane through the centre with the quad's (Newell) normal.
+    # The BDF value is sampled at the true crossing; the dual vertices lie on the local surface,
+    # so this recovers it to ~1e-2 voxel (measured), far better than the centre (~0.1-0.3).
+    e = quad_edge[q]
+    v = e // 3
+    a = e - 3 * v
+    x = wp.vec3(lo[0] + wp.float32(coords[v, 0] + 1) * h[0], lo[1] + wp.float32(coords[v, 1] + 1) * h[1],
+                lo[2] + wp.float32(coords[v, 2] + 1) * h[2])
+    amin = lo[a] + wp.float32(coords[v, a]) * h[a]
+    t = c[a]
+    if wp.abs(n[a]) > 1.0e-20:
+        t = x[a] + wp.dot(n, c - x) / n[a]
+    x[a] = wp.clamp(t, amin, amin + h[a])
+    crossing[q] = x
 
 
 @wp.kernel
@@ -258,6 +275,7 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h) ->
         dict with ``quad_vox`` (Q, 4) int32 voxel indices, ``quad_edge`` (Q,) int32 edge ids 3v+a,
         ``quad_bdf`` (Q,) float32, ``quad_of_edge`` (3N,) int32 (-1 where no quad),
         ``center`` (Q,) vec3 world, ``normal`` (Q,) vec3 (area normal, corner order),
+        ``crossing`` (Q,) vec3 world (estimated crossing point on the edge),
         ``sign`` (Q,) int32 parity orientation, ``missing`` (host int: intersected edges lacking
         one of their four voxels), ``nq`` (host int).
     """
@@ -278,18 +296,20 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h) ->
     quad_bdf = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
     center = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     normal = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
+    crossing = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     sign = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
         wp.launch(dc_quads_write_kernel, m, [coords, keys, n, resolution, flags, offsets, bdf,
                                              quad_vox, quad_edge, quad_bdf, quad_of_edge], device=dev)
-        wp.launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, lo, h, center, normal], device=dev)
+        wp.launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo, h, center, normal, crossing],
+                  device=dev)
         line_keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nq, dtype=wp.int32, device=dev)
         wp.launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, line_keys, order], device=dev)
         sort_pairs(line_keys, order, nq, key_bits=62)
         wp.launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, quad_edge, normal, sign], device=dev)
     return dict(quad_vox=quad_vox, quad_edge=quad_edge, quad_bdf=quad_bdf, quad_of_edge=quad_of_edge,
-                center=center, normal=normal, sign=sign, missing=int(missing.numpy()[0]), nq=nq)
+                center=center, normal=normal, crossing=crossing, sign=sign, missing=int(missing.numpy()[0]), nq=nq)
 
 
 def triangulate(quad_vox, split, sign, nq: int):

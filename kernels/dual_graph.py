@@ -4,8 +4,8 @@ A quad side is a pair of face-adjacent voxels (p, p + e_d). The quads that conta
 adjacent corners are exactly the intersected edges of the square face between the two voxels:
 with b = d+1, c = d+2 (mod 3) those are the b-edges of p and p - e_c and the c-edges of p and
 p - e_b. A manifold surface crosses a square face 0 or 2 times, so a side is shared by 0 or 2
-quads; 1 means an open boundary and 3-4 a non-manifold side, where every pair is connected (and
-counted) rather than guessed. Two distinct quads share at most one side, so no edge repeats.
+quads; 1 means an open boundary and 3-4 a non-manifold side (surfaces touching or crossing,
+thin parts), which is counted and either fully connected or resolved by BDF continuity. Two distinct quads share at most one side, so no edge repeats.
 
 The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sort of 64-bit
 (u << 32 | v) keys makes the layout deterministic on every device.
@@ -57,9 +57,62 @@ def dual_side_count(s: wp.vec4i) -> int:
     return m
 
 
+@wp.func
+def dual_side_pairs(s: wp.vec4i, f: wp.array(dtype=wp.float32), match: int) -> int:
+    """Bit mask over the 6 slot pairs (0,1),(0,2),(0,3),(1,2),(1,3),(2,3) of a side to connect.
+
+    match == 0 connects every pair. match == 1 resolves non-manifold sides by BDF continuity
+    (the BDF is continuous along one sheet and jumps between sheets): 4 quads -> the perfect
+    matching with the smallest sum of |f(u) - f(v)|, 3 quads -> the closest pair only.
+    """
+    m = dual_side_count(s)
+    mask = int(0)
+    bit = int(0)
+    for x in range(4):
+        for y in range(x + 1, 4):
+            if s[x] >= 0 and s[y] >= 0:
+                mask = mask | (1 << bit)
+            bit += 1
+    if match == 0 or m <= 2:
+        return mask
+    if m == 4:
+        c0 = wp.abs(f[s[0]] - f[s[1]]) + wp.abs(f[s[2]] - f[s[3]])
+        c1 = wp.abs(f[s[0]] - f[s[2]]) + wp.abs(f[s[1]] - f[s[3]])
+        c2 = wp.abs(f[s[0]] - f[s[3]]) + wp.abs(f[s[1]] - f[s[2]])
+        if c0 <= c1 and c0 <= c2:
+            return (1 << 0) | (1 << 5)
+        if c1 <= c2:
+            return (1 << 1) | (1 << 4)
+        return (1 << 2) | (1 << 3)
+    # m == 3: the closest present pair (ties: first in slot order)
+    best = int(-1)
+    best_d = float(1.0e30)
+    bit = int(0)
+    for x in range(4):
+        for y in range(x + 1, 4):
+            if s[x] >= 0 and s[y] >= 0:
+                d = wp.abs(f[s[x]] - f[s[y]])
+                if d < best_d:
+                    best_d = d
+                    best = bit
+            bit += 1
+    return 1 << best
+
+
+@wp.func
+def dual_popcount6(mask: int) -> int:
+    """Set bits among the low 6."""
+    c = int(0)
+    for i in range(6):
+        if (mask >> i) & 1 == 1:
+            c += 1
+    return c
+
+
 @wp.kernel
 def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
+                            f: wp.array(dtype=wp.float32), match: int,
                             counts: wp.array(dtype=wp.int32), stats: wp.array(dtype=wp.int32)):
     """counts[3p+d] = directed graph edges (2 per quad pair) from the side between p and p + e_d."""
     t = wp.tid()
@@ -70,8 +123,9 @@ def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
     o[d] = 1
     if find_voxel(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution) < 0:
         return
-    m = dual_side_count(dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d))
-    counts[t] = m * (m - 1)
+    sq = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
+    m = dual_side_count(sq)
+    counts[t] = 2 * dual_popcount6(dual_side_pairs(sq, f, match))
     if m == 1:
         wp.atomic_add(stats, STAT_BOUNDARY, 1)
     elif m > 2:
@@ -81,21 +135,26 @@ def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
 @wp.kernel
 def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
+                            f: wp.array(dtype=wp.float32), match: int,
                             counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
                             edge_keys: wp.array(dtype=wp.int64)):
-    """Write both directions of every quad pair on a side as (u << 32 | v) keys."""
+    """Write both directions of every connected quad pair on a side as (u << 32 | v) keys."""
     t = wp.tid()
     if counts[t] == 0:
         return
     p = t // 3
     d = t - 3 * p
     s = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
+    mask = dual_side_pairs(s, f, match)
     o = offsets[t]
+    bit = int(0)
     for x in range(4):
-        for y in range(4):
-            if x != y and s[x] >= 0 and s[y] >= 0:
+        for y in range(x + 1, 4):
+            if (mask >> bit) & 1 == 1:
                 edge_keys[o] = (wp.int64(s[x]) << wp.int64(32)) | wp.int64(s[y])
-                o += 1
+                edge_keys[o + 1] = (wp.int64(s[y]) << wp.int64(32)) | wp.int64(s[x])
+                o += 2
+            bit += 1
 
 
 @wp.kernel
@@ -121,7 +180,7 @@ def dual_graph_col_kernel(edge_keys: wp.array(dtype=wp.int64), col: wp.array(dty
     col[e] = wp.int32(edge_keys[e] & LOW32)
 
 
-def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int) -> dict:
+def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=None, match: bool = False) -> dict:
     """Dual graph of the quads in CSR form.
 
     Args:
@@ -130,6 +189,9 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int) -> di
         quad_of_edge: wp.array (3N,) int32 quad id per (voxel, axis) or -1.
         resolution: R.
         nq: number of quads (nodes).
+        f: (nq,) float32 node BDF, needed when ``match`` is set.
+        match: resolve non-manifold sides by BDF continuity (see ``dual_side_pairs``) instead of
+            connecting every pair.
 
     Returns:
         dict with ``row`` (nq+1,) int32, ``col`` (E,) int32 (both directions of every edge,
@@ -141,15 +203,21 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int) -> di
     m = 3 * n
     stats = wp.zeros(STAT_SLOTS, dtype=wp.int32, device=dev)
     ne = 0
+    mode = 1 if match else 0
+    if f is None:
+        if match:
+            raise ValueError("match=True needs the node BDF values f")
+        f = wp.zeros(1, dtype=wp.float32, device=dev)
     if m and nq:
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(dual_graph_count_kernel, m, [coords, keys, n, resolution, quad_of_edge, counts, stats], device=dev)
+        wp.launch(dual_graph_count_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, counts, stats],
+                  device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
     if ne:
-        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, counts, offsets,
+        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, counts, offsets,
                                                edge_keys], device=dev)
         perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
         sort_pairs(edge_keys, perm, ne, key_bits=63)

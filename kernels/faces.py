@@ -501,13 +501,14 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
                 junction5=int(st[STAT_JUNCTION5]), open3=int(st[STAT_OPEN3]), k4=int(st[STAT_K4]))
 
 
-def face_edge_stats(tris, nt: int, quads, nquads: int) -> dict:
-    """Boundary (1 face) and non-manifold (> 2 faces) edge counts of the output faces."""
+def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int) -> dict:
+    """Boundary (1 face) and non-manifold (> 2 faces) edge counts of the output faces, and holes:
+    the connected components of the boundary edges (boundary loops; nv = vertex count)."""
     dev = tris.device
     m = 3 * nt + 4 * nquads
     stats = wp.zeros(2, dtype=wp.int32, device=dev)
     if m == 0:
-        return dict(boundary_edges=0, nonmanifold_edges=0)
+        return dict(boundary_edges=0, nonmanifold_edges=0, holes=0)
     keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
     wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
@@ -515,4 +516,85 @@ def face_edge_stats(tris, nt: int, quads, nquads: int) -> dict:
     _, run_start, nu = unique_sorted(keys, m)
     wp.launch(faces_edge_use_stats_kernel, nu, [run_start, stats], device=dev)
     st = stats.numpy()
-    return dict(boundary_edges=int(st[0]), nonmanifold_edges=int(st[1]))
+    nb = int(st[0])
+    holes = 0
+    if nb:
+        flags = wp.empty(nu, dtype=wp.int32, device=dev)
+        offs = wp.empty(nu, dtype=wp.int32, device=dev)
+        wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
+        wp.utils.array_scan(flags, offs, inclusive=False)
+        ea = wp.empty(nb, dtype=wp.int32, device=dev)
+        eb = wp.empty(nb, dtype=wp.int32, device=dev)
+        label = wp.full(nv, -1, dtype=wp.int32, device=dev)
+        wp.launch(faces_boundary_write_kernel, nu, [keys, run_start, ea, eb, label, offs], device=dev)
+        changed = wp.zeros(1, dtype=wp.int32, device=dev)
+        for _ in range(4 * nb + 4):     # hooking + jumping converges in O(log) rounds in practice
+            changed.zero_()
+            wp.launch(faces_loop_hook_kernel, nb, [ea, eb, label, changed], device=dev)
+            for _ in range(2):
+                wp.launch(faces_loop_jump_kernel, nv, [label], device=dev)
+            if int(changed.numpy()[0]) == 0:
+                break
+        count = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(faces_loop_count_kernel, nv, [label, count], device=dev)
+        holes = int(count.numpy()[0])
+    return dict(boundary_edges=nb, nonmanifold_edges=int(st[1]), holes=holes)
+
+
+@wp.kernel
+def faces_boundary_write_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
+                                a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
+                                label: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32)):
+    """Endpoints of the boundary edges (used by exactly one face); their vertices get own labels."""
+    r = wp.tid()
+    if run_start[r + 1] - run_start[r] != 1:
+        return
+    k = keys[run_start[r]]
+    o = offsets[r]
+    u = int(k >> wp.int64(32))
+    v = int(k & LOW32)
+    a[o] = u
+    b[o] = v
+    label[u] = u
+    label[v] = v
+
+
+@wp.kernel
+def faces_boundary_flag_kernel(run_start: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+    """flags[r] = 1 for edges used by exactly one face."""
+    r = wp.tid()
+    flags[r] = 0
+    if run_start[r + 1] - run_start[r] == 1:
+        flags[r] = 1
+
+
+@wp.kernel
+def faces_loop_hook_kernel(a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.int32),
+                           changed: wp.array(dtype=wp.int32)):
+    """Min-label hooking across a boundary edge (connected components of the boundary)."""
+    e = wp.tid()
+    la = label[a[e]]
+    lb = label[b[e]]
+    if la < lb:
+        if wp.atomic_min(label, lb, la) > la:
+            changed[0] = 1
+    elif lb < la:
+        if wp.atomic_min(label, la, lb) > lb:
+            changed[0] = 1
+
+
+@wp.kernel
+def faces_loop_jump_kernel(label: wp.array(dtype=wp.int32)):
+    """Pointer jumping on component labels (labels always point to smaller-or-equal ids)."""
+    v = wp.tid()
+    l = label[v]
+    if l >= 0:
+        label[v] = label[l]
+
+
+@wp.kernel
+def faces_loop_count_kernel(label: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32)):
+    """count[0] += 1 per component root."""
+    v = wp.tid()
+    if label[v] == v:
+        wp.atomic_add(count, 0, 1)

@@ -12,6 +12,9 @@ share it compute the bit-identical value and a lattice line on it belongs to exa
 """
 import warp as wp
 
+# float64 predicates must round the same way on CPU and CUDA: no FMA contraction
+wp.set_module_options({"fuse_fp": False})
+
 
 @wp.func
 def proj(q: wp.vec3d, a: int) -> wp.vec3d:

@@ -9,6 +9,9 @@ import warp as wp
 
 from .intersect import evaluate_candidate, face_points, inside_weights, lattice, proj
 
+# float64 predicates must round the same way on CPU and CUDA: no FMA contraction
+wp.set_module_options({"fuse_fp": False})
+
 
 @wp.func
 def line_of(t: int, lines_per_axis: wp.vec3i, nx: wp.vec3i, x0: wp.vec3i, y0: wp.vec3i) -> wp.vec3i:

@@ -5,7 +5,12 @@ within ``k`` hops. "Beats" compares packed 64-bit keys (float bits of max(f, 0) 
 equal BDF values are ordered by node id (smaller id wins): the result is deterministic. The
 k-hop maximum is k rounds of a 1-hop max dilation, which costs O(k * E) and handles any k.
 """
+import math
+
 import warp as wp
+
+from .dual_graph import dual_graph_col_kernel, dual_graph_csr_kernel
+from .sparse_hash import sort_pairs
 
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 
@@ -36,6 +41,33 @@ def nms_dilate_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
 
 
 @wp.kernel
+def nms_smooth_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
+                      f_in: wp.array(dtype=wp.float32), f_out: wp.array(dtype=wp.float32)):
+    """One round of box smoothing: f_out[u] = mean of f_in over u and its neighbours."""
+    u = wp.tid()
+    acc = f_in[u]
+    for e in range(row[u], row[u + 1]):
+        acc += f_in[col[e]]
+    f_out[u] = acc / wp.float32(1 + row[u + 1] - row[u])
+
+
+def smooth(f, row, col, nq: int, rounds: int):
+    """``rounds`` box-smoothing passes over the dual graph (a new array; f itself is untouched).
+
+    Why: i.i.d. noise on the BDF (a model's output) creates spurious local maxima and uphill
+    steps; each pass averages ~5 nodes (noise / ~2) while the cone around a vertex keeps its apex.
+    """
+    if rounds <= 0 or nq == 0:
+        return f
+    a = wp.clone(f)
+    b = wp.empty_like(f)
+    for _ in range(rounds):
+        wp.launch(nms_smooth_kernel, nq, [row, col, a, b], device=f.device)
+        a, b = b, a
+    return a
+
+
+@wp.kernel
 def nms_count_kernel(f: wp.array(dtype=wp.float32), key: wp.array(dtype=wp.int64), threshold: wp.float32,
                      flags: wp.array(dtype=wp.int32)):
     """flags[u] = 1 when u is its own k-hop maximum and f[u] >= threshold."""
@@ -43,6 +75,165 @@ def nms_count_kernel(f: wp.array(dtype=wp.float32), key: wp.array(dtype=wp.int64
     flags[u] = 0
     if f[u] >= threshold and key[u] == nms_pack(f[u], u):
         flags[u] = 1
+
+
+@wp.kernel
+def nms_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
+                     flags_in: wp.array(dtype=wp.int32), flags_out: wp.array(dtype=wp.int32)):
+    """Move every flagged node one hop uphill on f (to the best of its closed neighbourhood)."""
+    u = wp.tid()
+    if flags_in[u] == 0:
+        return
+    best = u
+    bk = nms_pack(f[u], u)
+    for e in range(row[u], row[u + 1]):
+        v = col[e]
+        kv = nms_pack(f[v], v)
+        if kv > bk:
+            bk = kv
+            best = v
+    flags_out[best] = 1     # several seeds may land on one node: they merge
+
+
+@wp.kernel
+def nms_ascend_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
+                      ptr: wp.array(dtype=wp.int32)):
+    """ptr[u] = the best node of u's closed neighbourhood (u itself at a local maximum)."""
+    u = wp.tid()
+    best = u
+    bk = nms_pack(f[u], u)
+    for e in range(row[u], row[u + 1]):
+        v = col[e]
+        kv = nms_pack(f[v], v)
+        if kv > bk:
+            bk = kv
+            best = v
+    ptr[u] = best
+
+
+@wp.kernel
+def nms_jump_kernel(ptr_in: wp.array(dtype=wp.int32), ptr_out: wp.array(dtype=wp.int32)):
+    """Pointer jumping: ptr_out[u] = ptr_in[ptr_in[u]]."""
+    u = wp.tid()
+    ptr_out[u] = ptr_in[ptr_in[u]]
+
+
+@wp.kernel
+def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
+                      basin: wp.array(dtype=wp.int32), persistence: wp.float32, protect: wp.float32,
+                      best: wp.array(dtype=wp.int64)):
+    """For every basin P, the highest saddle (min f over a boundary edge) into a basin Q whose peak
+    beats P's, if P's peak descends less than ``persistence`` to it: best[P] = max (saddle, Q).
+    Peaks with f >= protect never merge."""
+    u = wp.tid()
+    p = basin[u]
+    kp = nms_pack(f[p], p)
+    fp = f[p]
+    if fp >= protect:
+        return
+    for e in range(row[u], row[u + 1]):
+        v = col[e]
+        q = basin[v]
+        if q != p:
+            if nms_pack(f[q], q) > kp:
+                sdl = wp.min(f[u], f[v])
+                if sdl >= fp - persistence:
+                    wp.atomic_max(best, p, (wp.int64(wp.cast(wp.max(sdl, 0.0), wp.int32)) << wp.int64(32))
+                                  | wp.int64(q))
+
+
+@wp.kernel
+def nms_merge_kernel(best: wp.array(dtype=wp.int64), parent: wp.array(dtype=wp.int32),
+                     merged: wp.array(dtype=wp.int32)):
+    """Low-persistence peaks point to the basin they spill into; others to themselves."""
+    u = wp.tid()
+    b = best[u]
+    if b >= wp.int64(0):
+        parent[u] = wp.int32(b & LOW32)
+        wp.atomic_add(merged, 0, 1)
+    else:
+        parent[u] = u
+    best[u] = wp.int64(-1)
+
+
+@wp.kernel
+def nms_relabel_kernel(basin: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
+    """basin[u] = root of its peak after the merges."""
+    u = wp.tid()
+    basin[u] = root[basin[u]]
+
+
+@wp.kernel
+def nms_root_count_kernel(f: wp.array(dtype=wp.float32), basin: wp.array(dtype=wp.int32), threshold: wp.float32,
+                          flags: wp.array(dtype=wp.int32)):
+    """flags[u] = 1 for surviving peaks (their own basin) with f >= threshold."""
+    u = wp.tid()
+    flags[u] = 0
+    if basin[u] == u and f[u] >= threshold:
+        flags[u] = 1
+
+
+def _jump(ptr, tmp, n: int):
+    """Pointer jumping to the roots of ``ptr`` (acyclic up to self loops): ceil(log2 n) + 1 rounds."""
+    rounds = max(1, int(n).bit_length()) + 1
+    for _ in range(rounds):
+        wp.launch(nms_jump_kernel, n, [ptr, tmp], device=ptr.device)
+        ptr, tmp = tmp, ptr
+    return ptr, tmp
+
+
+def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float, protect: float = math.inf,
+                     max_rounds: int = 32) -> dict:
+    """Seeds = peaks of f that survive persistence simplification.
+
+    Every node climbs to a local maximum (steepest ascent + pointer jumping): the basins of the
+    field. A basin whose peak can reach a higher peak through a saddle at most ``persistence``
+    below it is merged into the basin it spills into (the highest such saddle), and this repeats
+    until nothing merges. On the ground-truth BDF a true vertex must descend to the edge saddle
+    (1/2) to reach any other vertex, a persistence of ~1/2, while the spurious maxima of the
+    sampling (on the creases near a vertex, on multi-crossed edges) are ~0.01-0.05 deep and
+    i.i.d. noise of sigma makes ~2-3 sigma deep ones; ``persistence`` sits between. But two
+    vertices a couple of voxels apart have a sampled saddle well above 1/2 (the BDF drops
+    ~1/(edge length) per voxel), so peaks with f >= ``protect`` never merge: the encoder marks
+    every vertex it matched with exactly 1.0.
+
+    Returns dict like :func:`find_seeds` plus ``merge_rounds`` and ``local_maxima``.
+    """
+    dev = f.device
+    seed_of_node = wp.full(max(nq, 1), -1, dtype=wp.int32, device=dev)
+    if nq == 0:
+        return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0,
+                    merge_rounds=0, local_maxima=0)
+    ptr = wp.empty(nq, dtype=wp.int32, device=dev)
+    tmp = wp.empty(nq, dtype=wp.int32, device=dev)
+    wp.launch(nms_ascend_kernel, nq, [row, col, f, ptr], device=dev)
+    basin, tmp = _jump(ptr, tmp, nq)
+    flags = wp.empty(nq, dtype=wp.int32, device=dev)
+    offsets = wp.empty(nq, dtype=wp.int32, device=dev)
+    wp.launch(nms_root_count_kernel, nq, [f, basin, -1.0e30, flags], device=dev)
+    wp.utils.array_scan(flags, offsets, inclusive=False)
+    local_maxima = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
+    best = wp.full(nq, -1, dtype=wp.int64, device=dev)
+    parent = wp.empty(nq, dtype=wp.int32, device=dev)
+    merged = wp.zeros(1, dtype=wp.int32, device=dev)
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        merged.zero_()
+        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), float(min(protect, 3.0e38)), best],
+                  device=dev)
+        wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
+        if int(merged.numpy()[0]) == 0:
+            break
+        root, tmp = _jump(parent, tmp, nq)
+        parent = root
+        wp.launch(nms_relabel_kernel, nq, [basin, root], device=dev)
+    wp.launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
+    wp.utils.array_scan(flags, offsets, inclusive=False)
+    ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
+    seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
+    wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
+    return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns, merge_rounds=rounds, local_maxima=local_maxima,
+                basin=basin)
 
 
 @wp.kernel
@@ -58,15 +249,18 @@ def nms_write_kernel(flags: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp
         seed_of_node[u] = -1
 
 
-def find_seeds(f, row, col, nq: int, k: int, threshold: float) -> dict:
+def find_seeds(f, row, col, nq: int, k: int, threshold: float, f_peak=None, climb: int = 0) -> dict:
     """Seeds by k-hop NMS.
 
     Args:
-        f: wp.array (Q,) float32 node BDF.
+        f: wp.array (Q,) float32 node BDF used for the suppression (possibly smoothed).
         row, col: CSR of the dual graph.
         nq: Q.
         k: hop radius (>= 1).
-        threshold: minimum BDF of a seed.
+        threshold: minimum f of a seed.
+        f_peak: optional (Q,) float32 field (the raw BDF) that each seed then climbs for
+            ``climb`` hops, so smoothing (which moves the maxima) does not move the vertices.
+        climb: hops of that climb.
 
     Returns:
         dict with ``seeds`` (S,) int32 node ids (increasing), ``seed_of_node`` (Q,) int32, ``ns``.
@@ -84,11 +278,189 @@ def find_seeds(f, row, col, nq: int, k: int, threshold: float) -> dict:
     flags = wp.empty(nq, dtype=wp.int32, device=dev)
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_count_kernel, nq, [f, a, float(threshold), flags], device=dev)
+    if f_peak is not None and climb > 0:
+        other = wp.empty_like(flags)
+        for _ in range(climb):
+            other.zero_()
+            wp.launch(nms_climb_kernel, nq, [row, col, f_peak, flags, other], device=dev)
+            flags, other = other, flags
     wp.utils.array_scan(flags, offsets, inclusive=False)
     ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
     wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns)
+
+
+@wp.kernel
+def nms_group_keys_kernel(group: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+                          vals: wp.array(dtype=wp.int32)):
+    """keys[i] = group[i] << 32 | i (groups < 0 sort last), for a CSR of items by group."""
+    i = wp.tid()
+    gi = group[i]
+    if gi < 0:
+        gi = 2147483647
+    keys[i] = (wp.int64(gi) << wp.int64(32)) | wp.int64(i)
+    vals[i] = i
+
+
+@wp.kernel
+def nms_face_keys_kernel(tris: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+                         vals: wp.array(dtype=wp.int32)):
+    """keys[3t+c] = vertex << 32 | t: a CSR of faces by vertex."""
+    t = wp.tid()
+    for c in range(3):
+        keys[3 * t + c] = (wp.int64(tris[t, c]) << wp.int64(32)) | wp.int64(t)
+        vals[3 * t + c] = t
+
+
+@wp.kernel
+def nms_init_pos_kernel(seeds: wp.array(dtype=wp.int32), crossing: wp.array(dtype=wp.vec3),
+                        out: wp.array(dtype=wp.vec3)):
+    """Initial vertex position: the seed's crossing point (within ~1 voxel of the vertex)."""
+    s = wp.tid()
+    out[s] = crossing[seeds[s]]
+
+
+vec5 = wp.types.vector(length=5, dtype=wp.float32)
+
+
+@wp.func
+def nms_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                       p: wp.vec3) -> vec5:
+    """For sample p and face t of vertex s: (m, m . p_a, score): m is the unit in-plane normal of
+    the edge (p_a, p_b) opposite s, pointing to s; score is the smallest barycentric of p."""
+    a = tris[t, 0]
+    b = tris[t, 1]
+    if a == s:
+        a = tris[t, 2]
+    elif b == s:
+        b = tris[t, 2]
+    v = x_in[s]
+    pa = x_in[a]
+    pb = x_in[b]
+    n = wp.cross(pa - v, pb - v)
+    nl = wp.length(n)
+    if nl < 1.0e-20:
+        return vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
+    n = n / nl
+    # barycentrics of p projected on the face plane
+    q = p - n * wp.dot(p - v, n)
+    wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
+    wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
+    wb = 1.0 - wv - wa_
+    e = pb - pa
+    el = wp.length(e)
+    if el < 1.0e-20:
+        return vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
+    m = wp.cross(n, e / el)
+    if wp.dot(m, v - pa) < 0.0:
+        m = -m
+    return vec5(m[0], m[1], m[2], wp.dot(m, pa), wp.min(wv, wp.min(wa_, wb)))
+
+
+@wp.kernel
+def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
+                      anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                      node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                      nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
+                      frow: wp.array(dtype=wp.int32), fcol: wp.array(dtype=wp.int32),
+                      tris: wp.array2d(dtype=wp.int32), min_f: wp.float32, min_bary: wp.float32,
+                      reg: wp.float32, radius: wp.float32):
+    """One Jacobi step of the fan least-squares placement of vertex s (see place_vertices)."""
+    s = wp.tid()
+    x = x_in[s]
+    A = wp.mat33(reg, 0.0, 0.0, 0.0, reg, 0.0, 0.0, 0.0, reg)
+    b = reg * x
+    used = int(0)
+    for i in range(nrow[s], nrow[s + 1]):
+        u = ncol[i]
+        fu = f[u]
+        if u == seeds[s] or fu < min_f or fu > 1.0:
+            continue
+        p = node_pos[u]
+        best = vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
+        for j in range(frow[s], frow[s + 1]):
+            c = nms_fan_constraint(x_in, tris, fcol[j], s, p)
+            if c[4] > best[4]:
+                best = c
+        if best[4] < min_bary:
+            continue
+        m = wp.vec3(best[0], best[1], best[2])
+        # In the face the BDF is dist(p, opposite edge) / dist(x_s, opposite edge), so
+        # m . (x_s - p_a) = m . (p - p_a) / f: one linear equation in x_s per sample.
+        rhs = best[3] + (wp.dot(m, p) - best[3]) / fu
+        wgt = fu * fu   # samples near the vertex (f ~ 1) amplify errors least
+        A = A + wgt * wp.outer(m, m)
+        used += 1
+        b = b + wgt * m * rhs
+    xn = x
+    if used >= 3:
+        xn = wp.inverse(A) * b
+    if wp.length(xn - anchor[s]) > radius:
+        xn = anchor[s]
+    x_out[s] = xn
+def _csr(keys, vals, count: int, n_groups: int):
+    """Sort (group << 32 | item) keys and return (row (n_groups+1,), col (count,)) int32."""
+    dev = keys.device
+    sort_pairs(keys, vals, count, key_bits=63)
+    row = wp.empty(n_groups + 1, dtype=wp.int32, device=dev)
+    col = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
+    wp.launch(dual_graph_csr_kernel, n_groups + 1, [keys, count, row], device=dev)
+    if count:
+        wp.launch(dual_graph_col_kernel, count, [keys, col], device=dev)
+    return row, col
+
+
+def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, voxel: float,
+                   iterations: int = 3, min_f: float = 0.7, min_bary: float = -0.3,
+                   radius_voxels: float = 1.0, reg: float = 1e-2) -> wp.array:
+    """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
+
+    Inside a face (s, a, b) the BDF of a point p that s dominates is
+    dist(p, line ab) / dist(x_s, line ab). With the face's other vertices fixed, every sample
+    (crossing point p, value f) owned by s therefore gives one linear equation
+    m . x_s = m . p_a + m . (p - p_a) / f (m: the unit in-plane normal of ab). Samples are
+    assigned to the face of s that contains them best; the normal equations (weighted by f^2,
+    regularised toward the current position) are solved per vertex, all vertices at once
+    (Jacobi), ``iterations`` times. A vertex starts at its seed's crossing point (within about a
+    voxel of the true vertex, by the encoder's peak rule) and is reset there when the solution
+    moves more than ``radius_voxels`` away or has fewer than 3 samples.
+
+    Args:
+        seeds: (S,) int32 seed node ids; ns = S.
+        crossing: (Q,) vec3 node positions (crossing estimates).
+        f: (Q,) float32 node BDF.
+        owner: (Q,) int32 seed index per node.
+        nq: Q.
+        tris: (T, 3) int32 faces over seed indices; nt = T.
+        voxel: voxel size (world units) for the radius.
+
+    Returns:
+        (S,) vec3 positions.
+    """
+    dev = crossing.device
+    x = wp.empty(max(ns, 1), dtype=wp.vec3, device=dev)
+    if ns == 0:
+        return x
+    wp.launch(nms_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
+    if iterations <= 0 or nt == 0 or nq == 0:
+        return x
+    anchor = wp.clone(x)
+    keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
+    vals = wp.empty(2 * nq, dtype=wp.int32, device=dev)
+    wp.launch(nms_group_keys_kernel, nq, [owner, keys, vals], device=dev)
+    nrow, ncol = _csr(keys, vals, nq, ns)
+    fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
+    fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
+    wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
+    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)
+    y = wp.empty_like(x)
+    for _ in range(iterations):
+        wp.launch(nms_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
+                                          float(min_f), float(min_bary), float(reg),
+                                          float(radius_voxels * voxel)], device=dev)
+        x, y = y, x
+    return x
 
 
 @wp.kernel
@@ -99,8 +471,8 @@ def nms_place_kernel(seeds: wp.array(dtype=wp.int32), center: wp.array(dtype=wp.
     out[s] = center[seeds[s]]
 
 
-def place_vertices(seeds, ns: int, center) -> wp.array:
-    """Vertex positions (S,) vec3 in world coordinates."""
+def seed_centers(seeds, ns: int, center) -> wp.array:
+    """Rough vertex positions (S,) vec3: the seed quads' centres (for orientation votes)."""
     dev = center.device
     out = wp.empty(max(ns, 1), dtype=wp.vec3, device=dev)
     if ns:

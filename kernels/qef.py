@@ -7,6 +7,9 @@ import warp as wp
 
 from .sparse_hash import find_key, voxel_key
 
+# float64 predicates must round the same way on CPU and CUDA: no FMA contraction
+wp.set_module_options({"fuse_fp": False})
+
 
 @wp.func
 def to_d(p: wp.vec3f) -> wp.vec3d:
@@ -38,56 +41,58 @@ def edge_key(i: int, j: int, k: int, a: int, resolution: int) -> wp.int64:
 
 
 @wp.func
-def plane_box_ok(n: wp.vec3d, v0: wp.vec3d, p: wp.vec3d, h: wp.vec3d) -> bool:
-    """Does the face's plane pass through the box [p, p + h]?"""
-    zero = wp.float64(0.0)
-    c = wp.vec3d(wp.where(n[0] > zero, h[0], zero), wp.where(n[1] > zero, h[1], zero),
-                 wp.where(n[2] > zero, h[2], zero))
-    d1 = wp.dot(n, c - v0)
-    d2 = wp.dot(n, (h - c) - v0)
-    np_ = wp.dot(n, p)
-    return (np_ + d1) * (np_ + d2) <= zero
+def dot3(a: wp.vec3d, b: wp.vec3d) -> wp.float64:
+    """(a0 b0 + a1 b1) + a2 b2, spelled out so the reference can use the same order."""
+    return (a[0] * b[0] + a[1] * b[1]) + a[2] * b[2]
 
 
 @wp.func
-def edge2d_ok(ex: wp.float64, ey: wp.float64, vx: wp.float64, vy: wp.float64, px: wp.float64, py: wp.float64,
-              hx: wp.float64, hy: wp.float64, mul: wp.float64) -> bool:
-    """One 2D edge test of the projected box against the projected face (Schwarz-Seidel)."""
+def edge2d_max(gi: wp.float64, gj: wp.float64, c: wp.float64, lo_i: wp.float64, hi_i: wp.float64,
+               lo_j: wp.float64, hi_j: wp.float64) -> wp.float64:
+    """Largest value of the edge function gi x + gj y + c over the projected box."""
     zero = wp.float64(0.0)
-    nx = -mul * ey
-    ny = mul * ex
-    d = -(nx * vx + ny * vy) + wp.max(nx, zero) * hx + wp.max(ny, zero) * hy
-    return nx * px + ny * py + d >= zero
+    return (gi * wp.where(gi > zero, hi_i, lo_i) + gj * wp.where(gj > zero, hi_j, lo_j)) + c
 
 
 @wp.func
-def face_box_overlap(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, p: wp.vec3d, h: wp.vec3d) -> bool:
-    """Triangle / box [p, p + h] overlap: plane test plus the three 2D projection tests."""
-    e0 = v1 - v0
-    e1 = v2 - v1
-    e2 = v0 - v2
-    n = wp.cross(e0, e1)
-    ln = wp.length(n)
-    if ln == wp.float64(0.0):
-        return False
-    n = n / ln
-    if not plane_box_ok(n, v0, p, h):
-        return False
-    one = wp.float64(1.0)
+def face_box_overlap(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d) -> bool:
+    """Closed triangle / closed box [lo, hi] test: plane test plus the three 2D edge tests.
+
+    No normalisation and no folded offsets: every quantity is a plain product of coordinate
+    differences, so an exact touch evaluates to exactly 0 and counts (closed boxes).
+    """
     zero = wp.float64(0.0)
-    mxy = wp.where(n[2] < zero, -one, one)
-    myz = wp.where(n[0] < zero, -one, one)
-    mzx = wp.where(n[1] < zero, -one, one)
-    ok = edge2d_ok(e0[0], e0[1], v0[0], v0[1], p[0], p[1], h[0], h[1], mxy)
-    ok = ok and edge2d_ok(e1[0], e1[1], v1[0], v1[1], p[0], p[1], h[0], h[1], mxy)
-    ok = ok and edge2d_ok(e2[0], e2[1], v2[0], v2[1], p[0], p[1], h[0], h[1], mxy)
-    ok = ok and edge2d_ok(e0[1], e0[2], v0[1], v0[2], p[1], p[2], h[1], h[2], myz)
-    ok = ok and edge2d_ok(e1[1], e1[2], v1[1], v1[2], p[1], p[2], h[1], h[2], myz)
-    ok = ok and edge2d_ok(e2[1], e2[2], v2[1], v2[2], p[1], p[2], h[1], h[2], myz)
-    ok = ok and edge2d_ok(e0[2], e0[0], v0[2], v0[0], p[2], p[0], h[2], h[0], mzx)
-    ok = ok and edge2d_ok(e1[2], e1[0], v1[2], v1[0], p[2], p[0], h[2], h[0], mzx)
-    ok = ok and edge2d_ok(e2[2], e2[0], v2[2], v2[0], p[2], p[0], h[2], h[0], mzx)
-    return ok
+    n = wp.cross(v1 - v0, v2 - v1)
+    if n[0] == zero and n[1] == zero and n[2] == zero:
+        return False
+    t0 = dot3(v0, n)
+    t1 = dot3(v1, n)
+    t2 = dot3(v2, n)
+    npos = wp.vec3d(wp.max(n[0], zero), wp.max(n[1], zero), wp.max(n[2], zero))
+    nneg = wp.vec3d(wp.min(n[0], zero), wp.min(n[1], zero), wp.min(n[2], zero))
+    bmin = dot3(lo, npos) + dot3(hi, nneg)
+    bmax = dot3(hi, npos) + dot3(lo, nneg)
+    if not (wp.min(t0, wp.min(t1, t2)) <= bmax and bmin <= wp.max(t0, wp.max(t1, t2))):
+        return False
+    for k in range(3):                       # the projection that drops axis k
+        i = (k + 1) % 3
+        j = (k + 2) % 3
+        s = wp.where(n[k] < zero, wp.float64(-1.0), wp.float64(1.0))
+        for u in range(3):                   # edge u -> u+1 in face order
+            a = v0
+            b = v1
+            if u == 1:
+                a = v1
+                b = v2
+            elif u == 2:
+                a = v2
+                b = v0
+            gi = -s * (b[j] - a[j])
+            gj = s * (b[i] - a[i])
+            c = -(gi * a[i] + gj * a[j])
+            if edge2d_max(gi, gj, c, lo[i], hi[i], lo[j], hi[j]) < zero:
+                return False
+    return True
 
 
 @wp.func
@@ -322,7 +327,7 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
             mean += cross_point[cr]
             cnt += wp.float64(1.0)
     lo = wp.vec3d(wp.float64(v[0]) * h[0], wp.float64(v[1]) * h[1], wp.float64(v[2]) * h[2])
-    hi = lo + h
+    hi = wp.vec3d(wp.float64(v[0] + 1) * h[0], wp.float64(v[1] + 1) * h[1], wp.float64(v[2] + 1) * h[2])
     # face term: faces overlapping the voxel box (BVH candidates, exact float64 test)
     if face_weight > wp.float64(0.0):
         pad = wp.float64(1e-3) * h
@@ -335,7 +340,7 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
                 v0 = to_d(points[faces[f, 0]])
                 v1 = to_d(points[faces[f, 1]])
                 v2 = to_d(points[faces[f, 2]])
-                if face_box_overlap(v0, v1, v2, lo, h):
+                if face_box_overlap(v0, v1, v2, lo, hi):
                     q += face_weight * outer4(face_plane(points, faces, f))
     # boundary term: sorted (voxel, segment) records
     if n_rec > 0:

@@ -6,6 +6,9 @@ integer atomics are order-independent, so the result is deterministic on every d
 """
 import warp as wp
 
+# float64 predicates must round the same way on CPU and CUDA: no FMA contraction
+wp.set_module_options({"fuse_fp": False})
+
 
 
 @wp.kernel

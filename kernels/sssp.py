@@ -5,7 +5,12 @@ Every node holds one 64-bit label ``float_bits(dist) << 32 | seed`` relaxed with
 positive float32 bit patterns order like integers, so the minimum label is the shortest
 distance and, among exact ties, the smallest seed id. The labels converge to the unique least
 fixed point of ``label[v] = min(label[v], min_u pack(f32(d_u + w_uv), seed_u))`` whatever the
-order of the relaxations, so the result is deterministic on every device.
+order of the relaxations when the extension pack(f32(d + w), seed) is monotone in the label.
+Float rounding can break that (two distances that round to the same f32 sum fall back on the
+seed id), so each round reads the labels of the previous round and writes a copy (Jacobi
+rounds): every round, and so the result, is then a deterministic function of the schedule,
+bit-identical on CPU and CUDA for the same options. Different Δ may settle such f32 ties
+differently; distances agree to float rounding.
 
 Delta-stepping. Bucket ids are integers computed in one place (``sssp_bucket``) from the
 float distance, so a node's bucket can never be judged two ways. The loop processes pending
@@ -100,10 +105,12 @@ def sssp_ctrl_init_kernel(ctrl: wp.array(dtype=wp.int32)):
 @wp.kernel
 def sssp_relax_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
                       w: wp.array(dtype=wp.float32), label: wp.array(dtype=wp.int64),
+                      label_next: wp.array(dtype=wp.int64),
                       pending_in: wp.array(dtype=wp.int32), pending_out: wp.array(dtype=wp.int32),
                       inv_delta: wp.float32, ctrl: wp.array(dtype=wp.int32),
                       relaxations: wp.array(dtype=wp.int64)):
-    """Relax the out-edges of every pending node in the current bucket; carry the others."""
+    """Relax the out-edges of every pending node in the current bucket (reading ``label``, writing
+    ``label_next``, a copy of it); carry the others."""
     v = wp.tid()
     if pending_in[v] == 0:
         return
@@ -123,7 +130,7 @@ def sssp_relax_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
     for e in range(e0, e1):
         u = col[e]
         cand = sssp_pack(dv + w[e], seed)
-        old = wp.atomic_min(label, u, cand)
+        old = wp.atomic_min(label_next, u, cand)
         if cand < old:
             pending_out[u] = 1
             bu = sssp_bucket(cand, inv_delta)
@@ -196,6 +203,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
     dev = w.device
     n = max(nq, 1)
     label = wp.empty(n, dtype=wp.int64, device=dev)
+    label_b = wp.empty(n, dtype=wp.int64, device=dev)
     pa = wp.empty(n, dtype=wp.int32, device=dev)
     pb = wp.empty(n, dtype=wp.int32, device=dev)
     ctrl = wp.zeros(CTRL_SLOTS, dtype=wp.int32, device=dev)
@@ -214,10 +222,15 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
             wp.launch(sssp_ctrl_init_kernel, 1, [ctrl], device=dev)
 
             def body():
-                # two half-steps so the pending buffers swap back inside one body
-                wp.launch(sssp_relax_kernel, nq, [row, col, w, label, pa, pb, inv_delta, ctrl, relax], device=dev)
+                # two half-steps so the label and pending buffers swap back inside one body;
+                # the final labels are in ``label`` whichever half-step finished
+                wp.copy(label_b, label)
+                wp.launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, relax],
+                          device=dev)
                 wp.launch(sssp_advance_kernel, 1, [ctrl, cap], device=dev)
-                wp.launch(sssp_relax_kernel, nq, [row, col, w, label, pb, pa, inv_delta, ctrl, relax], device=dev)
+                wp.copy(label, label_b)
+                wp.launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, relax],
+                          device=dev)
                 wp.launch(sssp_advance_kernel, 1, [ctrl, cap], device=dev)
 
             if dev.is_cuda and use_graph and wp.is_conditional_graph_supported():

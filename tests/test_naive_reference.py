@@ -80,8 +80,8 @@ def check_invariants(out, vertices, faces, R, aabb):
         b, c = (a + 1) % 3, (a + 2) % 3
         v = cr["voxel"].astype(np.int64)
         P = cr["point"]
-        assert np.array_equal(P[r, b], (v[r, b] + 1) * H[b])
-        assert np.array_equal(P[r, c], (v[r, c] + 1) * H[c])
+        assert np.array_equal(P[r, b], _naive.lattice_naive(v[r, b] + 1, H[b]))
+        assert np.array_equal(P[r, c], _naive.lattice_naive(v[r, c] + 1, H[c]))
         assert np.array_equal(np.trunc(P[r, a] / H[a]).astype(np.int64), v[r, a])
         T = Q[np.asarray(faces, np.int64)[cr["face"]]]
         bary = np.einsum("ck,ckd->cd", w, T)
@@ -182,26 +182,26 @@ def test_trellis2_compatibility(name):
     o = np.argsort(rk)
     assert np.array_equal(_vkey(out["coords"], R), rk[o]), "voxel sets differ"
 
-    # close: dual vertices (offsets in voxels), contract (closed boxes) and TRELLIS.2's
-    # face-term prefilter
+    # close: dual vertices (offsets in voxels), the contract (TRELLIS.2's face-term candidate
+    # range) and, for comparison, every voxel whose closed box touches the face
     ref = d["offsets"][o]
     diff = np.abs(out["dual"] - ref).max(1)
-    dual_t = _naive.qef_dual_naive(V, F, R, UNIT, out["coords"], out["crossings"], 1.0, 0.2, 1e-2,
-                                   face_candidates="trellis")
-    diff_t = np.abs(dual_t - ref).max(1)
-    for label, x in (("contract", diff), ("trellis-prefilter", diff_t)):
+    dual_c = _naive.qef_dual_naive(V, F, R, UNIT, out["coords"], out["crossings"], 1.0, 0.2, 1e-2,
+                                   face_candidates="closed")
+    diff_c = np.abs(dual_c - ref).max(1)
+    for label, x in (("contract", diff), ("closed-boxes", diff_c)):
         print(f"\n{name} [{label}] {dt:.1f}s edges={len(ref_edges)} voxels={len(rk)} dual |d| "
               f"median {np.median(x):.2e} p90 {np.percentile(x, 90):.2e} p99 {np.percentile(x, 99):.2e} "
               f"max {x.max():.2e}; within 1e-3: {(x < 1e-3).mean():.4f}, 1e-2: {(x < 1e-2).mean():.4f}")
     # Bounds set from measurements: TRELLIS.2's float32 QEF leaves a median 2e-4 (R=128) to
-    # 7e-4 (R=256) voxel of noise; at 1e-3 voxel only 63-94% agree, at 1e-2 voxel 98.1-99.8%
-    # (contract) and 99.1-99.8% (TRELLIS.2's face-term prefilter). The rest are voxels where
-    # float32 energies pick another face/edge/corner of the box (TRELLIS.2's choice has the
-    # higher float64 energy in every case we checked).
+    # 7e-4 (R=256) voxel of noise; at 1e-3 voxel only 64-94% agree, at 1e-2 voxel 99.1-99.8%
+    # with the contract's candidate range (98.1-99.8% with closed boxes). The rest are voxels
+    # where float32 energies pick another face/edge/corner of the box (TRELLIS.2's choice has
+    # the higher float64 energy in every case we checked).
     assert np.median(diff) < 1e-3
-    assert (diff < 1e-2).mean() > 0.975
-    assert np.median(diff_t) < 1e-3
-    assert (diff_t < 1e-2).mean() > 0.99
+    assert (diff < 1e-2).mean() > 0.99
+    assert np.median(diff_c) < 1e-3
+    assert (diff_c < 1e-2).mean() > 0.975
 
 
 # ----------------------------------------------------------------------------------------
@@ -426,6 +426,68 @@ def test_nonmanifold_fan_tie_rule():
 # ----------------------------------------------------------------------------------------
 # stage checks
 # ----------------------------------------------------------------------------------------
+def test_lattice_positions_are_float32_products():
+    """Contract §2: lattice line ``idx`` lies at ``float64(float32(idx) * h)``; with R = 40 ``h``
+    is no power of two and that differs from the float64 product for most ``idx``."""
+    R = 40
+    V = np.array([[0.1, 0.12, 0.2], [0.9, 0.3, 0.45], [0.35, 0.87, 0.7]])
+    cr = _naive.crossings_naive(V, [[0, 1, 2]], R, BOX01)
+    h32 = _naive.frame_naive(V, BOX01, R)["h"]
+    a = cr["axis"].astype(np.int64)
+    r = np.arange(len(a))
+    for o in (1, 2):
+        ax = (a + o) % 3
+        idx = cr["voxel"][r, ax].astype(np.int64) + 1
+        expect = np.array([np.float64(np.float32(i) * h32[k]) for i, k in zip(idx, ax)])
+        assert np.array_equal(cr["point"][r, ax], expect)
+        assert np.any(expect != idx * h32.astype(np.float64)[ax])
+
+
+def test_face_term_candidates_are_trellis_range():
+    """Contract §5: candidates ``int(min q / h) <= v < int(max q / h + 1)``. A flat face on the
+    lattice plane z = 4h adds its plane to voxels k = 4 but not to voxels k = 3, whose closed
+    boxes touch it from below (``face_candidates="closed"`` takes those too). A parallel face
+    at z = 3.5h creates the k = 3 voxels."""
+    h = 1.0 / R16
+    xy = np.array([[2.3, 2.6], [9.4, 3.1], [4.2, 10.7]])
+    V = np.concatenate([np.c_[xy, np.full(3, 4.0)], np.c_[xy, np.full(3, 3.5)]]) * h
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    cr = _naive.crossings_naive(V, F, R16, BOX01)
+    coords = _naive.voxels_naive(cr, R16)
+    assert set(coords[:, 2].tolist()) == {3, 4}
+    M = {}
+    for mode in ("trellis", "closed"):
+        _, M[mode], _, _ = _naive.qef_dual_naive(V, F, R16, BOX01, coords, cr, 1.0, 0.0, 1e-2,
+                                                 return_quadrics=True, face_candidates=mode)
+    diff = M["closed"] - M["trellis"]
+    P = _naive._face_planes(_naive.frame_naive(V, BOX01, R16)["Q"], F)[0]
+    PP = np.outer(P, P)
+    below = coords[:, 2] == 3
+    assert np.all(diff[~below] == 0)
+    touched = np.array([np.allclose(d, PP, rtol=0, atol=1e-12) for d in diff[below]])
+    untouched = np.all(diff[below] == 0, axis=(1, 2))
+    assert np.all(touched | untouched) and touched.mean() > 0.5
+
+
+def test_split_tie_tolerance():
+    """Contract §6: no preference when |d02 - d13| <= 1e-4 voxel, else the nearer diagonal."""
+    V, F = cube((0.21, 0.26, 0.23), (0.77, 0.71, 0.74))
+    out = _naive.encode_naive(V, F, R16, BOX01)
+    vi, ax = np.nonzero(out["intersected"])
+    E = len(vi)
+    hv = float(_naive.frame_naive(V, BOX01, R16)["H"].max())
+    base = np.full(E, 0.3 * hv)
+    delta = np.array([-2e-4, -1e-4, -0.5e-4, 0.0, 0.5e-4, 1e-4, 2e-4]) * hv
+    d02 = base + np.resize(delta, E)
+    _, _, det = _naive.split_naive(V, F, R16, BOX01, out["coords"], out["dual"], out["coords"][vi], ax,
+                                   return_details=True, distances=(d02, base))
+    expect = np.resize(np.array([1, 0, 0, 0, 0, 0, -1]), E)
+    # the +-1e-4 entries sit on the threshold up to float rounding of base + delta
+    exact = np.resize(np.array([True, False, True, True, True, False, True]), E)
+    assert np.array_equal(det["preference"][exact], expect[exact])
+    assert np.all(np.abs(det["preference"][~exact]) <= 1)
+
+
 def test_frame_is_float32():
     V = np.array([[0.1, 0.2, 0.3]], np.float64)
     aabb = [[-0.3, -0.3, -0.3], [0.7, 0.7, 0.7]]
@@ -447,8 +509,26 @@ def test_degenerate_faces_are_skipped_and_counted():
     assert set(out["crossings"]["face"].tolist()) == {0}
     assert out["report"]["unused_vertices"] == 2      # vertex 4, and 3 (only in a degenerate face)
     ref = _naive.encode_naive(V, F[:1], R16, BOX01)
-    for k in ("coords", "dual", "intersected", "bdf", "split"):
+    for k in ("coords", "intersected", "bdf"):
         assert np.array_equal(out[k], ref[k])
+    # without the boundary term degenerate faces change nothing at all
+    out0 = _naive.encode_naive(V, F, R16, BOX01, boundary_weight=0.0)
+    ref0 = _naive.encode_naive(V, F[:1], R16, BOX01, boundary_weight=0.0)
+    for k in ("coords", "dual", "intersected", "bdf", "split"):
+        assert np.array_equal(out0[k], ref0[k])
+    # ... but they still count for boundary edges (contract §1/§5, as TRELLIS.2): face 1
+    # uses {0, 2} and face 2 uses {0, 1}, so of face 0's edges only {1, 2} stays a boundary;
+    # the degenerate face 2's own edges {1, 3} and {0, 3} are used once, so they are
+    # boundary edges ({0, 0} has zero length and is skipped)
+    fr = _naive.frame_naive(V, BOX01, R16)
+    no_b = _naive.qef_dual_naive(V, F[:1], R16, BOX01, ref["coords"], ref["crossings"],
+                                 boundary_weight=0.0)
+    walked = set()
+    for i, j in ((1, 2), (1, 3), (0, 3)):
+        walked |= {tuple(x) for x in _naive._dda_voxels(fr["Q"][i], fr["Q"][j], fr["H"])}
+    moved = np.any(no_b != out["dual"], axis=1)
+    assert moved.any() and {tuple(c) for c in out["coords"][moved].tolist()} <= walked
+    assert np.any(out["dual"] != ref["dual"])
 
 
 def test_qef_single_plane_voxels_are_the_mean():
