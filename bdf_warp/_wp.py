@@ -19,7 +19,8 @@ def init_warp() -> None:
     with _init_lock:
         if _initialised:
             return
-        wp.config.quiet = True
+        # Warp 1.19 logs its banner and module loads at INFO; keep warnings and errors
+        wp.config.log_level = wp.LOG_WARNING
         cache = os.environ.get("WARP_CACHE_PATH")
         if cache:
             wp.config.kernel_cache_dir = cache

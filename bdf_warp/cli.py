@@ -10,7 +10,7 @@ import os
 import sys
 import time
 
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+from bdf_warp.io import MESH_SUFFIXES
 OUT_MESH_SUFFIXES = (".obj", ".ply", ".glb", ".stl", ".off")
 
 
@@ -46,7 +46,7 @@ def _check_output(path: str, suffixes) -> None:
 def load_mesh(path: str):
     """(vertices (V,3) float32, faces (F,3) int64) of any mesh file trimesh reads (scenes are merged)."""
     from bdf_warp.io import load_mesh as _load
-    return _load(path)
+    return _load(path, weld=False)
 
 
 def save_mesh(mesh, path: str) -> None:

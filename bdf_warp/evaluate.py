@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+from .io import MESH_SUFFIXES
 SUMMARY_KEYS = ("face_recall", "face_precision", "f@0.5v", "f@1v", "f@2v", "f@3v", "cd", "hd", "nc")
 
 
