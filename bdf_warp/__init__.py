@@ -3,7 +3,7 @@
     grid = bdf_warp.encode(vertices, faces, resolution=512)   # mesh -> sparse BDF grid
     mesh = bdf_warp.decode(grid)                              # grid -> native mesh
 """
-from .decode import BDFMesh, decode, decode_dc
+from .decoder import BDFMesh, decode, decode_dc
 from .encoder import InsufficientMemoryError, crossings, encode, estimate_encode_bytes, normalize
 from .grid import BDFGrid
 

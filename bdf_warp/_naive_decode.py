@@ -13,6 +13,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+EXP_CLAMP = 40.0   # same exponent clamp as kernels/sssp.py
+
 # TRELLIS.2 corner order per edge axis (docs/encoding.md section 6)
 QUAD_OFFSETS = {
     0: ((0, 0, 0), (0, 0, 1), (0, 1, 1), (0, 1, 0)),
@@ -75,8 +77,9 @@ def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
     f = np.asarray(f, np.float32)
     seeds = np.asarray(seeds, np.int64)
     u, v = edges[:, 0], edges[:, 1]
-    w_uv = np.exp(np.float32(alpha) * (f[v] - f[u])).astype(np.float32)
-    w_vu = np.exp(np.float32(alpha) * (f[u] - f[v])).astype(np.float32)
+    c = np.float32(EXP_CLAMP)
+    w_uv = np.exp(np.clip(np.float32(alpha) * (f[v] - f[u]), -c, c)).astype(np.float32)
+    w_vu = np.exp(np.clip(np.float32(alpha) * (f[u] - f[v]), -c, c)).astype(np.float32)
     rows = np.concatenate([u, v])
     cols = np.concatenate([v, u])
     data = np.concatenate([w_uv, w_vu]).astype(np.float64)
@@ -88,19 +91,20 @@ def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
                                    return_predecessors=True)
     seed_index = np.full(n_nodes, -1, np.int64)
     seed_index[seeds] = np.arange(len(seeds))
-    # owners by predecessor tracking, nodes in order of distance (Algorithm 1)
-    owner = np.full(n_nodes, -1, np.int64)
-    owner[seeds] = np.arange(len(seeds))
-    for node in np.argsort(dist, kind="stable"):
-        if not np.isfinite(dist[node]):
+    # Owners by predecessor tracking (Algorithm 1). The paper walks nodes in order of distance;
+    # with tiny clamped weights a node can tie its predecessor in float64, so follow the
+    # predecessor chains to their seed instead (pointer jumping), which is order-free.
+    root = np.where(pred >= 0, pred, np.arange(n_nodes))
+    while True:
+        nxt = root[root]
+        if np.array_equal(nxt, root):
             break
-        p = pred[node]
-        if p >= 0 and owner[node] < 0:
-            owner[node] = owner[p]
+        root = nxt
+    owner = np.where(np.isfinite(dist), seed_index[root], -1)
     # scipy's own source labels must agree with the predecessor walk
     src = np.where(sources >= 0, seed_index[np.maximum(sources, 0)], -1)
     if not np.array_equal(src, owner):
-        raise AssertionError("internal error: predecessor owners disagree with scipy's sources")
+        raise RuntimeError("internal error: predecessor owners disagree with scipy's sources")
     return dist, owner
 
 

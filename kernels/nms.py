@@ -1,5 +1,9 @@
 """Decoder stage 3: parallel non-maximum suppression on the dual graph, and vertex placement.
 
+Two seed rules: ``persistent_seeds`` (the default: basins by steepest ascent + pointer jumping,
+then persistence simplification) and ``find_seeds`` (plain k-hop NMS, below). ``place_vertices``
+then puts each vertex at sub-voxel accuracy from its region's BDF samples and decoded faces.
+
 A node is a seed (a mesh vertex) when its BDF reaches ``threshold`` and it beats every node
 within ``k`` hops. "Beats" compares packed 64-bit keys (float bits of max(f, 0) << 32 | ~id), so
 equal BDF values are ordered by node id (smaller id wins): the result is deterministic. The

@@ -24,6 +24,8 @@ got new work", [3] smallest pending bucket above it, [4] iterations, [5] iterati
 The one-thread ``sssp_advance_kernel`` updates it, so a CUDA graph (wp.capture_while) can run
 the whole loop with no host sync.
 """
+import sys
+
 import warp as wp
 
 INF_LABEL = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
@@ -92,8 +94,9 @@ def sssp_seed_kernel(seeds: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.i
 
 
 @wp.kernel
-def sssp_ctrl_init_kernel(ctrl: wp.array(dtype=wp.int32)):
-    """Reset the control block; the loop runs while ctrl[0] == 1."""
+def sssp_ctrl_init_kernel(ctrl: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32)):
+    """Reset the control block; the loop runs while cond[0] == 1 (a copy of ctrl[0])."""
+    cond[0] = 1
     ctrl[CTRL_COND] = 1
     ctrl[CTRL_BUCKET] = 0
     ctrl[CTRL_MORE] = 0
@@ -141,7 +144,7 @@ def sssp_relax_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
 
 
 @wp.kernel
-def sssp_advance_kernel(ctrl: wp.array(dtype=wp.int32), max_iters: int):
+def sssp_advance_kernel(ctrl: wp.array(dtype=wp.int32), max_iters: int, cond: wp.array(dtype=wp.int32)):
     """One thread: stay in the bucket while it got work, else jump to the next pending bucket."""
     if ctrl[CTRL_COND] == 0:
         return      # finished in the first half-step of the loop body
@@ -157,6 +160,7 @@ def sssp_advance_kernel(ctrl: wp.array(dtype=wp.int32), max_iters: int):
     if ctrl[CTRL_ITERS] >= max_iters and ctrl[CTRL_COND] == 1:
         ctrl[CTRL_COND] = 0
         ctrl[CTRL_CAPPED] = 1
+    cond[0] = ctrl[CTRL_COND]   # wp.capture_while needs a one-element condition array
 
 
 @wp.kernel
@@ -207,6 +211,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
     pa = wp.empty(n, dtype=wp.int32, device=dev)
     pb = wp.empty(n, dtype=wp.int32, device=dev)
     ctrl = wp.zeros(CTRL_SLOTS, dtype=wp.int32, device=dev)
+    cond = wp.zeros(1, dtype=wp.int32, device=dev)
     relax = wp.zeros(1, dtype=wp.int64, device=dev)
     dist = wp.empty(n, dtype=wp.float32, device=dev)
     owner = wp.empty(n, dtype=wp.int32, device=dev)
@@ -219,7 +224,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
         wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
         if ns:
             wp.launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
-            wp.launch(sssp_ctrl_init_kernel, 1, [ctrl], device=dev)
+            wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
 
             def body():
                 # two half-steps so the label and pending buffers swap back inside one body;
@@ -227,26 +232,27 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
                 wp.copy(label_b, label)
                 wp.launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, relax],
                           device=dev)
-                wp.launch(sssp_advance_kernel, 1, [ctrl, cap], device=dev)
+                wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
                 wp.copy(label, label_b)
                 wp.launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, relax],
                           device=dev)
-                wp.launch(sssp_advance_kernel, 1, [ctrl, cap], device=dev)
+                wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
 
             if dev.is_cuda and use_graph and wp.is_conditional_graph_supported():
                 try:
+                    wp.load_module(module=sys.modules[__name__], device=dev)   # no module loads while capturing
                     with wp.ScopedCapture(device=dev, stream=dev.stream, force_module_load=False) as cap_ctx:
-                        wp.capture_while(ctrl, body)
+                        wp.capture_while(cond, body)
                     wp.capture_launch(cap_ctx.graph)
                     ran_graph = True
                 except Exception:   # older drivers: fall back to the host loop below
                     ran_graph = False
                     wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
                     wp.launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
-                    wp.launch(sssp_ctrl_init_kernel, 1, [ctrl], device=dev)
+                    wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
                     relax.zero_()
             if not ran_graph:
-                wp.capture_while(ctrl, body)   # not capturing: a plain host loop reading ctrl[0]
+                wp.capture_while(cond, body)   # not capturing: a plain host loop reading ctrl[0]
         wp.launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
     c = ctrl.numpy()
     return dict(label=label, dist=dist, owner=owner, iterations=int(c[CTRL_ITERS]),

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import torch
 import warp as wp
 
-from ._wp import on_device, wa
+from ._wp import init_warp, on_device, wa
 from .grid import BDFGrid
 from .kernels import dc_quads as K_quads
 from .kernels import dual_graph as K_graph
@@ -71,11 +71,19 @@ class BDFMesh:
 # Defaults; see decode()'s docstring for what each trades and README/benchmarks for how
 # they were measured.
 DEFAULTS = dict(
-    nms_hops=2,
-    threshold=0.5,
-    alpha=8.0,
+    nms_hops=1,
+    threshold=0.6,
+    alpha=100.0,
     delta=math.inf,
-    placement="center",
+    placement="fit",
+    fit_iterations=3,
+    fit_radius=1.0,
+    nonmanifold="match",
+    nms_smooth=0,
+    persistence=0.25,
+    protect=1.0,
+    nms_climb=2,
+    flood_smooth=0,
     keep_isolated=False,
     use_graph=True,
     max_iterations=None,
@@ -108,6 +116,7 @@ def _frame(grid):
 
 def _views(grid):
     """Contiguous tensors (kept alive by the caller) and their Warp views."""
+    init_warp()
     t = dict(coords=grid.coords.contiguous(), dual=grid.dual.contiguous(),
              intersected=grid.intersected.contiguous(), bdf=grid.bdf.contiguous(),
              split=grid.split.contiguous())
@@ -172,29 +181,61 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     """Decode a BDF grid into a native mesh.
 
     Args:
-        grid: BDFGrid on CPU or CUDA (validated first).
-        **options:
-            nms_hops (int, 2): NMS radius k in dual-graph hops. A seed must beat every node within
-                k hops. Larger k suppresses more spurious peaks (noise) but merges vertices closer
-                than ~k voxels.
-            threshold (float, 0.5): minimum BDF of a seed. Higher rejects noise peaks, lower keeps
-                vertices whose peak value is degraded.
-            alpha (float, 8.0): weight sharpness in w(u, v) = exp(alpha (f(v) - f(u))). Larger keeps
-                the fronts on the BDF valleys (saddles/minima), smaller approaches plain hop distance.
-            delta (float, inf): delta-stepping bucket width; inf = frontier Bellman-Ford. Smaller
-                buckets do fewer redundant relaxations but more (synchronised) iterations.
-            placement ("center" | "crossing" | "fit"): vertex placement (see kernels/nms.py).
-            keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
-            use_graph (bool, True): on CUDA run the flood-fill loop as one CUDA graph (conditional
-                while node), no host sync per iteration.
-            max_iterations (int | None): flood-fill iteration cap (default 4 * nodes + 64).
+        grid: BDFGrid on CPU or CUDA (validated first). Outputs live on its device.
+        **options: (defaults in ``DEFAULTS``, chosen on ground-truth grids of ../shared/meshes at
+            512^3; see the README / benchmarks for the numbers)
+
+            Seeds (vertices)
+              persistence (float, 0.25): a local BDF maximum is merged into a higher one it can
+                  reach without descending more than this (0 = plain k-hop NMS). True vertices are
+                  ~0.5 deep (the edge saddle is 1/2); sampling creases and noise make shallow ones.
+                  Larger merges more noise but also vertices a couple of voxels apart.
+              protect (float, 1.0): peaks with BDF >= protect never merge (the encoder writes
+                  exactly 1.0 on every matched vertex). Use math.inf for a model's output whose
+                  values are clamped to 1 or noisy around it.
+              threshold (float, 0.6): minimum BDF of a seed. Higher drops weak (noisy) peaks, lower
+                  keeps vertices whose peak value is degraded.
+              nms_hops (int, 1): with persistence == 0, a seed must beat every node within k hops.
+                  Larger k suppresses more spurious peaks but merges vertices closer than ~k voxels.
+              nms_smooth (int, 0): box-smoothing passes before the seed search (for noisy fields);
+                  nms_climb (int, 2): hops each smoothed k-hop seed then climbs on the raw BDF.
+            Flood fill
+              alpha (float, 100.0): w(u, v) = exp(alpha (f(v) - f(u))), exponent clamped to
+                  [-40, 40]. Large alpha makes descending steps nearly free and ascending ones
+                  costly, so fronts settle on the BDF valleys (the true edges) even on long thin
+                  triangles; small alpha tends to hop-distance Voronoi cells. Noisy fields prefer less.
+              delta (float, inf): delta-stepping bucket width; inf = frontier Bellman-Ford (fewest
+                  rounds, the shortest trees here are tens of hops). Small buckets do less redundant
+                  work but many more rounds. The result is the same up to float ties.
+              flood_smooth (int, 0): box-smoothing passes of the field the flood runs on.
+              max_iterations (int | None): flood-fill round cap (default 4 * nodes + 64); hitting it
+                  is reported (``report["capped"]``), never a hang.
+              use_graph (bool, True): on CUDA, run the flood-fill loop as one CUDA graph with a
+                  conditional while node (no host sync per round); falls back to a host loop.
+            Graph and faces
+              nonmanifold ("match" | "all", "match"): at a quad side shared by 3-4 quads (touching or
+                  crossing surfaces, thin parts) connect only the pairs with the most similar BDF
+                  (a perfect matching) instead of all pairs: fewer fronts leak across sheets
+                  (precision) at a small recall cost on thin parts.
+            Placement
+              placement ("fit" | "crossing" | "center", "fit"): "center" = the seed quad's centre;
+                  "crossing" = the estimated crossing point of the seed's edge; "fit" = least squares
+                  on the BDF samples of the vertex's region and its decoded faces (kernels/nms.py),
+                  ``fit_iterations`` (3) Jacobi rounds, reset to the crossing when it moves more than
+                  ``fit_radius`` (1.0) voxels.
+              keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
-        ``quads`` (U, 4) int64 and ``report`` (counts per stage and timings in seconds).
+        ``quads`` (U, 4) int64 (4-cycles whose diagonal front was not recovered) and ``report``:
+        counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
+        nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
+        unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
+        isolated_seeds, boundary_edges, nonmanifold_edges, holes) and ``times`` (s per stage).
 
     Raises:
-        TypeError / ValueError: bad grid or option.
+        TypeError: not a BDFGrid, or an unknown option.
+        ValueError: an inconsistent grid (shapes, dtypes, order, non-finite values) or a bad option.
     """
     unknown = set(options) - set(DEFAULTS)
     if unknown:
@@ -203,82 +244,39 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     k = opt["nms_hops"]
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise ValueError(f"nms_hops must be an int >= 1, got {k!r}")
-    for name in ("threshold", "alpha"):
+    if not isinstance(opt["protect"], (int, float)) or opt["protect"] != opt["protect"]:
+        raise ValueError(f"protect must be a number (math.inf: no protection), got {opt['protect']!r}")
+    for name in ("threshold", "alpha", "persistence"):
         if not isinstance(opt[name], (int, float)) or not math.isfinite(opt[name]):
             raise ValueError(f"{name} must be a finite number, got {opt[name]!r}")
+    fr = opt["fit_radius"]
+    if not isinstance(fr, (int, float)) or not math.isfinite(fr) or fr <= 0:
+        raise ValueError(f"fit_radius must be a finite number > 0 (voxels), got {fr!r}")
+    if opt["persistence"] < 0:
+        raise ValueError(f"persistence must be >= 0, got {opt['persistence']!r}")
+    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb"):
+        if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
+            raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
+    if opt["nonmanifold"] not in ("match", "all"):
+        raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
+    mi = opt["max_iterations"]
+    if mi is not None and (not isinstance(mi, int) or isinstance(mi, bool) or mi < 1):
+        raise ValueError(f"max_iterations must be None or an int >= 1, got {mi!r}")
     delta = opt["delta"]
     if not isinstance(delta, (int, float)) or not (delta > 0):
         raise ValueError(f"delta must be > 0 (math.inf for Bellman-Ford), got {delta!r}")
     if opt["placement"] not in PLACEMENTS:
         raise ValueError(f"placement must be one of {sorted(PLACEMENTS)}, got {opt['placement']!r}")
     _check_grid(grid)
-
-    device = grid.device
-    report = dict(voxels=len(grid), quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
-                  nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, unreached=0,
-                  edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
-                  junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
-                  nonmanifold_edges=0, holes=0)
-    times = {}
-    if len(grid) == 0:
-        report["times"] = times
+    st = _run_stages(grid, opt)
+    report, device = st["report"], grid.device
+    if "faces" not in st:
         return _empty_mesh(device, report)
-    tensors, w = _views(grid)
-    with on_device(device):
-        t0 = time.perf_counter()
-        keys, q = _quads_and_keys(grid, w)
-        nq = q["nq"]
-        report.update(quads=nq, missing_quads=q["missing"], nodes=nq)
-        _sync(device)
-        times["quads"] = time.perf_counter() - t0
-        if nq == 0:
-            report["times"] = times
-            return _empty_mesh(device, report)
-
-        t0 = time.perf_counter()
-        g = K_graph.build_dual_graph(w["coords"], keys, q["quad_of_edge"], grid.resolution, nq)
-        report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"],
-                      nonmanifold_sides=g["nonmanifold_sides"])
-        _sync(device)
-        times["dual_graph"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        f = q["quad_bdf"]
-        s = K_nms.find_seeds(f, g["row"], g["col"], nq, k, opt["threshold"])
-        ns = s["ns"]
-        report["seeds"] = ns
-        pos = K_nms.place_vertices(s["seeds"], ns, q["center"])
-        _sync(device)
-        times["nms"] = time.perf_counter() - t0
-        if ns == 0:
-            report["times"] = times
-            return _empty_mesh(device, report)
-
-        t0 = time.perf_counter()
-        wts = K_sssp.edge_weights(g["row"], g["col"], f, nq, g["ne"], opt["alpha"])
-        ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(delta),
-                               max_iters=opt["max_iterations"], use_graph=opt["use_graph"])
-        report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"])
-        _sync(device)
-        times["sssp"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq)
-        report["edges"] = e["ne"]
-        fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
-                                   pos, nq)
-        for key in ("junction3", "junction4", "junction5", "open3", "k4"):
-            report[key] = fc[key]
-        st = K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"])
-        report.update(st)
-        _sync(device)
-        times["faces"] = time.perf_counter() - t0
-
-        nt, nqo = fc["nt"], fc["nquads"]
-        tris = wp.to_torch(fc["tris"])[:nt].long()
-        quads = wp.to_torch(fc["quads"])[:nqo].long()
-        verts = wp.to_torch(pos)[:ns]
-    report["unreached"] = int((wp.to_torch(ff["owner"])[:nq] < 0).sum())
+    fc, ns = st["faces"], st["ns"]
+    nt, nqo = fc["nt"], fc["nquads"]
+    tris = wp.to_torch(fc["tris"])[:nt].long()
+    quads = wp.to_torch(fc["quads"])[:nqo].long()
+    verts = wp.to_torch(st["pos"])[:ns]
     used = torch.zeros(ns, dtype=torch.bool, device=device)
     used[tris.reshape(-1)] = True
     used[quads.reshape(-1)] = True
@@ -288,8 +286,106 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     remap = torch.cumsum(used.long(), 0) - 1
     mesh = BDFMesh(verts[used].contiguous(), remap[tris].contiguous(), remap[quads].contiguous(), report)
     report.update(faces=nt + nqo, triangles=nt, quads_out=nqo, vertices=int(mesh.vertices.shape[0]))
-    report["times"] = times
     return mesh
 
 
-PLACEMENTS = {"center"}
+def _run_stages(grid: BDFGrid, opt: dict) -> dict:
+    """Run the decoder stages; returns every intermediate (Warp arrays, host counts) and the report.
+
+    Used by :func:`decode` and by the tests that check one stage at a time.
+    """
+    device = grid.device
+    report = dict(voxels=len(grid), quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
+                  nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, unreached=0,
+                  edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
+                  junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
+                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0)
+    times = {}
+    report["times"] = times
+    out = dict(report=report)
+    if len(grid) == 0:
+        return out
+    tensors, w = _views(grid)
+    out["tensors"] = tensors      # keeps the zero-copy views' storage alive
+    with on_device(device):
+        t0 = time.perf_counter()
+        keys, q = _quads_and_keys(grid, w)
+        nq = q["nq"]
+        out.update(keys=keys, quads=q, nq=nq)
+        report.update(quads=nq, missing_quads=q["missing"], nodes=nq)
+        _sync(device)
+        times["quads"] = time.perf_counter() - t0
+        if nq == 0:
+            return out
+
+        t0 = time.perf_counter()
+        g = K_graph.build_dual_graph(w["coords"], keys, q["quad_of_edge"], grid.resolution, nq, f=q["quad_bdf"],
+                                     match=opt["nonmanifold"] == "match")
+        out["graph"] = g
+        report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"],
+                      nonmanifold_sides=g["nonmanifold_sides"])
+        _sync(device)
+        times["dual_graph"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        f = q["quad_bdf"]
+        f_nms = K_nms.smooth(f, g["row"], g["col"], nq, opt["nms_smooth"])
+        f_flood = K_nms.smooth(f, g["row"], g["col"], nq, opt["flood_smooth"])
+        out.update(f_nms=f_nms, f_flood=f_flood)
+        if opt["persistence"] > 0:
+            s = K_nms.persistent_seeds(f_nms, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
+                                       protect=opt["protect"])
+            report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
+        else:
+            s = K_nms.find_seeds(f_nms, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f,
+                                 climb=opt["nms_climb"] if opt["nms_smooth"] > 0 else 0)
+        ns = s["ns"]
+        out.update(seeds=s, ns=ns)
+        report["seeds"] = ns
+        if ns == 0:
+            return out
+        pos = K_nms.seed_centers(s["seeds"], ns, q["center"])
+        _sync(device)
+        times["nms"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        wts = K_sssp.edge_weights(g["row"], g["col"], f_flood, nq, g["ne"], opt["alpha"])
+        ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(opt["delta"]),
+                               max_iters=opt["max_iterations"], use_graph=opt["use_graph"])
+        out.update(weights=wts, flood=ff)
+        report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"])
+        _sync(device)
+        times["sssp"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq)
+        out["edges"] = e
+        report["edges"] = e["ne"]
+        fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
+                                   pos, nq)
+        out["faces"] = fc
+        _sync(device)
+        times["faces"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        if opt["placement"] == "fit":
+            pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
+                                       float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
+                                       radius_voxels=opt["fit_radius"])
+        elif opt["placement"] == "crossing":
+            pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
+                                       float(grid.voxel_size.max()), iterations=0)
+        out["pos"] = pos
+        for key in ("junction3", "junction4", "junction5", "open3", "k4"):
+            report[key] = fc[key]
+        _sync(device)
+        times["place"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns))
+        _sync(device)
+        times["stats"] = time.perf_counter() - t0
+    report["unreached"] = int((wp.to_torch(ff["owner"])[:nq] < 0).sum())
+    return out
+
+
+PLACEMENTS = {"center", "crossing", "fit"}

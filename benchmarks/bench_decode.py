@@ -1,0 +1,103 @@
+"""Decoder benchmark: per-stage and total decode time, the SSSP against scipy's Dijkstra, and the
+delta-stepping schedule (iterations, relaxations per node) for several bucket widths Δ.
+
+    python -m benchmarks.bench_decode [--devices cpu cuda] [--res 256 512] [--meshes fox c3d_cow.obj]
+        [--repeats 3] [--out DIR]
+
+Meshes: bundled names (fox, flag, ...) or files under ../shared/meshes. Timings are medians after
+one warm-up run (kernel compilation excluded; the first-call time is reported separately).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import bdf_warp
+from bdf_warp._naive_decode import face_scores, flood_fill_naive, vertex_fscore
+from bdf_warp.decoder import DEFAULTS, _run_stages, decode
+from bdf_warp.kernels import sssp as K_sssp
+
+from .common import MESHES, RESULTS, load_mesh, machine_info, sync, time_call
+
+
+def mesh_arrays(name: str):
+    from bdf_warp import assets
+    if name in assets.BUNDLED:
+        return load_mesh(assets.path(name))
+    return load_mesh(MESHES / name)
+
+
+def bench_one(name, res, device, repeats):
+    v, f = mesh_arrays(name)
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res)
+    t0 = time.perf_counter()
+    m = decode(g)
+    sync(device)
+    first = time.perf_counter() - t0
+    total = time_call(lambda: decode(g), device, repeats)
+    m = decode(g)
+    h = float(g.voxel_size.max())
+    fs = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
+    row = dict(mesh=name, faces=int(len(f)), resolution=res, device=str(device), nodes=m.report["nodes"],
+               seeds=m.report["seeds"], first_call_s=first, decode=total, stages=m.report["times"],
+               iterations=m.report["iterations"], relaxations_per_node=m.report["relaxations"] / max(m.report["nodes"], 1),
+               recall=fs["recall"], precision=fs["precision"],
+               f1=vertex_fscore(v, m.vertices.cpu().numpy(), h), f05=vertex_fscore(v, m.vertices.cpu().numpy(), h / 2))
+    # SSSP alone, per delta, on the same graph; scipy on the CPU as the baseline
+    st = _run_stages(g, dict(DEFAULTS))
+    gr, nq, ns = st["graph"], st["nq"], st["ns"]
+    deltas = {}
+    for delta in (math.inf, 1.0, 0.1, 0.01):
+        def run():
+            return K_sssp.flood_fill(gr["row"], gr["col"], st["weights"], st["seeds"]["seeds"], nq, ns, delta=delta)
+        r = run()
+        t = time_call(run, device, repeats)
+        deltas[str(delta)] = dict(time=t, iterations=r["iterations"], relaxations_per_node=r["relaxations"] / nq,
+                                  graph=r["graph"])
+    rowp = gr["row"].numpy()
+    col = gr["col"].numpy()[:gr["ne"]]
+    e = np.stack([np.repeat(np.arange(nq), np.diff(rowp)), col], 1)
+    e = e[e[:, 0] < e[:, 1]]
+    fv = st["f_flood"].numpy()[:nq]
+    seeds = st["seeds"]["seeds"].numpy()[:ns]
+    t0 = time.perf_counter()
+    flood_fill_naive(nq, e, fv, seeds, DEFAULTS["alpha"])
+    scipy_s = time.perf_counter() - t0
+    row.update(sssp=deltas, scipy_dijkstra_s=scipy_s,
+               sssp_speedup_vs_scipy=scipy_s / deltas[str(math.inf)]["time"]["median_s"])
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    ap.add_argument("--res", nargs="+", type=int, default=[256, 512])
+    ap.add_argument("--meshes", nargs="+", default=["fox"])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=str(RESULTS))
+    a = ap.parse_args(argv)
+    rows = []
+    for name in a.meshes:
+        for res in a.res:
+            for dev in a.devices:
+                r = bench_one(name, res, torch.device(dev), a.repeats)
+                rows.append(r)
+                print(f"{name:24s} R={res:5d} {dev:5s} nodes={r['nodes']:8d} decode={r['decode']['median_s']*1e3:9.2f} ms "
+                      f"sssp(inf)={r['sssp']['inf']['time']['median_s']*1e3:8.2f} ms scipy={r['scipy_dijkstra_s']*1e3:8.1f} ms "
+                      f"x{r['sssp_speedup_vs_scipy']:.0f} it={r['iterations']} rec={r['recall']:.3f} prec={r['precision']:.3f}",
+                      flush=True)
+    info = machine_info()
+    tag = "cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu"
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"decode_{tag}.json").write_text(json.dumps(dict(machine=info, rows=rows), indent=1))
+
+
+if __name__ == "__main__":
+    main()

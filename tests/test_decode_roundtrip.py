@@ -1,0 +1,157 @@
+"""Decoder round trips: decode(encode(mesh)) recovers the mesh's faces (DESIGN.md's face recall)."""
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+import bdf_warp
+from bdf_warp import _wp
+from bdf_warp import testing as T
+from bdf_warp._naive_decode import face_scores, vertex_fscore
+from bdf_warp.decoder import decode, decode_dc
+
+
+def _devices():
+    out = ["cpu"]
+    if torch.cuda.is_available():
+        _wp.init_warp()
+        if wp.is_cuda_available():
+            out.append("cuda")
+    return out
+
+
+DEVICES = _devices()
+
+# An aabb whose lattice planes miss the synthetic meshes' axis-aligned faces and extreme
+# vertices (the encoder's default aabb puts the bounding box exactly on a lattice plane).
+AABB = torch.tensor([[-0.0137, -0.0213, -0.0171], [1.0263, 1.0187, 1.0229]])
+
+
+def square_patch_with_hole():
+    v, f = T.square_patch(4)
+    return v, np.delete(f, [10, 11], 0)      # the centre quad is missing: one inner hole
+
+
+def open_cube():
+    v, f = T.unit_cube(0.1, 0.9)
+    return v, f[2:]                           # one side removed
+
+
+SYNTHETIC = {
+    # name: (mesh, resolution, min recall, min precision), bars a little under what was measured
+    "tetrahedron": (T.tetrahedron, 32, 1.0, 1.0),
+    "cube": (lambda: T.unit_cube(0.1, 0.9), 32, 1.0, 1.0),
+    "cube64": (lambda: T.unit_cube(0.1, 0.9), 64, 1.0, 1.0),
+    "square_patch": (T.square_patch, 64, 0.95, 0.95),
+    "patch_with_hole": (square_patch_with_hole, 32, 0.85, 0.95),
+    "open_cube": (open_cube, 32, 1.0, 1.0),
+    "nonmanifold_fan": (T.nonmanifold_fan, 32, 0.6, 0.6),
+}
+
+
+def roundtrip(v, f, resolution, device, aabb=AABB, **opts):
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=resolution,
+                        aabb=aabb)
+    m = decode(g, **opts)
+    h = float(g.voxel_size.max())
+    s = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
+    return g, m, s, h
+
+
+def orientation_consistency(tris):
+    """Share of edges used by exactly two faces that the two faces traverse in opposite directions."""
+    t = np.asarray(tris)
+    if len(t) == 0:
+        return 1.0
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    key = np.sort(e, 1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    two = cnt[inv] == 2
+    fwd = e[:, 0] < e[:, 1]
+    # per undirected edge with 2 uses: one forward and one backward use
+    s = np.zeros(len(cnt), np.int64)
+    np.add.at(s, inv[two], fwd[two].astype(np.int64))
+    m = cnt == 2
+    return float((s[m] == 1).mean()) if m.any() else 1.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", sorted(SYNTHETIC))
+def test_synthetic_roundtrip(name, device):
+    make, res, min_recall, min_precision = SYNTHETIC[name]
+    v, f = make()
+    g, m, s, h = roundtrip(v, f, res, device)
+    assert s["recall"] >= min_recall, s
+    assert s["precision"] >= min_precision, s
+    assert m.vertices.device.type == torch.device(device).type
+    # vertices are world coordinates (aabb applied): all within a voxel or two of the mesh's box
+    lo, hi = v.min(0) - 2 * h, v.max(0) + 2 * h
+    pv = m.vertices.cpu().numpy()
+    assert ((pv >= lo) & (pv <= hi)).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("make", [T.tetrahedron, lambda: T.unit_cube(0.1, 0.9)])
+def test_closed_meshes_come_out_closed_and_outward(make, device):
+    v, f = make()
+    _, m, s, _ = roundtrip(v, f, 32, device)
+    tm = m.to_trimesh()
+    assert tm.is_watertight and tm.is_winding_consistent
+    assert tm.volume > 0                      # outward
+    assert m.report["boundary_edges"] == 0 and m.report["holes"] == 0
+    assert m.report["nonmanifold_edges"] == 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_hole_is_reported(device):
+    v, f = square_patch_with_hole()
+    _, m, _, _ = roundtrip(v, f, 32, device)
+    # the outer border and the inner hole (one more missed face can join them into one loop)
+    assert 1 <= m.report["holes"] <= 2 and m.report["boundary_edges"] >= 16
+    assert orientation_consistency(m.triangles.cpu().numpy()) == 1.0
+
+
+# Bundled real meshes at the resolution each was measured at (CPU: fox and flag at 256,
+# block_coin at 128; spaceship_bob self-intersects heavily and only gets a low bar).
+BUNDLED = {
+    "fox": (256, 0.70, 0.83),
+    "flag": (256, 0.85, 0.70),
+    "block_coin": (128, 0.50, 0.50),
+    "spaceship_bob": (128, 0.05, 0.10),
+}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", sorted(BUNDLED))
+def test_bundled_roundtrip(name, device):
+    res, min_recall, min_precision = BUNDLED[name]
+    v, f = T.load_bundled(name)
+    v = v.astype(np.float64)
+    lo, hi = v.min(0), v.max(0)
+    v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)     # unit cube, as the benchmarks
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res)
+    m = decode(g)
+    h = float(g.voxel_size.max())
+    s = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
+    assert s["recall"] >= min_recall, s
+    assert s["precision"] >= min_precision, s
+    if name == "fox":
+        # watertight input: most output edges are consistently oriented, vertices mostly recovered
+        assert orientation_consistency(m.triangles.cpu().numpy()) > 0.95
+        assert vertex_fscore(v, m.vertices.cpu().numpy(), h) > 0.95
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_decode_dc_dense_mesh(device):
+    v, f = T.unit_cube(0.1, 0.9)
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=24,
+                        aabb=AABB)
+    dc = decode_dc(g)
+    assert dc.quads.shape[0] == 0
+    assert dc.triangles.shape[0] == 2 * int(g.intersected.sum())
+    tm = dc.to_trimesh()
+    assert tm.is_watertight and tm.is_winding_consistent and tm.volume > 0
+    assert abs(tm.volume - 0.8 ** 3) < 0.02
+    # the split rule: every quad's triangles share the diagonal chosen by the split weights
+    assert dc.vertices.dtype == torch.float32 and dc.triangles.dtype == torch.int64

@@ -1,0 +1,190 @@
+"""Decoder stages one at a time: DC quads, dual graph, NMS + placement, faces (vs naive numpy)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+import bdf_warp
+from bdf_warp import _wp
+from bdf_warp import testing as T
+from bdf_warp._naive_decode import dc_quads_naive, dual_graph_naive, vertex_fscore
+from bdf_warp.decoder import DEFAULTS, _run_stages, decode
+from bdf_warp.kernels import sssp as K_sssp
+
+
+def _devices():
+    out = ["cpu"]
+    if torch.cuda.is_available():
+        _wp.init_warp()
+        if wp.is_cuda_available():
+            out.append("cuda")
+    return out
+
+
+DEVICES = _devices()
+
+
+def unit(v):
+    v = v.astype(np.float64)
+    lo, hi = v.min(0), v.max(0)
+    return ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
+
+
+def grid_of(name, res, device):
+    v, f = T.load_bundled(name)
+    v = unit(v)
+    return v, f, bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res)
+
+
+def csr_edges(st):
+    g = st["graph"]
+    row = g["row"].numpy()
+    col = g["col"].numpy()[:g["ne"]]
+    e = np.stack([np.repeat(np.arange(st["nq"]), np.diff(row)), col], 1)
+    return row, col, e
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", ["fox", "flag"])
+def test_quads_and_dual_graph_match_naive(name, device):
+    _, _, g = grid_of(name, 40, device)
+    st = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
+    nq = st["nq"]
+    qv, qe = dc_quads_naive(g.coords, g.intersected)
+    assert nq == len(qe)
+    np.testing.assert_array_equal(st["quads"]["quad_vox"].numpy()[:nq], qv)
+    np.testing.assert_array_equal(st["quads"]["quad_edge"].numpy()[:nq], qe)
+    # node BDF = the edge's BDF; centre = mean of the 4 dual vertices
+    bdf = g.bdf.cpu().numpy().reshape(-1)
+    np.testing.assert_array_equal(st["quads"]["quad_bdf"].numpy()[:nq], bdf[qe])
+    dw = g.dual_world().cpu().numpy()
+    np.testing.assert_allclose(st["quads"]["center"].numpy()[:nq], dw[qv].mean(1), atol=1e-6)
+    # dual graph: quads sharing a side, both directions, rows sorted
+    row, col, e = csr_edges(st)
+    ref = dual_graph_naive(qv)
+    und = e[e[:, 0] < e[:, 1]]
+    np.testing.assert_array_equal(und, ref)
+    assert len(e) == 2 * len(ref)
+    for u in range(0, nq, max(1, nq // 50)):
+        assert (np.diff(col[row[u]:row[u + 1]]) > 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_nonmanifold_matching_keeps_a_subgraph(device):
+    _, _, g = grid_of("spaceship_bob", 48, device)
+    a = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
+    b = _run_stages(g, {**DEFAULTS, "nonmanifold": "match"})
+    assert a["report"]["nonmanifold_sides"] == b["report"]["nonmanifold_sides"] > 0
+    ea = {tuple(x) for x in csr_edges(a)[2]}
+    eb = {tuple(x) for x in csr_edges(b)[2]}
+    assert eb < ea
+    # manifold sides are untouched; a 3- or 4-quad side keeps 1 or 2 of its 3 or 6 pairs
+    assert len(ea) - len(eb) <= 2 * 4 * a["report"]["nonmanifold_sides"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_khop_nms_seeds_are_khop_maxima(k, device):
+    _, _, g = grid_of("fox", 40, device)
+    st = _run_stages(g, {**DEFAULTS, "persistence": 0.0, "nms_hops": k, "threshold": 0.5})
+    nq = st["nq"]
+    f = st["f_nms"].numpy()[:nq]
+    row, col, _ = csr_edges(st)
+    key = f.astype(np.float64) * 4 - np.arange(nq) * 1e-12     # larger f, then smaller id
+    seeds = set(st["seeds"]["seeds"].numpy()[:st["ns"]].tolist())
+    # brute-force k-hop maxima
+    best = key.copy()
+    for _ in range(k):
+        nb = best.copy()
+        for u in range(nq):
+            if row[u + 1] > row[u]:
+                nb[u] = max(best[u], best[col[row[u]:row[u + 1]]].max())
+        best = nb
+    ref = {u for u in range(nq) if best[u] == key[u] and f[u] >= 0.5}
+    assert seeds == ref
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_persistence_seeds(device):
+    v, f, g = grid_of("fox", 96, device)
+    st = _run_stages(g, dict(DEFAULTS))
+    nq, ns = st["nq"], st["ns"]
+    fq = st["f_nms"].numpy()[:nq]
+    row, col, _ = csr_edges(st)
+    seeds = st["seeds"]["seeds"].numpy()[:ns]
+    # every seed is a local maximum above the threshold, and there are far fewer seeds than maxima
+    for u in seeds:
+        assert fq[u] >= DEFAULTS["threshold"]
+        assert (fq[col[row[u]:row[u + 1]]] <= fq[u]).all()
+    assert ns < st["report"]["local_maxima"]
+    # every vertex peak (BDF exactly 1, the encoder's mark) that is a local maximum survives
+    key = fq.astype(np.float64) * 4 - np.arange(nq) * 1e-12
+    peaks = [u for u in np.nonzero(fq == 1.0)[0] if (key[col[row[u]:row[u + 1]]] < key[u]).all()]
+    assert len(peaks) > 0 and np.isin(peaks, seeds).all()
+    # a larger persistence never keeps more seeds
+    st2 = _run_stages(g, {**DEFAULTS, "persistence": 0.45})
+    assert st2["ns"] <= ns
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fit_placement_beats_quad_centres(device):
+    v, f, g = grid_of("fox", 256, device)
+    h = float(g.voxel_size.max())
+    scores = {}
+    for placement in ("center", "crossing", "fit"):
+        m = decode(g, placement=placement)
+        scores[placement] = vertex_fscore(v, m.vertices.cpu().numpy(), 0.5 * h)
+    assert scores["fit"] > scores["center"] + 0.03, scores
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_faces_are_cycles_of_recovered_edges(device):
+    _, _, g = grid_of("fox", 96, device)
+    st = _run_stages(g, dict(DEFAULTS))
+    e = st["edges"]
+    keys = set(e["keys"].numpy()[:e["ne"]].tolist())
+    fc = st["faces"]
+    tris = fc["tris"].numpy()[:fc["nt"]]
+    quads = fc["quads"].numpy()[:fc["nquads"]]
+    assert (fc["support"].numpy()[:fc["nt"]] >= 1).all()
+
+    def key(a, b):
+        a, b = int(a), int(b)
+        return (min(a, b) << 32) | max(a, b)
+
+    for t in tris:
+        assert len(set(t)) == 3
+        assert all(key(t[i], t[(i + 1) % 3]) in keys for i in range(3))
+    for q in quads:
+        assert len(set(q)) == 4
+        assert all(key(q[i], q[(i + 1) % 4]) in keys for i in range(4))
+        assert key(q[0], q[2]) not in keys and key(q[1], q[3]) not in keys
+    # no face twice
+    assert len({tuple(sorted(t)) for t in tris}) == len(tris)
+    # mesh edges = owner pairs across dual-graph edges
+    own = st["flood"]["owner"].numpy()[:st["nq"]]
+    _, _, de = csr_edges(st)
+    a, b = own[de[:, 0]], own[de[:, 1]]
+    m = (a != b) & (a >= 0) & (b >= 0)
+    ref = {key(x, y) for x, y in zip(a[m], b[m])}
+    assert ref == keys
+
+
+@pytest.mark.skipif("cuda" not in DEVICES, reason="needs CUDA")
+def test_cuda_graph_loop_matches_host_loop():
+    _, _, g = grid_of("fox", 64, "cuda")
+    st = _run_stages(g, dict(DEFAULTS))
+    gr = st["graph"]
+    out = {}
+    for use_graph in (True, False):
+        for delta in (math.inf, 0.05):
+            r = K_sssp.flood_fill(gr["row"], gr["col"], st["weights"], st["seeds"]["seeds"], st["nq"], st["ns"],
+                                  delta=delta, use_graph=use_graph)
+            out[(use_graph, delta)] = r
+    for delta in (math.inf, 0.05):
+        a, b = out[(True, delta)], out[(False, delta)]
+        assert a["graph"] and not b["graph"]
+        assert np.array_equal(a["label"].numpy(), b["label"].numpy())
+        assert a["iterations"] == b["iterations"]
