@@ -86,6 +86,13 @@ def diagnose(vertices: np.ndarray, faces: np.ndarray, voxel: float, report: dict
 def evaluate_mesh(path, resolution: int, noise: float = 0.0, device=None, baseline: str | None = None,
                   seed: int = 0, n_points: int = 30000) -> dict:
     """One evaluation row (see module docstring). Raises on failure; :func:`run` catches."""
+    return evaluate_group(path, resolution, (noise,), device, baseline, seed, n_points)[0]
+
+
+def evaluate_group(path, resolution: int, noises=(0.0,), device=None, baseline: str | None = None,
+                   seed: int = 0, n_points: int = 30000) -> list[dict]:
+    """Rows for one mesh and resolution, one per noise level: the mesh is encoded once and the
+    dense-DC and decimation baselines (which do not depend on the BDF noise) are scored once."""
     import bdf_warp
     from . import metrics
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -97,27 +104,37 @@ def evaluate_mesh(path, resolution: int, noise: float = 0.0, device=None, baseli
         torch.cuda.synchronize()
     t_enc = time.perf_counter() - t0
     voxel = float(grid.voxel_size.max())
-    noisy = add_bdf_noise(grid, noise, seed)
-    t0 = time.perf_counter()
-    mesh = bdf_warp.decode(noisy)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t_dec = time.perf_counter() - t0
-    row = {"mesh": str(path), "faces": int(len(f)), "resolution": resolution, "noise": noise,
-           "device": str(device), "voxels": len(grid), "encode_ms": t_enc * 1e3, "decode_ms": t_dec * 1e3}
-    row.update(metrics.compare(v, f, mesh.vertices, mesh.triangles, mesh.quads, voxel_size=voxel, n_points=n_points))
     dc = bdf_warp.decode_dc(grid)
     dcm = metrics.compare(v, f, dc.vertices, dc.triangles, None, voxel_size=voxel, n_points=n_points)
-    row.update({f"dc_{k}": dcm[k] for k in ("cd", "hd", "nc", "faces_out")})
-    if baseline == "decimate":
-        target = int(row["faces_out"] + row.get("quad_share", 0) * row["faces_out"])
-        dv, df = decimate(dc.vertices.cpu().numpy(), dc.triangles.cpu().numpy(), max(target, 4))
-        dm = metrics.compare(v, f, dv, df, None, voxel_size=voxel, n_points=n_points)
-        row.update({f"dec_{k}": dm[k] for k in ("cd", "hd", "nc", "faces_out", "boundary_edges",
-                                                "nonmanifold_edges", "components", "face_recall")})
-    row["why"] = diagnose(v, f, voxel, grid.report)
-    row["lost_vertices"] = grid.report.get("lost_vertices", 0)
-    return row
+    base = {f"dc_{k}": dcm[k] for k in ("cd", "hd", "nc", "faces_out")}
+    why = diagnose(v, f, voxel, grid.report)
+    rows = []
+    for noise in noises:
+        noisy = add_bdf_noise(grid, noise, seed)
+        t0 = time.perf_counter()
+        mesh = bdf_warp.decode(noisy)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t_dec = time.perf_counter() - t0
+        row = {"mesh": str(path), "faces": int(len(f)), "resolution": resolution, "noise": noise,
+               "device": str(device), "voxels": len(grid), "encode_ms": t_enc * 1e3, "decode_ms": t_dec * 1e3}
+        row.update(metrics.compare(v, f, mesh.vertices, mesh.triangles, mesh.quads, voxel_size=voxel,
+                                   n_points=n_points))
+        row.update(base)
+        if baseline == "decimate":
+            # the decimated dense mesh gets the same face budget as the BDF result (quads count twice)
+            target = len(mesh.triangles) + 2 * len(mesh.quads)
+            key = ("dec", target)
+            if key not in base:
+                dv, df = decimate(dc.vertices.cpu().numpy(), dc.triangles.cpu().numpy(), max(target, 4))
+                dm = metrics.compare(v, f, dv, df, None, voxel_size=voxel, n_points=n_points)
+                base[key] = {f"dec_{k}": dm[k] for k in ("cd", "hd", "nc", "faces_out", "boundary_edges",
+                                                         "nonmanifold_edges", "components", "face_recall")}
+            row.update(base[key])
+        row["why"] = why
+        row["lost_vertices"] = grid.report.get("lost_vertices", 0)
+        rows.append({k: val for k, val in row.items() if not isinstance(k, tuple)})
+    return rows
 
 
 class Progress:
@@ -143,18 +160,18 @@ def run(sources, resolutions=(256,), noises=(0.0,), out: str | None = None, devi
         baseline: str | None = None, n_points: int = 30000) -> list[dict]:
     """Evaluate every mesh x resolution x noise; write ``out`` (.md) plus .csv and .json beside it."""
     paths = find_meshes(sources)
-    jobs = [(p, r, s) for p in paths for r in resolutions for s in noises]
+    jobs = [(p, r) for p in paths for r in resolutions]
     bar = Progress(len(jobs), "eval")
     rows = []
-    for p, r, s in jobs:
+    for p, r in jobs:
         try:
-            row = evaluate_mesh(p, r, s, device, baseline, n_points=n_points)
+            rows += evaluate_group(p, r, tuple(noises), device, baseline, n_points=n_points)
         except Exception as e:  # a failing mesh is a row with its error, never the end of the run
-            row = {"mesh": str(p), "resolution": r, "noise": s, "error": f"{type(e).__name__}: {e}"}
+            rows += [{"mesh": str(p), "resolution": r, "noise": s, "error": f"{type(e).__name__}: {e}"}
+                     for s in noises]
             if os.environ.get("BDF_WARP_DEBUG"):
                 traceback.print_exc()
-        rows.append(row)
-        bar.step(Path(p).name)
+        bar.step(f"{Path(p).name} @{r}")
     if out:
         write_reports(rows, out)
     return rows
