@@ -14,8 +14,16 @@ SHARED = Path(os.environ.get("BDF_WARP_SHARED", Path(__file__).resolve().parents
 
 
 def devices() -> list[str]:
-    """Devices to test on: "cpu" always, "cuda" when torch sees a GPU."""
-    return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    """Devices to test on: "cpu" always, "cuda" when both torch and Warp see a GPU."""
+    out = ["cpu"]
+    if torch.cuda.is_available():
+        import warp as wp
+
+        from ._wp import init_warp
+        init_warp()
+        if wp.is_cuda_available():
+            out.append("cuda")
+    return out
 
 
 def load_bundled(name: str):

@@ -13,7 +13,6 @@ Writes suite.json + suite.md (+ PNG plots when matplotlib is installed: the `[be
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import time
 

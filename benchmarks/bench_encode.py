@@ -79,7 +79,6 @@ def main(argv=None):
                       + ("" if args.no_bvh else f"  bvh {row[dev_name]['bvh']['median_s'] * 1e3:9.2f} ms"), flush=True)
             if args.naive:
                 from bdf_warp import _naive
-                import numpy as np
                 aabb = bdf_warp.encoder.default_aabb(v_np.min(0), v_np.max(0), R)
                 t0 = time.perf_counter()
                 _naive.encode_naive(v_np, f_np, R, aabb)

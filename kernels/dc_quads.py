@@ -14,7 +14,6 @@ rank of a crossing among the crossings of its line (counted from the low end, wh
 starts outside) says which way the surface faces there. This is exact on watertight meshes and
 a heuristic elsewhere (open or self-intersecting surfaces, edges crossed twice).
 """
-import numpy as np
 import warp as wp
 
 from .sparse_hash import find_voxel, sort_pairs

@@ -12,6 +12,8 @@ share it compute the bit-identical value and a lattice line on it belongs to exa
 """
 import warp as wp
 
+from .sparse_hash import find_segment
+
 # float64 predicates must round the same way on CPU and CUDA: no FMA contraction
 wp.set_module_options({"fuse_fp": False})
 
@@ -224,20 +226,6 @@ def intersect_write_rows_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.arra
 
 
 @wp.func
-def find_row(col_offsets: wp.array(dtype=wp.int32), n_rows: int, t: int) -> int:
-    """Row r with col_offsets[r] <= t < col_offsets[r + 1] (exclusive scan with sentinel)."""
-    lo = int(0)
-    hi = n_rows
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if col_offsets[mid] <= t:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
-@wp.func
 def evaluate_candidate(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
                        h: wp.vec3d, resolution: int, pair: int, y_idx: int, x_idx: int) -> wp.vec4d:
     """(z, z_idx, bdf, hit) for lattice line x_idx, y_idx against the row's face."""
@@ -272,7 +260,7 @@ def intersect_test_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dt
                           row_col0: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32)):
     """hits[t] = 1 when candidate t (a lattice line of some row) crosses the row's face."""
     t = wp.tid()
-    r = find_row(col_offsets, n_rows, t)
+    r = find_segment(col_offsets, n_rows, t)
     x_idx = row_col0[r] + (t - col_offsets[r])
     res = evaluate_candidate(points, faces, h, resolution, row_pair[r], row_y[r], x_idx)
     hits[t] = wp.where(res[3] > wp.float64(0.0), 1, 0)
@@ -292,7 +280,7 @@ def intersect_write_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(d
     t = wp.tid()
     if hits[t] == 0:
         return
-    r = find_row(col_offsets, n_rows, t)
+    r = find_segment(col_offsets, n_rows, t)
     x_idx = row_col0[r] + (t - col_offsets[r])
     pair = row_pair[r]
     y_idx = row_y[r]

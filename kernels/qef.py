@@ -5,7 +5,7 @@ its sorted boundary records), so sums are bit-identical run to run without float
 """
 import warp as wp
 
-from .sparse_hash import find_key, voxel_key
+from .sparse_hash import find_key, find_segment, voxel_key
 
 # float64 predicates must round the same way on CPU and CUDA: no FMA contraction
 wp.set_module_options({"fuse_fp": False})
@@ -142,20 +142,6 @@ def qef_boundary_count_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(d
     counts[s] = 1 + n[0] + n[1] + n[2]
 
 
-@wp.func
-def find_slot(offsets: wp.array(dtype=wp.int32), n: int, t: int) -> int:
-    """Segment s with offsets[s] <= t < offsets[s + 1]."""
-    lo = int(0)
-    hi = n
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if offsets[mid] <= t:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
 @wp.kernel
 def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
                               voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
@@ -168,7 +154,7 @@ def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(d
     which every thread can compute on its own. Missing voxels get -1 (sorted first).
     """
     t = wp.tid()
-    s = find_slot(offsets, n_seg, t)
+    s = find_segment(offsets, n_seg, t)
     j = t - offsets[s]
     a = seg_a[s]
     b = seg_b[s]

@@ -3,7 +3,6 @@
 Warp has no hash map, so a sparse grid is a sorted array of 64-bit keys; lookups are
 binary searches (O(log N), branch-light, deterministic on every device).
 """
-import numpy as np
 import warp as wp
 
 AXIS_BITS = 21                      # 21 bits an axis: R <= 2_097_151
@@ -49,6 +48,23 @@ def find_voxel(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32,
     if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
         return -1
     return find_key(keys, n, voxel_key(i, j, k))
+
+
+@wp.func
+def find_segment(offsets: wp.array(dtype=wp.int32), n: int, t: int) -> int:
+    """Segment s with offsets[s] <= t < offsets[s + 1] (an exclusive scan of n segment sizes).
+
+    The "which work item is thread t" lookup of every count -> scan -> per-item kernel.
+    """
+    lo = int(0)
+    hi = n
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 @wp.kernel

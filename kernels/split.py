@@ -18,7 +18,6 @@ def split_preference_kernel(quads: wp.array(dtype=wp.vec4i), coords: wp.array2d(
     """Preferred diagonal of each DC quad (+1: 0-2, -1: 1-3, 0: no preference)."""
     u = wp.tid()
     q = quads[u]
-    pos = wp.mat44f()
     m02 = wp.vec3f()
     m13 = wp.vec3f()
     for k in range(4):

@@ -4,25 +4,14 @@ import math
 import numpy as np
 import pytest
 import torch
-import warp as wp
 
 import bdf_warp
-from bdf_warp import _wp
 from bdf_warp.decoder import BDFMesh, decode, decode_dc
 from bdf_warp.grid import BDFGrid
-from bdf_warp.testing import load_bundled, tetrahedron
+from bdf_warp.testing import devices, load_bundled, tetrahedron
 
 
-def _devices():
-    out = ["cpu"]
-    if torch.cuda.is_available():
-        _wp.init_warp()
-        if wp.is_cuda_available():
-            out.append("cuda")
-    return out
-
-
-DEVICES = _devices()
+DEVICES = devices()
 
 
 def make_grid(coords, intersected, bdf, dual=None, split=None, resolution=16, device="cpu"):

@@ -2,25 +2,15 @@
 import numpy as np
 import pytest
 import torch
-import warp as wp
 
 import bdf_warp
-from bdf_warp import _wp
+from bdf_warp.testing import devices
 from bdf_warp import testing as T
 from bdf_warp._naive_decode import face_scores, vertex_fscore
 from bdf_warp.decoder import decode, decode_dc
 
 
-def _devices():
-    out = ["cpu"]
-    if torch.cuda.is_available():
-        _wp.init_warp()
-        if wp.is_cuda_available():
-            out.append("cuda")
-    return out
-
-
-DEVICES = _devices()
+DEVICES = devices()
 
 # An aabb whose lattice planes miss the synthetic meshes' axis-aligned faces and extreme
 # vertices (the encoder's default aabb puts the bounding box exactly on a lattice plane).

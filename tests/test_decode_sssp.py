@@ -13,19 +13,10 @@ from bdf_warp import _wp
 from bdf_warp._naive_decode import EXP_CLAMP, flood_fill_naive
 from bdf_warp.decoder import DEFAULTS, _run_stages
 from bdf_warp.kernels import sssp as K_sssp
-from bdf_warp.testing import load_bundled
+from bdf_warp.testing import devices, load_bundled
 
 
-def _devices():
-    out = ["cpu"]
-    if torch.cuda.is_available():
-        _wp.init_warp()
-        if wp.is_cuda_available():
-            out.append("cuda")
-    return out
-
-
-DEVICES = _devices()
+DEVICES = devices()
 
 
 def csr_from_edges(n, edges):

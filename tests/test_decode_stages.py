@@ -4,26 +4,16 @@ import math
 import numpy as np
 import pytest
 import torch
-import warp as wp
 
 import bdf_warp
-from bdf_warp import _wp
+from bdf_warp.testing import devices
 from bdf_warp import testing as T
 from bdf_warp._naive_decode import dc_quads_naive, dual_graph_naive, vertex_fscore
 from bdf_warp.decoder import DEFAULTS, _run_stages, decode
 from bdf_warp.kernels import sssp as K_sssp
 
 
-def _devices():
-    out = ["cpu"]
-    if torch.cuda.is_available():
-        _wp.init_warp()
-        if wp.is_cuda_available():
-            out.append("cuda")
-    return out
-
-
-DEVICES = _devices()
+DEVICES = devices()
 
 
 def unit(v):
