@@ -51,9 +51,20 @@ def _pyvista():
     return pv
 
 
-def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", window=(1800, 620)) -> str:
-    """Three panels: the original wireframe, the BDF field on the DC surface (with contour
-    lines at 0.5 and 0.75), and the decoded native mesh's wireframe. Writes a PNG."""
+def _add_wire(p, vertices, faces_list, color, edge_color, label):
+    pv = _pyvista()
+    cells = [_pv_faces(np.asarray(f, np.int64)) for f in faces_list if len(f)]
+    p.add_text(label, font_size=10)
+    if cells:
+        mesh = pv.PolyData(np.asarray(vertices, np.float64), np.concatenate(cells))
+        p.add_mesh(mesh, color=color, show_edges=True, edge_color=edge_color, line_width=0.6)
+
+
+def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", window=(2200, 620),
+                     dense=None) -> str:
+    """Four panels: the original wireframe, the BDF field on the DC surface (contour lines at
+    0.5 and 0.75), the decoded native mesh's wireframe and the dense DC mesh (``dense``: a
+    BDFMesh from ``decode_dc``; computed when None). Writes a PNG."""
     pv = _pyvista()
     pts, quads, bdf = dc_quads_with_bdf(grid)
     if vertices is None:   # a grid without its source mesh: show the dense DC surface instead
@@ -61,7 +72,7 @@ def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", wi
             np.zeros((0, 3), np.int64)
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    p = pv.Plotter(shape=(1, 3), off_screen=True, window_size=window, border=False)
+    p = pv.Plotter(shape=(1, 4), off_screen=True, window_size=window, border=False)
     original = pv.PolyData(v, _pv_faces(f))
     p.subplot(0, 0)
     p.add_text(f"original: {len(f)} faces", font_size=10)
@@ -92,6 +103,38 @@ def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", wi
             cells.append(_pv_faces(qd))
         out = pv.PolyData(mesh.vertices.cpu().numpy().astype(np.float64), np.concatenate(cells))
         p.add_mesh(out, color="#9cc3e6", show_edges=True, edge_color="#1b3a5c", line_width=0.6)
+    if dense is None:
+        import bdf_warp
+        dense = bdf_warp.decode_dc(grid)
+    p.subplot(0, 3)
+    dt = dense.triangles.cpu().numpy()
+    _add_wire(p, dense.vertices.cpu().numpy(), [dt], "#e6d3a8", "#5c4a1b", f"dense DC: {len(dt)} tris")
+    p.link_views()
+    p.view_isometric()
+    p.camera.zoom(1.35)
+    if title:
+        p.subplot(0, 0)
+        p.add_text(title, position="lower_left", font_size=9)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    p.screenshot(path)
+    p.close()
+    return path
+
+
+def render_comparison(ref_vertices, ref_faces, mesh, dec_vertices, dec_faces, path: str, title: str = "",
+                      window=(1800, 620)) -> str:
+    """Three wireframes: the original, the BDF-decoded mesh, and the dense DC mesh decimated
+    to the same face count (the baseline the paper argues against). Writes a PNG."""
+    pv = _pyvista()
+    p = pv.Plotter(shape=(1, 3), off_screen=True, window_size=window, border=False)
+    p.subplot(0, 0)
+    _add_wire(p, ref_vertices, [ref_faces], "#d8d8d8", "#303030", f"original: {len(ref_faces)} faces")
+    p.subplot(0, 1)
+    tris, quads = mesh.triangles.cpu().numpy(), mesh.quads.cpu().numpy()
+    _add_wire(p, mesh.vertices.cpu().numpy(), [tris, quads], "#9cc3e6", "#1b3a5c",
+              f"BDF decode: {len(tris)} tris + {len(quads)} quads")
+    p.subplot(0, 2)
+    _add_wire(p, dec_vertices, [dec_faces], "#e6b8a8", "#5c2a1b", f"dense DC decimated: {len(dec_faces)} tris")
     p.link_views()
     p.view_isometric()
     p.camera.zoom(1.35)
