@@ -29,7 +29,9 @@ from .kernels import qef as K_qef
 from .kernels import sparse_hash as K_hash
 from .kernels import split as K_split
 
-BYTES_PER_CROSSING = 300      # crossing records + sort scratch + voxel keys (measured budget)
+# Conservative budget: crossing records + sort scratch + voxel keys. Measured on the Stanford bunny
+# at 1024^3 (CPU, 3.58M crossings): peak +0.89 GiB against an estimate of 2.26 GiB.
+BYTES_PER_CROSSING = 300
 BYTES_PER_FACE = 96
 BYTES_PER_VERTEX = 48
 SPLIT_TIE_VOXELS = 1e-4      # |d02 - d13| below this: no diagonal preference (docs/encoding.md §6)
