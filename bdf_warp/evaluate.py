@@ -172,6 +172,8 @@ def run(sources, resolutions=(256,), noises=(0.0,), out: str | None = None, devi
             if os.environ.get("BDF_WARP_DEBUG"):
                 traceback.print_exc()
         bar.step(f"{Path(p).name} @{r}")
+        if out:
+            write_reports(rows, out)   # after every mesh: an interrupted run keeps what it measured
     if out:
         write_reports(rows, out)
     return rows
