@@ -51,6 +51,20 @@ def _pyvista():
     return pv
 
 
+def _finish(p, path: str, title: str) -> str:
+    """Shared camera (isometric, linked panels), the title, and the PNG."""
+    p.link_views()
+    p.view_isometric()
+    p.camera.zoom(1.35)
+    if title:
+        p.subplot(0, 0)
+        p.add_text(title, position="lower_left", font_size=9)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    p.screenshot(path)
+    p.close()
+    return path
+
+
 def _add_wire(p, vertices, faces_list, color, edge_color, label):
     pv = _pyvista()
     cells = [_pv_faces(np.asarray(f, np.int64)) for f in faces_list if len(f)]
@@ -109,16 +123,7 @@ def render_roundtrip(vertices, faces, grid, mesh, path: str, title: str = "", wi
     p.subplot(0, 3)
     dt = dense.triangles.cpu().numpy()
     _add_wire(p, dense.vertices.cpu().numpy(), [dt], "#e6d3a8", "#5c4a1b", f"dense DC: {len(dt)} tris")
-    p.link_views()
-    p.view_isometric()
-    p.camera.zoom(1.35)
-    if title:
-        p.subplot(0, 0)
-        p.add_text(title, position="lower_left", font_size=9)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    p.screenshot(path)
-    p.close()
-    return path
+    return _finish(p, path, title)
 
 
 def render_comparison(ref_vertices, ref_faces, mesh, dec_vertices, dec_faces, path: str, title: str = "",
@@ -135,13 +140,4 @@ def render_comparison(ref_vertices, ref_faces, mesh, dec_vertices, dec_faces, pa
               f"BDF decode: {len(tris)} tris + {len(quads)} quads")
     p.subplot(0, 2)
     _add_wire(p, dec_vertices, [dec_faces], "#e6b8a8", "#5c2a1b", f"dense DC decimated: {len(dec_faces)} tris")
-    p.link_views()
-    p.view_isometric()
-    p.camera.zoom(1.35)
-    if title:
-        p.subplot(0, 0)
-        p.add_text(title, position="lower_left", font_size=9)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    p.screenshot(path)
-    p.close()
-    return path
+    return _finish(p, path, title)
