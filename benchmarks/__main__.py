@@ -1,4 +1,4 @@
-"""The benchmark suite: `python -m benchmarks [--quick] [--out DIR]` (also `bdf-warp bench`).
+"""The benchmark suite: `python -m benchmarks [--quick] [--out DIR]`, from the repository root.
 
 Sections (each also runnable on its own):
   encode  per-stage and total encode, Warp CPU vs CUDA, scan vs BVH (benchmarks/bench_encode.py)
