@@ -78,6 +78,24 @@ def slope(xs, ys) -> float:
     return float(np.polyfit(lx, ly, 1)[0]) if len(xs) > 1 else float("nan")
 
 
+def measure(v, f, R: int, d: str) -> dict:
+    """Encode and decode times, peak memory and bytes per voxel of one mesh at one resolution."""
+    dev = torch.device(d)
+    vt, ft = torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev)
+    reps = 1 if dev.type == "cpu" else 5
+    enc = lambda: bdf_warp.encode(vt, ft, resolution=R)
+    t = time_call(enc, dev, repeats=reps)
+    grid = enc()
+    td = time_call(lambda: bdf_warp.decode(grid), dev, repeats=reps)
+    nbytes = sum(getattr(grid, k).element_size() * getattr(grid, k).numel()
+                 for k in ("coords", "dual", "intersected", "bdf", "split"))
+    row = {"device": d, "faces": len(f), "resolution": R, "voxels": len(grid), "encode_s": t["median_s"],
+           "decode_s": td["median_s"], "bytes_per_voxel": nbytes / max(len(grid), 1), **peak_memory(enc, dev)}
+    print(f"sweep faces {len(f):>8} R={R:<5} {d:<4} encode {t['median_s'] * 1e3:8.2f} ms "
+          f"decode {td['median_s'] * 1e3:8.2f} ms voxels {len(grid)}", flush=True)
+    return row
+
+
 def run_sweeps(devices, quick: bool) -> dict:
     out = {"faces": [], "resolution": []}
     subdivs = [2, 3, 4] if quick else [3, 4, 5, 6, 7, 8]        # 320 .. 1.3M faces
@@ -85,19 +103,9 @@ def run_sweeps(devices, quick: bool) -> dict:
     for s in subdivs:
         v, f = sphere(s)
         for d in devices:
-            dev = torch.device(d)
-            if dev.type == "cpu" and not quick and len(f) > 400_000:
+            if d == "cpu" and not quick and len(f) > 400_000:
                 continue
-            vt, ft = torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev)
-            enc = lambda: bdf_warp.encode(vt, ft, resolution=res_faces)
-            t = time_call(enc, dev, repeats=1 if dev.type == "cpu" else 5)
-            grid = enc()
-            td = time_call(lambda: bdf_warp.decode(grid), dev, repeats=1 if dev.type == "cpu" else 5)
-            mem = peak_memory(enc, dev)
-            out["faces"].append({"device": d, "faces": len(f), "resolution": res_faces, "voxels": len(grid),
-                                 "encode_s": t["median_s"], "decode_s": td["median_s"], **mem})
-            print(f"sweep faces {len(f):>8} R={res_faces} {d:<4} encode {t['median_s'] * 1e3:8.2f} ms "
-                  f"decode {td['median_s'] * 1e3:8.2f} ms voxels {len(grid)}", flush=True)
+            out["faces"].append(measure(v, f, res_faces, d))
     path = MESHES / "c3d_stanford-bunny.obj"
     if path.exists() and not quick:
         v, f = load_mesh(path)
@@ -107,22 +115,9 @@ def run_sweeps(devices, quick: bool) -> dict:
     resolutions = [32, 64, 128] if quick else [128, 256, 512, 1024, 2048]
     for R in resolutions:
         for d in devices:
-            dev = torch.device(d)
-            if dev.type == "cpu" and R > (128 if quick else 1024):
+            if d == "cpu" and R > (128 if quick else 1024):
                 continue
-            vt, ft = torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev)
-            enc = lambda: bdf_warp.encode(vt, ft, resolution=R)
-            t = time_call(enc, dev, repeats=1 if dev.type == "cpu" else 5)
-            grid = enc()
-            td = time_call(lambda: bdf_warp.decode(grid), dev, repeats=1 if dev.type == "cpu" else 5)
-            mem = peak_memory(enc, dev)
-            nbytes = sum(getattr(grid, k).element_size() * getattr(grid, k).numel()
-                         for k in ("coords", "dual", "intersected", "bdf", "split"))
-            out["resolution"].append({"device": d, "faces": len(f), "resolution": R, "voxels": len(grid),
-                                      "encode_s": t["median_s"], "decode_s": td["median_s"],
-                                      "bytes_per_voxel": nbytes / max(len(grid), 1), **mem})
-            print(f"sweep R={R:<5} {d:<4} encode {t['median_s'] * 1e3:8.2f} ms decode {td['median_s'] * 1e3:8.2f} ms "
-                  f"voxels {len(grid)}", flush=True)
+            out["resolution"].append(measure(v, f, R, d))
     for key in ("faces", "resolution"):
         for d in devices:
             rows = [r for r in out[key] if r["device"] == d]

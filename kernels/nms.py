@@ -26,6 +26,21 @@ def nms_pack(f: wp.float32, node: int) -> wp.int64:
     return (wp.int64(wp.cast(fb, wp.int32)) << wp.int64(32)) | (LOW32 - wp.int64(node))
 
 
+@wp.func
+def best_in_neighbourhood(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
+                          f: wp.array(dtype=wp.float32), u: int) -> int:
+    """The node of u's closed neighbourhood with the largest (f, node id) key."""
+    best = u
+    bk = nms_pack(f[u], u)
+    for e in range(row[u], row[u + 1]):
+        v = col[e]
+        kv = nms_pack(f[v], v)
+        if kv > bk:
+            bk = kv
+            best = v
+    return best
+
+
 @wp.kernel
 def nms_init_kernel(f: wp.array(dtype=wp.float32), key: wp.array(dtype=wp.int64)):
     """key[u] = nms_pack(f[u], u)."""
@@ -88,14 +103,7 @@ def nms_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32
     u = wp.tid()
     if flags_in[u] == 0:
         return
-    best = u
-    bk = nms_pack(f[u], u)
-    for e in range(row[u], row[u + 1]):
-        v = col[e]
-        kv = nms_pack(f[v], v)
-        if kv > bk:
-            bk = kv
-            best = v
+    best = best_in_neighbourhood(row, col, f, u)
     flags_out[best] = 1     # several seeds may land on one node: they merge
 
 
@@ -104,14 +112,7 @@ def nms_ascend_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
                       ptr: wp.array(dtype=wp.int32)):
     """ptr[u] = the best node of u's closed neighbourhood (u itself at a local maximum)."""
     u = wp.tid()
-    best = u
-    bk = nms_pack(f[u], u)
-    for e in range(row[u], row[u + 1]):
-        v = col[e]
-        kv = nms_pack(f[v], v)
-        if kv > bk:
-            bk = kv
-            best = v
+    best = best_in_neighbourhood(row, col, f, u)
     ptr[u] = best
 
 
