@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One GPU session: the CUDA half of the tests, then the benchmarks; results under $OUT.
 # On the device machine (repo copy as cwd, warp on PYTHONPATH, ../shared copied to .devshared):
-#   BDF_WARP_SHARED=$PWD/.devshared bash benchmarks/run_on_gpu.sh
+#   BDF_WARP_SHARED=$PWD/.devshared bash benchmarks/run_on_gpu.sh [SECTION ...]
+# Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess.
+# Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 set -u
 out=${OUT:-/tmp/bdf_out}; mkdir -p "$out"
 # source checkout without pip install: map kernels/ and models/ into the package as setuptools does
@@ -9,19 +11,35 @@ out=${OUT:-/tmp/bdf_out}; mkdir -p "$out"
 [ -e bdf_warp/models ] || ln -s ../models bdf_warp/models
 export WARP_CACHE_PATH=/tmp/warp_cache PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
+sections=${*:-tests encode decode sssp capacity suite profile preprocess}
 section() { echo "== $1 ($(date +%T))"; }
-section tests
-timeout "${T_TESTS:-150}" python3 -m pytest -p no:cacheprovider -q -k cuda \
-  tests/test_encode.py tests/test_encode_vs_naive.py tests/test_decode_*.py tests/test_data.py 2>&1 \
-  | tail -30 > "$out/tests_cuda.txt"; tail -3 "$out/tests_cuda.txt"
-section encode-bench
-timeout "${T_ENC:-150}" python3 -m benchmarks.bench_encode --out "$out" --cpu-max-res 256 --name encode 2>&1 | grep -E "R=|wrote" | tail -20
-section decode-bench
-timeout "${T_DEC:-100}" python3 -m benchmarks.bench_decode --devices cpu cuda --out "$out" 2>&1 | tail -25
-section profile
-timeout "${T_PROF:-40}" python3 -m benchmarks.profile_codec --res 1024 --out "$out" 2>&1 | tail -40
-section preprocess
-timeout "${T_PRE:-40}" python3 -m bdf_warp.cli preprocess .devshared/meshes bdf_warp/assets -o /tmp/pp --res 512 \
-  --device cuda --no-progress 2>&1 | tail -8 | tee "$out/preprocess_cuda.txt"
-cp /tmp/pp/summary.json "$out/preprocess_cuda_summary.json" 2>/dev/null
+for s in $sections; do
+  section "$s"
+  case $s in
+    tests)
+      timeout "${T_TESTS:-200}" python3 -m pytest -p no:cacheprovider -q -k cuda \
+        tests/test_encode.py tests/test_encode_vs_naive.py tests/test_decode_*.py tests/test_data.py \
+        tests/test_preprocess.py 2>&1 | tail -40 > "$out/tests_cuda.txt"; tail -4 "$out/tests_cuda.txt" ;;
+    encode)
+      timeout "${T_ENCODE:-150}" python3 -m benchmarks.bench_encode --out "$out" --cpu-max-res 256 --name encode 2>&1 \
+        | grep -E "R=|wrote" | tail -24 ;;
+    decode)
+      timeout "${T_DECODE:-200}" python3 -m benchmarks.bench_decode --devices cuda --out "$out" \
+        --meshes fox c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
+    sssp)
+      timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
+    capacity)
+      timeout "${T_CAPACITY:-150}" python3 -m benchmarks.bench_capacity --out "$out" 2>&1 | tail -12 ;;
+    suite)
+      timeout "${T_SUITE:-200}" python3 -m benchmarks --devices cuda --sections sweeps train --out "$out" 2>&1 \
+        | grep -E "sweep|train|slope|finished" | tail -30 ;;
+    profile)
+      timeout "${T_PROFILE:-60}" python3 -m benchmarks.profile_codec --res 1024 --out "$out" 2>&1 | tail -40 ;;
+    preprocess)
+      timeout "${T_PREPROCESS:-120}" python3 -m bdf_warp.cli preprocess "$BDF_WARP_SHARED/meshes" bdf_warp/assets -o /tmp/pp \
+        --res 512 --device cuda --no-progress 2>&1 | tail -8 | tee "$out/preprocess_cuda.txt"
+      cp /tmp/pp/summary.json "$out/preprocess_cuda_summary.json" 2>/dev/null ;;
+    *) echo "unknown section $s" ;;
+  esac
+done
 section done
