@@ -35,6 +35,7 @@ BYTES_PER_CROSSING = 300
 BYTES_PER_FACE = 96
 BYTES_PER_VERTEX = 48
 SPLIT_TIE_VOXELS = 1e-4      # |d02 - d13| below this: no diagonal preference (docs/encoding.md §6)
+SPLIT_QUERY_VOXELS = 1.8     # diagonal midpoints lie in the 2x2x1 voxels of the edge: <= sqrt(3) voxels from its crossing
 
 
 class InsufficientMemoryError(ValueError):
@@ -333,7 +334,7 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
             pref = torch.empty(n_edges, dtype=torch.int32, device=device)
             wp.launch(K_split.split_preference_kernel, n_edges,
                       [wa(quads, wp.vec4i), wa(coords), wa(dual), wp.vec3f(*h32.tolist()), mesh.id,
-                       3.0 * float(h32.max()), SPLIT_TIE_VOXELS * float(h32.max()), wa(pref)])
+                       SPLIT_QUERY_VOXELS * float(h32.max()), SPLIT_TIE_VOXELS * float(h32.max()), wa(pref)])
             nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
             for _ in range(split_rounds):
                 nxt = nvotes.clone()
