@@ -2,7 +2,8 @@
 
 Sections (each also runnable on its own):
   encode  per-stage and total encode, Warp CPU vs CUDA, scan vs BVH (benchmarks/bench_encode.py)
-  decode  per-stage decode, SSSP vs scipy's Dijkstra, delta-stepping schedule (bench_decode.py)
+  decode  per-stage decode, SSSP vs scipy's Dijkstra, delta-stepping schedule, NMS vs torch scatter
+          (bench_decode.py); the SSSP on 1M / 4M-node torus graphs vs scipy (bench_sssp.py)
   sweeps  faces 1k -> 1M at a fixed resolution and resolution 128 -> 2048 at a fixed mesh, with
           the log-log slope of time against surface voxels, peak memory and bytes per voxel
   train   encode + collate of a batch of 8 meshes (meshes per second)
@@ -200,6 +201,9 @@ def main(argv=None):
         if args.quick:
             dargs += ["--res", "48", "--meshes", "flag", "--repeats", "1"]
         bench_decode.main(dargs)
+        from benchmarks import bench_sssp
+        bench_sssp.main(["--devices", *devices, "--out", out_dir]
+                        + (["--nodes", "10000", "--repeats", "1"] if args.quick else []))
     if "sweeps" in args.sections:
         payload["sweeps"] = run_sweeps(devices, args.quick)
         payload["plots"] = plots(payload["sweeps"], out_dir)

@@ -1,5 +1,6 @@
 """Decoder benchmark: per-stage and total decode time, the SSSP against scipy's Dijkstra, and the
-delta-stepping schedule (iterations, relaxations per node) for several bucket widths Δ.
+delta-stepping schedule (iterations, relaxations per node) for several bucket widths Δ, and
+1-hop NMS against the torch scatter_reduce version a user would write (same graph, same seeds).
 
     python -m benchmarks.bench_decode [--devices cpu cuda] [--res 256 512] [--meshes fox c3d_cow.obj]
         [--repeats 3] [--out DIR]
@@ -17,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import warp as wp
 
 import bdf_warp
 from bdf_warp._naive_decode import face_scores, flood_fill_naive, vertex_fscore
 from bdf_warp.decoder import DEFAULTS, _run_stages, decode
+from bdf_warp.kernels import nms as K_nms
 from bdf_warp.kernels import sssp as K_sssp
 
 from .common import MESHES, RESULTS, load_mesh, machine_info, sync, time_call
@@ -71,7 +74,39 @@ def bench_one(name, res, device, repeats):
     scipy_s = time.perf_counter() - t0
     row.update(sssp=deltas, scipy_dijkstra_s=scipy_s,
                sssp_speedup_vs_scipy=scipy_s / deltas[str(math.inf)]["time"]["median_s"])
+    row.update(nms_baseline(st, device, repeats))
     return row
+
+
+def nms_torch_scatter(src: torch.Tensor, col: torch.Tensor, f: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The 1-hop NMS a user would write with torch scatter ops over the edge list (src, col):
+    seeds = nodes above the threshold that beat every neighbour (ties to the smaller node id)."""
+    n = f.shape[0]
+    # order key (f, then smaller id), as the Warp kernels pack it: float bits of max(f, 0) << 32 | ~id
+    ids = torch.arange(n, device=f.device, dtype=torch.int64)
+    key = (f.clamp_min(0).view(torch.int32).long() << 32) | (0xFFFFFFFF - ids)
+    best = key.scatter_reduce(0, src, key[col], reduce="amax", include_self=True)
+    return torch.nonzero((key == best) & (f >= threshold)).flatten()
+
+
+def nms_baseline(st: dict, device: torch.device, repeats: int) -> dict:
+    """1-hop NMS: torch scatter baseline vs the Warp kernel (``find_seeds`` with k = 1), same graph."""
+    gr, nq = st["graph"], st["nq"]
+    thr = DEFAULTS["threshold"]
+    # zero-copy torch views of the Warp arrays (CPU or CUDA); the edge list is built outside the
+    # timing, as the dual graph is outside the Warp kernel's
+    row_ptr = wp.to_torch(gr["row"]).long()
+    col = wp.to_torch(gr["col"])[:gr["ne"]].long()
+    f = wp.to_torch(st["f_nms"])[:nq]
+    src = torch.repeat_interleave(torch.arange(nq, device=f.device), row_ptr[1:] - row_ptr[:-1])
+    t_torch = time_call(lambda: nms_torch_scatter(src, col, f, thr), device, repeats)
+    t_warp = time_call(lambda: K_nms.find_seeds(st["f_nms"], gr["row"], gr["col"], nq, 1, thr), device, repeats)
+    ref = nms_torch_scatter(src, col, f, thr).cpu().numpy()
+    s = K_nms.find_seeds(st["f_nms"], gr["row"], gr["col"], nq, 1, thr)
+    got = np.sort(s["seeds"].numpy()[:s["ns"]])
+    return dict(nms_torch_scatter_s=t_torch["median_s"], nms_warp_1hop_s=t_warp["median_s"],
+                nms_speedup_vs_torch=t_torch["median_s"] / t_warp["median_s"],
+                nms_seeds_equal=bool(np.array_equal(np.sort(ref), got)))
 
 
 def main(argv=None):
@@ -90,13 +125,24 @@ def main(argv=None):
                 rows.append(r)
                 print(f"{name:24s} R={res:5d} {dev:5s} nodes={r['nodes']:8d} decode={r['decode']['median_s']*1e3:9.2f} ms "
                       f"sssp(inf)={r['sssp']['inf']['time']['median_s']*1e3:8.2f} ms scipy={r['scipy_dijkstra_s']*1e3:8.1f} ms "
-                      f"x{r['sssp_speedup_vs_scipy']:.0f} it={r['iterations']} rec={r['recall']:.3f} prec={r['precision']:.3f}",
+                      f"x{r['sssp_speedup_vs_scipy']:.0f} nms torch/warp x{r['nms_speedup_vs_torch']:.1f}"
+                      f"{'' if r['nms_seeds_equal'] else ' (seeds differ!)'} it={r['iterations']} rec={r['recall']:.3f} prec={r['precision']:.3f}",
                       flush=True)
     info = machine_info()
     tag = "cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu"
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"decode_{tag}.json").write_text(json.dumps(dict(machine=info, rows=rows), indent=1))
+    md = ["| mesh | R | device | nodes | seeds | decode ms | SSSP ms | scipy ms | SSSP vs scipy | NMS torch ms | NMS Warp ms "
+          "| NMS vs torch | iterations | relax/node | recall | precision |", "|" + "---|" * 16]
+    for r in rows:
+        md.append(f"| {r['mesh']} | {r['resolution']} | {r['device']} | {r['nodes']} | {r['seeds']} | "
+                  f"{r['decode']['median_s'] * 1e3:.2f} | {r['sssp']['inf']['time']['median_s'] * 1e3:.2f} | "
+                  f"{r['scipy_dijkstra_s'] * 1e3:.0f} | {r['sssp_speedup_vs_scipy']:.0f}x | "
+                  f"{r['nms_torch_scatter_s'] * 1e3:.2f} | {r['nms_warp_1hop_s'] * 1e3:.2f} | "
+                  f"{r['nms_speedup_vs_torch']:.1f}x | {r['iterations']} | {r['relaxations_per_node']:.2f} | "
+                  f"{r['recall']:.3f} | {r['precision']:.3f} |")
+    (out / f"decode_{tag}.md").write_text("\n".join(md) + "\n")
 
 
 if __name__ == "__main__":

@@ -16,3 +16,11 @@ def test_benchmark_suite_quick(tmp_path):
     suite = json.loads((tmp_path / "suite.json").read_text())
     assert suite["sweeps"]["faces"] and suite["sweeps"]["resolution"] and suite["train_view"]
     assert (tmp_path / "suite_encode.json").exists() and (tmp_path / "suite.md").exists()
+    # the baselines ran on the same inputs and agree with the Warp kernels
+    decode = json.loads((tmp_path / "decode_cpu.json").read_text())
+    assert all(r["nms_seeds_equal"] for r in decode["rows"])
+    sssp = json.loads((tmp_path / "sssp_cpu.json").read_text())
+    for r in sssp["rows"]:
+        assert r["devices"]["cpu"]["max_rel_dist_err"] < 1e-5
+        if r["mode"] == "uniform":       # random weights: no exact ties
+            assert r["devices"]["cpu"]["owners_equal_frac"] == 1.0
