@@ -9,6 +9,7 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
 from bdf_warp.io import MESH_SUFFIXES
 OUT_MESH_SUFFIXES = (".obj", ".ply", ".glb", ".stl", ".off")
@@ -183,6 +184,21 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_bench(bench_args: list[str]) -> int:
+    """Forward to the benchmark suite (``python -m benchmarks``), which lives in a source checkout."""
+    root = Path(__file__).resolve().parents[1]
+    for base in (Path.cwd(), root):
+        if (base / "benchmarks" / "__main__.py").exists():
+            sys.path.insert(0, str(base))
+            break
+    else:
+        raise UsageError("the benchmark suite lives in the repository's benchmarks/ folder: run "
+                         "`bdf-warp bench` from a source checkout (or `python -m benchmarks` there)")
+    from benchmarks.__main__ import main as bench_main
+    bench_main(bench_args)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bdf-warp", description="Barycentric Dominance Field mesh codec (NVIDIA Warp).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -227,14 +243,19 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--res", type=int, default=256, help="resolution when the input is a mesh")
     rd.add_argument("--device", default="auto")
     rd.set_defaults(func=cmd_render)
+    # listed for --help; main() forwards "bench ..." to the suite's own parser before parsing
+    sub.add_parser("bench", help="the benchmark suite (source checkout): bdf-warp bench [--quick] [--out DIR] ...")
     from . import preprocess; preprocess.add_cli(sub)
     return p
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        if argv[:1] == ["bench"]:
+            return cmd_bench(argv[1:])
+        args = parser.parse_args(argv)
         return args.func(args)
     except UsageError as e:
         print(f"bdf-warp: error: {e}", file=sys.stderr)

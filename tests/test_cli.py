@@ -88,3 +88,9 @@ def test_help_on_every_command(capsys):
         with pytest.raises(SystemExit) as e:
             cli.main([cmd, "--help"])
         assert e.value.code == 0
+
+
+def test_bench_forwards_to_the_suite(tmp_path):
+    assert cli.main(["bench", "--quick", "--sections", "train", "--devices", "cpu", "--out", str(tmp_path)]) == 0
+    suite = json.loads((tmp_path / "suite.json").read_text())
+    assert suite["quick"] and suite["train_view"][0]["meshes_per_s"] > 0
