@@ -75,6 +75,18 @@ def attempt(name: str, v, f, R: int, dev: torch.device) -> dict:
     return row
 
 
+def write_tables(rows: list, out: str, tag: str) -> list[str]:
+    md = ["| mesh | faces | R | estimate GiB | free GiB | status | encode ms | decode ms | voxels | peak GiB (torch / Warp pool) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['mesh']} | {r['faces']} | {r['resolution']} | {r['estimate_bytes'] / 2**30:.2f} | "
+                  f"{r['free_bytes'] / 2**30:.1f} | {r['status']} | {r.get('encode_s', 0) * 1e3:.0f} | "
+                  f"{r.get('decode_s', 0) * 1e3:.0f} | {r.get('voxels', '-')} | "
+                  f"{r.get('peak_torch_bytes', 0) / 2**30:.2f} / {r.get('peak_warp_mempool_bytes', 0) / 2**30:.2f} |")
+    write_results(f"capacity_{tag}", dict(machine=machine_info(), rows=rows), "\n".join(md) + "\n", out)
+    return md
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -84,26 +96,20 @@ def main(argv=None):
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     dev = torch.device(a.device)
+    from bdf_warp import assets
     path = MESHES / "c3d_stanford-bunny.obj"
     if path.exists():
         name, (v, f) = "bunny", load_mesh(path)
     else:
         name, (v, f) = "fox", load_mesh(assets.path("fox"))
-    from bdf_warp import assets
     fv, ff = load_mesh(assets.path("flag"))
     attempt("warm-up", fv, ff, 64, dev)   # compile every kernel before anything is timed
-    rows = [attempt(name, v, f, R, dev) for R in a.res]
-    for s in a.subdiv:
-        sv, sf = sphere(s)
-        rows.append(attempt(f"icosphere{s}", sv, sf, a.face_res, dev))
-    md = ["| mesh | faces | R | estimate GiB | free GiB | status | encode ms | decode ms | voxels | peak GiB (torch / Warp pool) |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        md.append(f"| {r['mesh']} | {r['faces']} | {r['resolution']} | {r['estimate_bytes'] / 2**30:.2f} | "
-                  f"{r['free_bytes'] / 2**30:.1f} | {r['status']} | {r.get('encode_s', 0) * 1e3:.0f} | "
-                  f"{r.get('decode_s', 0) * 1e3:.0f} | {r.get('voxels', '-')} | "
-                  f"{r.get('peak_torch_bytes', 0) / 2**30:.2f} / {r.get('peak_warp_mempool_bytes', 0) / 2**30:.2f} |")
-    write_results(f"capacity_{dev.type}", dict(machine=machine_info(), rows=rows), "\n".join(md) + "\n", a.out)
+    rows = []
+    cases = [(name, lambda: (v, f), R) for R in a.res]
+    cases += [(f"icosphere{s}", (lambda s=s: sphere(s)), a.face_res) for s in a.subdiv]
+    for case, make, R in cases:
+        rows.append(attempt(case, *make(), R, dev))
+        md = write_tables(rows, a.out, dev.type)       # after every case: a timeout keeps what ran
     print("\n".join(md))
 
 

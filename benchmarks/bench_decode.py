@@ -109,30 +109,10 @@ def nms_baseline(st: dict, device: torch.device, repeats: int) -> dict:
                 nms_seeds_equal=bool(np.array_equal(np.sort(ref), got)))
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-    ap.add_argument("--res", nargs="+", type=int, default=[256, 512])
-    ap.add_argument("--meshes", nargs="+", default=["fox"])
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default=str(RESULTS))
-    a = ap.parse_args(argv)
-    rows = []
-    for name in a.meshes:
-        for res in a.res:
-            for dev in a.devices:
-                r = bench_one(name, res, torch.device(dev), a.repeats)
-                rows.append(r)
-                print(f"{name:24s} R={res:5d} {dev:5s} nodes={r['nodes']:8d} decode={r['decode']['median_s']*1e3:9.2f} ms "
-                      f"sssp(inf)={r['sssp']['inf']['time']['median_s']*1e3:8.2f} ms scipy={r['scipy_dijkstra_s']*1e3:8.1f} ms "
-                      f"x{r['sssp_speedup_vs_scipy']:.0f} nms torch/warp x{r['nms_speedup_vs_torch']:.1f}"
-                      f"{'' if r['nms_seeds_equal'] else ' (seeds differ!)'} it={r['iterations']} rec={r['recall']:.3f} prec={r['precision']:.3f}",
-                      flush=True)
-    info = machine_info()
-    tag = "cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu"
-    out = Path(a.out)
+def write_tables(rows: list, out: Path, tag: str) -> None:
+    """decode_<tag>.json (machine + rows) and decode_<tag>.md."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"decode_{tag}.json").write_text(json.dumps(dict(machine=info, rows=rows), indent=1))
+    (out / f"decode_{tag}.json").write_text(json.dumps(dict(machine=machine_info(), rows=rows), indent=1))
     md = ["| mesh | R | device | nodes | seeds | decode ms | SSSP ms | scipy ms | SSSP vs scipy | NMS torch ms | NMS Warp ms "
           "| NMS vs torch | iterations | relax/node | recall | precision |", "|" + "---|" * 16]
     for r in rows:
@@ -143,6 +123,33 @@ def main(argv=None):
                   f"{r['nms_speedup_vs_torch']:.1f}x | {r['iterations']} | {r['relaxations_per_node']:.2f} | "
                   f"{r['recall']:.3f} | {r['precision']:.3f} |")
     (out / f"decode_{tag}.md").write_text("\n".join(md) + "\n")
+
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    ap.add_argument("--res", nargs="+", type=int, default=[256, 512])
+    ap.add_argument("--meshes", nargs="+", default=["fox"])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--cpu-max-res", type=int, default=None, help="skip Warp-CPU runs above this resolution")
+    a = ap.parse_args(argv)
+    rows = []
+    tag = "cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu"
+    for name in a.meshes:
+        for res in a.res:
+            for dev in a.devices:
+                if dev == "cpu" and a.cpu_max_res is not None and res > a.cpu_max_res:
+                    continue
+                r = bench_one(name, res, torch.device(dev), a.repeats)
+                rows.append(r)
+                print(f"{name:24s} R={res:5d} {dev:5s} nodes={r['nodes']:8d} decode={r['decode']['median_s']*1e3:9.2f} ms "
+                      f"sssp(inf)={r['sssp']['inf']['time']['median_s']*1e3:8.2f} ms scipy={r['scipy_dijkstra_s']*1e3:8.1f} ms "
+                      f"x{r['sssp_speedup_vs_scipy']:.0f} nms torch/warp x{r['nms_speedup_vs_torch']:.1f}"
+                      f"{'' if r['nms_seeds_equal'] else ' (seeds differ!)'} it={r['iterations']} rec={r['recall']:.3f} prec={r['precision']:.3f}",
+                      flush=True)
+                write_tables(rows, Path(a.out), tag)     # after every row: a timeout keeps what ran
 
 
 if __name__ == "__main__":

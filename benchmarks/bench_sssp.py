@@ -92,6 +92,18 @@ def bench(n_target: int, mode: str, devices, repeats: int) -> dict:
     return out
 
 
+def write_tables(rows: list, out: str, tag: str) -> list[str]:
+    md = ["| graph | nodes | seeds | device | Warp ms | scipy ms | speedup | iterations | relax/node | owners = scipy |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for d, x in r["devices"].items():
+            md.append(f"| torus {r['mode']} | {r['nodes']} | {r['seeds']} | {d} | {x['time']['median_s'] * 1e3:.2f} | "
+                      f"{r['scipy_dijkstra_s'] * 1e3:.0f} | {x['speedup_vs_scipy']:.0f}x | {x['iterations']} | "
+                      f"{x['relaxations_per_node']:.2f} | {100 * x['owners_equal_frac']:.3f}% |")
+    write_results(f"sssp_{tag}", dict(machine=machine_info(), rows=rows), "\n".join(md) + "\n", out)
+    return md
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nodes", nargs="+", type=int, default=[1_000_000, 4_000_000])
@@ -100,16 +112,12 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
-    rows = [bench(n, m, a.devices, a.repeats) for n in a.nodes for m in a.modes]
     tag = "cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu"
-    md = ["| graph | nodes | seeds | device | Warp ms | scipy ms | speedup | iterations | relax/node | owners = scipy |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        for d, x in r["devices"].items():
-            md.append(f"| torus {r['mode']} | {r['nodes']} | {r['seeds']} | {d} | {x['time']['median_s'] * 1e3:.2f} | "
-                      f"{r['scipy_dijkstra_s'] * 1e3:.0f} | {x['speedup_vs_scipy']:.0f}x | {x['iterations']} | "
-                      f"{x['relaxations_per_node']:.2f} | {100 * x['owners_equal_frac']:.3f}% |")
-    write_results(f"sssp_{tag}", dict(machine=machine_info(), rows=rows), "\n".join(md) + "\n", a.out)
+    rows = []
+    for n in a.nodes:
+        for m in a.modes:
+            rows.append(bench(n, m, a.devices, a.repeats))
+            md = write_tables(rows, a.out, tag)      # after every row: a timeout keeps what ran
     print("\n".join(md))
 
 

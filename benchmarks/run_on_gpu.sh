@@ -24,8 +24,9 @@ for s in $sections; do
       timeout "${T_ENCODE:-150}" python3 -m benchmarks.bench_encode --out "$out" --cpu-max-res 256 --name encode 2>&1 \
         | grep -E "R=|wrote" | tail -24 ;;
     decode)
-      timeout "${T_DECODE:-200}" python3 -m benchmarks.bench_decode --devices cuda --out "$out" \
-        --meshes fox c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
+      timeout "${T_DECODE:-200}" python3 -m benchmarks.bench_decode --out "$out" \
+        --meshes quat_spaceship_Bob.glb bunny10k_textured/bunny10k_textured.obj c3d_nefertiti.obj \
+        --res 256 512 1024 --devices cpu cuda --cpu-max-res 256 2>&1 | tail -12 ;;
     sssp)
       timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
     capacity)
