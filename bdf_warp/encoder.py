@@ -319,10 +319,12 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
                            n_seg, wa(rec_voxel), wa(rec_seg)])
                 # stable sort by voxel: each voxel's boundary records in segment order (-1 first)
                 K_hash.sort_pairs(wa(rec_voxel), wa(rec_seg), n_rec, 32)
+        planes = wp.empty(max(int(faces_w.shape[0]), 1), dtype=wp.vec4d, device=wdev)
+        wp.launch(K_qef.qef_face_planes_kernel, int(faces_w.shape[0]), [points, faces_w, planes])
         dual = torch.empty((n_vox, 3), dtype=torch.float32, device=device)
         wp.launch(K_qef.qef_solve_kernel, n_vox,
                   [voxel_keys, n_vox, R, h, voxel_run, wa(entries), edge_run, wa(order), wa(cr_face),
-                   wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), mesh.id,
+                   wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), planes, mesh.id,
                    wa(rec_voxel), wa(rec_seg), n_rec, wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d),
                    float(face_weight), float(boundary_weight), float(regularization_weight), wa(dual)])
 

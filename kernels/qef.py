@@ -29,6 +29,14 @@ def face_plane(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int3
     return wp.vec4d(n[0], n[1], n[2], -wp.dot(n, v0))
 
 
+@wp.kernel
+def qef_face_planes_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
+                           planes: wp.array(dtype=wp.vec4d)):
+    """planes[f] = face_plane(f), once per face (the solve reads it for every crossing and voxel)."""
+    f = wp.tid()
+    planes[f] = face_plane(points, faces, f)
+
+
 @wp.func
 def outer4(p: wp.vec4d) -> wp.mat44d:
     return wp.outer(p, p)
@@ -291,7 +299,7 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
                      order: wp.array(dtype=wp.int32), cross_face: wp.array(dtype=wp.int32),
                      cross_point: wp.array(dtype=wp.vec3d),
                      points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
-                     degenerate: wp.array(dtype=wp.int32), mesh: wp.uint64,
+                     degenerate: wp.array(dtype=wp.int32), planes: wp.array(dtype=wp.vec4d), mesh: wp.uint64,
                      rec_voxel: wp.array(dtype=wp.int32), rec_seg: wp.array(dtype=wp.int32), n_rec: int,
                      seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d),
                      face_weight: wp.float64, boundary_weight: wp.float64, regularization_weight: wp.float64,
@@ -309,7 +317,7 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
         u = voxel_entries[e] >> 2
         for p in range(run_start[u], run_start[u + 1]):
             cr = order[p]
-            q += outer4(face_plane(points, faces, cross_face[cr]))
+            q += outer4(planes[cross_face[cr]])
             mean += cross_point[cr]
             cnt += wp.float64(1.0)
     lo = wp.vec3d(wp.float64(v[0]) * h[0], wp.float64(v[1]) * h[1], wp.float64(v[2]) * h[2])
@@ -327,7 +335,7 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
                 v1 = to_d(points[faces[f, 1]])
                 v2 = to_d(points[faces[f, 2]])
                 if face_box_overlap(v0, v1, v2, lo, hi):
-                    q += face_weight * outer4(face_plane(points, faces, f))
+                    q += face_weight * outer4(planes[f])
     # boundary term: sorted (voxel, segment) records
     if n_rec > 0:
         r = lower_bound32(rec_voxel, n_rec, vi)
