@@ -105,10 +105,12 @@ def main(argv=None):
     fv, ff = load_mesh(assets.path("flag"))
     attempt("warm-up", fv, ff, 64, dev)   # compile every kernel before anything is timed
     rows = []
-    cases = [(name, lambda: (v, f), R) for R in a.res]
-    cases += [(f"icosphere{s}", (lambda s=s: sphere(s)), a.face_res) for s in a.subdiv]
-    for case, make, R in cases:
-        rows.append(attempt(case, *make(), R, dev))
+    cases = [(name, v, f, R) for R in a.res] + [(f"icosphere{s}", *sphere(s), a.face_res) for s in a.subdiv]
+    # smallest estimate first, so a timeout cuts off only the largest cases
+    cases.sort(key=lambda c: bdf_warp.estimate_encode_bytes(torch.from_numpy(c[1]), torch.from_numpy(c[2]),
+                                                            c[3], 1.0 / c[3]))
+    for case, cv, cf, R in cases:
+        rows.append(attempt(case, cv, cf, R, dev))
         md = write_tables(rows, a.out, dev.type)       # after every case: a timeout keeps what ran
     print("\n".join(md))
 
