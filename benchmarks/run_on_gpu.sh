@@ -21,7 +21,7 @@ for s in $sections; do
         tests/test_encode.py tests/test_encode_vs_naive.py tests/test_decode_*.py tests/test_data.py \
         tests/test_preprocess.py 2>&1 | tail -40 > "$out/tests_cuda.txt"; tail -4 "$out/tests_cuda.txt" ;;
     encode)
-      timeout "${T_ENCODE:-150}" python3 -m benchmarks.bench_encode --out "$out" --cpu-max-res 256 --name encode 2>&1 \
+      timeout "${T_ENCODE:-150}" python3 -m benchmarks.bench_encode --out "$out" --cpu-max-res 256 --no-bvh --name encode 2>&1 \
         | grep -E "R=|wrote" | tail -24 ;;
     decode)
       timeout "${T_DECODE:-200}" python3 -m benchmarks.bench_decode --out "$out" \
