@@ -75,19 +75,25 @@ DEFAULTS = dict(
     threshold=0.6,
     alpha=100.0,
     delta=math.inf,
-    placement="fit",
+    placement="regress",
     fit_iterations=3,
     fit_radius=1.0,
+    fit_noise_radius=3.0,
     nonmanifold="match",
     nms_smooth=0,
     persistence=0.25,
-    protect=1.0,
+    protect="auto",
     nms_climb=2,
     flood_smooth=0,
     keep_isolated=False,
     use_graph=True,
     max_iterations=None,
 )
+
+
+# Share of node BDF values outside [1/3, 1] above which a field counts as noisy (report["noisy"]):
+# 0 on every ground-truth grid measured, 0.1-3 % with Gaussian noise of sigma 0.01-0.05.
+NOISY_SHARE = 1e-4
 
 
 def _check_grid(grid) -> None:
@@ -190,9 +196,14 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   reach without descending more than this (0 = plain k-hop NMS). True vertices are
                   ~0.5 deep (the edge saddle is 1/2); sampling creases and noise make shallow ones.
                   Larger merges more noise but also vertices a couple of voxels apart.
-              protect (float, 1.0): peaks with BDF >= protect never merge (the encoder writes
-                  exactly 1.0 on every matched vertex). Use math.inf for a model's output whose
-                  values are clamped to 1 or noisy around it.
+              protect ("auto" | float, "auto"): peaks with BDF >= protect never merge (the encoder
+                  writes exactly 1.0 on every matched vertex, so vertices a couple of voxels apart
+                  survive). "auto" = 1.0 on a clean field and math.inf (no protection) on a noisy
+                  one (``report["noisy"]``: more than NOISY_SHARE of the node values lie outside
+                  [1/3, 1], which a ground-truth field never does): with noise, every node near a
+                  vertex whose value lands above 1 would be protected and become a seed (measured:
+                  3221 seeds for 146 vertices on as_sphereWithHole at sigma 0.05). The price on
+                  noisy fields is that vertices closer than ~2 voxels may merge.
               threshold (float, 0.6): minimum BDF of a seed. Higher drops weak (noisy) peaks, lower
                   keeps vertices whose peak value is degraded.
               nms_hops (int, 1): with persistence == 0, a seed must beat every node within k hops.
@@ -218,11 +229,22 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   (a perfect matching) instead of all pairs: fewer fronts leak across sheets
                   (precision) at a small recall cost on thin parts.
             Placement
-              placement ("fit" | "crossing" | "center", "fit"): "center" = the seed quad's centre;
-                  "crossing" = the estimated crossing point of the seed's edge; "fit" = least squares
-                  on the BDF samples of the vertex's region and its decoded faces (kernels/nms.py),
-                  ``fit_iterations`` (3) Jacobi rounds, reset to the crossing when it moves more than
-                  ``fit_radius`` (1.0) voxels.
+              placement ("regress" | "fit" | "crossing" | "center", "regress"): "center" = the seed
+                  quad's centre; "crossing" = the estimated crossing point of the seed's edge;
+                  "fit" = least squares on m . x_s = m . p_a + m . (p - p_a) / f over the BDF samples
+                  of the vertex's region and its decoded faces (kernels/nms.py); "regress" =
+                  per face, ordinary least squares of f on the in-plane position of the samples in
+                  the vertex's corner region (f = w_s there, linear), the vertex = where the level
+                  lines f = 1 of its faces meet, on the faces' planes (from the DC normals). Both are
+                  exact on clean fields; "regress" does not divide by a noisy f, needs no
+                  neighbour positions, and drops faces whose samples fit much worse than the
+                  others (wrong faces), so it stays sub-voxel under noise (as_sphereWithHole at
+                  sigma 0.05: median 0.08 voxel against 2.3 for "fit"). ``fit_iterations`` (3)
+                  rounds; a vertex is reset to its seed's crossing when the solution moves more
+                  than ``fit_radius`` (1.0) voxels from it, or, on a noisy field, more than
+                  ``fit_noise_radius`` (3.0) times noise / slope (the seed's own expected error,
+                  noise and slope from the fit) when that is larger. Larger radii let wrong fits
+                  through; smaller ones keep noisy seeds where they are.
               keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
 
     Returns:
@@ -231,7 +253,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
-        isolated_seeds, boundary_edges, nonmanifold_edges, holes) and ``times`` (s per stage).
+        isolated_seeds, boundary_edges, nonmanifold_edges, holes, out_of_range (share of node BDF
+        values outside [1/3, 1]), noisy (0/1, see ``protect``)) and ``times`` (s per stage).
 
     Raises:
         TypeError: not a BDFGrid, or an unknown option.
@@ -244,14 +267,18 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     k = opt["nms_hops"]
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise ValueError(f"nms_hops must be an int >= 1, got {k!r}")
-    if not isinstance(opt["protect"], (int, float)) or opt["protect"] != opt["protect"]:
-        raise ValueError(f"protect must be a number (math.inf: no protection), got {opt['protect']!r}")
+    pr = opt["protect"]
+    if pr != "auto" and (not isinstance(pr, (int, float)) or isinstance(pr, bool) or pr != pr):
+        raise ValueError(f"protect must be 'auto' or a number (math.inf: no protection), got {pr!r}")
     for name in ("threshold", "alpha", "persistence"):
         if not isinstance(opt[name], (int, float)) or not math.isfinite(opt[name]):
             raise ValueError(f"{name} must be a finite number, got {opt[name]!r}")
     fr = opt["fit_radius"]
     if not isinstance(fr, (int, float)) or not math.isfinite(fr) or fr <= 0:
         raise ValueError(f"fit_radius must be a finite number > 0 (voxels), got {fr!r}")
+    fnr = opt["fit_noise_radius"]
+    if not isinstance(fnr, (int, float)) or isinstance(fnr, bool) or not math.isfinite(fnr) or fnr < 0:
+        raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
     if opt["persistence"] < 0:
         raise ValueError(f"persistence must be >= 0, got {opt['persistence']!r}")
     for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb"):
@@ -299,7 +326,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, unreached=0,
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
-                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0)
+                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -329,12 +356,21 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
 
         t0 = time.perf_counter()
         f = q["quad_bdf"]
+        # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
+        # noise (a model's output) puts values outside it. The share outside decides "auto".
+        fq = wp.to_torch(f)[:nq]
+        out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
+        noisy = out_of_range > NOISY_SHARE
+        report.update(out_of_range=out_of_range, noisy=int(noisy))
+        protect = opt["protect"]
+        if protect == "auto":
+            protect = math.inf if noisy else 1.0
         f_nms = K_nms.smooth(f, g["row"], g["col"], nq, opt["nms_smooth"])
         f_flood = K_nms.smooth(f, g["row"], g["col"], nq, opt["flood_smooth"])
         out.update(f_nms=f_nms, f_flood=f_flood)
         if opt["persistence"] > 0:
             s = K_nms.persistent_seeds(f_nms, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
-                                       protect=opt["protect"])
+                                       protect=protect)
             report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
         else:
             s = K_nms.find_seeds(f_nms, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f,
@@ -368,10 +404,12 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         times["faces"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        if opt["placement"] == "fit":
+        if opt["placement"] in ("fit", "regress"):
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
-                                       radius_voxels=opt["fit_radius"])
+                                       radius_voxels=opt["fit_radius"], mode=opt["placement"],
+                                       normal=q["normal"],
+                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0)
         elif opt["placement"] == "crossing":
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=0)
@@ -388,4 +426,4 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     return out
 
 
-PLACEMENTS = {"center", "crossing", "fit"}
+PLACEMENTS = {"center", "crossing", "fit", "regress"}

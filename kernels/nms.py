@@ -404,6 +404,188 @@ def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.ve
     if wp.length(xn - anchor[s]) > radius:
         xn = anchor[s]
     x_out[s] = xn
+@wp.func
+def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                     p: wp.vec3) -> wp.vec3:
+    """Barycentrics (w_s, w_a, w_b) of p projected on face t, s first."""
+    a = tris[t, 0]
+    b = tris[t, 1]
+    if a == s:
+        a = tris[t, 2]
+    elif b == s:
+        b = tris[t, 2]
+    v = x_in[s]
+    pa = x_in[a]
+    pb = x_in[b]
+    n = wp.cross(pa - v, pb - v)
+    nl = wp.length(n)
+    if nl < 1.0e-20:
+        return wp.vec3(0.0, 1.0, 1.0)
+    n = n / nl
+    q = p - n * wp.dot(p - v, n)
+    wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
+    wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
+    return wp.vec3(wv, wa_, 1.0 - wv - wa_)
+
+
+@wp.kernel
+def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=wp.int32),
+                           node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
+                           fcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
+                           min_bary: wp.float32, face_of: wp.array(dtype=wp.int32)):
+    """face_of[u] = the face of u's owner that contains sample u best (largest smallest
+    barycentric), -1 when none reaches ``min_bary``."""
+    u = wp.tid()
+    face_of[u] = -1
+    s = owner[u]
+    if s < 0:
+        return
+    p = node_pos[u]
+    best = float(-1.0e9)
+    bt = int(-1)
+    for j in range(frow[s], frow[s + 1]):
+        c = nms_fan_constraint(x_in, tris, fcol[j], s, p)
+        if c[4] > best:
+            best = c[4]
+            bt = fcol[j]
+    if best >= min_bary and bt >= 0:
+        # keep only samples geometrically in the corner region of s (w_s the largest
+        # barycentric), where the BDF is w_s: ragged flood-fill owners (noise) do not leak
+        # the neighbours' values into the regression, and no threshold on f biases it
+        w = nms_barycentrics(x_in, tris, bt, s, p)
+        if w[0] >= w[1] and w[0] >= w[2]:
+            face_of[u] = bt
+
+
+vec12 = wp.types.vector(length=12, dtype=wp.float32)
+
+
+@wp.func
+def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                 node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                 nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
+                 tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
+                 node_normal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, s: int,
+                 t: int) -> vec12:
+    """Regression of the BDF over the samples of vertex s in face t (offsets from x_s):
+    (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
+    variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
+    face plane, ``n . d = plane offset``."""
+    out = vec12()
+    x0 = x_in[s]
+    a = tris[t, 0]
+    c = tris[t, 1]
+    if a == s:
+        a = tris[t, 2]
+    elif c == s:
+        c = tris[t, 2]
+    n = wp.cross(x_in[a] - x0, x_in[c] - x0)
+    nl = wp.length(n)
+    el = wp.length(x_in[a] - x0)
+    if nl < 1.0e-20 or el < 1.0e-20:
+        return out
+    n = n / nl
+    e1 = (x_in[a] - x0) / el
+    e2 = wp.cross(n, e1)
+    # least squares f ~ g1 (d . e1) + g2 (d . e2) + g0: in the corner region of s the BDF is w_s,
+    # linear in the face plane, and the noise is in f only, so ordinary least squares is
+    # unbiased (the "fit" rule divides by a noisy f instead)
+    M = wp.mat33(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    r = wp.vec3(0.0, 0.0, 0.0)
+    ff = float(0.0)
+    nsum = wp.vec3(0.0, 0.0, 0.0)
+    psum = wp.vec3(0.0, 0.0, 0.0)
+    cnt = int(0)
+    for i in range(nrow[s], nrow[s + 1]):
+        u = ncol[i]
+        if u == seeds[s] or face_of[u] != t or f[u] < min_f:
+            continue
+        d = node_pos[u] - x0
+        z = wp.vec3(wp.dot(d, e1), wp.dot(d, e2), 1.0)
+        M = M + wp.outer(z, z)
+        r = r + f[u] * z
+        ff += f[u] * f[u]
+        nu = node_normal[u]
+        if wp.dot(nu, n) < 0.0:
+            nu = -nu
+        nsum = nsum + nu
+        psum = psum + d
+        cnt += 1
+    if cnt < min_samples:
+        return out
+    if wp.abs(wp.determinant(M)) < 1.0e-30:
+        return out
+    Mi = wp.inverse(M)
+    sol = Mi * r
+    g = sol[0] * e1 + sol[1] * e2
+    gl = wp.length(g)
+    nsl = wp.length(nsum)
+    if gl < 1.0e-12 or Mi[2, 2] <= 0.0 or nsl <= 0.0:
+        return out
+    m = g / gl
+    # residual variance (the field's noise plus any misfit), floored so exact fields stay finite
+    var = wp.max((ff - wp.dot(sol, r)) / wp.float32(wp.max(cnt - 3, 1)), 1.0e-6)
+    pn = nsum / nsl
+    out = vec12(m[0], m[1], m[2], (1.0 - sol[2]) / gl, gl * gl / (Mi[2, 2] * var),
+                pn[0], pn[1], pn[2], wp.dot(pn, psum / wp.float32(cnt)), wp.float32(cnt), var, gl)
+    return out
+
+
+@wp.kernel
+def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
+                       anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                       node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                       nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
+                       frow: wp.array(dtype=wp.int32), fcol: wp.array(dtype=wp.int32),
+                       tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
+                       node_normal: wp.array(dtype=wp.vec3), plane_sigma: wp.float32,
+                       min_f: wp.float32, min_samples: int, outlier: wp.float32, reg: wp.float32,
+                       radius: wp.float32, noise_radius: wp.float32):
+    """One round of the regression placement of vertex s (see place_vertices, mode "regress")."""
+    s = wp.tid()
+    x0 = x_in[s]
+    # pass 1: the smallest residual variance over the faces of s ~ the field's noise
+    vmin = float(1.0e30)
+    for j in range(frow[s], frow[s + 1]):
+        c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
+                         s, fcol[j])
+        if c[11] > 0.0:
+            vmin = wp.min(vmin, c[10])
+    A = wp.mat33(reg, 0.0, 0.0, 0.0, reg, 0.0, 0.0, 0.0, reg)
+    b = wp.vec3(0.0, 0.0, 0.0)
+    used = int(0)
+    slope = float(0.0)
+    for j in range(frow[s], frow[s + 1]):
+        c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
+                         s, fcol[j])
+        # a face whose samples do not follow one linear BDF (a wrong face, samples of another
+        # sheet) fits much worse than the noise: leave it out
+        if c[11] <= 0.0 or c[10] > outlier * vmin + 1.0e-5:
+            continue
+        m = wp.vec3(c[0], c[1], c[2])
+        A = A + c[4] * wp.outer(m, m)
+        b = b + c[4] * m * c[3]
+        # the plane, which the crossings pin down far better than the noisy level line pins m:
+        # without it the normal direction is ill-conditioned where the faces of s are nearly
+        # coplanar (normal = mean DC normal of the samples)
+        pn = wp.vec3(c[5], c[6], c[7])
+        wpl = c[9] / (plane_sigma * plane_sigma)
+        A = A + wpl * wp.outer(pn, pn)
+        b = b + wpl * pn * c[8]
+        slope += c[11]
+        used += 1
+    xn = x0
+    rad = radius
+    if used >= 2:
+        xn = x0 + wp.inverse(A) * b
+        # on a noisy field the seed (the anchor) itself is off by about noise / slope: a gently
+        # sloped vertex (large faces) may move further than ``radius``
+        rad = wp.max(radius, noise_radius * wp.sqrt(vmin) * wp.float32(used) / slope)
+    if not (wp.length(xn - anchor[s]) <= rad):     # also catches NaN from a singular system
+        xn = anchor[s]
+    x_out[s] = xn
+
+
 def _csr(keys, vals, count: int, n_groups: int):
     """Sort (group << 32 | item) keys and return (row (n_groups+1,), col (count,)) int32."""
     dev = keys.device
@@ -417,8 +599,10 @@ def _csr(keys, vals, count: int, n_groups: int):
 
 
 def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, voxel: float,
-                   iterations: int = 3, min_f: float = 0.7, min_bary: float = -0.3,
-                   radius_voxels: float = 1.0, reg: float = 1e-2) -> wp.array:
+                   iterations: int = 3, min_f: float | None = None, min_bary: float | None = None,
+                   radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
+                   min_samples: int = 6, normal=None, outlier: float = 3.0,
+                   noise_radius: float = 0.0) -> wp.array:
     """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
 
     Inside a face (s, a, b) the BDF of a point p that s dominates is
@@ -444,6 +628,11 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         (S,) vec3 positions.
     """
     dev = crossing.device
+    regress = mode == "regress"
+    if min_f is None:
+        min_f = 0.0 if regress else 0.7
+    if min_bary is None:
+        min_bary = -0.02 if regress else -0.3
     x = wp.empty(max(ns, 1), dtype=wp.vec3, device=dev)
     if ns == 0:
         return x
@@ -460,6 +649,17 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
     frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)
     y = wp.empty_like(x)
+    if regress:
+        face_of = wp.empty(nq, dtype=wp.int32, device=dev)
+        for _ in range(iterations):
+            wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, tris, float(min_bary), face_of],
+                      device=dev)
+            wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
+                                               face_of, normal, float(0.1 * voxel), float(min_f), int(min_samples),
+                                               float(outlier), float(reg), float(radius_voxels * voxel),
+                                               float(noise_radius)], device=dev)
+            x, y = y, x
+        return x
     for _ in range(iterations):
         wp.launch(nms_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
                                           float(min_f), float(min_bary), float(reg),

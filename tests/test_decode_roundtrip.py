@@ -145,3 +145,31 @@ def test_decode_dc_dense_mesh(device):
     assert abs(tm.volume - 0.8 ** 3) < 0.02
     # the split rule: every quad's triangles share the diagonal chosen by the split weights
     assert dc.vertices.dtype == torch.float32 and dc.triangles.dtype == torch.int64
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_noisy_roundtrip_fox(device):
+    """Gaussian noise (sigma 0.05) on the BDF of intersected edges, fox at 512 (seed 0).
+
+    Measured (CPU): defaults recall 0.786 / precision 0.820 / F@1 0.934 (noisy fields: no
+    protection, regression placement); the former defaults (protect=1.0, placement="fit")
+    0.670 / 0.589 / 0.796. Bars a little under the measurement.
+    """
+    v, f = T.load_bundled("fox")
+    v = v.astype(np.float64)
+    lo, hi = v.min(0), v.max(0)
+    v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=512)
+    h = float(g.voxel_size.max())
+    assert decode(g).report["noisy"] == 0          # a ground-truth field is never flagged
+    gen = torch.Generator().manual_seed(0)
+    nz = (torch.randn(g.bdf.shape, generator=gen) * 0.05).to(g.bdf.device)
+    g.bdf = torch.where(g.intersected, g.bdf + nz, g.bdf)
+    scores = {}
+    for key, opts in (("new", {}), ("old", dict(protect=1.0, placement="fit"))):
+        m = decode(g, **opts)
+        assert m.report["noisy"] == 1
+        s = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
+        scores[key] = (s["recall"], s["precision"], vertex_fscore(v, m.vertices.cpu().numpy(), h))
+    assert scores["new"][0] >= 0.75 and scores["new"][1] >= 0.78 and scores["new"][2] >= 0.91, scores
+    assert scores["new"][0] > scores["old"][0] + 0.05, scores

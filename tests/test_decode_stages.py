@@ -123,10 +123,11 @@ def test_fit_placement_beats_quad_centres(device):
     v, f, g = grid_of("fox", 256, device)
     h = float(g.voxel_size.max())
     scores = {}
-    for placement in ("center", "crossing", "fit"):
+    for placement in ("center", "crossing", "fit", "regress"):
         m = decode(g, placement=placement)
         scores[placement] = vertex_fscore(v, m.vertices.cpu().numpy(), 0.5 * h)
     assert scores["fit"] > scores["center"] + 0.03, scores
+    assert scores["regress"] > scores["center"] + 0.03, scores
 
 
 @pytest.mark.parametrize("device", DEVICES)
