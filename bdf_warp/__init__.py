@@ -3,11 +3,11 @@
     grid = bdf_warp.encode(vertices, faces, resolution=512)   # mesh -> sparse BDF grid
     mesh = bdf_warp.decode(grid)                              # grid -> native mesh
 """
-from .decoder import BDFMesh, decode, decode_dc
+from .decoder import BDFMesh, decode, decode_dc, estimate_decode_bytes
 from .encoder import InsufficientMemoryError, crossings, encode, estimate_encode_bytes, normalize
 from .grid import BDFGrid
 
 __version__ = "0.1.0"
 
 __all__ = ["BDFGrid", "BDFMesh", "InsufficientMemoryError", "crossings", "decode", "decode_dc", "encode",
-           "estimate_encode_bytes", "normalize"]
+           "estimate_decode_bytes", "estimate_encode_bytes", "normalize"]

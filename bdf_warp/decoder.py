@@ -150,6 +150,29 @@ def _quads_and_keys(grid, w):
     return keys, q
 
 
+# Peak device bytes per intersected edge (= dual-graph node) of decode(): 176-212 B measured (host
+# RSS high-water, bunny 512/1024^3, Nefertiti 1024^3); twice that, so the check errs on the safe side.
+DECODE_BYTES_PER_EDGE = 420
+DECODE_BYTES_PER_VOXEL = 48
+
+
+def estimate_decode_bytes(grid: BDFGrid) -> int:
+    """Peak bytes ``decode(grid)`` allocates on the grid's device (an upper estimate)."""
+    n_edges = int(grid.intersected.sum()) if len(grid) else 0
+    return n_edges * DECODE_BYTES_PER_EDGE + len(grid) * DECODE_BYTES_PER_VOXEL
+
+
+def _check_memory(grid: BDFGrid) -> None:
+    """Fail before the first allocation rather than out of memory halfway through the stages."""
+    from .encoder import InsufficientMemoryError, available_bytes
+    need = estimate_decode_bytes(grid)
+    have = available_bytes(grid.device)
+    if need > have:
+        raise InsufficientMemoryError(
+            f"decoding {len(grid)} voxels needs about {need / 2**30:.2f} GiB on {grid.device} but only "
+            f"{have / 2**30:.2f} GiB is free; free memory or decode on another device")
+
+
 def decode_dc(grid: BDFGrid) -> BDFMesh:
     """The plain dense Dual Contouring mesh (TRELLIS.2-style output).
 
@@ -259,6 +282,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     Raises:
         TypeError: not a BDFGrid, or an unknown option.
         ValueError: an inconsistent grid (shapes, dtypes, order, non-finite values) or a bad option.
+        InsufficientMemoryError (a ValueError): ``estimate_decode_bytes(grid)`` exceeds the
+            device's free memory (checked before anything is allocated).
     """
     unknown = set(options) - set(DEFAULTS)
     if unknown:
@@ -295,6 +320,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     if opt["placement"] not in PLACEMENTS:
         raise ValueError(f"placement must be one of {sorted(PLACEMENTS)}, got {opt['placement']!r}")
     _check_grid(grid)
+    _check_memory(grid)
     st = _run_stages(grid, opt)
     report, device = st["report"], grid.device
     if "faces" not in st:

@@ -166,3 +166,16 @@ def test_report_counts(device):
     assert r["nodes"] == int(g.intersected.sum()) - r["missing_quads"]
     assert r["faces"] == m.triangles.shape[0] + m.quads.shape[0]
     assert r["relaxations"] > 0 and r["iterations"] > 0
+
+
+def test_memory_estimate_fails_before_allocating(monkeypatch):
+    import bdf_warp.encoder as enc
+    v, f = load_bundled("flag")
+    grid = bdf_warp.encode(v, f, resolution=64)
+    need = bdf_warp.estimate_decode_bytes(grid)
+    assert need >= int(grid.intersected.sum()) * 200        # above the ~200 B/edge measured peak
+    monkeypatch.setattr(enc, "available_bytes", lambda device: need - 1)
+    with pytest.raises(bdf_warp.InsufficientMemoryError, match=r"decoding .* needs about .* GiB"):
+        decode(grid)
+    monkeypatch.setattr(enc, "available_bytes", lambda device: need)
+    assert len(decode(grid).triangles) > 0
