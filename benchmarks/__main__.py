@@ -185,8 +185,17 @@ def main(argv=None):
     ap.add_argument("--devices", nargs="+", default=None)
     ap.add_argument("--sections", nargs="+", default=["encode", "decode", "sweeps", "train"],
                     choices=["encode", "decode", "sweeps", "train"])
+    ap.add_argument("--plots-from", default=None, metavar="SUITE_JSON",
+                    help="only redraw the sweep plots of an earlier suite.json (e.g. one from a GPU machine "
+                         "without matplotlib) into --out")
     args = ap.parse_args(argv)
     out_dir = args.out or str(RESULTS)
+    if args.plots_from:
+        import json
+        os.makedirs(out_dir, exist_ok=True)
+        for path in plots(json.load(open(args.plots_from))["sweeps"], out_dir):
+            print("wrote", path)
+        return
     os.makedirs(out_dir, exist_ok=True)
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     t0 = time.perf_counter()
