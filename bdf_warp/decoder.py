@@ -79,6 +79,8 @@ DEFAULTS = dict(
     fit_iterations=3,
     fit_radius=1.0,
     fit_noise_radius=3.0,
+    anchor_smooth=2,
+    anchor_hops=8,
     nonmanifold="match",
     nms_smooth=0,
     persistence=0.25,
@@ -245,6 +247,15 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   ``fit_noise_radius`` (3.0) times noise / slope (the seed's own expected error,
                   noise and slope from the fit) when that is larger. Larger radii let wrong fits
                   through; smaller ones keep noisy seeds where they are.
+              anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
+                  fit is rejected falls back to the crossing of the node reached by climbing (at
+                  most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
+                  ``anchor_smooth`` times, instead of its raw seed's; 0 = the seed itself. The raw
+                  maximum sits wherever the noise peaks among the nodes within ~2 sigma of 1
+                  (noise / slope voxels off); the smoothed maximum is nearer the cone's apex but
+                  biased on lopsided (small, uneven) faces, so the fit still starts at the seed.
+                  Measured, 6 meshes at sigma 0.05: mean recall 0.655 -> 0.675, F@0.5 unchanged
+                  (starting the fit there too: 0.681 but F@0.5 0.744 -> 0.715).
               keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
 
     Returns:
@@ -281,7 +292,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
     if opt["persistence"] < 0:
         raise ValueError(f"persistence must be >= 0, got {opt['persistence']!r}")
-    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb"):
+    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
     if opt["nonmanifold"] not in ("match", "all"):
@@ -404,15 +415,20 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         times["faces"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
+        start = None
+        if noisy and opt["anchor_smooth"] > 0:
+            f_anchor = K_nms.smooth(f, g["row"], g["col"], nq, opt["anchor_smooth"])
+            start = K_nms.anchor_nodes(g["row"], g["col"], f_anchor, ff["owner"], s["seeds"], ns,
+                                       opt["anchor_hops"])
         if opt["placement"] in ("fit", "regress"):
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
                                        radius_voxels=opt["fit_radius"], mode=opt["placement"],
                                        normal=q["normal"],
-                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0)
+                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start)
         elif opt["placement"] == "crossing":
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
-                                       float(grid.voxel_size.max()), iterations=0)
+                                       float(grid.voxel_size.max()), iterations=0, start=start)
         out["pos"] = pos
         for key in ("junction3", "junction4", "junction5", "open3", "k4"):
             report[key] = fc[key]

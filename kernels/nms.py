@@ -578,10 +578,10 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
     rad = radius
     if used >= 2:
         xn = x0 + wp.inverse(A) * b
-        # on a noisy field the seed (the anchor) itself is off by about noise / slope: a gently
-        # sloped vertex (large faces) may move further than ``radius``
+        # on a noisy field the seed itself is off by about noise / slope: a gently sloped
+        # vertex (large faces) may move further than ``radius``
         rad = wp.max(radius, noise_radius * wp.sqrt(vmin) * wp.float32(used) / slope)
-    if not (wp.length(xn - anchor[s]) <= rad):     # also catches NaN from a singular system
+    if not (wp.length(xn - node_pos[seeds[s]]) <= rad):     # also catches NaN (singular system)
         xn = anchor[s]
     x_out[s] = xn
 
@@ -602,7 +602,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
                    iterations: int = 3, min_f: float | None = None, min_bary: float | None = None,
                    radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
                    min_samples: int = 6, normal=None, outlier: float = 3.0,
-                   noise_radius: float = 0.0) -> wp.array:
+                   noise_radius: float = 0.0, start=None) -> wp.array:
     """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
 
     Inside a face (s, a, b) the BDF of a point p that s dominates is
@@ -615,6 +615,13 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     voxel of the true vertex, by the encoder's peak rule) and is reset there when the solution
     moves more than ``radius_voxels`` away or has fewer than 3 samples.
 
+    ``mode="regress"`` (kernels ``nms_sample_face_kernel`` / ``nms_regress_kernel``) instead fits,
+    per face of s, f ~ g . (p - x_s) + g0 by ordinary least squares over the samples that lie in
+    the face and in the corner region of s (where f = w_s is linear), and puts x_s where the
+    level lines f = 1 of its faces meet, on the faces' planes (mean DC normal of the samples).
+    Faces with a residual variance above ``outlier`` x the vertex's smallest are dropped; on a
+    noisy field the reset radius grows to ``noise_radius`` x noise / slope.
+
     Args:
         seeds: (S,) int32 seed node ids; ns = S.
         crossing: (Q,) vec3 node positions (crossing estimates).
@@ -623,6 +630,9 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         nq: Q.
         tris: (T, 3) int32 faces over seed indices; nt = T.
         voxel: voxel size (world units) for the radius.
+        mode: "fit" or "regress"; normal: (Q,) vec3 DC quad normals (needed by "regress").
+        start: optional (S,) int32 nodes whose crossings replace the reset target (the radius is
+            still measured from the seed's crossing in "regress").
 
     Returns:
         (S,) vec3 positions.
@@ -636,10 +646,14 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     x = wp.empty(max(ns, 1), dtype=wp.vec3, device=dev)
     if ns == 0:
         return x
-    wp.launch(nms_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
+    # the fallback (``anchor``) is the crossing of ``start`` when given (noisy fields: a seed moved
+    # uphill on a smoothed field), else the seed's own; the fit always starts at the seed
+    wp.launch(nms_init_pos_kernel, ns, [seeds if start is None else start, crossing, x], device=dev)
     if iterations <= 0 or nt == 0 or nq == 0:
         return x
     anchor = wp.clone(x)
+    if start is not None:
+        wp.launch(nms_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
     keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
     vals = wp.empty(2 * nq, dtype=wp.int32, device=dev)
     wp.launch(nms_group_keys_kernel, nq, [owner, keys, vals], device=dev)
@@ -674,6 +688,45 @@ def nms_place_kernel(seeds: wp.array(dtype=wp.int32), center: wp.array(dtype=wp.
     """Vertex position = the seed quad's centre."""
     s = wp.tid()
     out[s] = center[seeds[s]]
+
+
+@wp.kernel
+def nms_anchor_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
+                            f: wp.array(dtype=wp.float32), owner: wp.array(dtype=wp.int32),
+                            seeds: wp.array(dtype=wp.int32), hops: int, anchor: wp.array(dtype=wp.int32)):
+    """anchor[s] = the node reached from seed s by steepest ascent on f (at most ``hops`` hops),
+    staying inside the region that s owns."""
+    s = wp.tid()
+    u = seeds[s]
+    for _ in range(hops):
+        best = u
+        bk = nms_pack(f[u], u)
+        for e in range(row[u], row[u + 1]):
+            v = col[e]
+            if owner[v] == s:
+                kv = nms_pack(f[v], v)
+                if kv > bk:
+                    bk = kv
+                    best = v
+        if best == u:
+            break
+        u = best
+    anchor[s] = u
+
+
+def anchor_nodes(row, col, f_smooth, owner, seeds, ns: int, hops: int) -> wp.array:
+    """Seed nodes moved uphill on a smoothed field inside their own regions, (S,) int32.
+
+    Why: on a noisy field the raw maximum near a vertex lies wherever the noise peaks among the
+    nodes whose BDF is within ~2 sigma of 1, i.e. about noise / slope voxels away (several voxels
+    on large faces); the smoothed field's maximum is closer to the apex of the BDF cone. The
+    seeds themselves stay (smoothing before the seed search merges close vertices).
+    """
+    out = wp.empty(max(ns, 1), dtype=wp.int32, device=seeds.device)
+    if ns:
+        wp.launch(nms_anchor_climb_kernel, ns, [row, col, f_smooth, owner, seeds, int(hops), out],
+                  device=seeds.device)
+    return out
 
 
 def seed_centers(seeds, ns: int, center) -> wp.array:

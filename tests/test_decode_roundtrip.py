@@ -151,9 +151,10 @@ def test_decode_dc_dense_mesh(device):
 def test_noisy_roundtrip_fox(device):
     """Gaussian noise (sigma 0.05) on the BDF of intersected edges, fox at 512 (seed 0).
 
-    Measured (CPU): defaults recall 0.786 / precision 0.820 / F@1 0.934 (noisy fields: no
-    protection, regression placement); the former defaults (protect=1.0, placement="fit")
-    0.670 / 0.589 / 0.796. Bars a little under the measurement.
+    Measured (CPU): defaults recall 0.821 / precision 0.858 / F@1 0.949 (noisy fields: no
+    protection, regression placement, smoothed fallback anchors); the former defaults
+    (protect=1.0, placement="fit", anchor_smooth=0) 0.670 / 0.589 / 0.796. Bars a little under
+    the measurement.
     """
     v, f = T.load_bundled("fox")
     v = v.astype(np.float64)
@@ -166,10 +167,10 @@ def test_noisy_roundtrip_fox(device):
     nz = (torch.randn(g.bdf.shape, generator=gen) * 0.05).to(g.bdf.device)
     g.bdf = torch.where(g.intersected, g.bdf + nz, g.bdf)
     scores = {}
-    for key, opts in (("new", {}), ("old", dict(protect=1.0, placement="fit"))):
+    for key, opts in (("new", {}), ("old", dict(protect=1.0, placement="fit", anchor_smooth=0))):
         m = decode(g, **opts)
         assert m.report["noisy"] == 1
         s = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
         scores[key] = (s["recall"], s["precision"], vertex_fscore(v, m.vertices.cpu().numpy(), h))
-    assert scores["new"][0] >= 0.75 and scores["new"][1] >= 0.78 and scores["new"][2] >= 0.91, scores
-    assert scores["new"][0] > scores["old"][0] + 0.05, scores
+    assert scores["new"][0] >= 0.79 and scores["new"][1] >= 0.82 and scores["new"][2] >= 0.93, scores
+    assert scores["new"][0] > scores["old"][0] + 0.1, scores
