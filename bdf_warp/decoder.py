@@ -9,7 +9,7 @@ Pipeline (one Warp module per stage, see ``kernels/``):
                   owners by 64-bit atomic min of (distance bits, seed id);
 5. ``faces``      mesh edges = owner pairs across fronts; faces = 3-cycles (4-cycles without a
                   recovered diagonal) that have a junction of their owners, oriented by the
-                  parity-oriented DC normals.
+                  parity-oriented DC normals; holes of exactly 3 boundary edges are closed.
 """
 from __future__ import annotations
 
@@ -88,6 +88,7 @@ DEFAULTS = dict(
     nms_climb=2,
     flood_smooth=0,
     keep_isolated=False,
+    fill_holes=True,
     use_graph=True,
     max_iterations=None,
 )
@@ -257,6 +258,12 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   Measured, 6 meshes at sigma 0.05: mean recall 0.655 -> 0.675, F@0.5 unchanged
                   (starting the fit there too: 0.681 but F@0.5 0.744 -> 0.715).
               keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
+              fill_holes (bool, True): close every hole bounded by exactly 3 boundary edges that
+                  belong to 3 different faces with a triangle (``report["filled_holes"]``): the
+                  three regions of a small or thin triangle can miss a common junction node
+                  although all its edges were found (clean fields: 60 of 70 such holes on c3d_cow
+                  and 109 of 114 on c3d_cheburashka were original faces). False keeps only
+                  junction-supported faces (a real triangular hole stays open).
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
@@ -264,7 +271,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
-        isolated_seeds, boundary_edges, nonmanifold_edges, holes, out_of_range (share of node BDF
+        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, out_of_range (share of node BDF
         values outside [1/3, 1]), noisy (0/1, see ``protect``)) and ``times`` (s per stage).
 
     Raises:
@@ -295,6 +302,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
+    if not isinstance(opt["fill_holes"], bool):
+        raise ValueError(f"fill_holes must be a bool, got {opt['fill_holes']!r}")
     if opt["nonmanifold"] not in ("match", "all"):
         raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
     mi = opt["max_iterations"]
@@ -337,7 +346,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, unreached=0,
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
-                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0)
+                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
+                  filled_holes=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -410,6 +420,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         report["edges"] = e["ne"]
         fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
                                    pos, nq)
+        if opt["fill_holes"]:
+            fc["tris"], fc["nt"], report["filled_holes"] = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
+                                                                                fc["nquads"], ns)
         out["faces"] = fc
         _sync(device)
         times["faces"] = time.perf_counter() - t0

@@ -598,3 +598,193 @@ def faces_loop_count_kernel(label: wp.array(dtype=wp.int32), count: wp.array(dty
     v = wp.tid()
     if label[v] == v:
         wp.atomic_add(count, 0, 1)
+
+
+@wp.func
+def faces_vertex(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), face: int,
+                 i: int) -> int:
+    """Vertex i of output face ``face`` (triangles first, then quads)."""
+    if face < nt:
+        return tris[face, i]
+    return quads[face - nt, i]
+
+
+@wp.func
+def faces_traverses(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), face: int,
+                    a: int, b: int) -> int:
+    """1 when face ``face`` walks its edge a -> b, 0 when b -> a."""
+    n = 3
+    if face >= nt:
+        n = 4
+    for i in range(n):
+        if faces_vertex(tris, nt, quads, face, i) == a and faces_vertex(tris, nt, quads, face, (i + 1) % n) == b:
+            return 1
+    return 0
+
+
+@wp.kernel
+def faces_boundary_compact_kernel(keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
+                                  run_start: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                                  bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32),
+                                  vkeys: wp.array(dtype=wp.int64), vvals: wp.array(dtype=wp.int32)):
+    """Boundary edges (one face) in key order, their face, and (vertex << 32 | edge) keys of both
+    endpoints for a CSR of boundary edges by vertex."""
+    r = wp.tid()
+    if run_start[r + 1] - run_start[r] != 1:
+        return
+    o = offsets[r]
+    k = keys[run_start[r]]
+    bkeys[o] = k
+    bface[o] = vals[run_start[r]]
+    u = k >> wp.int64(32)
+    v = k & LOW32
+    vkeys[2 * o] = (u << wp.int64(32)) | wp.int64(o)
+    vkeys[2 * o + 1] = (v << wp.int64(32)) | wp.int64(o)
+    vvals[2 * o] = o
+    vvals[2 * o + 1] = o
+
+
+@wp.func
+def faces_hole3(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32), i: int, j: int) -> int:
+    """For boundary edge i = (a, b) and boundary edge j at a: the third vertex c when (a, c) = j
+    and (b, c) are boundary edges closing a 3-edge hole owned by three different faces and i is
+    the smallest of the three keys (one emitter per hole); else -1."""
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    kj = bkeys[j]
+    c = int(kj >> wp.int64(32))
+    if c == a:
+        c = int(kj & LOW32)
+    if c == b or j == i:
+        return -1
+    kbc = faces_pair_key(b, c)
+    m = find_key(bkeys, nb, kbc)
+    if m < 0 or kj < k or kbc < k:
+        return -1
+    if bface[i] == bface[j] or bface[i] == bface[m] or bface[j] == bface[m]:
+        return -1
+    return c
+
+
+@wp.kernel
+def faces_hole3_count_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32),
+                             counts: wp.array(dtype=wp.int32)):
+    """counts[i] = 3-edge holes emitted by boundary edge i."""
+    i = wp.tid()
+    a = int(bkeys[i] >> wp.int64(32))
+    n = int(0)
+    for t in range(vrow[a], vrow[a + 1]):
+        if faces_hole3(bkeys, bface, nb, vrow, vcol, i, vcol[t]) >= 0:
+            n += 1
+    counts[i] = n
+
+
+@wp.kernel
+def faces_hole3_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32),
+                             tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                             offsets: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.int32)):
+    """Write each 3-edge hole as a triangle that walks edge (a, b) against the face beside it."""
+    i = wp.tid()
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    o = offsets[i]
+    for t in range(vrow[a], vrow[a + 1]):
+        c = faces_hole3(bkeys, bface, nb, vrow, vcol, i, vcol[t])
+        if c >= 0:
+            if faces_traverses(tris, nt, quads, bface[i], a, b) == 1:
+                out[nt + o, 0] = b
+                out[nt + o, 1] = a
+            else:
+                out[nt + o, 0] = a
+                out[nt + o, 1] = b
+            out[nt + o, 2] = c
+            o += 1
+
+
+@wp.kernel
+def faces_copy_tris_kernel(src: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.int32)):
+    """dst[t] = src[t]."""
+    t = wp.tid()
+    for c in range(3):
+        dst[t, c] = src[t, c]
+
+
+def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
+    """Close every hole bounded by exactly 3 boundary edges with a triangle.
+
+    Why: the three vertex regions of a small or thin triangle can miss a common junction node
+    (the fronts meet in two nearby points instead of one) although all three of its edges were
+    recovered; the hole left behind has exactly those three edges. A boundary 3-cycle whose
+    edges belong to three different faces is such a face (measured on clean fields: 60 of 70
+    on c3d_cow, 109 of 114 on c3d_cheburashka were original triangles). The new triangle walks
+    each edge against the face beside it (consistent orientation).
+
+    Returns:
+        (tris (T + H, 3) int32, T + H, H).
+    """
+    dev = tris.device
+    m = 3 * nt + 4 * nquads
+    if m == 0:
+        return tris, nt, 0
+    keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
+    vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
+    wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+    sort_pairs(keys, vals, m, key_bits=63)
+    _, run_start, nu = unique_sorted(keys, m)
+    flags = wp.empty(nu, dtype=wp.int32, device=dev)
+    offs = wp.empty(nu, dtype=wp.int32, device=dev)
+    wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
+    nb = _exclusive_total(flags, offs, nu)
+    if nb < 3:
+        return tris, nt, 0
+    bkeys = wp.empty(nb, dtype=wp.int64, device=dev)
+    bface = wp.empty(nb, dtype=wp.int32, device=dev)
+    vkeys = wp.empty(4 * nb, dtype=wp.int64, device=dev)
+    vvals = wp.empty(4 * nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_boundary_compact_kernel, nu, [keys, vals, run_start, offs, bkeys, bface, vkeys, vvals],
+              device=dev)
+    sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
+    vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
+    vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
+    wp.launch(faces_csr_col_kernel, 2 * nb, [vkeys, vcol], device=dev)
+    counts = wp.empty(nb, dtype=wp.int32, device=dev)
+    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
+    nh = _exclusive_total(counts, hoffs, nb)
+    if nh == 0:
+        return tris, nt, 0
+    out = wp.empty((nt + nh, 3), dtype=wp.int32, device=dev)
+    if nt:
+        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
+    wp.launch(faces_hole3_write_kernel, nb, [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, out],
+              device=dev)
+    return out, nt + nh, nh
+
+
+@wp.kernel
+def faces_csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=wp.int32)):
+    """row[u] = first sorted key whose high 32 bits are >= u (binary search)."""
+    u = wp.tid()
+    target = wp.int64(u) << wp.int64(32)
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    row[u] = wp.int32(lo)
+
+
+@wp.kernel
+def faces_csr_col_kernel(keys: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int32)):
+    """col[e] = low 32 bits of sorted key e."""
+    e = wp.tid()
+    col[e] = wp.int32(keys[e] & LOW32)

@@ -179,3 +179,33 @@ def test_cuda_graph_loop_matches_host_loop():
         assert a["graph"] and not b["graph"]
         assert np.array_equal(a["label"].numpy(), b["label"].numpy())
         assert a["iterations"] == b["iterations"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fill_holes3_closes_three_edge_holes_only(device):
+    import warp as wp
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import faces as K_faces
+    init_warp()
+    # octahedron: 6 vertices, 8 outward faces; remove two faces that share no edge
+    oct_faces = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
+                          [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]], np.int32)
+    keep = np.delete(oct_faces, [0, 6], 0)
+    with on_device(device):
+        tris = wp.array(keep, dtype=wp.int32, device=device)
+        quads = wp.empty((1, 4), dtype=wp.int32, device=device)
+        out, nt, nh = K_faces.fill_holes3(tris, len(keep), quads, 0, 6)
+        got = out.numpy()[:nt]
+    assert nh == 2 and nt == 8
+    # the refilled faces are the removed ones, oriented like them (cyclic rotation allowed)
+    def canon(t):
+        i = int(np.argmin(t))
+        return tuple(np.roll(t, -i))
+    assert {canon(t) for t in got[6:]} == {canon(oct_faces[0]), canon(oct_faces[6])}
+    # a lone triangle (its three boundary edges belong to one face) and a 4-edge hole stay open
+    with on_device(device):
+        lone = wp.array(np.array([[0, 1, 2]], np.int32), dtype=wp.int32, device=device)
+        _, _, nh1 = K_faces.fill_holes3(lone, 1, quads, 0, 3)
+        square = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]], np.int32)   # a pyramid without its base
+        _, _, nh2 = K_faces.fill_holes3(wp.array(square, dtype=wp.int32, device=device), 4, quads, 0, 5)
+    assert nh1 == 0 and nh2 == 0
