@@ -9,7 +9,7 @@ Pipeline (one Warp module per stage, see ``kernels/``):
                   owners by 64-bit atomic min of (distance bits, seed id);
 5. ``faces``      mesh edges = owner pairs across fronts; faces = 3-cycles (4-cycles without a
                   recovered diagonal) that have a junction of their owners, oriented by the
-                  parity-oriented DC normals.
+                  parity-oriented DC normals; holes of exactly 3 boundary edges are closed.
 """
 from __future__ import annotations
 
@@ -79,6 +79,8 @@ DEFAULTS = dict(
     fit_iterations=3,
     fit_radius=1.0,
     fit_noise_radius=3.0,
+    anchor_smooth=2,
+    anchor_hops=8,
     nonmanifold="match",
     nms_smooth=0,
     persistence=0.25,
@@ -86,6 +88,7 @@ DEFAULTS = dict(
     nms_climb=2,
     flood_smooth=0,
     keep_isolated=False,
+    fill_holes=True,
     use_graph=True,
     max_iterations=None,
 )
@@ -268,7 +271,22 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   ``fit_noise_radius`` (3.0) times noise / slope (the seed's own expected error,
                   noise and slope from the fit) when that is larger. Larger radii let wrong fits
                   through; smaller ones keep noisy seeds where they are.
+              anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
+                  fit is rejected falls back to the crossing of the node reached by climbing (at
+                  most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
+                  ``anchor_smooth`` times, instead of its raw seed's; 0 = the seed itself. The raw
+                  maximum sits wherever the noise peaks among the nodes within ~2 sigma of 1
+                  (noise / slope voxels off); the smoothed maximum is nearer the cone's apex but
+                  biased on lopsided (small, uneven) faces, so the fit still starts at the seed.
+                  Measured, 6 meshes at sigma 0.05: mean recall 0.655 -> 0.675, F@0.5 unchanged
+                  (starting the fit there too: 0.681 but F@0.5 0.744 -> 0.715).
               keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
+              fill_holes (bool, True): close every hole bounded by exactly 3 boundary edges that
+                  belong to 3 different faces with a triangle (``report["filled_holes"]``): the
+                  three regions of a small or thin triangle can miss a common junction node
+                  although all its edges were found (clean fields: 60 of 70 such holes on c3d_cow
+                  and 109 of 114 on c3d_cheburashka were original faces). False keeps only
+                  junction-supported faces (a real triangular hole stays open).
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
@@ -276,7 +294,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
-        isolated_seeds, boundary_edges, nonmanifold_edges, holes, out_of_range (share of node BDF
+        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, out_of_range (share of node BDF
         values outside [1/3, 1]), noisy (0/1, see ``protect``)) and ``times`` (s per stage).
 
     Raises:
@@ -306,9 +324,11 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
     if opt["persistence"] < 0:
         raise ValueError(f"persistence must be >= 0, got {opt['persistence']!r}")
-    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb"):
+    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
+    if not isinstance(opt["fill_holes"], bool):
+        raise ValueError(f"fill_holes must be a bool, got {opt['fill_holes']!r}")
     if opt["nonmanifold"] not in ("match", "all"):
         raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
     mi = opt["max_iterations"]
@@ -352,7 +372,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, unreached=0,
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
-                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0)
+                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
+                  filled_holes=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -425,20 +446,28 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         report["edges"] = e["ne"]
         fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
                                    pos, nq)
+        if opt["fill_holes"]:
+            fc["tris"], fc["nt"], report["filled_holes"] = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
+                                                                                fc["nquads"], ns)
         out["faces"] = fc
         _sync(device)
         times["faces"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
+        start = None
+        if noisy and opt["anchor_smooth"] > 0:
+            f_anchor = K_nms.smooth(f, g["row"], g["col"], nq, opt["anchor_smooth"])
+            start = K_nms.anchor_nodes(g["row"], g["col"], f_anchor, ff["owner"], s["seeds"], ns,
+                                       opt["anchor_hops"])
         if opt["placement"] in ("fit", "regress"):
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
                                        radius_voxels=opt["fit_radius"], mode=opt["placement"],
                                        normal=q["normal"],
-                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0)
+                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start)
         elif opt["placement"] == "crossing":
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
-                                       float(grid.voxel_size.max()), iterations=0)
+                                       float(grid.voxel_size.max()), iterations=0, start=start)
         out["pos"] = pos
         for key in ("junction3", "junction4", "junction5", "open3", "k4"):
             report[key] = fc[key]
