@@ -2,7 +2,8 @@
 # One GPU session: the CUDA half of the tests, then the benchmarks; results under $OUT.
 # On the device machine (repo copy as cwd, warp on PYTHONPATH, ../shared copied to .devshared):
 #   BDF_WARP_SHARED=$PWD/.devshared bash benchmarks/run_on_gpu.sh [SECTION ...]
-# Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess.
+# Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess;
+# encode-cuda and decode-cuda are shorter CUDA-only variants for short sessions.
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 set -u
 out=${OUT:-/tmp/bdf_out}; mkdir -p "$out"
@@ -27,6 +28,12 @@ for s in $sections; do
       timeout "${T_DECODE:-200}" python3 -m benchmarks.bench_decode --out "$out" \
         --meshes quat_spaceship_Bob.glb bunny10k_textured/bunny10k_textured.obj c3d_nefertiti.obj \
         --res 256 512 1024 --devices cpu cuda --cpu-max-res 256 2>&1 | tail -12 ;;
+    encode-cuda)   # short sessions: CUDA rows only
+      timeout "${T_ENCODE:-80}" python3 -m benchmarks.bench_encode --out "$out" --devices cuda --no-bvh --name encode 2>&1 \
+        | grep -E "R=|wrote" | tail -24 ;;
+    decode-cuda)   # short sessions: the 1k/100k tiers on CUDA only
+      timeout "${T_DECODE:-110}" python3 -m benchmarks.bench_decode --out "$out" --devices cuda \
+        --meshes fox c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
     sssp)
       timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
     capacity)
