@@ -10,7 +10,10 @@ wp.set_module_options({"fuse_fp": False})
 
 DIST_SCALE = 1048576.0     # 2^20: distances are kept to 1e-6 voxel
 DIST_CLAMP = 2047.0        # so that the quantised distance fits in 31 bits
-NO_PEAK = 9223372036854775807
+NO_PEAK = 9223372036854775807                  # host side (torch.full)
+# Kernels need it typed: Warp >= 1.20 reads a bare Python int constant as int32 (-1 here).
+NO_PEAK_KEY = wp.constant(wp.int64(NO_PEAK))
+LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 
 
 @wp.kernel
@@ -36,8 +39,8 @@ def peaks_count_kernel(best: wp.array(dtype=wp.int64), edge_votes: wp.array(dtyp
     """How many welded vertices chose each edge."""
     w = wp.tid()
     key = best[w]
-    if key != wp.int64(NO_PEAK):
-        wp.atomic_add(edge_votes, wp.int32(key & wp.int64(4294967295)), 1)
+    if key != NO_PEAK_KEY:
+        wp.atomic_add(edge_votes, wp.int32(key & LOW32), 1)
 
 
 @wp.kernel
@@ -51,10 +54,10 @@ def peaks_write_kernel(best: wp.array(dtype=wp.int64), edge_votes: wp.array(dtyp
         wp.atomic_add(counts, 2, 1)
         return
     key = best[w]
-    if key == wp.int64(NO_PEAK):
+    if key == NO_PEAK_KEY:
         wp.atomic_add(counts, 0, 1)
         return
-    u = wp.int32(key & wp.int64(4294967295))
+    u = wp.int32(key & LOW32)
     dist = wp.float64(key >> wp.int64(32)) / wp.float64(DIST_SCALE)
     if dist > wp.float64(1.0):
         wp.atomic_add(counts, 0, 1)
