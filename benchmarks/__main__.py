@@ -5,7 +5,7 @@ Sections (each also runnable on its own):
   decode  per-stage decode, SSSP vs scipy's Dijkstra, delta-stepping schedule, NMS vs torch scatter
           (bench_decode.py); the SSSP on 1M / 4M-node torus graphs vs scipy (bench_sssp.py)
   sweeps  faces 1k -> 1M at a fixed resolution and resolution 128 -> 2048 at a fixed mesh, with
-          the log-log slope of time against surface voxels, peak memory and bytes per voxel
+          the log-log slope of time against faces / surface voxels, peak memory and bytes per voxel
   train   encode + collate of a batch of 8 meshes (meshes per second)
 
 Writes suite.json + suite.md (+ PNG plots when matplotlib is installed: the `[bench]` extra).
@@ -97,7 +97,8 @@ def measure(v, f, R: int, d: str) -> dict:
     return row
 
 
-def run_sweeps(devices, quick: bool) -> dict:
+def run_sweeps(devices, quick: bool, checkpoint=lambda sweeps: None) -> dict:
+    """``checkpoint(sweeps)`` is called after every row, so a run cut off by a time limit keeps its rows."""
     out = {"faces": [], "resolution": []}
     subdivs = [2, 3, 4] if quick else [3, 4, 5, 6, 7, 8]        # 320 .. 1.3M faces
     res_faces = 64 if quick else 512
@@ -107,6 +108,7 @@ def run_sweeps(devices, quick: bool) -> dict:
             if d == "cpu" and not quick and len(f) > 400_000:
                 continue
             out["faces"].append(measure(v, f, res_faces, d))
+            checkpoint(out)
     path = MESHES / "c3d_stanford-bunny.obj"
     if path.exists() and not quick:
         v, f = load_mesh(path)
@@ -119,13 +121,18 @@ def run_sweeps(devices, quick: bool) -> dict:
             if d == "cpu" and R > (128 if quick else 1024):
                 continue
             out["resolution"].append(measure(v, f, R, d))
+            checkpoint(out)
     for key in ("faces", "resolution"):
         for d in devices:
             rows = [r for r in out[key] if r["device"] == d]
             if len(rows) > 1:
+                # faces sweep: a sphere at fixed R has ~constant voxels, so the cost driver is faces;
+                # resolution sweep: a fixed mesh, so the driver is surface voxels
+                x = "faces" if key == "faces" else "voxels"
                 out[f"{key}_slope_{d}"] = {
-                    "encode_vs_voxels": slope([r["voxels"] for r in rows], [r["encode_s"] for r in rows]),
-                    "decode_vs_voxels": slope([r["voxels"] for r in rows], [r["decode_s"] for r in rows])}
+                    "x": x,
+                    "encode": slope([r[x] for r in rows], [r["encode_s"] for r in rows]),
+                    "decode": slope([r[x] for r in rows], [r["decode_s"] for r in rows])}
     return out
 
 
@@ -178,6 +185,30 @@ def plots(sweeps: dict, out_dir) -> list[str]:
     return files
 
 
+def suite_markdown(payload: dict) -> list[str]:
+    """The suite.md lines for a (possibly partial) payload."""
+    md = [f"# Benchmark suite ({'quick' if payload['quick'] else 'full'})", "",
+          f"Machine: {payload['machine'].get('gpu', 'no GPU')}; warp {payload['machine']['warp']}, "
+          f"torch {payload['machine']['torch']}. Encode and decode tables: suite_encode.md, decode.md.", ""]
+    if "sweeps" in payload:
+        md += ["| sweep | device | faces | R | voxels | encode ms | decode ms | peak MiB (host RSS / device) |",
+               "|---|---|---|---|---|---|---|---|"]
+        for key in ("faces", "resolution"):
+            for r in payload["sweeps"][key]:
+                md.append(f"| {key} | {r['device']} | {r['faces']} | {r['resolution']} | {r['voxels']} | "
+                          f"{r['encode_s'] * 1e3:.2f} | {r['decode_s'] * 1e3:.2f} | "
+                          f"{r['host_peak_rss_bytes'] / 2**20:.0f}{'' if r['host_peak_reset'] else ' (not reset)'}"
+                          f" / {r.get('device_peak_torch_bytes', 0) / 2**20:.0f} |")
+        md.append("")
+        for k, v in payload["sweeps"].items():
+            if "slope" in k:
+                md.append(f"- log-log slope of time vs {v['x']}, {k}: encode {v['encode']:.2f}, decode {v['decode']:.2f}")
+    for r in payload.get("train_view", []):
+        md.append(f"- training-loop view, {r['device']}: encode + collate of 8 meshes at {r['resolution']}^3 in "
+                  f"{r['seconds'] * 1e3:.1f} ms ({r['meshes_per_s']:.1f} meshes/s)")
+    return md
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="CI smoke run (tiny sizes, about a minute on 2 cores)")
@@ -214,30 +245,15 @@ def main(argv=None):
         bench_sssp.main(["--devices", *devices, "--out", out_dir]
                         + (["--nodes", "10000", "--repeats", "1"] if args.quick else []))
     if "sweeps" in args.sections:
-        payload["sweeps"] = run_sweeps(devices, args.quick)
+        def checkpoint(sweeps):
+            write_results("suite", {**payload, "sweeps": sweeps, "partial": True},
+                          "\n".join(suite_markdown({**payload, "sweeps": sweeps})) + "\n", out_dir)
+        payload["sweeps"] = run_sweeps(devices, args.quick, checkpoint)
         payload["plots"] = plots(payload["sweeps"], out_dir)
     if "train" in args.sections:
         payload["train_view"] = run_train_view(devices, args.quick)
     payload["seconds"] = time.perf_counter() - t0
-    md = [f"# Benchmark suite ({'quick' if args.quick else 'full'})", "",
-          f"Machine: {payload['machine'].get('gpu', 'no GPU')}; warp {payload['machine']['warp']}, "
-          f"torch {payload['machine']['torch']}. Encode and decode tables: suite_encode.md, decode.md.", ""]
-    if "sweeps" in payload:
-        md += ["| sweep | device | faces | R | voxels | encode ms | decode ms | peak MiB (host RSS / device) |",
-               "|---|---|---|---|---|---|---|---|"]
-        for key in ("faces", "resolution"):
-            for r in payload["sweeps"][key]:
-                md.append(f"| {key} | {r['device']} | {r['faces']} | {r['resolution']} | {r['voxels']} | "
-                          f"{r['encode_s'] * 1e3:.2f} | {r['decode_s'] * 1e3:.2f} | "
-                          f"{r['host_peak_rss_bytes'] / 2**20:.0f}{'' if r['host_peak_reset'] else ' (not reset)'}"
-                          f" / {r.get('device_peak_torch_bytes', 0) / 2**20:.0f} |")
-        md.append("")
-        for k, v in payload["sweeps"].items():
-            if "slope" in k:
-                md.append(f"- log-log slope, {k}: encode {v['encode_vs_voxels']:.2f}, decode {v['decode_vs_voxels']:.2f}")
-    for r in payload.get("train_view", []):
-        md.append(f"- training-loop view, {r['device']}: encode + collate of 8 meshes at {r['resolution']}^3 in "
-                  f"{r['seconds'] * 1e3:.1f} ms ({r['meshes_per_s']:.1f} meshes/s)")
+    md = suite_markdown(payload)
     write_results("suite", payload, "\n".join(md) + "\n", out_dir)
     print("\n".join(md))
     print(f"suite finished in {payload['seconds']:.0f} s; results in {out_dir}")
