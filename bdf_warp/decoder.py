@@ -25,6 +25,7 @@ from .grid import BDFGrid
 from .kernels import dc_quads as K_quads
 from .kernels import dual_graph as K_graph
 from .kernels import faces as K_faces
+from .kernels import flips as K_flips
 from .kernels import nms as K_nms
 from .kernels import sssp as K_sssp
 
@@ -89,6 +90,7 @@ DEFAULTS = dict(
     flood_smooth=0,
     keep_isolated=False,
     fill_holes=True,
+    flip_edges=True,
     use_graph=True,
     max_iterations=None,
 )
@@ -327,8 +329,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
-    if not isinstance(opt["fill_holes"], bool):
-        raise ValueError(f"fill_holes must be a bool, got {opt['fill_holes']!r}")
+    for name in ("fill_holes", "flip_edges"):
+        if not isinstance(opt[name], bool):
+            raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
     if opt["nonmanifold"] not in ("match", "all"):
         raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
     mi = opt["max_iterations"]
@@ -373,7 +376,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
-                  filled_holes=0)
+                  filled_holes=0, flipped_edges=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -469,10 +472,17 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=0, start=start)
         out["pos"] = pos
-        for key in ("junction3", "junction4", "junction5", "open3", "k4"):
-            report[key] = fc[key]
         _sync(device)
         times["place"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if opt["flip_edges"]:
+            fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
+                fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,
+                float(grid.voxel_size.max()))
+            _sync(device)
+        times["flips"] = time.perf_counter() - t0
+        for key in ("junction3", "junction4", "junction5", "open3", "k4"):
+            report[key] = fc[key]
         t0 = time.perf_counter()
         report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns))
         _sync(device)

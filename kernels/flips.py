@@ -1,0 +1,325 @@
+"""Edge flips: re-triangulate a quad of two output triangles when the BDF samples prefer the other diagonal.
+
+Why: in a short or thin quad ``(a, b, c), (a, c, d)`` of the original mesh the owner regions of
+the two opposite vertices ``b, d`` can meet instead of ``a, c`` (the fronts cross the narrow
+quad the short way), so faces.py emits ``(a, b, d), (b, c, d)``: two wrong faces per flipped
+edge (3-4 % of the true edges on clean fields). The samples still know the answer: under a
+triangulation the predicted BDF of a point is the largest barycentric coordinate of its
+projection into the triangle holding it (the BDF definition), so the diagonal whose two
+triangles explain the samples of the quad (crossings owned by its 4 vertices that project
+inside it) with a clearly lower sum of squared residuals is the right one.
+
+One round (all data-parallel, deterministic):
+
+1. undirected edge keys of the output faces, sorted; an interior edge = a run of exactly two
+   triangle half-edges with opposite directions (consistent orientation);
+2. per interior edge ``(u, v)`` with opposite vertices ``x, y``: skip when ``x - y`` is already an
+   edge (a flip would duplicate it) or the quad is not convex in its mean plane; otherwise sum
+   the squared residuals of both triangulations over the samples owned by ``u, v, x, y`` that lie
+   in the quad (inside under both, within ``max_dist`` of the planes). It is a candidate when the
+   other diagonal is better by ``gain > rel_margin * ssr + abs_margin`` and by ``z`` standard
+   deviations of the gain under the residual noise (``2 sigma sqrt(sum d^2)``, ``d`` the
+   difference of the two predictions, ``sigma^2`` = the better residual per sample);
+3. a candidate flips only when its gain beats (ties: the smaller edge index) every candidate among
+   the other 4 edges of its two triangles, so flipped quads share no triangle; two winners that
+   would create the same new edge keep the smaller index only;
+4. winners rewrite their two triangles in place: ``(u, v, x), (v, u, y)`` -> ``(v, x, y), (x, u, y)``
+   (orientation kept). Every edge keeps its face count, so manifoldness is unchanged.
+
+Gains are summed per edge in one thread (no atomics), so the result is bit-identical on a device.
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from .faces import faces_pair_key
+from .sparse_hash import find_key, sort_pairs, unique_sorted
+
+LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
+NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
+
+
+@wp.kernel
+def flips_owner_keys_kernel(owner: wp.array(dtype=wp.int32), ns: int, keys: wp.array(dtype=wp.int64),
+                            vals: wp.array(dtype=wp.int32)):
+    """keys[i] = owner << 32 | i (unowned nodes sort last)."""
+    i = wp.tid()
+    o = owner[i]
+    if o < 0:
+        o = ns
+    keys[i] = (wp.int64(o) << wp.int64(32)) | wp.int64(i)
+    vals[i] = i
+
+
+@wp.kernel
+def flips_csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=wp.int32)):
+    """row[u] = first sorted key whose high 32 bits are >= u."""
+    u = wp.tid()
+    target = wp.int64(u) << wp.int64(32)
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    row[u] = wp.int32(lo)
+
+
+@wp.func
+def flips_bary(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec4:
+    """(w_a, w_b, w_c, distance to the plane) of p's projection into triangle abc; w = -1 if degenerate."""
+    n = wp.cross(b - a, c - a)
+    n2 = wp.dot(n, n)
+    if n2 <= 0.0:
+        return wp.vec4(-1.0, -1.0, -1.0, 1.0e30)
+    wa = wp.dot(wp.cross(c - b, p - b), n) / n2
+    wb = wp.dot(wp.cross(a - c, p - c), n) / n2
+    wc = 1.0 - wa - wb
+    d = wp.abs(wp.dot(p - a, n)) / wp.sqrt(n2)
+    return wp.vec4(wa, wb, wc, d)
+
+
+@wp.func
+def flips_pred(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, d: wp.vec3) -> wp.vec3:
+    """Triangulation (a, b, c), (a, c, d) of quad abcd: (predicted BDF, min barycentric, plane distance)."""
+    w1 = flips_bary(p, a, b, c)
+    w2 = flips_bary(p, a, c, d)
+    m1 = wp.min(w1[0], wp.min(w1[1], w1[2]))
+    m2 = wp.min(w2[0], wp.min(w2[1], w2[2]))
+    if m1 >= m2:
+        return wp.vec3(wp.max(w1[0], wp.max(w1[1], w1[2])), m1, w1[3])
+    return wp.vec3(wp.max(w2[0], wp.max(w2[1], w2[2])), m2, w2[3])
+
+
+@wp.func
+def flips_side(a: wp.vec3, b: wp.vec3, p: wp.vec3, n: wp.vec3) -> float:
+    return wp.dot(wp.cross(b - a, p - a), n)
+
+
+@wp.kernel
+def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
+                      vals: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64), nu: int,
+                      tris: wp.array2d(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
+                      crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                      orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
+                      max_dist: float, rel_margin: float, abs_margin: float, z: float, min_samples: int,
+                      gain: wp.array(dtype=wp.float32), stats: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    gain[r] = -1.0
+    s0 = run_start[r]
+    if run_start[r + 1] - s0 != 2:
+        return
+    h1 = vals[s0]
+    h2 = vals[s0 + 1]
+    if h1 >= 3 * nt or h2 >= 3 * nt:
+        return
+    t1 = h1 / 3
+    i1 = h1 % 3
+    t2 = h2 / 3
+    i2 = h2 % 3
+    u = tris[t1, i1]
+    v = tris[t1, (i1 + 1) % 3]
+    x = tris[t1, (i1 + 2) % 3]
+    if tris[t2, i2] != v or tris[t2, (i2 + 1) % 3] != u:
+        return      # inconsistent orientation (both triangles walk u -> v)
+    y = tris[t2, (i2 + 2) % 3]
+    if x == y:
+        return
+    if find_key(unique, nu, faces_pair_key(x, y)) >= 0:
+        return
+    pu = pos[u]
+    pv = pos[v]
+    px = pos[x]
+    py = pos[y]
+    n = wp.cross(pv - pu, px - pu) + wp.cross(pu - pv, py - pv)
+    # convex in the mean plane: u, v on opposite sides of x-y and x, y on opposite sides of u-v
+    if flips_side(px, py, pu, n) * flips_side(px, py, pv, n) >= 0.0:
+        return
+    if flips_side(pu, pv, px, n) * flips_side(pu, pv, py, n) >= 0.0:
+        return
+    wp.atomic_add(stats, 0, 1)
+    ssr_cur = float(0.0)
+    ssr_alt = float(0.0)
+    dd = float(0.0)
+    cnt = int(0)
+    for k in range(4):
+        o = u
+        if k == 1:
+            o = v
+        elif k == 2:
+            o = x
+        elif k == 3:
+            o = y
+        for j in range(orow[o], orow[o + 1]):
+            node = onode[j]
+            p = crossing[node]
+            # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u
+            cur = flips_pred(p, pv, px, pu, py)
+            # alternative: (v, x, y), (x, u, y) = quad (x, u, y, v) split along x-y
+            alt = flips_pred(p, px, pu, py, pv)
+            if cur[1] < -1.0e-3 or alt[1] < -1.0e-3:
+                continue
+            if cur[2] > max_dist or alt[2] > max_dist:
+                continue
+            fv = float(f[node])
+            ec = fv - cur[0]
+            ea = fv - alt[0]
+            ssr_cur += ec * ec
+            ssr_alt += ea * ea
+            dp = cur[0] - alt[0]
+            dd += dp * dp
+            cnt += 1
+    if cnt < min_samples:
+        return
+    g = ssr_cur - ssr_alt
+    sigma2 = ssr_alt / float(cnt)
+    if g > rel_margin * ssr_cur + abs_margin and g > z * 2.0 * wp.sqrt(sigma2 * dd):
+        gain[r] = g
+        wp.atomic_add(stats, 1, 1)
+
+
+@wp.func
+def flips_beats(gain: wp.array(dtype=wp.float32), r: int, other: int) -> int:
+    """1 when candidate r beats edge other (higher gain, ties to the smaller index)."""
+    if other < 0 or other == r:
+        return 1
+    go = gain[other]
+    if go < 0.0:
+        return 1
+    gr = gain[r]
+    if gr > go:
+        return 1
+    if gr == go and r < other:
+        return 1
+    return 0
+
+
+@wp.kernel
+def flips_select_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                        unique: wp.array(dtype=wp.int64), nu: int, tris: wp.array2d(dtype=wp.int32),
+                        gain: wp.array(dtype=wp.float32), new_keys: wp.array(dtype=wp.int64),
+                        order: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    new_keys[r] = NO_KEY
+    order[r] = r
+    if gain[r] < 0.0:
+        return
+    s0 = run_start[r]
+    win = int(1)
+    for s in range(2):
+        h = vals[s0 + s]
+        t = h / 3
+        for i in range(3):
+            e = find_key(unique, nu, faces_pair_key(tris[t, i], tris[t, (i + 1) % 3]))
+            if flips_beats(gain, r, e) == 0:
+                win = 0
+    if win == 1:
+        h1 = vals[s0]
+        t1 = h1 / 3
+        i1 = h1 % 3
+        x = tris[t1, (i1 + 2) % 3]
+        h2 = vals[s0 + 1]
+        y = tris[h2 / 3, (h2 % 3 + 2) % 3]
+        new_keys[r] = faces_pair_key(x, y)
+
+
+@wp.kernel
+def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.array(dtype=wp.int32),
+                       run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                       tris: wp.array2d(dtype=wp.int32), flipped: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    k = sorted_new[i]
+    if k == NO_KEY:
+        return
+    if i > 0:
+        if sorted_new[i - 1] == k:
+            return      # the same new edge from two quads: the first (smaller index) only
+    r = sorted_edge[i]
+    s0 = run_start[r]
+    h1 = vals[s0]
+    h2 = vals[s0 + 1]
+    t1 = h1 / 3
+    i1 = h1 % 3
+    t2 = h2 / 3
+    i2 = h2 % 3
+    u = tris[t1, i1]
+    v = tris[t1, (i1 + 1) % 3]
+    x = tris[t1, (i1 + 2) % 3]
+    y = tris[t2, (i2 + 2) % 3]
+    tris[t1, 0] = v
+    tris[t1, 1] = x
+    tris[t1, 2] = y
+    tris[t2, 0] = x
+    tris[t2, 1] = u
+    tris[t2, 2] = y
+    wp.atomic_add(flipped, 0, 1)
+
+
+def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,
+               rounds: int = 2, max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3,
+               z: float = 3.0, min_samples: int = 3) -> tuple:
+    """Flip interior edges whose quad's samples prefer the other diagonal (see the module docstring).
+
+    Args:
+        tris: (T', 3) int32 Warp array, the first ``nt`` rows are triangles (rewritten in place).
+        quads, nquads: the 4-cycle faces (their edges count for duplicates; they are not flipped).
+        pos: (ns,) vec3 vertex positions; crossing, f, owner: per dual node sample position, BDF, owner seed.
+        voxel: voxel size (world); ``max_dist`` is in voxels.
+
+    Returns:
+        (tris, number of flips, number of convex interior quads examined in the first round).
+    """
+    dev = tris.device
+    if nt < 2:
+        return tris, 0, 0
+    okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
+    onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
+    wp.launch(flips_owner_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
+    sort_pairs(okeys, onode, nq, key_bits=63)
+    orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
+    wp.launch(flips_csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
+    m = 3 * nt + 4 * nquads
+    flipped = wp.zeros(1, dtype=wp.int32, device=dev)
+    examined = 0
+    for rnd in range(rounds):
+        keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
+        vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
+        wp.launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+        sort_pairs(keys, vals, m, key_bits=63)
+        unique, run_start, nu = unique_sorted(keys, m)
+        gain = wp.empty(nu, dtype=wp.float32, device=dev)
+        stats = wp.zeros(2, dtype=wp.int32, device=dev)
+        wp.launch(flips_gain_kernel, nu,
+                  [keys, run_start, vals, unique, nu, tris, nt, pos, crossing, f, orow, onode,
+                   float(max_dist * voxel), float(rel_margin), float(abs_margin), float(z), int(min_samples),
+                   gain, stats], device=dev)
+        st = stats.numpy()
+        if rnd == 0:
+            examined = int(st[0])
+        if int(st[1]) == 0:
+            break
+        new_keys = wp.empty(2 * nu, dtype=wp.int64, device=dev)
+        order = wp.empty(2 * nu, dtype=wp.int32, device=dev)
+        wp.launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
+        sort_pairs(new_keys, order, nu, key_bits=63)
+        wp.launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, flipped], device=dev)
+    return tris, int(flipped.numpy()[0]), examined
+
+
+@wp.kernel
+def flips_half_edges_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                            keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32)):
+    """Undirected edge keys of every output face; vals = half-edge id 3 t + i (quads: 3 nt + 4 q + i)."""
+    fi = wp.tid()
+    if fi < nt:
+        for i in range(3):
+            keys[3 * fi + i] = faces_pair_key(tris[fi, i], tris[fi, (i + 1) % 3])
+            vals[3 * fi + i] = 3 * fi + i
+    else:
+        q = fi - nt
+        base = 3 * nt + 4 * q
+        for i in range(4):
+            keys[base + i] = faces_pair_key(quads[q, i], quads[q, (i + 1) % 4])
+            vals[base + i] = base + i
