@@ -209,3 +209,66 @@ def test_fill_holes3_closes_three_edge_holes_only(device):
         square = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]], np.int32)   # a pyramid without its base
         _, _, nh2 = K_faces.fill_holes3(wp.array(square, dtype=wp.int32, device=device), 4, quads, 0, 5)
     assert nh1 == 0 and nh2 == 0
+
+
+def _quad_samples(verts, tri_true, n=24):
+    """Samples (position, BDF under tri_true, owner = dominant vertex) on a lattice over the quad."""
+    pts, vals, own = [], [], []
+    for t in tri_true:
+        a, b, c = verts[t]
+        for i in range(n + 1):
+            for j in range(n + 1 - i):
+                w = np.array([i, j, n - i - j], np.float64) / n
+                if w.min() <= 0.0:
+                    continue
+                pts.append(w[0] * a + w[1] * b + w[2] * c)
+                vals.append(w.max())
+                own.append(t[int(np.argmax(w))])
+    return np.array(pts, np.float32), np.array(vals, np.float32), np.array(own, np.int32)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_flip_edges_restores_the_diagonal_the_samples_prefer(device):
+    """A thin quad decoded along the wrong diagonal (the regions of the two opposite vertices met)
+    is flipped back; one decoded along the right diagonal, or whose flip would duplicate an edge,
+    is left alone."""
+    import warp as wp
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import flips as K_flips
+    init_warp()
+    # thin quad 0-1-2-3 (counter-clockwise in z = 0); the true mesh splits it along 0-2
+    verts = np.array([[0, 0, 0], [4, -0.6, 0], [8, 0, 0], [4, 0.6, 0]], np.float32)
+    true_tris = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    wrong_tris = np.array([[1, 3, 0], [3, 1, 2]], np.int32)      # diagonal 1-3, same orientation
+    p, fv, own = _quad_samples(verts, true_tris)
+
+    def run(tris):
+        with on_device(device):
+            t = wp.array(tris.copy(), dtype=wp.int32, device=device)
+            out, nflip, _ = K_flips.flip_edges(
+                t, len(tris), wp.empty((1, 4), dtype=wp.int32, device=device), 0,
+                wp.array(verts, dtype=wp.vec3, device=device), wp.array(p, dtype=wp.vec3, device=device),
+                wp.array(fv, dtype=wp.float32, device=device), wp.array(own, dtype=wp.int32, device=device),
+                len(p), len(verts), 0.1)
+            return out.numpy()[:len(tris)], nflip
+
+    def edges(tris):
+        return {tuple(sorted((int(t[i]), int(t[(i + 1) % 3])))) for t in tris for i in range(3)}
+
+    def normals_z(tris):
+        return [np.cross(verts[t[1]] - verts[t[0]], verts[t[2]] - verts[t[0]])[2] for t in tris]
+
+    got, nflip = run(wrong_tris)
+    assert nflip == 1
+    assert edges(got) == edges(true_tris)
+    assert all(z > 0 for z in normals_z(got))                    # orientation kept
+    got, nflip = run(true_tris)
+    assert nflip == 0 and edges(got) == edges(true_tris)
+    # with a fifth triangle that already holds edge 0-2, the flip would duplicate it: no flip
+    verts5 = np.concatenate([verts, np.array([[4, 0, 3]], np.float32)])
+    with_dup = np.concatenate([wrong_tris, np.array([[0, 2, 4]], np.int32)])
+    verts_saved = verts
+    verts = verts5
+    got, nflip = run(with_dup)
+    verts = verts_saved
+    assert nflip == 0
