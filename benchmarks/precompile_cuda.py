@@ -19,7 +19,7 @@ import time
 import warp as wp
 
 MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
-           "dc_quads", "dual_graph", "nms", "sssp", "faces"]
+           "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips"]
 
 
 def main(argv=None) -> None:

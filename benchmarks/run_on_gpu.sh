@@ -5,8 +5,10 @@
 # Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess;
 # encode-cuda and decode-cuda are shorter CUDA-only variants for short sessions.
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
+# The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
+# results elsewhere and re-packs them into one archive after every section (a call cut off keeps them).
 set -u
-out=${OUT:-/tmp/bdf_out}; mkdir -p "$out"
+out=${RESULTS_DIR:-${OUT:-/tmp/bdf_out}}; mkdir -p "$out"
 # source checkout without pip install: map kernels/ and models/ into the package as setuptools does
 [ -e bdf_warp/kernels ] || ln -s ../kernels bdf_warp/kernels
 [ -e bdf_warp/models ] || ln -s ../models bdf_warp/models
@@ -49,5 +51,6 @@ for s in $sections; do
       cp /tmp/pp/summary.json "$out/preprocess_cuda_summary.json" 2>/dev/null ;;
     *) echo "unknown section $s" ;;
   esac
+  [ -n "${BUNDLE_TO:-}" ] && tar -czf "$BUNDLE_TO" -C "$out" .
 done
 section done

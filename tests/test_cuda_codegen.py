@@ -8,7 +8,7 @@ import pytest
 import warp as wp
 
 MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
-           "dc_quads", "dual_graph", "nms", "sssp", "faces"]
+           "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips"]
 
 
 @pytest.mark.parametrize("name", MODULES)
