@@ -289,6 +289,11 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   although all its edges were found (clean fields: 60 of 70 such holes on c3d_cow
                   and 109 of 114 on c3d_cheburashka were original faces). False keeps only
                   junction-supported faces (a real triangular hole stays open).
+              flip_edges (bool, True): re-triangulate a quad of two output triangles when the
+                  quad's BDF samples are clearly better explained by the other diagonal
+                  (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
+                  can meet the short way. Measured, 23 meshes at 512: recall 0.725 -> 0.753 on
+                  exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse.
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,

@@ -133,7 +133,7 @@ def test_fit_placement_beats_quad_centres(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_faces_are_cycles_of_recovered_edges(device):
     _, _, g = grid_of("fox", 96, device)
-    st = _run_stages(g, dict(DEFAULTS))
+    st = _run_stages(g, dict(DEFAULTS, flip_edges=False))  # flips add diagonals by design
     e = st["edges"]
     keys = set(e["keys"].numpy()[:e["ne"]].tolist())
     fc = st["faces"]
