@@ -33,9 +33,9 @@ for s in $sections; do
     encode-cuda)   # short sessions: CUDA rows only
       timeout "${T_ENCODE:-80}" python3 -m benchmarks.bench_encode --out "$out" --devices cuda --no-bvh --name encode 2>&1 \
         | grep -E "R=|wrote" | tail -24 ;;
-    decode-cuda)   # short sessions: the 1k/100k tiers on CUDA only
+    decode-cuda)   # short sessions: the 1k/10k/100k tiers on CUDA only
       timeout "${T_DECODE:-110}" python3 -m benchmarks.bench_decode --out "$out" --devices cuda \
-        --meshes fox c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
+        --meshes fox bunny10k_textured/bunny10k_textured.obj c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
     sssp)
       timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
     capacity)
