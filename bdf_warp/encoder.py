@@ -65,12 +65,22 @@ def normalize(vertices: Any) -> Any:
     return out.cpu().numpy() if is_numpy else out
 
 
+#: Margin of the default aabb, in voxels per side. A whole number would put the mesh's extreme
+#: faces on lattice planes: every axis-aligned box or CAD part then has faces lying in the
+#: lattice and corners on lattice points, whose crossings are all degenerate (khronos_BoxTextured
+#: at 512: 8 of 8 vertices lost, vertex F-score 0; with 1.5 none lost, F@1 1.0). Half a voxel
+#: off puts them on voxel-centre planes. Over the 23 low/mid meshes at 512 the change from 1 to
+#: 1.5 moved mean face recall 0.753 -> 0.759 and F@1 0.931 -> 0.976.
+DEFAULT_PAD_VOXELS = 1.5
+
+
 def default_aabb(lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.ndarray:
-    """Smallest cube around [lo, hi], centred, grown by one voxel on each side."""
+    """Smallest cube around [lo, hi], centred, grown by ``DEFAULT_PAD_VOXELS`` voxels on each side."""
     extent = float((hi - lo).max())
     if extent <= 0.0:
         extent = 1.0
-    side = extent * resolution / (resolution - 2) if resolution > 2 else extent * 3.0
+    pad = 2 * DEFAULT_PAD_VOXELS
+    side = extent * resolution / (resolution - pad) if resolution > pad + 1 else extent * 3.0
     centre = (lo.astype(np.float64) + hi.astype(np.float64)) / 2
     return np.stack([centre - side / 2, centre + side / 2]).astype(np.float32)
 
@@ -149,7 +159,7 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
             their device (no host round trip on CUDA).
         faces: Tensor or ndarray (F, 3) int32/int64, indices into ``vertices``.
         resolution: int R in [2, 1048575]: the grid has R^3 voxels.
-        aabb: None (the smallest cube around the mesh, centred, grown by one voxel per side) or
+        aabb: None (the smallest cube around the mesh, centred, grown by 1.5 voxels per side) or
             (2, 3) ``[lo, hi]``; it must contain the mesh. ``grid.aabb`` records the cube used.
         device: Optional torch device to run on; defaults to the device of ``vertices``
             (numpy input runs on the CPU).

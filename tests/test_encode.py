@@ -199,7 +199,7 @@ def test_default_aabb_is_padded_cube():
     assert np.allclose(side, side[0])
     h = side[0] / 20
     extent = (v.max(0) - v.min(0)).max()
-    assert np.isclose(side[0], extent + 2 * h, rtol=1e-5)
+    assert np.isclose(side[0], extent + 2 * bdf_warp.encoder.DEFAULT_PAD_VOXELS * h, rtol=1e-5)
     assert np.allclose((lo + hi) / 2, (v.min(0) + v.max(0)) / 2, atol=1e-6)
 
 
