@@ -70,7 +70,8 @@ def normalize(vertices: Any) -> Any:
 #: lattice and corners on lattice points, whose crossings are all degenerate (khronos_BoxTextured
 #: at 512: 8 of 8 vertices lost, vertex F-score 0; with 1.5 none lost, F@1 1.0). Half a voxel
 #: off puts them on voxel-centre planes. Over the 23 low/mid meshes at 512 the change from 1 to
-#: 1.5 moved mean face recall 0.753 -> 0.759 and F@1 0.931 -> 0.976.
+#: 1.5 moved mean face recall 0.753 -> 0.759 and F@1 0.931 -> 0.976 on exact fields; at noise
+#: 0.05 recall 0.502 -> 0.494 (per-mesh changes both ways: the lattice phase moved).
 DEFAULT_PAD_VOXELS = 1.5
 
 
