@@ -3,6 +3,7 @@
 CI has no GPU, so this is how CUDA-only code-generation errors show up there.
 """
 import importlib
+import re
 
 import pytest
 import warp as wp
@@ -22,21 +23,8 @@ def test_kernel_module_compiles_for_cuda(name, tmp_path):
             pytest.skip(f"no NVRTC in this Warp build: {e}")
         raise
     assert out and all(p.stat().st_size > 0 for p in out)
-
-
-@pytest.mark.parametrize("name", MODULES)
-def test_no_int32_constant_out_of_range(name, tmp_path):
-    """Warp >= 1.20 types a bare Python int constant as int32: 2**63 - 1 silently became -1
-    (kernels/peaks.py's NO_PEAK). Large constants must be typed (wp.constant(wp.int64(...)))."""
-    import re
-    wp.init()
-    mod = importlib.import_module(f"bdf_warp.kernels.{name}")
-    try:
-        wp.compile_aot_module(mod, device=None, arch=90, module_dir=str(tmp_path), use_ptx=True)
-    except RuntimeError as e:
-        if "NVRTC" in str(e) or "nvrtc" in str(e):
-            pytest.skip(f"no NVRTC in this Warp build: {e}")
-        raise
+    # Warp >= 1.20 types a bare Python int constant as int32: 2**63 - 1 silently became -1
+    # (kernels/peaks.py's NO_PEAK). Large constants must be typed: wp.constant(wp.int64(...)).
     sources = list(tmp_path.rglob("*.cu"))
     assert sources
     for src in sources:
