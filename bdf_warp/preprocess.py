@@ -54,6 +54,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from .grid import write_npz_members
 from .io import MESH_SUFFIXES, LoadError, load_mesh  # noqa: F401  (load_mesh re-exported)
 
 #: TRELLIS.2's aabb: normalised meshes live in [-0.5, 0.5]^3.
@@ -63,7 +64,6 @@ FAILURES = "failures.jsonl"
 SUMMARY = "summary.json"
 _TMP_DIR = ".tmp"            # per-rank scratch, removed at the end of a run
 _RUN_DIR = ".run"            # per-rank records of the current run, merged by rank 0
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)   # fixed member dates: byte-identical files
 #: Barrier timeout: ranks can finish their shards hours apart on a big dataset.
 BARRIER_TIMEOUT = datetime.timedelta(hours=24)
 
@@ -278,12 +278,8 @@ def _write_grid(grid, final: str, scratch: str, extra: dict) -> None:
     tmp = os.path.join(scratch, os.path.basename(final))
     try:
         grid.save(tmp)
-        with zipfile.ZipFile(tmp, "a", compression=zipfile.ZIP_DEFLATED) as z:
-            for name, value in extra.items():
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
-                info.compress_type = zipfile.ZIP_DEFLATED
-                with z.open(info, "w", force_zip64=True) as fh:
-                    np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
+        with zipfile.ZipFile(tmp, "a") as z:
+            write_npz_members(z, extra)
         os.makedirs(os.path.dirname(final), exist_ok=True)
         os.replace(tmp, final)
     except BaseException:
@@ -433,7 +429,7 @@ class _Dist:
 # -- the run -----------------------------------------------------------------------------------
 def preprocess(sources: Any, out_dir: str | os.PathLike, resolutions: Any = 512, device: Any = None,
                workers: int | None = None, *, overwrite: bool = False, retry_failed: bool = True,
-               progress: bool = True, prefetch: int | None = None, writers: int = 2,
+               progress: bool = True, prefetch: int | None = None, writers: int | None = None,
                distributed: bool | None = None, method: str = "scan") -> dict:
     """Encode every mesh under ``sources`` at every resolution into ``out_dir``.
 
@@ -451,7 +447,8 @@ def preprocess(sources: Any, out_dir: str | os.PathLike, resolutions: Any = 512,
         retry_failed: try assets that failed in an earlier run again (default True).
         progress: draw a progress bar with rate and ETA on stderr (rank 0 only).
         prefetch: meshes loaded ahead of the encoder at most (bounds memory); default 2*workers.
-        writers: threads that compress and write grid files.
+        writers: threads that compress (zlib level 1) and write grid files; default the loader
+            count. zlib releases the GIL, and on a GPU the writers, not the encoder, set the pace.
         distributed: None (use torchrun's env when ``WORLD_SIZE > 1``), False (ignore it).
         method: encoder intersection method, ``"scan"`` or ``"bvh"`` (same grids).
 
@@ -477,6 +474,7 @@ def preprocess(sources: Any, out_dir: str | os.PathLike, resolutions: Any = 512,
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"out_dir {out_dir} exists and is not a folder")
     workers = default_workers() if workers is None else workers
+    writers = default_workers() if writers is None else writers
     for name, val, lo in (("workers", workers, 1), ("writers", writers, 1)):
         if isinstance(val, bool) or not isinstance(val, int):
             raise TypeError(f"{name} must be an int, got {type(val).__name__}")
@@ -774,7 +772,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
                                                    "under torchrun GPU LOCAL_RANK)")
     p.add_argument("--workers", type=int, default=default_workers(),
                    help=f"loader threads (default {default_workers()} here: min(8, CPU count))")
-    p.add_argument("--writers", type=int, default=2, help="writer threads (default 2)")
+    p.add_argument("--writers", type=int, default=None, help="writer threads (default: as many as loaders)")
     p.add_argument("--overwrite", action="store_true", help="re-encode assets whose files exist")
     p.add_argument("--no-retry-failed", action="store_true", help="keep earlier failures instead of retrying")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

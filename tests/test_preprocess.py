@@ -213,13 +213,13 @@ def test_failures_do_not_stop_the_run(src, tmp_path, monkeypatch):
     monkeypatch.undo()
 
     # a write that breaks half way leaves neither a partial file nor a temp file behind
-    real = np.savez_compressed
+    real = bdf_warp.grid.write_npz_members
 
-    def broken_savez(fh, **arrays):
-        fh.write(b"PK\x03\x04 half a file")
+    def broken_write(z, arrays, compress_level=1):
+        z.fp.write(b"PK\x03\x04 half a file")
         raise OSError("disk full (simulated)")
 
-    monkeypatch.setattr(bdf_warp.grid.np, "savez_compressed", broken_savez)
+    monkeypatch.setattr(bdf_warp.grid, "write_npz_members", broken_write)
     out = tmp_path / "diskfull"
     s = P.preprocess(src, out, RES, device="cpu", progress=False)
     assert (s["ok"], s["failed"]) == (0, len(GOOD) + len(BAD))
@@ -227,7 +227,7 @@ def test_failures_do_not_stop_the_run(src, tmp_path, monkeypatch):
     assert len(writes) == len(GOOD) and all("disk full" in r["reason"] for r in writes)
     assert not [f for f in out_files(out) if f.endswith(".npz")]
     check_clean(out)
-    monkeypatch.setattr(bdf_warp.grid.np, "savez_compressed", real)
+    monkeypatch.setattr(bdf_warp.grid, "write_npz_members", real)
     s = P.preprocess(src, out, RES, device="cpu", progress=False)      # and a re-run recovers
     assert s["ok"] == len(GOOD)
 
