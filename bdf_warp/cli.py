@@ -154,7 +154,8 @@ def cmd_eval(args) -> int:
     if args.out:
         _check_output(args.out, (".md",))
     rows = evaluate.run(args.sources, args.res, args.noise, args.out, _device(args.device),
-                        None if args.baseline == "none" else args.baseline, n_points=args.points)
+                        None if args.baseline == "none" else args.baseline, n_points=args.points,
+                        baseline_timeout_s=args.baseline_timeout)
     for s in evaluate.summarize(rows):
         print(" ".join(f"{k}={evaluate._fmt(v)}" for k, v in s.items()))
     failed = sum("error" in r for r in rows)
@@ -233,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--noise", nargs="+", type=float, default=[0.0], help="Gaussian sigma added to the BDF")
     ev.add_argument("--baseline", choices=["none", "decimate"], default="none",
                     help="decimate: also score the dense DC mesh decimated to the BDF face count")
+    ev.add_argument("--baseline-timeout", type=float, default=120.0,
+                    help="seconds the decimation baseline may take per mesh (then noted in the row, dec_note)")
     ev.add_argument("--points", type=int, default=30000, help="surface samples per mesh for CD/HD/NC")
     ev.add_argument("--out", default=None, help="report .md (a .csv and a .json are written beside it)")
     ev.add_argument("--device", default="auto")

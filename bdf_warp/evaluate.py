@@ -66,6 +66,43 @@ def decimate(vertices: np.ndarray, triangles: np.ndarray, target_faces: int):
     return np.asarray(out.points, np.float32), np.asarray(faces, np.int64)
 
 
+def _decimate_child(conn, vertices, triangles, target_faces):
+    try:
+        conn.send(("ok", decimate(vertices, triangles, target_faces)))
+    except BaseException as e:  # reported to the parent, which records it in the row
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+    conn.close()
+
+
+def decimate_bounded(vertices: np.ndarray, triangles: np.ndarray, target_faces: int, timeout_s: float = 120.0):
+    """``decimate`` in a child process that is stopped after ``timeout_s``.
+
+    VTK 9.7's quadric decimation of a dense DC mesh full of non-manifold edges (tm_joined_tetrahedra
+    at 512^3: 1.34M triangles, target 7) ran for over 10 minutes and 8 GB without finishing; the
+    baseline must not stall a whole evaluation. Returns ``(vertices, triangles, None)`` or
+    ``(None, None, reason)``.
+    """
+    import multiprocessing as mp
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_decimate_child, args=(child, vertices, triangles, target_faces), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        if parent.poll(timeout_s):
+            status, payload = parent.recv()
+            proc.join(5)
+            if status == "ok":
+                return payload[0], payload[1], None
+            return None, None, f"decimation failed: {payload}"
+        return None, None, f"decimation stopped after {timeout_s:g} s"
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        parent.close()
+
+
 def diagnose(vertices: np.ndarray, faces: np.ndarray, voxel: float, report: dict) -> str:
     """Why a mesh may fall short: sub-voxel faces, vertices no grid edge reaches, crowded edges."""
     p = vertices[faces]
@@ -90,7 +127,7 @@ def evaluate_mesh(path, resolution: int, noise: float = 0.0, device=None, baseli
 
 
 def evaluate_group(path, resolution: int, noises=(0.0,), device=None, baseline: str | None = None,
-                   seed: int = 0, n_points: int = 30000) -> list[dict]:
+                   seed: int = 0, n_points: int = 30000, baseline_timeout_s: float = 120.0) -> list[dict]:
     """Rows for one mesh and resolution, one per noise level: the mesh is encoded once and the
     dense-DC and decimation baselines (which do not depend on the BDF noise) are scored once."""
     import bdf_warp
@@ -126,10 +163,14 @@ def evaluate_group(path, resolution: int, noises=(0.0,), device=None, baseline: 
             target = len(mesh.triangles) + 2 * len(mesh.quads)
             key = ("dec", target)
             if key not in base:
-                dv, df = decimate(dc.vertices.cpu().numpy(), dc.triangles.cpu().numpy(), max(target, 4))
-                dm = metrics.compare(v, f, dv, df, None, voxel_size=voxel, n_points=n_points)
-                base[key] = {f"dec_{k}": dm[k] for k in ("cd", "hd", "nc", "faces_out", "boundary_edges",
-                                                         "nonmanifold_edges", "components", "face_recall")}
+                dv, df, failed = decimate_bounded(dc.vertices.cpu().numpy(), dc.triangles.cpu().numpy(),
+                                                  max(target, 4), baseline_timeout_s)
+                if failed:
+                    base[key] = {"dec_note": failed}
+                else:
+                    dm = metrics.compare(v, f, dv, df, None, voxel_size=voxel, n_points=n_points)
+                    base[key] = {f"dec_{k}": dm[k] for k in ("cd", "hd", "nc", "faces_out", "boundary_edges",
+                                                             "nonmanifold_edges", "components", "face_recall")}
             row.update(base[key])
         row["why"] = why
         row["lost_vertices"] = grid.report.get("lost_vertices", 0)
@@ -157,7 +198,7 @@ class Progress:
 
 
 def run(sources, resolutions=(256,), noises=(0.0,), out: str | None = None, device=None,
-        baseline: str | None = None, n_points: int = 30000) -> list[dict]:
+        baseline: str | None = None, n_points: int = 30000, baseline_timeout_s: float = 120.0) -> list[dict]:
     """Evaluate every mesh x resolution x noise; write ``out`` (.md) plus .csv and .json beside it."""
     paths = find_meshes(sources)
     jobs = [(p, r) for p in paths for r in resolutions]
@@ -165,7 +206,8 @@ def run(sources, resolutions=(256,), noises=(0.0,), out: str | None = None, devi
     rows = []
     for p, r in jobs:
         try:
-            rows += evaluate_group(p, r, tuple(noises), device, baseline, n_points=n_points)
+            rows += evaluate_group(p, r, tuple(noises), device, baseline, n_points=n_points,
+                                   baseline_timeout_s=baseline_timeout_s)
         except Exception as e:  # a failing mesh is a row with its error, never the end of the run
             rows += [{"mesh": str(p), "resolution": r, "noise": s, "error": f"{type(e).__name__}: {e}"}
                      for s in noises]

@@ -73,3 +73,15 @@ def test_weld_merges_seams():
     f = np.array([[0, 1, 2], [3, 4, 2]])
     wv, wf = metrics.weld(v, f)
     assert len(wv) == 4 and wf.shape == (2, 3) and len(np.unique(wf)) == 4
+
+
+def test_decimation_baseline_is_time_bounded():
+    """A baseline that stalls (VTK on a non-manifold dense mesh) becomes a note, not a hang."""
+    import trimesh
+    from bdf_warp.evaluate import decimate_bounded
+    m = trimesh.creation.icosphere(4)
+    v, f = np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)
+    dv, df, why = decimate_bounded(v, f, 200, timeout_s=60)
+    assert why is None and 150 <= len(df) <= 250 and dv.dtype == np.float32
+    dv, df, why = decimate_bounded(v, f, 200, timeout_s=1e-4)
+    assert dv is None and df is None and "stopped after" in why
