@@ -77,9 +77,9 @@ def _decimate_child(conn, vertices, triangles, target_faces):
 def decimate_bounded(vertices: np.ndarray, triangles: np.ndarray, target_faces: int, timeout_s: float = 120.0):
     """``decimate`` in a child process that is stopped after ``timeout_s``.
 
-    VTK 9.7's quadric decimation of a dense DC mesh full of non-manifold edges (tm_joined_tetrahedra
-    at 512^3: 1.34M triangles, target 7) ran for over 10 minutes and 8 GB without finishing; the
-    baseline must not stall a whole evaluation. Returns ``(vertices, triangles, None)`` or
+    VTK 9.7's quadric decimation of a dense DC mesh full of non-manifold edges stalls: at 512^3
+    tm_joined_tetrahedra's (1.34M triangles, target 7) took about 9 minutes, tm_soup's ran for
+    over 10 minutes and 8 GB without finishing. The baseline must not stall a whole evaluation. Returns ``(vertices, triangles, None)`` or
     ``(None, None, reason)``.
     """
     import multiprocessing as mp
