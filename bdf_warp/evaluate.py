@@ -79,8 +79,8 @@ def decimate_bounded(vertices: np.ndarray, triangles: np.ndarray, target_faces: 
 
     VTK 9.7's quadric decimation of a dense DC mesh full of non-manifold edges stalls: at 512^3
     tm_joined_tetrahedra's (1.34M triangles, target 7) took about 9 minutes, tm_soup's ran for
-    over 10 minutes and 8 GB without finishing. The baseline must not stall a whole evaluation. Returns ``(vertices, triangles, None)`` or
-    ``(None, None, reason)``.
+    over 10 minutes and 8 GB without finishing. The baseline must not stall a whole evaluation.
+    Returns ``(vertices, triangles, None)`` or ``(None, None, reason)``.
     """
     import multiprocessing as mp
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")

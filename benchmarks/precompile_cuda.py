@@ -18,8 +18,7 @@ import time
 
 import warp as wp
 
-MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
-           "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips"]
+from bdf_warp.kernels import MODULES
 
 
 def main(argv=None) -> None:

@@ -1,1 +1,5 @@
 """Warp kernels, one module per codec stage. Imports warp and numpy only, never torch."""
+
+#: Every kernel module (one per codec stage), for tools that compile them all ahead of time.
+MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
+           "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips"]

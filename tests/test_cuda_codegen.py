@@ -8,8 +8,7 @@ import re
 import pytest
 import warp as wp
 
-MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
-           "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips"]
+from bdf_warp.kernels import MODULES
 
 
 @pytest.mark.parametrize("name", MODULES)
@@ -30,3 +29,11 @@ def test_kernel_module_compiles_for_cuda(name, tmp_path):
     for src in sources:
         for value in re.findall(r"wp::int32 var_\w+ = (-?\d+);", src.read_text()):
             assert -2**31 <= int(value) < 2**31, f"{src.name}: int32 constant {value}"
+
+
+def test_module_list_covers_every_kernel_file():
+    """A new stage must not be left out of the CUDA checks or the precompiled cache."""
+    from pathlib import Path
+    import bdf_warp.kernels as K
+    files = {p.stem for p in Path(K.__file__).parent.glob("*.py") if p.stem != "__init__"}
+    assert files == set(MODULES)

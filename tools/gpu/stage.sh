@@ -32,7 +32,6 @@ tail -c +$((58 * 1024 * 1024 + 1)) "$tmp/warp.so.xz" > .devpay/warpso.b
 mkdir -p "$tmp/w"; $py -m pip install -q --no-deps --target "$tmp/w" "$tmp"/whl/warp_lang-*.whl
 PYTHONPATH="$tmp/w" WARP_CACHE_PATH="$tmp/cache" $py -m benchmarks.precompile_cuda
 tar -C "$tmp/cache" -cf - . | xz -6 -T0 > .devpay/cache.tar.xz
-m=../shared/meshes
 if [ "${1:-}" = "--full-shared" ]; then
   tar -C ../shared -cf - meshes ovoxel | xz -9 -T0 > .devpay/shared.tar.xz
 else   # the meshes run_on_gpu.sh names plus a mixed folder for the preprocess throughput
