@@ -686,24 +686,54 @@ def faces_hole3_count_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
 def faces_hole3_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
                              vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32),
                              tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
-                             offsets: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.int32)):
-    """Write each 3-edge hole as a triangle that walks edge (a, b) against the face beside it."""
+                             offsets: wp.array(dtype=wp.int32), holes: wp.array2d(dtype=wp.int32),
+                             hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32)):
+    """Write each 3-edge hole as a triangle that walks edge (a, b) against the face beside it, its
+    three boundary edges, and count per boundary edge the holes that would close it."""
     i = wp.tid()
     k = bkeys[i]
     a = int(k >> wp.int64(32))
     b = int(k & LOW32)
     o = offsets[i]
     for t in range(vrow[a], vrow[a + 1]):
-        c = faces_hole3(bkeys, bface, nb, vrow, vcol, i, vcol[t])
+        j = vcol[t]
+        c = faces_hole3(bkeys, bface, nb, vrow, vcol, i, j)
         if c >= 0:
             if faces_traverses(tris, nt, quads, bface[i], a, b) == 1:
-                out[nt + o, 0] = b
-                out[nt + o, 1] = a
+                holes[o, 0] = b
+                holes[o, 1] = a
             else:
-                out[nt + o, 0] = a
-                out[nt + o, 1] = b
-            out[nt + o, 2] = c
+                holes[o, 0] = a
+                holes[o, 1] = b
+            holes[o, 2] = c
+            m = find_key(bkeys, nb, faces_pair_key(b, c))
+            hole_edges[o, 0] = i
+            hole_edges[o, 1] = j
+            hole_edges[o, 2] = m
+            wp.atomic_add(edge_use, i, 1)
+            wp.atomic_add(edge_use, j, 1)
+            wp.atomic_add(edge_use, m, 1)
             o += 1
+
+
+@wp.kernel
+def faces_hole3_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32),
+                            keep: wp.array(dtype=wp.int32)):
+    """keep[h] = 1 when none of hole h's edges closes another hole too (filling both would give
+    that edge three faces)."""
+    h = wp.tid()
+    keep[h] = wp.where(edge_use[hole_edges[h, 0]] == 1 and edge_use[hole_edges[h, 1]] == 1
+                       and edge_use[hole_edges[h, 2]] == 1, 1, 0)
+
+
+@wp.kernel
+def faces_hole3_compact_kernel(holes: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+                               offsets: wp.array(dtype=wp.int32), nt: int, out: wp.array2d(dtype=wp.int32)):
+    """out[nt + offsets[h]] = holes[h] for the kept holes."""
+    h = wp.tid()
+    if keep[h] == 1:
+        for c in range(3):
+            out[nt + offsets[h], c] = holes[h, c]
 
 
 @wp.kernel
@@ -722,7 +752,8 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     recovered; the hole left behind has exactly those three edges. A boundary 3-cycle whose
     edges belong to three different faces is such a face (measured on clean fields: 60 of 70
     on c3d_cow, 109 of 114 on c3d_cheburashka were original triangles). The new triangle walks
-    each edge against the face beside it (consistent orientation).
+    each edge against the face beside it (consistent orientation). Two candidate holes that share
+    a boundary edge are both left open: filling both would make that edge non-manifold.
 
     Returns:
         (tris (T + H, 3) int32, T + H, H).
@@ -759,12 +790,22 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     nh = _exclusive_total(counts, hoffs, nb)
     if nh == 0:
         return tris, nt, 0
-    out = wp.empty((nt + nh, 3), dtype=wp.int32, device=dev)
+    holes = wp.empty((nh, 3), dtype=wp.int32, device=dev)
+    hole_edges = wp.empty((nh, 3), dtype=wp.int32, device=dev)
+    edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_hole3_write_kernel, nb,
+              [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
+    keep = wp.empty(nh, dtype=wp.int32, device=dev)
+    koffs = wp.empty(nh, dtype=wp.int32, device=dev)
+    wp.launch(faces_hole3_keep_kernel, nh, [hole_edges, edge_use, keep], device=dev)
+    nk = _exclusive_total(keep, koffs, nh)
+    if nk == 0:
+        return tris, nt, 0
+    out = wp.empty((nt + nk, 3), dtype=wp.int32, device=dev)
     if nt:
         wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
-    wp.launch(faces_hole3_write_kernel, nb, [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, out],
-              device=dev)
-    return out, nt + nh, nh
+    wp.launch(faces_hole3_compact_kernel, nh, [holes, keep, koffs, nt, out], device=dev)
+    return out, nt + nk, nk
 
 
 @wp.kernel

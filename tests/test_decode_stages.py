@@ -209,6 +209,12 @@ def test_fill_holes3_closes_three_edge_holes_only(device):
         square = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]], np.int32)   # a pyramid without its base
         _, _, nh2 = K_faces.fill_holes3(wp.array(square, dtype=wp.int32, device=device), 4, quads, 0, 5)
     assert nh1 == 0 and nh2 == 0
+    # two candidate holes (0, 1, 3) and (0, 1, 4) on one boundary edge (0, 1): filling both would
+    # give (0, 1) three faces, so both stay open
+    fan = np.array([[0, 1, 2], [0, 3, 5], [3, 1, 6], [4, 0, 7], [1, 4, 8]], np.int32)
+    with on_device(device):
+        _, nt3, nh3 = K_faces.fill_holes3(wp.array(fan, dtype=wp.int32, device=device), 5, quads, 0, 9)
+    assert nh3 == 0 and nt3 == 5
 
 
 def _quad_samples(verts, tri_true, n=24):
