@@ -4,6 +4,8 @@
 * :func:`flood_fill_naive` - the paper's flood fill: scipy Dijkstra from a super source
   (``min_only=True``) with weights w(u, v) = exp(alpha (f(v) - f(u))), owners by predecessor
   tracking (Algorithm 1 of the paper's appendix).
+* :func:`off_surface_naive` - which output faces leave the band of surface voxels
+  (kernels/offsurface.py), with Python sets and loops.
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
 """
 from __future__ import annotations
@@ -106,6 +108,35 @@ def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
     if not np.array_equal(src, owner):
         raise RuntimeError("internal error: predecessor owners disagree with scipy's sources")
     return dist, owner
+
+
+def off_surface_naive(coords, lo, h, vertices, triangles, quads, max_steps: int = 1024):
+    """Per face (triangles, then quads as (0, 1, 2) + (0, 2, 3)): True when a sample of the
+    barycentric lattice with ``m = clip(ceil(longest edge / h), 1, max_steps)`` steps an edge has
+    no grid voxel in its 3x3x3 voxel neighbourhood. ``lo``, ``h`` (3,). Float32 arithmetic in the
+    kernel's order: decoded vertices often lie on voxel planes, where float64 floors differently.
+    """
+    occupied = set(map(tuple, _np(coords).astype(np.int64).tolist()))
+    f32 = np.float32
+    lo, h = np.asarray(lo, f32), np.asarray(h, f32)
+    p = ((np.asarray(_np(vertices), f32) - lo) / h).astype(f32)
+    around = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+
+    def off(tri):
+        a, b, c = p[tri[0]], p[tri[1]], p[tri[2]]
+        longest = max(np.linalg.norm(b - a), np.linalg.norm(c - b), np.linalg.norm(a - c))
+        m = int(np.clip(np.ceil(longest), 1, max_steps))
+        inv = f32(1.0) / f32(m)
+        for u in range(m + 1):
+            for v in range(m - u + 1):
+                q = np.floor(a + (b - a) * (f32(u) * inv) + (c - a) * (f32(v) * inv)).astype(np.int64)
+                if not any((q[0] + x, q[1] + y, q[2] + z) in occupied for x, y, z in around):
+                    return True
+        return False
+
+    flags = [off(t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
+    flags += [off(qd[[0, 1, 2]]) or off(qd[[0, 2, 3]]) for qd in np.asarray(_np(quads)).reshape(-1, 4)]
+    return np.array(flags, dtype=bool)
 
 
 def weld(vertices, faces):

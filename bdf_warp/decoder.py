@@ -27,6 +27,7 @@ from .kernels import dual_graph as K_graph
 from .kernels import faces as K_faces
 from .kernels import flips as K_flips
 from .kernels import nms as K_nms
+from .kernels import offsurface as K_offsurface
 from .kernels import sssp as K_sssp
 
 
@@ -91,6 +92,7 @@ DEFAULTS = dict(
     keep_isolated=False,
     fill_holes=True,
     flip_edges=True,
+    drop_off_surface=True,
     use_graph=True,
     max_iterations=None,
 )
@@ -294,6 +296,11 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
                   can meet the short way. Measured, 23 meshes at 512: recall 0.725 -> 0.753 on
                   exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse.
+              drop_off_surface (bool, True): remove faces that leave the surface voxels (a sample
+                  of the face with no grid voxel within one voxel; ``report["off_surface_faces"]``,
+                  kernels/offsurface.py). Where separate parts cross or touch, vertex regions leak
+                  from one part into the other and faces span the empty space between them. The
+                  removed faces leave holes, where they were wrong anyway.
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
@@ -301,8 +308,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
-        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, out_of_range (share of node BDF
-        values outside [1/3, 1]), noisy (0/1, see ``protect``)) and ``times`` (s per stage).
+        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, flipped_edges,
+        off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1, see ``protect``)) and ``times`` (s per stage).
 
     Raises:
         TypeError: not a BDFGrid, or an unknown option.
@@ -334,7 +341,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
-    for name in ("fill_holes", "flip_edges"):
+    for name in ("fill_holes", "flip_edges", "drop_off_surface"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
     if opt["nonmanifold"] not in ("match", "all"):
@@ -381,7 +388,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
-                  filled_holes=0, flipped_edges=0)
+                  filled_holes=0, flipped_edges=0, off_surface_faces=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -486,6 +493,14 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                 float(grid.voxel_size.max()))
             _sync(device)
         times["flips"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if opt["drop_off_surface"]:
+            lo, h = _frame(grid)
+            fc["tris"], fc["nt"], fc["quads"], fc["nquads"], report["off_surface_faces"] = \
+                K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, keys, len(grid),
+                                              grid.resolution, lo, h)
+            _sync(device)
+        times["off_surface"] = time.perf_counter() - t0
         for key in ("junction3", "junction4", "junction5", "open3", "k4"):
             report[key] = fc[key]
         t0 = time.perf_counter()

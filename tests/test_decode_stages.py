@@ -278,3 +278,46 @@ def test_flip_edges_restores_the_diagonal_the_samples_prefer(device):
     got, nflip = run(with_dup)
     verts = verts_saved
     assert nflip == 0
+
+
+def _decoded_faces(st):
+    fc = st["faces"]
+    return fc["tris"].numpy()[:fc["nt"]], fc["quads"].numpy()[:fc["nquads"]], st["pos"].numpy()[:st["ns"]]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_off_surface_flags_match_naive(device):
+    from bdf_warp._naive_decode import off_surface_naive
+    from bdf_warp.decoder import _frame
+    from bdf_warp.kernels import offsurface as K_off
+    # a self-intersecting game asset: its parts cross, so some decoded faces span empty space
+    _, _, g = grid_of("spaceship_bob", 128, device)
+    st = _run_stages(g, dict(DEFAULTS, drop_off_surface=False))
+    tris, quads, pos = _decoded_faces(st)
+    fc = st["faces"]
+    lo, h = _frame(g)
+    got = K_off.off_surface_flags(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["pos"], st["keys"], len(g),
+                                  g.resolution, lo, h).numpy()[:len(tris) + len(quads)]
+    want = off_surface_naive(g.coords, np.array(lo), np.array(h), pos, tris, quads)
+    assert want.sum() > 0 and (~want).sum() > 0
+    # same float32 arithmetic; a contracted multiply-add on CUDA may floor a sample that lies
+    # on a voxel plane the other way
+    assert (got.astype(bool) != want).sum() <= (0 if device == "cpu" else max(1, len(want) // 500))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_drop_off_surface_removes_only_faces_across_empty_space(device):
+    v, f, g = grid_of("spaceship_bob", 256, device)
+    h = float(g.voxel_size.max())
+    kept = decode(g)
+    full = decode(g, drop_off_surface=False)
+    assert kept.report["off_surface_faces"] > 0
+    assert len(kept.triangles) + len(kept.quads) == len(full.triangles) + len(full.quads) - \
+        kept.report["off_surface_faces"]
+    from bdf_warp._naive_decode import face_scores
+    s_kept = face_scores(v, f, kept.vertices.cpu().numpy(), kept.triangles.cpu().numpy(), kept.quads.cpu().numpy(), h)
+    s_full = face_scores(v, f, full.vertices.cpu().numpy(), full.triangles.cpu().numpy(), full.quads.cpu().numpy(), h)
+    assert s_kept["recall"] == s_full["recall"]            # no true face was removed
+    assert s_kept["precision"] > s_full["precision"] + 0.05
+    # a clean closed mesh loses nothing
+    assert decode(grid_of("fox", 128, device)[2]).report["off_surface_faces"] == 0

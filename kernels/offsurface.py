@@ -1,0 +1,190 @@
+"""Off-surface faces: drop output faces that leave the band of surface voxels.
+
+Why: where separate parts of a mesh cross or touch (game assets, most of Quaternius'), the DC
+surface joins them, the vertex regions of one part reach into the other, and faces.py emits
+triangles between vertices of different parts. Those triangles span empty space. A true face
+lies on the surface, and every point of the surface lies in a voxel of the grid, so a face
+whose points are not all within one voxel (3x3x3 neighbourhood) of a grid voxel is wrong
+(measured at 512^3: 337 of the 678 wrong triangles of quat_spaceship_Bob and 36 of the 42 of
+kenney_plat_flag fail the test, and none of the correct triangles of Bob, cow, flag, House1 do,
+also under noise sigma 0.05).
+
+The test samples each triangle on a barycentric lattice of spacing at most one voxel
+(``m = ceil(longest edge / voxel)`` steps an edge, capped at ``MAX_STEPS``). It is load-balanced
+as count -> scan -> write: one thread per lattice row ``(triangle, u)``, which walks the row's
+``m - u + 1`` samples and stops at the first one off the surface. A quad is tested as its two
+triangles ``(0, 1, 2), (0, 2, 3)``.
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from .sparse_hash import find_segment, find_voxel
+
+MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 1024 (edges <= R sqrt(3))
+
+
+@wp.func
+def near_surface(keys: wp.array(dtype=wp.int64), n: int, resolution: int, p: wp.vec3) -> int:
+    """1 when the voxel holding ``p`` (voxel units) or one of its 26 neighbours is in the grid."""
+    i = int(wp.floor(p[0]))
+    j = int(wp.floor(p[1]))
+    k = int(wp.floor(p[2]))
+    if find_voxel(keys, n, wp.int32(i), wp.int32(j), wp.int32(k), wp.int32(resolution)) >= 0:
+        return 1
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            for dk in range(-1, 2):
+                if find_voxel(keys, n, wp.int32(i + di), wp.int32(j + dj), wp.int32(k + dk),
+                              wp.int32(resolution)) >= 0:
+                    return 1
+    return 0
+
+
+@wp.func
+def to_voxels(pos: wp.array(dtype=wp.vec3), v: int, lo: wp.vec3, h: wp.vec3) -> wp.vec3:
+    p = pos[v]
+    return wp.vec3((p[0] - lo[0]) / h[0], (p[1] - lo[1]) / h[1], (p[2] - lo[2]) / h[2])
+
+
+@wp.func
+def lattice_steps(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> int:
+    longest = wp.max(wp.max(wp.length(b - a), wp.length(c - b)), wp.length(a - c))
+    return wp.clamp(int(wp.ceil(longest)), 1, MAX_STEPS)
+
+
+@wp.kernel
+def offsurface_quad_tris_kernel(quads: wp.array2d(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
+                                face: wp.array(dtype=wp.int32), nt: int):
+    """Quad q -> triangles (0, 1, 2), (0, 2, 3) at rows nt + 2q, nt + 2q + 1; their face id is nt + q."""
+    q = wp.tid()
+    for s in range(2):
+        r = nt + 2 * q + s
+        tris[r, 0] = quads[q, 0]
+        tris[r, 1] = quads[q, 1 + s]
+        tris[r, 2] = quads[q, 2 + s]
+        face[r] = nt + q
+
+
+@wp.kernel
+def offsurface_rows_kernel(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), lo: wp.vec3,
+                           h: wp.vec3, rows: wp.array(dtype=wp.int32)):
+    """rows[t] = lattice rows of triangle t (m + 1)."""
+    t = wp.tid()
+    a = to_voxels(pos, tris[t, 0], lo, h)
+    b = to_voxels(pos, tris[t, 1], lo, h)
+    c = to_voxels(pos, tris[t, 2], lo, h)
+    rows[t] = lattice_steps(a, b, c) + 1
+
+
+@wp.kernel
+def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), face: wp.array(dtype=wp.int32), nt: int,
+                           row_offsets: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), lo: wp.vec3,
+                           h: wp.vec3, keys: wp.array(dtype=wp.int64), nkeys: int, resolution: int,
+                           off: wp.array(dtype=wp.int32)):
+    """Thread r = lattice row u of triangle t; off[face[t]] = 1 at its first sample off the surface."""
+    r = wp.tid()
+    t = find_segment(row_offsets, nt, r)
+    fid = face[t]
+    if off[fid] != 0:     # another row already failed (a benign race: it only saves work)
+        return
+    a = to_voxels(pos, tris[t, 0], lo, h)
+    b = to_voxels(pos, tris[t, 1], lo, h)
+    c = to_voxels(pos, tris[t, 2], lo, h)
+    m = lattice_steps(a, b, c)
+    u = r - row_offsets[t]
+    inv = 1.0 / float(m)
+    for v in range(m - u + 1):
+        p = a + (b - a) * (float(u) * inv) + (c - a) * (float(v) * inv)
+        if near_surface(keys, nkeys, resolution, p) == 0:
+            off[fid] = 1
+            return
+
+
+@wp.kernel
+def offsurface_keep_kernel(off: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    keep[i] = 1 - off[i]
+
+
+@wp.kernel
+def offsurface_compact_kernel(faces: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+                              offsets: wp.array(dtype=wp.int32), base: int, out: wp.array2d(dtype=wp.int32)):
+    """out[offsets[i]] = faces[i] for kept faces (keep/offsets indexed from ``base``)."""
+    i = wp.tid()
+    if keep[base + i] == 1:
+        for c in range(faces.shape[1]):
+            out[offsets[base + i] - offsets[base], c] = faces[i, c]
+
+
+def _exclusive_total(counts: wp.array, offsets: wp.array, n: int) -> int:
+    """Exclusive scan of counts[0:n] into offsets; returns the total (one host sync)."""
+    if n == 0:
+        return 0
+    wp.utils.array_scan(counts[:n], offsets[:n], inclusive=False)
+    return int(offsets[n - 1:n].numpy()[0]) + int(counts[n - 1:n].numpy()[0])
+
+
+def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
+    """Per output face (triangles, then quads): 1 when a lattice sample has no grid voxel within
+    one voxel. ``pos`` (V,) vec3 world; ``keys`` the grid's sorted voxel keys; ``lo``, ``h``
+    (wp.vec3) its origin and voxel size.
+
+    Returns:
+        wp.array (max(nt + nquads, 1),) int32.
+    """
+    dev = tris.device
+    ntri = nt + 2 * nquads
+    off = wp.zeros(max(nt + nquads, 1), dtype=wp.int32, device=dev)
+    if ntri == 0:
+        return off
+    all_tris = wp.empty((ntri, 3), dtype=wp.int32, device=dev)
+    face = wp.empty(ntri, dtype=wp.int32, device=dev)
+    if nt:
+        wp.launch(offsurface_copy_tris_kernel, nt, [tris, all_tris, face], device=dev)
+    if nquads:
+        wp.launch(offsurface_quad_tris_kernel, nquads, [quads, all_tris, face, nt], device=dev)
+    rows = wp.empty(ntri, dtype=wp.int32, device=dev)
+    row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
+    wp.launch(offsurface_rows_kernel, ntri, [all_tris, pos, lo, h, rows], device=dev)
+    total = _exclusive_total(rows, row_offsets, ntri)
+    wp.launch(offsurface_test_kernel, total,
+              [all_tris, face, ntri, row_offsets, pos, lo, h, keys, nkeys, resolution, off], device=dev)
+    return off
+
+
+@wp.kernel
+def offsurface_copy_tris_kernel(tris: wp.array2d(dtype=wp.int32), out: wp.array2d(dtype=wp.int32),
+                                face: wp.array(dtype=wp.int32)):
+    t = wp.tid()
+    for c in range(3):
+        out[t, c] = tris[t, c]
+    face[t] = t
+
+
+def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
+    """Remove the off-surface faces (see the module docstring).
+
+    Returns:
+        (tris (T', 3) int32, T', quads (Q', 4) int32, Q', number of faces dropped).
+    """
+    dev = tris.device
+    nf = nt + nquads
+    if nf == 0:
+        return tris, nt, quads, nquads, 0
+    off = off_surface_flags(tris, nt, quads, nquads, pos, keys, nkeys, resolution, lo, h)
+    keep = wp.empty(nf, dtype=wp.int32, device=dev)
+    offsets = wp.empty(nf, dtype=wp.int32, device=dev)
+    wp.launch(offsurface_keep_kernel, nf, [off, keep], device=dev)
+    total = _exclusive_total(keep, offsets, nf)
+    if total == nf:
+        return tris, nt, quads, nquads, 0
+    nt2 = int(offsets[nt:nt + 1].numpy()[0]) if nquads else total
+    nq2 = total - nt2
+    out_t = wp.empty((max(nt2, 1), 3), dtype=wp.int32, device=dev)
+    out_q = wp.empty((max(nq2, 1), 4), dtype=wp.int32, device=dev)
+    if nt:
+        wp.launch(offsurface_compact_kernel, nt, [tris, keep, offsets, 0, out_t], device=dev)
+    if nquads:
+        wp.launch(offsurface_compact_kernel, nquads, [quads, keep, offsets, nt, out_q], device=dev)
+    return out_t, nt2, out_q, nq2, nf - total
