@@ -92,7 +92,7 @@ DEFAULTS = dict(
     keep_isolated=False,
     fill_holes=True,
     flip_edges=True,
-    drop_off_surface=True,
+    drop_off_surface="auto",
     use_graph=True,
     max_iterations=None,
 )
@@ -296,11 +296,16 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
                   can meet the short way. Measured, 23 meshes at 512: recall 0.725 -> 0.753 on
                   exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse.
-              drop_off_surface (bool, True): remove faces that leave the surface voxels (a sample
-                  of the face with no grid voxel within one voxel; ``report["off_surface_faces"]``,
-                  kernels/offsurface.py). Where separate parts cross or touch, vertex regions leak
-                  from one part into the other and faces span the empty space between them. The
-                  removed faces leave holes, where they were wrong anyway.
+              drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
+                  (a sample of the face with no grid voxel within one voxel;
+                  ``report["off_surface_faces"]``, kernels/offsurface.py). Where separate parts
+                  cross or touch, vertex regions leak from one part into the other and faces span
+                  the empty space between them. The removed faces leave holes, so precision rises
+                  and the Chamfer distance can grow. "auto" = on for clean fields, off for noisy
+                  ones (``report["noisy"]``). Measured at 512: exact fields, 23 meshes, precision
+                  0.771 -> 0.809, recall unchanged, median CD over 40 meshes 3.64e-5 -> 3.72e-5;
+                  at noise 0.05 vertices sit a few voxels off, so it also drops roughly right
+                  faces (Bob 1120 -> 515 faces, CD x3; 40-mesh median CD 4.8e-5 -> 5.9e-5).
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
@@ -341,7 +346,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
-    for name in ("fill_holes", "flip_edges", "drop_off_surface"):
+    if opt["drop_off_surface"] not in ("auto", True, False):
+        raise ValueError(f"drop_off_surface must be 'auto', True or False, got {opt['drop_off_surface']!r}")
+    for name in ("fill_holes", "flip_edges"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
     if opt["nonmanifold"] not in ("match", "all"):
@@ -494,7 +501,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             _sync(device)
         times["flips"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        if opt["drop_off_surface"]:
+        drop = opt["drop_off_surface"]
+        if drop is True or (drop == "auto" and not noisy):
             lo, h = _frame(grid)
             fc["tris"], fc["nt"], fc["quads"], fc["nquads"], report["off_surface_faces"] = \
                 K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, keys, len(grid),

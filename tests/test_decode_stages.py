@@ -321,3 +321,12 @@ def test_drop_off_surface_removes_only_faces_across_empty_space(device):
     assert s_kept["precision"] > s_full["precision"] + 0.05
     # a clean closed mesh loses nothing
     assert decode(grid_of("fox", 128, device)[2]).report["off_surface_faces"] == 0
+    # "auto" leaves noisy fields alone (their vertices sit voxels off, so roughly right faces would go)
+    gen = torch.Generator().manual_seed(0)
+    g.bdf = torch.where(g.intersected, g.bdf + 0.05 * torch.randn(g.bdf.shape, generator=gen).to(g.bdf.device),
+                        g.bdf)
+    auto = decode(g)
+    assert auto.report["noisy"] == 1 and auto.report["off_surface_faces"] == 0
+    assert decode(g, drop_off_surface=True).report["off_surface_faces"] > 0
+    with pytest.raises(ValueError, match="drop_off_surface"):
+        decode(g, drop_off_surface="yes")
