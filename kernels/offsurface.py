@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from .faces import _exclusive_total
 from .sparse_hash import find_segment, find_voxel
 
 MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 1024 (edges <= R sqrt(3))
@@ -115,14 +116,6 @@ def offsurface_compact_kernel(faces: wp.array2d(dtype=wp.int32), keep: wp.array(
     if keep[base + i] == 1:
         for c in range(faces.shape[1]):
             out[offsets[base + i] - offsets[base], c] = faces[i, c]
-
-
-def _exclusive_total(counts: wp.array, offsets: wp.array, n: int) -> int:
-    """Exclusive scan of counts[0:n] into offsets; returns the total (one host sync)."""
-    if n == 0:
-        return 0
-    wp.utils.array_scan(counts[:n], offsets[:n], inclusive=False)
-    return int(offsets[n - 1:n].numpy()[0]) + int(counts[n - 1:n].numpy()[0])
 
 
 def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
