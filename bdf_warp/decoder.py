@@ -314,7 +314,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
         isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, flipped_edges,
-        off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1, see ``protect``)) and ``times`` (s per stage).
+        off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
+        see ``protect``)) and ``times`` (s per stage).
 
     Raises:
         TypeError: not a BDFGrid, or an unknown option.

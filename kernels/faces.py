@@ -727,13 +727,15 @@ def faces_hole3_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp
 
 
 @wp.kernel
-def faces_hole3_compact_kernel(holes: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
-                               offsets: wp.array(dtype=wp.int32), nt: int, out: wp.array2d(dtype=wp.int32)):
-    """out[nt + offsets[h]] = holes[h] for the kept holes."""
-    h = wp.tid()
-    if keep[h] == 1:
-        for c in range(3):
-            out[nt + offsets[h], c] = holes[h, c]
+def faces_compact_rows_kernel(src: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+                              offsets: wp.array(dtype=wp.int32), base: int, dst_base: int,
+                              dst: wp.array2d(dtype=wp.int32)):
+    """Kept rows of ``src`` in order: dst[dst_base + offsets[base + i] - offsets[base]] = src[i]
+    (keep/offsets: flags and their exclusive scan, indexed from ``base``)."""
+    i = wp.tid()
+    if keep[base + i] == 1:
+        for c in range(src.shape[1]):
+            dst[dst_base + offsets[base + i] - offsets[base], c] = src[i, c]
 
 
 @wp.kernel
@@ -804,7 +806,7 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     out = wp.empty((nt + nk, 3), dtype=wp.int32, device=dev)
     if nt:
         wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
-    wp.launch(faces_hole3_compact_kernel, nh, [holes, keep, koffs, nt, out], device=dev)
+    wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
     return out, nt + nk, nk
 
 

@@ -13,13 +13,14 @@ The test samples each triangle on a barycentric lattice of spacing at most one v
 (``m = ceil(longest edge / voxel)`` steps an edge, capped at ``MAX_STEPS``). It is load-balanced
 as count -> scan -> write: one thread per lattice row ``(triangle, u)``, which walks the row's
 ``m - u + 1`` samples and stops at the first one off the surface. A quad is tested as its two
-triangles ``(0, 1, 2), (0, 2, 3)``.
+triangles ``(0, 1, 2), (0, 2, 3)``, read in place (lattice triangles: the nt triangles, then two
+per quad).
 """
 from __future__ import annotations
 
 import warp as wp
 
-from .faces import _exclusive_total
+from .faces import _exclusive_total, faces_compact_rows_kernel
 from .sparse_hash import find_segment, find_voxel
 
 MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 1024 (edges <= R sqrt(3))
@@ -54,50 +55,66 @@ def lattice_steps(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> int:
     return wp.clamp(int(wp.ceil(longest)), 1, MAX_STEPS)
 
 
-@wp.kernel
-def offsurface_quad_tris_kernel(quads: wp.array2d(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
-                                face: wp.array(dtype=wp.int32), nt: int):
-    """Quad q -> triangles (0, 1, 2), (0, 2, 3) at rows nt + 2q, nt + 2q + 1; their face id is nt + q."""
-    q = wp.tid()
-    for s in range(2):
-        r = nt + 2 * q + s
-        tris[r, 0] = quads[q, 0]
-        tris[r, 1] = quads[q, 1 + s]
-        tris[r, 2] = quads[q, 2 + s]
-        face[r] = nt + q
+@wp.func
+def lattice_face(nt: int, t: int) -> int:
+    """Output face of lattice triangle t: triangles 0..nt-1 first, then two per quad."""
+    if t < nt:
+        return t
+    return nt + (t - nt) // 2
+
+
+@wp.func
+def lattice_corner(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), t: int,
+                   i: int) -> int:
+    """Vertex i of lattice triangle t; quad q gives (0, 1, 2) and (0, 2, 3)."""
+    if t < nt:
+        return tris[t, i]
+    q = (t - nt) // 2
+    if i == 0:
+        return quads[q, 0]
+    return quads[q, i + (t - nt) % 2]
+
+
+@wp.func
+def lattice_points(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), t: int,
+                   pos: wp.array(dtype=wp.vec3), lo: wp.vec3, h: wp.vec3) -> wp.mat33:
+    """Rows: the three corners of lattice triangle t in voxel units."""
+    a = to_voxels(pos, lattice_corner(tris, nt, quads, t, 0), lo, h)
+    b = to_voxels(pos, lattice_corner(tris, nt, quads, t, 1), lo, h)
+    c = to_voxels(pos, lattice_corner(tris, nt, quads, t, 2), lo, h)
+    return wp.mat33(a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2])
 
 
 @wp.kernel
-def offsurface_rows_kernel(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), lo: wp.vec3,
-                           h: wp.vec3, rows: wp.array(dtype=wp.int32)):
-    """rows[t] = lattice rows of triangle t (m + 1)."""
+def offsurface_rows_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                           pos: wp.array(dtype=wp.vec3), lo: wp.vec3, h: wp.vec3, rows: wp.array(dtype=wp.int32)):
+    """rows[t] = lattice rows of lattice triangle t (m + 1)."""
     t = wp.tid()
-    a = to_voxels(pos, tris[t, 0], lo, h)
-    b = to_voxels(pos, tris[t, 1], lo, h)
-    c = to_voxels(pos, tris[t, 2], lo, h)
-    rows[t] = lattice_steps(a, b, c) + 1
+    p = lattice_points(tris, nt, quads, t, pos, lo, h)
+    rows[t] = lattice_steps(p[0], p[1], p[2]) + 1
 
 
 @wp.kernel
-def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), face: wp.array(dtype=wp.int32), nt: int,
+def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), ntri: int,
                            row_offsets: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), lo: wp.vec3,
                            h: wp.vec3, keys: wp.array(dtype=wp.int64), nkeys: int, resolution: int,
                            off: wp.array(dtype=wp.int32)):
-    """Thread r = lattice row u of triangle t; off[face[t]] = 1 at its first sample off the surface."""
+    """Thread r = lattice row u of lattice triangle t; off[face] = 1 at its first sample off the surface."""
     r = wp.tid()
-    t = find_segment(row_offsets, nt, r)
-    fid = face[t]
+    t = find_segment(row_offsets, ntri, r)
+    fid = lattice_face(nt, t)
     if off[fid] != 0:     # another row already failed (a benign race: it only saves work)
         return
-    a = to_voxels(pos, tris[t, 0], lo, h)
-    b = to_voxels(pos, tris[t, 1], lo, h)
-    c = to_voxels(pos, tris[t, 2], lo, h)
+    p = lattice_points(tris, nt, quads, t, pos, lo, h)
+    a = p[0]
+    b = p[1]
+    c = p[2]
     m = lattice_steps(a, b, c)
     u = r - row_offsets[t]
     inv = 1.0 / float(m)
     for v in range(m - u + 1):
-        p = a + (b - a) * (float(u) * inv) + (c - a) * (float(v) * inv)
-        if near_surface(keys, nkeys, resolution, p) == 0:
+        x = a + (b - a) * (float(u) * inv) + (c - a) * (float(v) * inv)
+        if near_surface(keys, nkeys, resolution, x) == 0:
             off[fid] = 1
             return
 
@@ -106,16 +123,6 @@ def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), face: wp.array(dtyp
 def offsurface_keep_kernel(off: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
     i = wp.tid()
     keep[i] = 1 - off[i]
-
-
-@wp.kernel
-def offsurface_compact_kernel(faces: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
-                              offsets: wp.array(dtype=wp.int32), base: int, out: wp.array2d(dtype=wp.int32)):
-    """out[offsets[i]] = faces[i] for kept faces (keep/offsets indexed from ``base``)."""
-    i = wp.tid()
-    if keep[base + i] == 1:
-        for c in range(faces.shape[1]):
-            out[offsets[base + i] - offsets[base], c] = faces[i, c]
 
 
 def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
@@ -131,28 +138,13 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
     off = wp.zeros(max(nt + nquads, 1), dtype=wp.int32, device=dev)
     if ntri == 0:
         return off
-    all_tris = wp.empty((ntri, 3), dtype=wp.int32, device=dev)
-    face = wp.empty(ntri, dtype=wp.int32, device=dev)
-    if nt:
-        wp.launch(offsurface_copy_tris_kernel, nt, [tris, all_tris, face], device=dev)
-    if nquads:
-        wp.launch(offsurface_quad_tris_kernel, nquads, [quads, all_tris, face, nt], device=dev)
     rows = wp.empty(ntri, dtype=wp.int32, device=dev)
     row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
-    wp.launch(offsurface_rows_kernel, ntri, [all_tris, pos, lo, h, rows], device=dev)
+    wp.launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo, h, rows], device=dev)
     total = _exclusive_total(rows, row_offsets, ntri)
     wp.launch(offsurface_test_kernel, total,
-              [all_tris, face, ntri, row_offsets, pos, lo, h, keys, nkeys, resolution, off], device=dev)
+              [tris, nt, quads, ntri, row_offsets, pos, lo, h, keys, nkeys, resolution, off], device=dev)
     return off
-
-
-@wp.kernel
-def offsurface_copy_tris_kernel(tris: wp.array2d(dtype=wp.int32), out: wp.array2d(dtype=wp.int32),
-                                face: wp.array(dtype=wp.int32)):
-    t = wp.tid()
-    for c in range(3):
-        out[t, c] = tris[t, c]
-    face[t] = t
 
 
 def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
@@ -177,7 +169,7 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     out_t = wp.empty((max(nt2, 1), 3), dtype=wp.int32, device=dev)
     out_q = wp.empty((max(nq2, 1), 4), dtype=wp.int32, device=dev)
     if nt:
-        wp.launch(offsurface_compact_kernel, nt, [tris, keep, offsets, 0, out_t], device=dev)
+        wp.launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out_t], device=dev)
     if nquads:
-        wp.launch(offsurface_compact_kernel, nquads, [quads, keep, offsets, nt, out_q], device=dev)
+        wp.launch(faces_compact_rows_kernel, nquads, [quads, keep, offsets, nt, 0, out_q], device=dev)
     return out_t, nt2, out_q, nq2, nf - total

@@ -289,6 +289,7 @@ def _decoded_faces(st):
 def test_off_surface_flags_match_naive(device):
     from bdf_warp._naive_decode import off_surface_naive
     from bdf_warp.decoder import _frame
+    from bdf_warp._wp import on_device
     from bdf_warp.kernels import offsurface as K_off
     # a self-intersecting game asset: its parts cross, so some decoded faces span empty space
     _, _, g = grid_of("spaceship_bob", 128, device)
@@ -303,6 +304,16 @@ def test_off_surface_flags_match_naive(device):
     # same float32 arithmetic; a contracted multiply-add on CUDA may floor a sample that lies
     # on a voxel plane the other way
     assert (got.astype(bool) != want).sum() <= (0 if device == "cpu" else max(1, len(want) // 500))
+    # quads are read in place as (0, 1, 2) + (0, 2, 3): any four vertices make a test quad
+    import warp as wp
+    fake = np.concatenate([tris[0::2, :3], tris[1::2, :1][:len(tris[0::2])]], 1)[:len(tris) // 2].astype(np.int32)
+    with on_device(device):
+        wq = wp.array(fake, dtype=wp.int32, device=device)
+        got_q = K_off.off_surface_flags(fc["tris"], fc["nt"], wq, len(fake), st["pos"], st["keys"], len(g),
+                                        g.resolution, lo, h).numpy()
+    want_q = off_surface_naive(g.coords, np.array(lo), np.array(h), pos, tris, fake)
+    assert want_q[len(tris):].sum() > 0
+    assert (got_q.astype(bool) != want_q).sum() <= (0 if device == "cpu" else max(1, len(want_q) // 500))
 
 
 @pytest.mark.parametrize("device", DEVICES)
