@@ -61,7 +61,7 @@ def dual_graph_naive(quad_vox):
     return np.array(sorted(edges), np.int64).reshape(-1, 2)
 
 
-def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
+def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float, source_owner=None):
     """Multi-source flood fill with scipy's Dijkstra.
 
     Args:
@@ -70,6 +70,8 @@ def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
         f: (Q,) float node BDF values.
         seeds: (S,) int seed node ids; seed index s is the owner label.
         alpha: weight sharpness.
+        source_owner: optional (Q,) int: nodes with source_owner[v] = s >= 0 are sources of
+            seed s (used instead of ``seeds``, as ``kernels.sssp.flood_fill`` does).
 
     Returns:
         ``(dist (Q,) float64, owner (Q,) int64)``; unreached nodes have inf and -1. Weights are
@@ -78,6 +80,12 @@ def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
     f = np.asarray(f, np.float32)
     seeds = np.asarray(seeds, np.int64)
+    seed_index = np.full(n_nodes, -1, np.int64)
+    if source_owner is None:
+        seed_index[seeds] = np.arange(len(seeds))
+    else:
+        seed_index = np.asarray(source_owner, np.int64).copy()
+        seeds = np.nonzero(seed_index >= 0)[0]
     u, v = edges[:, 0], edges[:, 1]
     c = np.float32(EXP_CLAMP)
     w_uv = np.exp(np.clip(np.float32(alpha) * (f[v] - f[u]), -c, c)).astype(np.float32)
@@ -91,8 +99,6 @@ def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float):
     # min_only=True is the super source: one Dijkstra from all seeds at once
     dist, pred, sources = dijkstra(g, directed=True, indices=seeds, min_only=True,
                                    return_predecessors=True)
-    seed_index = np.full(n_nodes, -1, np.int64)
-    seed_index[seeds] = np.arange(len(seeds))
     # Owners by predecessor tracking (Algorithm 1). The paper walks nodes in order of distance;
     # with tiny clamped weights a node can tie its predecessor in float64, so follow the
     # predecessor chains to their seed instead (pointer jumping), which is order-free.

@@ -4,8 +4,10 @@ Pipeline (one Warp module per stage, see ``kernels/``):
 
 1. ``dc_quads``   one DC quad per intersected edge whose four voxels exist;
 2. ``dual_graph`` node = quad (at its centre, carrying the edge's BDF), edge = shared quad side;
-3. ``nms``        seeds = k-hop BDF maxima above a threshold, then sub-voxel placement;
-4. ``sssp``       multi-source delta-stepping shortest paths with w(u, v) = exp(alpha (f(v) - f(u)));
+3. ``nms``        seeds = persistent BDF maxima (or k-hop maxima) above a threshold, with their
+                  steepest-ascent basins, then sub-voxel placement;
+4. ``sssp``       multi-source delta-stepping shortest paths with w(u, v) = exp(alpha (f(v) - f(u)))
+                  from the seeds' basins (or the seeds alone) into the nodes of unseeded basins;
                   owners by 64-bit atomic min of (distance bits, seed id);
 5. ``faces``      mesh edges = owner pairs across fronts; faces = 3-cycles (4-cycles without a
                   recovered diagonal) that have a junction of their owners, oriented by the
@@ -93,6 +95,7 @@ DEFAULTS = dict(
     fill_holes=True,
     flip_edges=True,
     drop_off_surface="auto",
+    owners="basins",
     use_graph=True,
     max_iterations=None,
 )
@@ -241,6 +244,17 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
               nms_smooth (int, 0): box-smoothing passes before the seed search (for noisy fields);
                   nms_climb (int, 2): hops each smoothed k-hop seed then climbs on the raw BDF.
             Flood fill
+              owners ("basins" | "seeds", "basins"): where the flood starts. "basins": every node
+                  of a seed's basin (the nodes whose steepest ascent, after the persistence
+                  merges, ends at that seed) starts owned by it, and the flood only labels the
+                  nodes of basins below the threshold. On an exact field the basins are the
+                  vertices' dominance regions (max barycentric rises toward the dominant vertex),
+                  while weighted shortest paths can run downhill across a valley into a
+                  neighbour's region (thin triangles, touching parts). Measured at 512 on Bob /
+                  ant / cow / fandisk: recall 0.627 / 0.486 / 0.951 / 0.994 -> 0.710 / 0.688 /
+                  0.968 / 1.000, at noise 0.05 0.156 / 0.192 / 0.874 / 0.990 -> 0.207 / 0.401 /
+                  0.912 / 0.996. "seeds": the paper's flood from the seed nodes alone. With
+                  ``persistence`` 0 (k-hop NMS, no basins) the flood always starts at the seeds.
               alpha (float, 100.0): w(u, v) = exp(alpha (f(v) - f(u))), exponent clamped to
                   [-40, 40]. Large alpha makes descending steps nearly free and ascending ones
                   costly, so fronts settle on the BDF valleys (the true edges) even on long thin
@@ -352,6 +366,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     for name in ("fill_holes", "flip_edges"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
+    if opt["owners"] not in ("basins", "seeds"):
+        raise ValueError(f"owners must be 'basins' or 'seeds', got {opt['owners']!r}")
     if opt["nonmanifold"] not in ("match", "all"):
         raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
     mi = opt["max_iterations"]
@@ -456,8 +472,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
 
         t0 = time.perf_counter()
         wts = K_sssp.edge_weights(g["row"], g["col"], f_flood, nq, g["ne"], opt["alpha"])
+        sources = s.get("basin_seed") if opt["owners"] == "basins" else None
         ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(opt["delta"]),
-                               max_iters=opt["max_iterations"], use_graph=opt["use_graph"])
+                               max_iters=opt["max_iterations"], use_graph=opt["use_graph"], source_owner=sources)
         out.update(weights=wts, flood=ff)
         report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"])
         _sync(device)

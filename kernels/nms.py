@@ -202,13 +202,16 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     ~1/(edge length) per voxel), so peaks with f >= ``protect`` never merge: the encoder marks
     every vertex it matched with exactly 1.0.
 
-    Returns dict like :func:`find_seeds` plus ``merge_rounds`` and ``local_maxima``.
+    Returns dict like :func:`find_seeds` plus ``merge_rounds``, ``local_maxima``, ``basin`` (Q,)
+    int32 (each node's peak node after the merges) and ``basin_seed`` (Q,) int32 (the seed index of
+    that peak, -1 below the threshold): on the ground-truth BDF the basins are the vertices'
+    dominance regions, since max(w1, w2, w3) rises toward the dominant vertex everywhere.
     """
     dev = f.device
     seed_of_node = wp.full(max(nq, 1), -1, dtype=wp.int32, device=dev)
     if nq == 0:
         return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0,
-                    merge_rounds=0, local_maxima=0)
+                    merge_rounds=0, local_maxima=0, basin=seed_of_node, basin_seed=seed_of_node)
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_ascend_kernel, nq, [row, col, f, ptr], device=dev)
@@ -237,8 +240,18 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
     wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
+    basin_seed = wp.empty(nq, dtype=wp.int32, device=dev)
+    wp.launch(nms_basin_seed_kernel, nq, [basin, seed_of_node, basin_seed], device=dev)
     return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns, merge_rounds=rounds, local_maxima=local_maxima,
-                basin=basin)
+                basin=basin, basin_seed=basin_seed)
+
+
+@wp.kernel
+def nms_basin_seed_kernel(basin: wp.array(dtype=wp.int32), seed_of_node: wp.array(dtype=wp.int32),
+                          basin_seed: wp.array(dtype=wp.int32)):
+    """basin_seed[u] = the seed whose (merged) basin holds u, or -1 when its peak is below the threshold."""
+    u = wp.tid()
+    basin_seed[u] = seed_of_node[basin[u]]
 
 
 @wp.kernel

@@ -94,6 +94,17 @@ def sssp_seed_kernel(seeds: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.i
 
 
 @wp.kernel
+def sssp_source_kernel(source_owner: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.int64),
+                       pending: wp.array(dtype=wp.int32)):
+    """Every node with source_owner[v] = s >= 0 starts at distance 0 with owner s."""
+    v = wp.tid()
+    s = source_owner[v]
+    if s >= 0:
+        label[v] = sssp_pack(0.0, s)
+        pending[v] = 1
+
+
+@wp.kernel
 def sssp_ctrl_init_kernel(ctrl: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32)):
     """Reset the control block; the loop runs while cond[0] == 1 (a copy of ctrl[0])."""
     cond[0] = 1
@@ -186,7 +197,7 @@ def edge_weights(row, col, f, nq: int, ne: int, alpha: float) -> wp.array:
 
 
 def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf"),
-               max_iters: int | None = None, use_graph: bool = True) -> dict:
+               max_iters: int | None = None, use_graph: bool = True, source_owner=None) -> dict:
     """Multi-source SSSP from all seeds at once.
 
     Args:
@@ -194,6 +205,9 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
         w: (E,) float32 positive weights.
         seeds: (S,) int32 node ids; seed index s owns label ... | s.
         nq, ns: node and seed counts.
+        source_owner: optional (nq,) int32: every node v with source_owner[v] = s >= 0 is a source
+            of seed s at distance 0 (the decoder passes the seeds' basins), used instead of
+            ``seeds``; the flood then only labels the nodes outside them.
         delta: bucket width Δ (> 0; inf = frontier Bellman-Ford).
         max_iters: cap on loop iterations (default 4 * nq + 64); hitting it is reported.
         use_graph: on CUDA, run the loop as a CUDA graph with a conditional while node
@@ -220,10 +234,17 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
     inv_delta = 0.0 if delta == float("inf") else 1.0 / float(delta)
     cap = int(max_iters) if max_iters is not None else 4 * nq + 64
     ran_graph = False
+
+    def start_sources():
+        if source_owner is None:
+            wp.launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
+        else:
+            wp.launch(sssp_source_kernel, nq, [source_owner, label, pa], device=dev)
+
     if nq:
         wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
         if ns:
-            wp.launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
+            start_sources()
             wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
 
             def body():
@@ -248,7 +269,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
                 except Exception:   # older drivers: fall back to the host loop below
                     ran_graph = False
                     wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
-                    wp.launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
+                    start_sources()
                     wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
                     relax.zero_()
             if not ran_graph:

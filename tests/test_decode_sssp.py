@@ -28,7 +28,7 @@ def csr_from_edges(n, edges):
     return row, d[:, 1].astype(np.int32)
 
 
-def warp_flood(n, edges, f, seeds, alpha, delta, device):
+def warp_flood(n, edges, f, seeds, alpha, delta, device, source_owner=None):
     row, col = csr_from_edges(n, edges)
     with _wp.on_device(torch.device(device)):
         dev = _wp.warp_device(torch.device(device))
@@ -38,13 +38,14 @@ def warp_flood(n, edges, f, seeds, alpha, delta, device):
         s = wp.array(np.asarray(seeds, np.int32) if len(seeds) else np.zeros(1, np.int32), dtype=wp.int32,
                      device=dev)
         w = K_sssp.edge_weights(r, c, fw, n, len(col), alpha)
-        out = K_sssp.flood_fill(r, c, w, s, n, len(seeds), delta=delta)
+        so = None if source_owner is None else wp.array(np.asarray(source_owner, np.int32), dtype=wp.int32, device=dev)
+        out = K_sssp.flood_fill(r, c, w, s, n, len(seeds), delta=delta, source_owner=so)
         return out["dist"].numpy()[:n], out["owner"].numpy()[:n], out
 
 
-def check_against_scipy(n, edges, f, seeds, alpha, dist, owner):
+def check_against_scipy(n, edges, f, seeds, alpha, dist, owner, source_owner=None):
     """Distances within 1e-5 relative; owners equal except exact ties (checked per seed)."""
-    ref_d, ref_o = flood_fill_naive(n, edges, f, seeds, alpha)
+    ref_d, ref_o = flood_fill_naive(n, edges, f, seeds, alpha, source_owner=source_owner)
     fin = np.isfinite(ref_d)
     assert np.array_equal(fin, np.isfinite(dist)), "reached sets differ"
     np.testing.assert_allclose(dist[fin], ref_d[fin], rtol=1e-5, atol=1e-30)
@@ -60,11 +61,10 @@ def check_against_scipy(n, edges, f, seeds, alpha, dist, owner):
         w2 = np.exp(np.clip(a * (ff[e[:, 0]] - ff[e[:, 1]]), -c, c)).astype(np.float32)
         g = sp.csr_matrix((np.r_[w1, w2].astype(np.float64), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
                           shape=(n, n))
-        ours = np.unique(owner[diff])
-        from_ours = dijkstra(g, indices=np.asarray(seeds)[ours])
-        row_of = {s: i for i, s in enumerate(ours)}
         for v in diff:
-            d_ours = from_ours[row_of[owner[v]], v]
+            o = owner[v]
+            starts = [seeds[o]] if source_owner is None else np.nonzero(np.asarray(source_owner) == o)[0]
+            d_ours = dijkstra(g, indices=starts, min_only=True)[v]
             assert d_ours == pytest.approx(ref_d[v], rel=1e-5), f"node {v}: owner {owner[v]} is not a tie"
     return len(diff)
 
@@ -95,6 +95,23 @@ def test_sssp_matches_scipy_random_graphs(device, seed, delta):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("delta", [math.inf, 0.1])
+def test_sssp_from_source_sets_matches_scipy(device, delta):
+    # the decoder's owners="basins": whole node sets start owned (distance 0), the flood labels the rest
+    rng = np.random.default_rng(7)
+    n = 2000
+    edges = random_graph(rng, n, 3000)
+    f = rng.uniform(1 / 3, 1.0, n).astype(np.float32)
+    seeds = np.arange(25)
+    source_owner = np.where(rng.random(n) < 0.3, rng.integers(0, 25, n), -1).astype(np.int32)
+    dist, owner, out = warp_flood(n, edges, f, seeds, 100.0, delta, device, source_owner=source_owner)
+    src = source_owner >= 0
+    assert (dist[src] == 0).all() and np.array_equal(owner[src], source_owner[src])
+    check_against_scipy(n, edges, f, seeds, 100.0, dist, owner, source_owner=source_owner)
+    assert out["capped"] == 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_sssp_unreachable_components_and_no_seeds(device):
     edges = np.array([[0, 1], [1, 2], [3, 4]])
     f = np.array([1.0, 0.5, 0.4, 0.7, 0.6], np.float32)
@@ -122,8 +139,12 @@ def test_sssp_exact_ties_go_to_smallest_seed(device, delta):
 def test_sssp_matches_scipy_on_real_dual_graph(device):
     v, f = load_bundled("fox")
     grid = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=64)
-    for alpha, delta in ((8.0, math.inf), (100.0, math.inf), (100.0, 0.05)):
-        st = _run_stages(grid, {**DEFAULTS, "alpha": alpha, "delta": delta})
+    # with owners="basins", little merging and a high threshold leave basins without a seed to fill
+    for alpha, delta, owners, thr in ((8.0, math.inf, "seeds", 0.6), (100.0, math.inf, "seeds", 0.6),
+                                      (100.0, 0.05, "seeds", 0.6), (100.0, math.inf, "basins", 0.999),
+                                      (100.0, 0.05, "basins", 0.999)):
+        st = _run_stages(grid, {**DEFAULTS, "alpha": alpha, "delta": delta, "owners": owners, "threshold": thr,
+                                "persistence": 0.25 if owners == "seeds" else 0.01})
         nq = st["nq"]
         g = st["graph"]
         row = g["row"].numpy()
@@ -134,7 +155,10 @@ def test_sssp_matches_scipy_on_real_dual_graph(device):
         seeds = st["seeds"]["seeds"].numpy()[:st["ns"]]
         dist = st["flood"]["dist"].numpy()[:nq]
         owner = st["flood"]["owner"].numpy()[:nq]
-        check_against_scipy(nq, e, fv, seeds, alpha, dist, owner)
+        sources = st["seeds"]["basin_seed"].numpy()[:nq] if owners == "basins" else None
+        if sources is not None:
+            assert (sources >= 0).any() and (sources < 0).any()    # both kinds of node occur
+        check_against_scipy(nq, e, fv, seeds, alpha, dist, owner, source_owner=sources)
 
 
 @pytest.mark.parametrize("device", DEVICES)

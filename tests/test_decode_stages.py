@@ -119,6 +119,31 @@ def test_persistence_seeds(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_basins_follow_steepest_ascent(device):
+    v, f, g = grid_of("fox", 96, device)
+    st = _run_stages(g, dict(DEFAULTS))
+    nq, ns = st["nq"], st["ns"]
+    fq = st["f_nms"].numpy()[:nq].astype(np.float64)
+    row, col, _ = csr_edges(st)
+    basin = st["seeds"]["basin"].numpy()[:nq]
+    basin_seed = st["seeds"]["basin_seed"].numpy()[:nq]
+    seeds = st["seeds"]["seeds"].numpy()[:ns]
+    # numpy steepest ascent, the kernel's order: larger f, then smaller node id
+    up = np.arange(nq)
+    for u in range(nq):
+        nb = np.r_[u, col[row[u]:row[u + 1]]]
+        up[u] = nb[np.lexsort((nb, -fq[nb]))[0]]
+    assert np.array_equal(basin[up], basin), "a node's basin differs from its uphill neighbour's"
+    assert np.array_equal(basin_seed[seeds], np.arange(ns)), "a seed is not in its own basin"
+    assert np.array_equal(basin_seed >= 0, np.isin(basin, seeds))
+    # the flood starts from the basins: their nodes keep their seed, the others get one too
+    owner = st["flood"]["owner"].numpy()[:nq]
+    inside = basin_seed >= 0
+    assert inside.mean() > 0.9 and np.array_equal(owner[inside], basin_seed[inside])
+    assert (owner >= 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_fit_placement_beats_quad_centres(device):
     v, f, g = grid_of("fox", 256, device)
     h = float(g.voxel_size.max())
