@@ -95,7 +95,8 @@ def test_random_fields(device, seed):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_iteration_cap_is_reported_not_hung(device):
-    m = decode(fox_grid(device), max_iterations=2)
+    # owners="seeds": from the seed nodes alone the flood needs many rounds (from the basins a few)
+    m = decode(fox_grid(device), max_iterations=2, owners="seeds")
     check_mesh(m, device)
     assert m.report["capped"] == 1 and m.report["iterations"] == 2
 
