@@ -82,7 +82,7 @@ DEFAULTS = dict(
     placement="regress",
     fit_iterations=3,
     fit_radius=1.0,
-    fit_noise_radius=3.0,
+    fit_noise_radius=8.0,
     anchor_smooth=2,
     anchor_hops=8,
     nonmanifold="match",
@@ -286,9 +286,12 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   sigma 0.05: median 0.08 voxel against 2.3 for "fit"). ``fit_iterations`` (3)
                   rounds; a vertex is reset to its seed's crossing when the solution moves more
                   than ``fit_radius`` (1.0) voxels from it, or, on a noisy field, more than
-                  ``fit_noise_radius`` (3.0) times noise / slope (the seed's own expected error,
+                  ``fit_noise_radius`` (8.0) times noise / slope (the seed's own expected error,
                   noise and slope from the fit) when that is larger. Larger radii let wrong fits
-                  through; smaller ones keep noisy seeds where they are.
+                  through; smaller ones keep noisy seeds where they are: the seed of a large face
+                  sits up to ~5 voxels off at sigma 0.05 (c3d_suzanne). Measured at sigma 0.05,
+                  6 clean meshes / 8 harder ones, mean recall: radius 3: 0.941 / 0.476, 8: 0.951 /
+                  0.501, 16: 0.947 / 0.501.
               anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
                   fit is rejected falls back to the crossing of the node reached by climbing (at
                   most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
