@@ -133,6 +133,30 @@ def test_bundled_roundtrip(name, device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_basin_owners_recover_more_faces_than_the_seed_flood(device):
+    """owners="basins" against the paper's flood from the seed nodes (owners="seeds").
+
+    Measured (CPU, 256^3): fox recall 0.794 -> 0.822, flag 0.895 -> 0.956; precision also up.
+    (At 128^3 block_coin and spaceship_bob lose 0.01-0.03: the basin of a vertex whose faces are
+    a voxel or two across is only a few nodes.)
+    """
+    for name, gain in (("fox", 0.015), ("flag", 0.04)):
+        v, f = T.load_bundled(name)
+        v = v.astype(np.float64)
+        lo, hi = v.min(0), v.max(0)
+        v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
+        g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=256)
+        h = float(g.voxel_size.max())
+        s = {}
+        for owners in ("seeds", "basins"):
+            m = decode(g, owners=owners)
+            s[owners] = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(),
+                                    m.quads.cpu().numpy(), h)
+        assert s["basins"]["recall"] >= s["seeds"]["recall"] + gain, (name, s)
+        assert s["basins"]["precision"] >= s["seeds"]["precision"], (name, s)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_decode_dc_dense_mesh(device):
     v, f = T.unit_cube(0.1, 0.9)
     g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=24,
@@ -151,10 +175,11 @@ def test_decode_dc_dense_mesh(device):
 def test_noisy_roundtrip_fox(device):
     """Gaussian noise (sigma 0.05) on the BDF of intersected edges, fox at 512 (seed 0).
 
-    Measured (CPU): defaults recall 0.821 / precision 0.858 / F@1 0.949 (noisy fields: no
-    protection, regression placement, smoothed fallback anchors); the former defaults
-    (protect=1.0, placement="fit", anchor_smooth=0) 0.670 / 0.589 / 0.796. Bars a little under
-    the measurement.
+    Measured (CPU): defaults recall 0.931 / precision 0.942 / F@1 0.972 (noisy fields: no
+    protection, regression placement, smoothed fallback anchors, basin owners); the noisy-field
+    settings of an earlier session (protect=1.0, placement="fit", anchor_smooth=0) 0.761 / 0.670 /
+    0.819 (before basin owners: 0.821 / 0.858 / 0.949 against 0.670 / 0.589 / 0.796). Bars a
+    little under the measurement.
     """
     v, f = T.load_bundled("fox")
     v = v.astype(np.float64)
@@ -172,5 +197,5 @@ def test_noisy_roundtrip_fox(device):
         assert m.report["noisy"] == 1
         s = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
         scores[key] = (s["recall"], s["precision"], vertex_fscore(v, m.vertices.cpu().numpy(), h))
-    assert scores["new"][0] >= 0.79 and scores["new"][1] >= 0.82 and scores["new"][2] >= 0.93, scores
+    assert scores["new"][0] >= 0.90 and scores["new"][1] >= 0.91 and scores["new"][2] >= 0.95, scores
     assert scores["new"][0] > scores["old"][0] + 0.1, scores
