@@ -86,6 +86,7 @@ DEFAULTS = dict(
     anchor_smooth=2,
     anchor_hops=8,
     nonmanifold="match",
+    rescue_isolated=True,
     nms_smooth=0,
     persistence=0.25,
     protect="auto",
@@ -272,6 +273,12 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   crossing surfaces, thin parts) connect only the pairs with the most similar BDF
                   (a perfect matching) instead of all pairs: fewer fronts leak across sheets
                   (precision) at a small recall cost on thin parts.
+              rescue_isolated (bool, True): with "match", a quad the matching leaves with no
+                  edge at all (every side of it open or non-manifold) joins its closest-BDF
+                  partner at each of its non-manifold sides. Such quads are rare (0.08 % of
+                  quat_King's nodes) but often carry a vertex's peak, whose seed then had no
+                  neighbours and no faces. Measured, 23 meshes at 512: recall 0.819 -> 0.823 exact,
+                  0.562 -> 0.565 at noise 0.05, no mesh worse (ant 0.688 -> 0.741).
             Placement
               placement ("regress" | "fit" | "crossing" | "center", "regress"): "center" = the seed
                   quad's centre; "crossing" = the estimated crossing point of the seed's edge;
@@ -366,7 +373,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
     if opt["drop_off_surface"] not in ("auto", True, False):
         raise ValueError(f"drop_off_surface must be 'auto', True or False, got {opt['drop_off_surface']!r}")
-    for name in ("fill_holes", "flip_edges"):
+    for name in ("fill_holes", "flip_edges", "rescue_isolated"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
     if opt["owners"] not in ("basins", "seeds"):
@@ -436,7 +443,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
 
         t0 = time.perf_counter()
         g = K_graph.build_dual_graph(w["coords"], keys, q["quad_of_edge"], grid.resolution, nq, f=q["quad_bdf"],
-                                     match=opt["nonmanifold"] == "match")
+                                     match=opt["nonmanifold"] == "match", rescue=opt["rescue_isolated"])
         out["graph"] = g
         report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"],
                       nonmanifold_sides=g["nonmanifold_sides"])

@@ -6,6 +6,8 @@ with b = d+1, c = d+2 (mod 3) those are the b-edges of p and p - e_c and the c-e
 p - e_b. A manifold surface crosses a square face 0 or 2 times, so a side is shared by 0 or 2
 quads; 1 means an open boundary and 3-4 a non-manifold side (surfaces touching or crossing,
 thin parts), which is counted and either fully connected or resolved by BDF continuity. Two distinct quads share at most one side, so no edge repeats.
+The matching can leave a quad with no edge at all; with ``rescue`` such a quad joins its
+closest-BDF partner at each of its non-manifold sides (a degree pass, then a rescue pass).
 
 The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sort of 64-bit
 (u << 32 | v) keys makes the layout deterministic on every device.
@@ -45,6 +47,19 @@ def dual_side_quads(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.
     if pb >= 0:
         out[3] = quad_of_edge[3 * pb + c]
     return out
+
+
+@wp.func
+def dual_side_at(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+                 resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32), t: int) -> wp.vec4i:
+    """Quads on side t = 3p + d (voxel p and p + e_d); all -1 when p + e_d is not a voxel."""
+    p = t // 3
+    d = t - 3 * p
+    o = wp.vec3i(0, 0, 0)
+    o[d] = 1
+    if find_voxel(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution) < 0:
+        return wp.vec4i(-1, -1, -1, -1)
+    return dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
 
 
 @wp.func
@@ -112,20 +127,13 @@ def dual_popcount6(mask: int) -> int:
 @wp.kernel
 def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                            f: wp.array(dtype=wp.float32), match: int,
+                            f: wp.array(dtype=wp.float32), match: int, extra: wp.array(dtype=wp.int32),
                             counts: wp.array(dtype=wp.int32), stats: wp.array(dtype=wp.int32)):
     """counts[3p+d] = directed graph edges (2 per quad pair) from the side between p and p + e_d."""
     t = wp.tid()
-    p = t // 3
-    d = t - 3 * p
-    counts[t] = 0
-    o = wp.vec3i(0, 0, 0)
-    o[d] = 1
-    if find_voxel(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution) < 0:
-        return
-    sq = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
+    sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     m = dual_side_count(sq)
-    counts[t] = 2 * dual_popcount6(dual_side_pairs(sq, f, match))
+    counts[t] = 2 * dual_popcount6(dual_side_pairs(sq, f, match) | extra[t])
     if m == 1:
         wp.atomic_add(stats, STAT_BOUNDARY, 1)
     elif m > 2:
@@ -133,9 +141,55 @@ def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
 
 
 @wp.kernel
+def dual_graph_degree_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
+                             f: wp.array(dtype=wp.float32), match: int, degree: wp.array(dtype=wp.int32)):
+    """degree[q] += 1 for every matched pair at a side that q is part of."""
+    t = wp.tid()
+    sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
+    mask = dual_side_pairs(sq, f, match)
+    bit = int(0)
+    for x in range(4):
+        for y in range(x + 1, 4):
+            if (mask >> bit) & 1 == 1:
+                wp.atomic_add(degree, sq[x], 1)
+                wp.atomic_add(degree, sq[y], 1)
+            bit += 1
+
+
+@wp.kernel
+def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
+                             f: wp.array(dtype=wp.float32), degree: wp.array(dtype=wp.int32),
+                             extra: wp.array(dtype=wp.int32)):
+    """At a non-manifold side, a quad the matching left with no edge anywhere joins its closest-BDF partner."""
+    t = wp.tid()
+    extra[t] = 0
+    sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
+    if dual_side_count(sq) <= 2:
+        return
+    e = int(0)
+    for x in range(4):
+        if sq[x] >= 0 and degree[sq[x]] == 0:
+            best = int(-1)
+            best_d = float(1.0e30)
+            for y in range(4):
+                if y != x and sq[y] >= 0:
+                    dd = wp.abs(f[sq[x]] - f[sq[y]])
+                    if dd < best_d:
+                        best_d = dd
+                        best = y
+            a = wp.min(x, best)
+            b = wp.max(x, best)
+            # bit of slot pair (a, b) in the order (0,1),(0,2),(0,3),(1,2),(1,3),(2,3)
+            e = e | (1 << (a * (7 - a) // 2 + b - a - 1))
+    extra[t] = e
+
+
+@wp.kernel
 def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                            f: wp.array(dtype=wp.float32), match: int,
+                            f: wp.array(dtype=wp.float32), match: int, extra: wp.array(dtype=wp.int32),
                             counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
                             edge_keys: wp.array(dtype=wp.int64)):
     """Write both directions of every connected quad pair on a side as (u << 32 | v) keys."""
@@ -145,7 +199,7 @@ def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
     p = t // 3
     d = t - 3 * p
     s = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
-    mask = dual_side_pairs(s, f, match)
+    mask = dual_side_pairs(s, f, match) | extra[t]
     o = offsets[t]
     bit = int(0)
     for x in range(4):
@@ -180,7 +234,8 @@ def dual_graph_col_kernel(edge_keys: wp.array(dtype=wp.int64), col: wp.array(dty
     col[e] = wp.int32(edge_keys[e] & LOW32)
 
 
-def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=None, match: bool = False) -> dict:
+def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=None, match: bool = False,
+                     rescue: bool = True) -> dict:
     """Dual graph of the quads in CSR form.
 
     Args:
@@ -192,6 +247,8 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         f: (nq,) float32 node BDF, needed when ``match`` is set.
         match: resolve non-manifold sides by BDF continuity (see ``dual_side_pairs``) instead of
             connecting every pair.
+        rescue: with ``match``, reconnect the quads the matching left with no edge
+            (``dual_graph_rescue_kernel``).
 
     Returns:
         dict with ``row`` (nq+1,) int32, ``col`` (E,) int32 (both directions of every edge,
@@ -208,17 +265,24 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         if match:
             raise ValueError("match=True needs the node BDF values f")
         f = wp.zeros(1, dtype=wp.float32, device=dev)
+    extra = wp.zeros(max(m, 1), dtype=wp.int32, device=dev)
     if m and nq:
+        if mode == 1 and rescue:
+            degree = wp.zeros(nq, dtype=wp.int32, device=dev)
+            wp.launch(dual_graph_degree_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, degree],
+                      device=dev)
+            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, degree, extra],
+                      device=dev)
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(dual_graph_count_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, counts, stats],
-                  device=dev)
+        wp.launch(dual_graph_count_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, extra, counts,
+                                               stats], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
     if ne:
-        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, counts, offsets,
-                                               edge_keys], device=dev)
+        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, extra, counts,
+                                               offsets, edge_keys], device=dev)
         perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
         sort_pairs(edge_keys, perm, ne, key_bits=63)
     row = wp.empty(nq + 1, dtype=wp.int32, device=dev)

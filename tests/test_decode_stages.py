@@ -75,6 +75,25 @@ def test_nonmanifold_matching_keeps_a_subgraph(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_matching_rescues_quads_it_would_isolate(device):
+    _, _, g = grid_of("spaceship_bob", 128, device)
+    a = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
+    b = _run_stages(g, {**DEFAULTS, "rescue_isolated": False})
+    c = _run_stages(g, dict(DEFAULTS))
+    nq = a["nq"]
+    ea, eb, ec = ({tuple(x) for x in csr_edges(st)[2]} for st in (a, b, c))
+    deg_b = np.diff(csr_edges(b)[0])
+    deg_c = np.diff(csr_edges(c)[0])
+    lonely = (deg_b == 0) & (np.diff(csr_edges(a)[0]) > 0)   # isolated by the matching alone
+    assert lonely.sum() > 0, "the test mesh should have quads the matching isolates"
+    # the rescue only adds edges of the full graph, each at a quad the matching had isolated
+    assert eb < ec <= ea
+    assert all(lonely[u] or lonely[v] for u, v in ec - eb)
+    assert (deg_c[lonely] > 0).all() and (deg_c >= deg_b).all()
+    assert nq == b["nq"] == c["nq"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_khop_nms_seeds_are_khop_maxima(k, device):
     _, _, g = grid_of("fox", 40, device)
