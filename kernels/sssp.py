@@ -1,6 +1,8 @@
 """Decoder stage 4: multi-source shortest paths (the BDF flood fill) by delta-stepping.
 
 Directed weights w(u, v) = exp(alpha * (f(v) - f(u))): downhill is cheap, uphill expensive.
+The sources are the seed nodes, or whole node sets per seed (``source_owner``: the decoder passes
+the seeds' basins, so the flood only labels the nodes of basins without a seed).
 Every node holds one 64-bit label ``float_bits(dist) << 32 | seed`` relaxed with atomic min:
 positive float32 bit patterns order like integers, so the minimum label is the shortest
 distance and, among exact ties, the smallest seed id. The labels converge to the unique least
