@@ -7,7 +7,8 @@ p - e_b. A manifold surface crosses a square face 0 or 2 times, so a side is sha
 quads; 1 means an open boundary and 3-4 a non-manifold side (surfaces touching or crossing,
 thin parts), which is counted and either fully connected or resolved by BDF continuity. Two distinct quads share at most one side, so no edge repeats.
 The matching can leave a quad with no edge at all; with ``rescue`` such a quad joins its
-closest-BDF partner at each of its non-manifold sides (a degree pass, then a rescue pass).
+closest-BDF partner at each of its non-manifold sides. Each side's pairs are chosen once
+(``dual_graph_pairs_kernel``, which also counts degrees), patched by the rescue, then written.
 
 The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sort of 64-bit
 (u << 32 | v) keys makes the layout deterministic on every device.
@@ -125,46 +126,40 @@ def dual_popcount6(mask: int) -> int:
 
 
 @wp.kernel
-def dual_graph_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                            f: wp.array(dtype=wp.float32), match: int, extra: wp.array(dtype=wp.int32),
-                            counts: wp.array(dtype=wp.int32), stats: wp.array(dtype=wp.int32)):
-    """counts[3p+d] = directed graph edges (2 per quad pair) from the side between p and p + e_d."""
+                            f: wp.array(dtype=wp.float32), match: int, count_degree: int,
+                            pairs: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                            stats: wp.array(dtype=wp.int32), degree: wp.array(dtype=wp.int32)):
+    """Side t = 3p + d (voxel p and p + e_d): pairs[t] = its connected slot pairs (``dual_side_pairs``),
+    counts[t] = directed graph edges (2 per pair); with count_degree, degree[q] += 1 per pair of q."""
     t = wp.tid()
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     m = dual_side_count(sq)
-    counts[t] = 2 * dual_popcount6(dual_side_pairs(sq, f, match) | extra[t])
+    mask = dual_side_pairs(sq, f, match)
+    pairs[t] = mask
+    counts[t] = 2 * dual_popcount6(mask)
     if m == 1:
         wp.atomic_add(stats, STAT_BOUNDARY, 1)
     elif m > 2:
         wp.atomic_add(stats, STAT_NONMANIFOLD, 1)
-
-
-@wp.kernel
-def dual_graph_degree_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
-                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                             f: wp.array(dtype=wp.float32), match: int, degree: wp.array(dtype=wp.int32)):
-    """degree[q] += 1 for every matched pair at a side that q is part of."""
-    t = wp.tid()
-    sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
-    mask = dual_side_pairs(sq, f, match)
-    bit = int(0)
-    for x in range(4):
-        for y in range(x + 1, 4):
-            if (mask >> bit) & 1 == 1:
-                wp.atomic_add(degree, sq[x], 1)
-                wp.atomic_add(degree, sq[y], 1)
-            bit += 1
+    if count_degree == 1:
+        bit = int(0)
+        for x in range(4):
+            for y in range(x + 1, 4):
+                if (mask >> bit) & 1 == 1:
+                    wp.atomic_add(degree, sq[x], 1)
+                    wp.atomic_add(degree, sq[y], 1)
+                bit += 1
 
 
 @wp.kernel
 def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                              resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
                              f: wp.array(dtype=wp.float32), degree: wp.array(dtype=wp.int32),
-                             extra: wp.array(dtype=wp.int32)):
+                             pairs: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
     """At a non-manifold side, a quad the matching left with no edge anywhere joins its closest-BDF partner."""
     t = wp.tid()
-    extra[t] = 0
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     if dual_side_count(sq) <= 2:
         return
@@ -183,23 +178,24 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
             b = wp.max(x, best)
             # bit of slot pair (a, b) in the order (0,1),(0,2),(0,3),(1,2),(1,3),(2,3)
             e = e | (1 << (a * (7 - a) // 2 + b - a - 1))
-    extra[t] = e
+    if e != 0:
+        pairs[t] = pairs[t] | e
+        counts[t] = 2 * dual_popcount6(pairs[t])
 
 
 @wp.kernel
 def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                            f: wp.array(dtype=wp.float32), match: int, extra: wp.array(dtype=wp.int32),
-                            counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                            pairs: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
                             edge_keys: wp.array(dtype=wp.int64)):
     """Write both directions of every connected quad pair on a side as (u << 32 | v) keys."""
     t = wp.tid()
-    if counts[t] == 0:
+    mask = pairs[t]
+    if mask == 0:
         return
     p = t // 3
     d = t - 3 * p
     s = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
-    mask = dual_side_pairs(s, f, match) | extra[t]
     o = offsets[t]
     bit = int(0)
     for x in range(4):
@@ -265,24 +261,23 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         if match:
             raise ValueError("match=True needs the node BDF values f")
         f = wp.zeros(1, dtype=wp.float32, device=dev)
-    extra = wp.zeros(max(m, 1), dtype=wp.int32, device=dev)
+    pairs = wp.zeros(max(m, 1), dtype=wp.int32, device=dev)
     if m and nq:
-        if mode == 1 and rescue:
-            degree = wp.zeros(nq, dtype=wp.int32, device=dev)
-            wp.launch(dual_graph_degree_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, degree],
-                      device=dev)
-            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, degree, extra],
-                      device=dev)
+        rescue = bool(rescue and mode == 1)
+        degree = wp.zeros(nq if rescue else 1, dtype=wp.int32, device=dev)
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(dual_graph_count_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, extra, counts,
-                                               stats], device=dev)
+        wp.launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, int(rescue), pairs,
+                                               counts, stats, degree], device=dev)
+        if rescue:
+            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, degree, pairs,
+                                                    counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
     if ne:
-        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, extra, counts,
-                                               offsets, edge_keys], device=dev)
+        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys],
+                  device=dev)
         perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
         sort_pairs(edge_keys, perm, ne, key_bits=63)
     row = wp.empty(nq + 1, dtype=wp.int32, device=dev)
