@@ -1,0 +1,174 @@
+"""Why the decoder misses the faces it misses: each lost reference face in one cause, per mesh.
+
+    python -m benchmarks.why_missed [--res 512] [--category low mid] [--meshes NAME ...] [--out FILE.md]
+
+On a ground-truth grid, each reference face that ``decode`` did not recover (face_scores of
+DESIGN.md) gets the first cause that applies:
+
+- ``peak``: a vertex of it shares its peak edge with another vertex or is lost
+  (benchmarks/representable.py): the grid holds no peak of its own for it;
+- ``vertex``: a vertex of it has a peak but was not decoded (no output vertex within 1.5 voxels);
+- ``edge: other part``: an edge u-v is missing and the nodes along the middle of u-v (within
+  0.75 voxel) are owned, besides u and v, by a vertex of *another connected component*: touching,
+  overlapping or interpenetrating parts, where one field value per grid edge cannot hold both;
+- ``edge: same part``: likewise, but the intruding vertex belongs to the same component (a
+  thin triangle's apex near the opposite edge, vertices closer than the grid can separate);
+- ``edge: other``: an edge is missing with no third owner along it;
+- ``face``: all three edges were recovered but no face was built on them.
+
+The share of each cause is printed per mesh and summed over meshes.
+"""
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+
+import numpy as np
+import torch
+import warp as wp
+from scipy.spatial import cKDTree
+
+import bdf_warp
+from bdf_warp.decoder import DEFAULTS, _run_stages
+from bdf_warp._naive_decode import face_scores
+
+from .common import load_mesh
+from .eval_decode import MESHES, meshes_of
+from .representable import peak_flags
+
+CAUSES = ("peak", "vertex", "edge: other part", "edge: same part", "edge: other", "face")
+SNAP_VOXELS = 1.5          # face_scores' snap
+ALONG = np.linspace(0.2, 0.8, 13)
+NEAR_VOXELS = 0.75
+
+
+def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) int64 connected-component label per vertex (by shared vertices), -1 when unused."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    _, lab = connected_components(a, directed=False)
+    used = np.zeros(n_vertices, bool)
+    used[faces.reshape(-1)] = True
+    return np.where(used, lab, -1)
+
+
+def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None) -> dict:
+    """Decode the ground-truth grid of a welded mesh and give each missed face its cause.
+
+    Args:
+        vertices: (V, 3) float32 welded; faces: (F, 3) int64; resolution: grid size R;
+        options: decode options (defaults otherwise).
+
+    Returns:
+        dict with ``faces``, ``recall`` and one count per cause in ``CAUSES``.
+    """
+    v = torch.from_numpy(vertices)
+    f = torch.from_numpy(faces)
+    grid = bdf_warp.encode(v, f, resolution=resolution, device="cpu")
+    opt = {**DEFAULTS, **(options or {})}
+    st = _run_stages(grid, opt)
+    mesh = bdf_warp.decode(grid, **(options or {}))
+    h = float(grid.voxel_size.max())
+    scores = face_scores(vertices, faces, mesh.vertices.numpy(), mesh.triangles.numpy(), mesh.quads.numpy(), h)
+    out = dict(faces=len(faces), recall=scores["recall"], **{c: 0 for c in CAUSES})
+    if "flood" not in st:
+        out["vertex"] = len(faces)
+        return out
+    nq, ns = st["nq"], st["ns"]
+    center = wp.to_torch(st["quads"]["center"]).numpy()[:nq]
+    owner = wp.to_torch(st["flood"]["owner"]).numpy()[:nq]
+    ref_tree = cKDTree(vertices)
+    # seed -> reference vertex (seed positions before placement are quad centres; use final ones)
+    seed_pos = wp.to_torch(st["pos"]).numpy()[:ns]
+    d, idx = ref_tree.query(seed_pos)
+    seed_ref = np.where(d <= SNAP_VOXELS * h, idx, -1)
+    ref_seed = np.full(len(vertices), -1, np.int64)
+    ref_seed[seed_ref[seed_ref >= 0]] = np.nonzero(seed_ref >= 0)[0]
+    # output vertices snapped as face_scores does; output edges in reference ids
+    d, idx = ref_tree.query(mesh.vertices.numpy()) if len(mesh.vertices) else (np.zeros(0), np.zeros(0, np.int64))
+    snap = np.where(d <= SNAP_VOXELS * h, idx, -1)
+    decoded = np.zeros(len(vertices), bool)
+    decoded[snap[snap >= 0]] = True
+    out_edges = set()
+    for poly in (mesh.triangles.numpy(), mesh.quads.numpy()):
+        s = snap[poly]
+        k = s.shape[1]
+        for i in range(k):
+            a, b = s[:, i], s[:, (i + 1) % k]
+            out_edges.update(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist()))
+    out_faces = set()
+    for t in mesh.triangles.numpy():
+        out_faces.add(tuple(sorted(snap[t].tolist())))
+    for q in mesh.quads.numpy():
+        s = snap[q]
+        for a, b in (((0, 1, 2), (0, 2, 3)), ((0, 1, 3), (1, 2, 3))):
+            out_faces.update((tuple(sorted(s[list(a)].tolist())), tuple(sorted(s[list(b)].tolist()))))
+    no_peak = peak_flags(vertices, faces, resolution)["no_peak"]
+    comp = _components(faces, len(vertices))
+    node_tree = cKDTree(center)
+    causes = Counter()
+    for fa in np.sort(faces, 1):
+        if tuple(fa.tolist()) in out_faces:
+            continue
+        if no_peak[fa].any():
+            causes["peak"] += 1
+            continue
+        if not decoded[fa].all():
+            causes["vertex"] += 1
+            continue
+        missing = [(a, b) for a, b in ((fa[0], fa[1]), (fa[1], fa[2]), (fa[0], fa[2])) if (a, b) not in out_edges]
+        if not missing:
+            causes["face"] += 1
+            continue
+        cause = "edge: other"
+        for a, b in missing:
+            pts = vertices[a] + ALONG[:, None] * (vertices[b] - vertices[a])
+            near = set()
+            for lst in node_tree.query_ball_point(pts, NEAR_VOXELS * h):
+                near.update(lst)
+            third = {int(s) for s in owner[list(near)]} - {int(ref_seed[a]), int(ref_seed[b]), -1}
+            refs = [seed_ref[s] for s in third if seed_ref[s] >= 0]
+            if any(comp[r] != comp[a] for r in refs):
+                cause = "edge: other part"
+                break
+            if third:
+                cause = "edge: same part"
+        causes[cause] += 1
+    out.update(causes)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--res", type=int, default=512)
+    ap.add_argument("--category", nargs="+", default=["low", "mid"])
+    ap.add_argument("--meshes", nargs="*", default=None, help="names under ../shared/meshes (default: by category)")
+    ap.add_argument("--out", default=None, help="write the Markdown table here too")
+    a = ap.parse_args(argv)
+    names = a.meshes or meshes_of(a.category)
+    head = "| mesh | faces | recall | missed | " + " | ".join(CAUSES) + " |"
+    lines = [head, "|" + "---|" * (4 + len(CAUSES))]
+    total = Counter()
+    for name in names:
+        v, f = load_mesh(MESHES / name)
+        r = classify_missed(v, f, a.res)
+        missed = sum(r[c] for c in CAUSES)
+        total.update({c: r[c] for c in CAUSES})
+        lines.append(f"| {name} | {r['faces']} | {r['recall']:.3f} | {missed} | "
+                     + " | ".join(f"{r[c]} ({r[c] / max(missed, 1):.0%})" for c in CAUSES) + " |")
+        print(lines[-1], flush=True)
+    n = max(sum(total.values()), 1)
+    lines.append(f"| **all {len(names)}** | | | {n} | " + " | ".join(f"{total[c]} ({total[c] / n:.0%})" for c in CAUSES)
+                 + " |")
+    print(lines[-1])
+    if a.out:
+        with open(a.out, "w") as fh:
+            fh.write(f"# Why faces are missed at {a.res}³, ground-truth fields (`python -m benchmarks.why_missed`)\n\n")
+            fh.write(__doc__.split("\n\n", 2)[2].split("The share")[0])
+            fh.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
