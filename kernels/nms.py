@@ -109,9 +109,15 @@ def nms_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32
 
 @wp.kernel
 def nms_ascend_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
-                      ptr: wp.array(dtype=wp.int32)):
-    """ptr[u] = the best node of u's closed neighbourhood (u itself at a local maximum)."""
+                      protect: wp.float32, ptr: wp.array(dtype=wp.int32)):
+    """ptr[u] = the best node of u's closed neighbourhood (u itself at a local maximum).
+
+    A protected node (f >= protect) is a peak of its own even beside an equal or higher one:
+    two vertices 1-2 voxels apart mark adjacent nodes with 1.0, and a tie-break would drop one."""
     u = wp.tid()
+    if f[u] >= protect:
+        ptr[u] = u
+        return
     best = best_in_neighbourhood(row, col, f, u)
     ptr[u] = best
 
@@ -199,8 +205,9 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     sampling (on the creases near a vertex, on multi-crossed edges) are ~0.01-0.05 deep and
     i.i.d. noise of sigma makes ~2-3 sigma deep ones; ``persistence`` sits between. But two
     vertices a couple of voxels apart have a sampled saddle well above 1/2 (the BDF drops
-    ~1/(edge length) per voxel), so peaks with f >= ``protect`` never merge: the encoder marks
-    every vertex it matched with exactly 1.0.
+    ~1/(edge length) per voxel), so nodes with f >= ``protect`` never merge and are peaks even
+    beside another such node (no tie-break): the encoder marks every vertex it matched with
+    exactly 1.0, and two vertices 1-2 voxels apart mark adjacent nodes.
 
     Returns dict like :func:`find_seeds` plus ``merge_rounds``, ``local_maxima``, ``basin`` (Q,)
     int32 (each node's peak node after the merges) and ``basin_seed`` (Q,) int32 (the seed index of
@@ -214,7 +221,7 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
                     merge_rounds=0, local_maxima=0, basin=seed_of_node, basin_seed=seed_of_node)
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_ascend_kernel, nq, [row, col, f, ptr], device=dev)
+    wp.launch(nms_ascend_kernel, nq, [row, col, f, float(min(protect, 3.0e38)), ptr], device=dev)
     basin, tmp = _jump(ptr, tmp, nq)
     flags = wp.empty(nq, dtype=wp.int32, device=dev)
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)

@@ -128,10 +128,12 @@ def test_persistence_seeds(device):
         assert fq[u] >= DEFAULTS["threshold"]
         assert (fq[col[row[u]:row[u + 1]]] <= fq[u]).all()
     assert ns < st["report"]["local_maxima"]
-    # every vertex peak (BDF exactly 1, the encoder's mark) that is a local maximum survives
-    key = fq.astype(np.float64) * 4 - np.arange(nq) * 1e-12
-    peaks = [u for u in np.nonzero(fq == 1.0)[0] if (key[col[row[u]:row[u + 1]]] < key[u]).all()]
-    assert len(peaks) > 0 and np.isin(peaks, seeds).all()
+    # every vertex mark (BDF exactly 1) is a seed, also one beside another mark (vertices 1-2
+    # voxels apart), which a tie-break would drop
+    marks = np.nonzero(fq == 1.0)[0]
+    beside = [u for u in marks if (fq[col[row[u]:row[u + 1]]] == 1.0).any()]
+    assert len(marks) > 0 and np.isin(marks, seeds).all()
+    assert len(beside) > 0, "fox at 96^3 should have adjacent vertex marks"
     # a larger persistence never keeps more seeds
     st2 = _run_stages(g, {**DEFAULTS, "persistence": 0.45})
     assert st2["ns"] <= ns
@@ -147,9 +149,12 @@ def test_basins_follow_steepest_ascent(device):
     basin = st["seeds"]["basin"].numpy()[:nq]
     basin_seed = st["seeds"]["basin_seed"].numpy()[:nq]
     seeds = st["seeds"]["seeds"].numpy()[:ns]
-    # numpy steepest ascent, the kernel's order: larger f, then smaller node id
+    # numpy steepest ascent, the kernel's order: larger f, then smaller node id; vertex marks
+    # (f = 1 = protect on a clean field) stay put
     up = np.arange(nq)
     for u in range(nq):
+        if fq[u] >= 1.0:
+            continue
         nb = np.r_[u, col[row[u]:row[u + 1]]]
         up[u] = nb[np.lexsort((nb, -fq[nb]))[0]]
     assert np.array_equal(basin[up], basin), "a node's basin differs from its uphill neighbour's"
