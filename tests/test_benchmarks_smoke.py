@@ -24,3 +24,39 @@ def test_benchmark_suite_quick(tmp_path):
         assert r["devices"]["cpu"]["max_rel_dist_err"] < 1e-5
         if r["mode"] == "uniform":       # random weights: no exact ties
             assert r["devices"]["cpu"]["owners_equal_frac"] == 1.0
+
+
+def _unit(v):
+    import numpy as np
+    lo, hi = v.min(0), v.max(0)
+    return ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
+
+
+def test_recall_bound_counts_vertices_that_share_a_peak():
+    import numpy as np
+    from benchmarks.representable import representable_faces
+    # two triangles far apart: every vertex has its own peak
+    a = np.array([[0.1, 0.1, 0.13], [0.4, 0.12, 0.11], [0.2, 0.45, 0.17]], np.float32)
+    b = a + np.float32(0.4)
+    f = np.array([[0, 1, 2], [3, 4, 5]], np.int64)
+    r = representable_faces(np.concatenate([a, b]), f, 64)
+    assert r["shared"] == 0 and r["bound"] == 1.0
+    # b a copy of a shifted by ~0.002 voxel (overlapping parts): each pair of copies marks one edge
+    b = a + np.float32(1e-5)
+    r = representable_faces(np.concatenate([a, b]), f, 64)
+    assert r["shared"] >= 4 and r["faces_shared"] == 2 and r["bound"] == 0.0   # a near tie may split one pair
+
+
+def test_why_missed_gives_every_missed_face_one_cause():
+    import numpy as np
+    from bdf_warp import testing as T
+    from bdf_warp._naive_decode import weld
+    from benchmarks.why_missed import CAUSES, classify_missed
+    v, f = T.load_bundled("spaceship_bob")
+    v, f = weld(_unit(v), f)
+    v, f = v.astype(np.float32), f.astype(np.int64)
+    r = classify_missed(v, f, 128)
+    missed = sum(r[c] for c in CAUSES)
+    n_unique = len({tuple(sorted(t)) for t in f.tolist()})
+    assert missed == n_unique - round(r["recall"] * n_unique)
+    assert missed > 0 and all(r[c] >= 0 for c in CAUSES)
