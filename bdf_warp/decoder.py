@@ -233,8 +233,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
               protect ("auto" | float, "auto"): nodes with BDF >= protect are seeds that never
                   merge, even beside another such node (the encoder writes exactly 1.0 on every
                   matched vertex, so vertices a couple of voxels apart survive; a tie-break between
-                  two adjacent marks used to drop one: Bob at 512, recall 0.710 -> 0.748). "auto" = 1.0 on a clean field and math.inf (no protection) on a noisy
-                  one (``report["noisy"]``: more than NOISY_SHARE of the node values lie outside
+                  two adjacent marks used to drop one: Bob at 512, recall 0.710 -> 0.748).
+                  "auto" = 1.0 on a clean field and math.inf (no protection) on a noisy one
+                  (``report["noisy"]``: more than NOISY_SHARE of the node values lie outside
                   [1/3, 1], which a ground-truth field never does): with noise, every node near a
                   vertex whose value lands above 1 would be protected and become a seed (measured:
                   3221 seeds for 146 vertices on as_sphereWithHole at sigma 0.05). The price on

@@ -143,20 +143,28 @@ def face_metrics(ref_v, ref_f, out_v, out_tris, out_quads, voxel: float, snap_vo
             "faces_out": n_out, "faces_ref": len(gt)}
 
 
+def component_labels(n_vertices: int, triangles: np.ndarray) -> np.ndarray:
+    """(V,) int64 connected-component label per vertex (vertices joined by triangle edges).
+
+    Vertices no triangle uses get labels of their own.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]]])
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    return connected_components(g, directed=False)[1].astype(np.int64)
+
+
 def topology_metrics(vertices: np.ndarray, triangles: np.ndarray) -> dict:
     """Counts of boundary edges, non-manifold edges and connected components."""
     if len(triangles) == 0:
         return {"boundary_edges": 0, "nonmanifold_edges": 0, "components": 0}
     e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
     _, counts = np.unique(e, axis=0, return_counts=True)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    n = len(vertices)
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    used = np.unique(triangles)
-    _, labels = connected_components(g, directed=False)
+    labels = component_labels(len(vertices), triangles)
     return {"boundary_edges": int((counts == 1).sum()), "nonmanifold_edges": int((counts > 2).sum()),
-            "components": int(len(np.unique(labels[used])))}
+            "components": int(len(np.unique(labels[np.unique(triangles)])))}
 
 
 def compare(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads=None, voxel_size: float | None = None,

@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 import bdf_warp
 from bdf_warp.decoder import DEFAULTS, _run_stages
 from bdf_warp._naive_decode import face_scores
+from bdf_warp.metrics import component_labels
 
 from .common import load_mesh
 from .eval_decode import MESHES, meshes_of
@@ -40,18 +41,6 @@ CAUSES = ("peak", "vertex", "edge: other part", "edge: same part", "edge: other"
 SNAP_VOXELS = 1.5          # face_scores' snap
 ALONG = np.linspace(0.2, 0.8, 13)
 NEAR_VOXELS = 0.75
-
-
-def _components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(V,) int64 connected-component label per vertex (by shared vertices), -1 when unused."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
-    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
-    _, lab = connected_components(a, directed=False)
-    used = np.zeros(n_vertices, bool)
-    used[faces.reshape(-1)] = True
-    return np.where(used, lab, -1)
 
 
 def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None) -> dict:
@@ -106,7 +95,7 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
         for a, b in (((0, 1, 2), (0, 2, 3)), ((0, 1, 3), (1, 2, 3))):
             out_faces.update((tuple(sorted(s[list(a)].tolist())), tuple(sorted(s[list(b)].tolist()))))
     no_peak = peak_flags(vertices, faces, resolution)["no_peak"]
-    comp = _components(faces, len(vertices))
+    comp = component_labels(len(vertices), faces)
     node_tree = cKDTree(center)
     causes = Counter()
     for fa in np.sort(faces, 1):
@@ -165,7 +154,8 @@ def main(argv=None):
     print(lines[-1])
     if a.out:
         with open(a.out, "w") as fh:
-            fh.write(f"# Why faces are missed at {a.res}³, ground-truth fields (`python -m benchmarks.why_missed`)\n\n")
+            fh.write(f"# Why faces are missed at {a.res}³, ground-truth fields "
+                     "(`python -m benchmarks.why_missed`)\n\n")
             fh.write(__doc__.split("\n\n", 2)[2].split("The share")[0])
             fh.write("\n".join(lines) + "\n")
 

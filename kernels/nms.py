@@ -219,9 +219,10 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     if nq == 0:
         return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0,
                     merge_rounds=0, local_maxima=0, basin=seed_of_node, basin_seed=seed_of_node)
+    protect = float(min(protect, 3.0e38))     # a float32 kernel argument: inf -> never reached
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_ascend_kernel, nq, [row, col, f, float(min(protect, 3.0e38)), ptr], device=dev)
+    wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
     basin, tmp = _jump(ptr, tmp, nq)
     flags = wp.empty(nq, dtype=wp.int32, device=dev)
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)
@@ -234,7 +235,7 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         merged.zero_()
-        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), float(min(protect, 3.0e38)), best],
+        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, best],
                   device=dev)
         wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
         if int(merged.numpy()[0]) == 0:
