@@ -259,7 +259,7 @@ def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.arr
 
 def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,
                rounds: int = 2, max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3,
-               z: float = 3.0, min_samples: int = 3) -> tuple:
+               z: float = 2.0, min_samples: int = 3) -> tuple:
     """Flip interior edges whose quad's samples prefer the other diagonal (see the module docstring).
 
     Args:
@@ -267,6 +267,9 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         quads, nquads: the 4-cycle faces (their edges count for duplicates; they are not flipped).
         pos: (ns,) vec3 vertex positions; crossing, f, owner: per dual node sample position, BDF, owner seed.
         voxel: voxel size (world); ``max_dist`` is in voxels.
+        z: significance of the gain in noise standard deviations. 2 rather than 3 (session 7,
+            23 meshes at 512): recall 0.837 -> 0.839 on exact fields, 0.565 -> 0.566 at noise 0.05,
+            precision up as well; rel_margin 0.1, more rounds or max_dist 3 gained nothing.
 
     Returns:
         (tris, number of flips, number of convex interior quads examined in the first round).
