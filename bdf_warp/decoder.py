@@ -321,7 +321,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   quad's BDF samples are clearly better explained by the other diagonal
                   (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
                   can meet the short way. Measured, 23 meshes at 512: recall 0.725 -> 0.753 on
-                  exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse.
+                  exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse. A flip needs a
+                  gain of 2 noise standard deviations (3 gave 0.837 instead of 0.839 later).
               drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
                   (a sample of the face with no grid voxel within one voxel;
                   ``report["off_surface_faces"]``, kernels/offsurface.py). Where separate parts
