@@ -393,8 +393,15 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         raise ValueError(f"placement must be one of {sorted(PLACEMENTS)}, got {opt['placement']!r}")
     _check_grid(grid)
     _check_memory(grid)
-    st = _run_stages(grid, opt)
-    report, device = st["report"], grid.device
+    return mesh_from_stages(_run_stages(grid, opt), grid.device, opt["keep_isolated"])
+
+
+def mesh_from_stages(st: dict, device, keep_isolated: bool = False) -> BDFMesh:
+    """The BDFMesh of a ``_run_stages`` result: seeds used by a face become the vertices, renumbered.
+
+    (Benchmarks that need the intermediates and the mesh call ``_run_stages`` once and this.)
+    """
+    report = st["report"]
     if "faces" not in st:
         return _empty_mesh(device, report)
     fc, ns = st["faces"], st["ns"]
@@ -406,7 +413,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     used[tris.reshape(-1)] = True
     used[quads.reshape(-1)] = True
     report["isolated_seeds"] = int(ns - used.sum())
-    if opt["keep_isolated"]:
+    if keep_isolated:
         used[:] = True
     remap = torch.cumsum(used.long(), 0) - 1
     mesh = BDFMesh(verts[used].contiguous(), remap[tris].contiguous(), remap[quads].contiguous(), report)

@@ -29,7 +29,7 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 import bdf_warp
-from bdf_warp.decoder import DEFAULTS, _run_stages
+from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
 from bdf_warp._naive_decode import face_scores
 from bdf_warp.metrics import component_labels
 
@@ -58,7 +58,7 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     grid = bdf_warp.encode(v, f, resolution=resolution, device="cpu")
     opt = {**DEFAULTS, **(options or {})}
     st = _run_stages(grid, opt)
-    mesh = bdf_warp.decode(grid, **(options or {}))
+    mesh = mesh_from_stages(st, grid.device, opt["keep_isolated"])
     h = float(grid.voxel_size.max())
     scores = face_scores(vertices, faces, mesh.vertices.numpy(), mesh.triangles.numpy(), mesh.quads.numpy(), h)
     out = dict(faces=len(faces), recall=scores["recall"], **{c: 0 for c in CAUSES})
