@@ -16,6 +16,14 @@ import warp as wp
 from .dual_graph import dual_graph_col_kernel, dual_graph_csr_kernel
 from .sparse_hash import sort_pairs
 
+# Regression placement: a sample joins a face's fit only when its DC normal is within ~18 degrees
+# of the face's normal. Across a sharp edge the samples of the next face lie on another plane and
+# follow another linear BDF; while the vertices are still off (a noisy field), they fall inside
+# the face and tilt its plane (khronos_BoxTextured at noise 0.05: corners 2 voxels off, recall
+# 0 -> corners exact, recall 1). Swept on 10 meshes at noise 0.05: cos 0.7 / 0.8 / 0.9 / 0.95 /
+# 0.98 / 0.995 gave recall 0.617 / 0.633 / 0.634 / 0.639 / 0.636 / 0.638.
+NORMAL_AGREE = wp.constant(0.95)
+
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 
 
@@ -521,12 +529,14 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
         u = ncol[i]
         if u == seeds[s] or face_of[u] != t or f[u] < min_f:
             continue
+        nu = node_normal[u]
+        if wp.abs(wp.dot(nu, n)) < NORMAL_AGREE * wp.length(nu):
+            continue
         d = node_pos[u] - x0
         z = wp.vec3(wp.dot(d, e1), wp.dot(d, e2), 1.0)
         M = M + wp.outer(z, z)
         r = r + f[u] * z
         ff += f[u] * f[u]
-        nu = node_normal[u]
         if wp.dot(nu, n) < 0.0:
             nu = -nu
         nsum = nsum + nu
@@ -640,7 +650,8 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     per face of s, f ~ g . (p - x_s) + g0 by ordinary least squares over the samples that lie in
     the face and in the corner region of s (where f = w_s is linear), and puts x_s where the
     level lines f = 1 of its faces meet, on the faces' planes (mean DC normal of the samples).
-    Faces with a residual variance above ``outlier`` x the vertex's smallest are dropped; on a
+    A sample counts for a face only when its DC normal is within ~18 degrees of the face's
+    (``NORMAL_AGREE``), so a face's plane is not tilted by the next face's samples. Faces with a residual variance above ``outlier`` x the vertex's smallest are dropped; on a
     noisy field the reset radius grows to ``noise_radius`` x noise / slope.
 
     Args:

@@ -180,6 +180,35 @@ def test_fit_placement_beats_quad_centres(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("rotated", [False, True])
+def test_regress_places_noisy_cube_corners_on_their_planes(rotated, device):
+    """At noise 0.05 on a cube's large faces the BDF slope is ~1/100 per voxel, so the corners come
+    from the face planes; samples of a neighbouring face (another plane) must not join a face's
+    fit (without the normal test: corners 3-4 voxels off, face recall 0.33)."""
+    from scipy.spatial import cKDTree
+    from bdf_warp._naive_decode import face_scores
+    v, f = T.unit_cube(0.15, 0.85)
+    if rotated:
+        a, b = 0.5, 0.3
+        rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+        v = ((v - 0.5) @ (rz @ rx).T * 0.8 + 0.5).astype(np.float32)
+    res = 128
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res,
+                        aabb=[[0.0] * 3, [1.0] * 3])
+    gen = torch.Generator().manual_seed(0)
+    noise = (0.05 * torch.randn(g.bdf.shape, generator=gen)).to(g.bdf.device)
+    g.bdf = torch.where(g.intersected, g.bdf + noise, g.bdf)
+    m = decode(g)
+    assert m.report["noisy"] == 1
+    out = m.vertices.cpu().numpy()
+    d, _ = cKDTree(v).query(out)
+    assert len(out) == 8 and d.max() < 0.25 / res, d * res
+    s = face_scores(v, f, out, m.triangles.cpu().numpy(), m.quads.cpu().numpy(), 1.0 / res)
+    assert s["recall"] == 1.0 and s["precision"] == 1.0, s
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_faces_are_cycles_of_recovered_edges(device):
     _, _, g = grid_of("fox", 96, device)
     st = _run_stages(g, dict(DEFAULTS, flip_edges=False))  # flips add diagonals by design
