@@ -190,7 +190,8 @@ def test_resume_skip_and_retry(src, tmp_path):
 
     # another resolution: only the new grids are encoded, the manifest holds both
     fourth = P.preprocess(src, out, [RES, 40], device="cpu", progress=False)
-    assert (fourth["ok"], fourth["skipped"]) == (len(GOOD), len(GOOD))
+    # (seen once, under load, not reproduced: ok 3 here; the failures file says which stage)
+    assert (fourth["ok"], fourth["skipped"]) == (len(GOOD), len(GOOD)), (out / P.FAILURES).read_text()
     res = [r["resolution"] for r in P.read_manifest(str(out / P.MANIFEST)) if r["status"] == "ok"]
     assert sorted(res) == [RES] * len(GOOD) + [40] * len(GOOD)
 
