@@ -651,8 +651,9 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     the face and in the corner region of s (where f = w_s is linear), and puts x_s where the
     level lines f = 1 of its faces meet, on the faces' planes (mean DC normal of the samples).
     A sample counts for a face only when its DC normal is within ~18 degrees of the face's
-    (``NORMAL_AGREE``), so a face's plane is not tilted by the next face's samples. Faces with a residual variance above ``outlier`` x the vertex's smallest are dropped; on a
-    noisy field the reset radius grows to ``noise_radius`` x noise / slope.
+    (``NORMAL_AGREE``), so a face's plane is not tilted by the next face's samples. Faces with a
+    residual variance above ``outlier`` x the vertex's smallest are dropped; on a noisy field the
+    reset radius grows to ``noise_radius`` x noise / slope.
 
     Args:
         seeds: (S,) int32 seed node ids; ns = S.
