@@ -26,12 +26,6 @@ def test_benchmark_suite_quick(tmp_path):
             assert r["devices"]["cpu"]["owners_equal_frac"] == 1.0
 
 
-def _unit(v):
-    import numpy as np
-    lo, hi = v.min(0), v.max(0)
-    return ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
-
-
 def test_recall_bound_counts_vertices_that_share_a_peak():
     import numpy as np
     from benchmarks.representable import representable_faces
@@ -49,11 +43,12 @@ def test_recall_bound_counts_vertices_that_share_a_peak():
 
 def test_why_missed_gives_every_missed_face_one_cause():
     import numpy as np
+    import bdf_warp
     from bdf_warp import testing as T
     from bdf_warp._naive_decode import weld
     from benchmarks.why_missed import CAUSES, classify_missed
     v, f = T.load_bundled("spaceship_bob")
-    v, f = weld(_unit(v), f)
+    v, f = weld(bdf_warp.normalize(v), f)
     v, f = v.astype(np.float32), f.astype(np.int64)
     r = classify_missed(v, f, 128)
     missed = sum(r[c] for c in CAUSES)
