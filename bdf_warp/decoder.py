@@ -296,7 +296,10 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   rounds; a vertex is reset to its seed's crossing when the solution moves more
                   than ``fit_radius`` (1.0) voxels from it, or, on a noisy field, more than
                   ``fit_noise_radius`` (8.0) times noise / slope (the seed's own expected error,
-                  noise and slope from the fit) when that is larger. Larger radii let wrong fits
+                  noise and slope from the fit) when that is larger; a move along a gently
+                  sloped face (long edges) is also kept while the BDF it predicts at the seed
+                  changes by at most 8 noise sigmas (kernels/nms.py SEED_NOISE_SIGMAS) and it
+                  stays within ``fit_noise_radius`` x noise / the gentlest slope. Larger radii let wrong fits
                   through; smaller ones keep noisy seeds where they are: the seed of a large face
                   sits up to ~5 voxels off at sigma 0.05 (c3d_suzanne). Measured at sigma 0.05,
                   6 clean meshes / 8 harder ones, mean recall: radius 3: 0.941 / 0.476, 8: 0.951 /

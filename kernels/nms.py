@@ -23,6 +23,10 @@ from .sparse_hash import sort_pairs
 # 0 -> corners exact, recall 1). Swept on 10 meshes at noise 0.05: cos 0.7 / 0.8 / 0.9 / 0.95 /
 # 0.98 / 0.995 gave recall 0.617 / 0.633 / 0.634 / 0.639 / 0.636 / 0.638.
 NORMAL_AGREE = wp.constant(0.95)
+# How far a noisy field's regression may move a vertex from its seed, in noise sigmas of the
+# predicted BDF change at the seed (nms_regress_kernel). 10 meshes at noise 0.05, mean recall:
+# 3 / 5 / 8 / 12 / 20 -> 0.631 / 0.638 / 0.644 / 0.643 / 0.643 (0.624 without this rule).
+SEED_NOISE_SIGMAS = wp.constant(8.0)
 
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 
@@ -586,6 +590,8 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
     b = wp.vec3(0.0, 0.0, 0.0)
     used = int(0)
     slope = float(0.0)
+    min_slope = float(1.0e30)
+    G = wp.mat33(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     for j in range(frow[s], frow[s + 1]):
         c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
                          s, fcol[j])
@@ -604,15 +610,28 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
         A = A + wpl * wp.outer(pn, pn)
         b = b + wpl * pn * c[8]
         slope += c[11]
+        min_slope = wp.min(min_slope, c[11])
+        G = G + (c[11] * c[11]) * wp.outer(m, m)
         used += 1
     xn = x0
-    rad = radius
     if used >= 2:
         xn = x0 + wp.inverse(A) * b
-        # on a noisy field the seed itself is off by about noise / slope: a gently sloped
-        # vertex (large faces) may move further than ``radius``
-        rad = wp.max(radius, noise_radius * wp.sqrt(vmin) * wp.float32(used) / slope)
-    if not (wp.length(xn - node_pos[seeds[s]]) <= rad):     # also catches NaN (singular system)
+    delta = xn - node_pos[seeds[s]]
+    dist = wp.length(delta)
+    ok = dist <= radius      # also false for NaN (singular system)
+    if used >= 2 and noise_radius > 0.0 and not ok and dist == dist:
+        # On a noisy field the seed is the node where the noise peaked among those near 1, so
+        # it is off by up to ~noise / slope along each face's gradient: far along a gently
+        # sloped face (long edges), little along a steep one. Besides the isotropic radius
+        # (noise / mean slope), accept a move whose predicted BDF changes at the seed,
+        # g_t . delta over the faces, have a root sum of squares within SEED_NOISE_SIGMAS
+        # noise sigmas, up to noise_radius x noise / (the gentlest slope).
+        var = vmin
+        sigma = wp.sqrt(var)
+        ok = dist <= noise_radius * sigma * wp.float32(used) / slope or (
+            dist <= noise_radius * sigma / min_slope and
+            wp.dot(delta, G * delta) <= SEED_NOISE_SIGMAS * SEED_NOISE_SIGMAS * var)
+    if not ok:
         xn = anchor[s]
     x_out[s] = xn
 
@@ -653,7 +672,8 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     A sample counts for a face only when its DC normal is within ~18 degrees of the face's
     (``NORMAL_AGREE``), so a face's plane is not tilted by the next face's samples. Faces with a
     residual variance above ``outlier`` x the vertex's smallest are dropped; on a noisy field the
-    reset radius grows to ``noise_radius`` x noise / slope.
+    reset radius grows to ``noise_radius`` x noise / slope, and further along gently sloped faces
+    while the BDF predicted at the seed changes by at most ``SEED_NOISE_SIGMAS`` noise sigmas.
 
     Args:
         seeds: (S,) int32 seed node ids; ns = S.

@@ -185,27 +185,47 @@ def test_regress_places_noisy_cube_corners_on_their_planes(rotated, device):
     """At noise 0.05 on a cube's large faces the BDF slope is ~1/100 per voxel, so the corners come
     from the face planes; samples of a neighbouring face (another plane) must not join a face's
     fit (without the normal test: corners 3-4 voxels off, face recall 0.33)."""
-    from scipy.spatial import cKDTree
-    from bdf_warp._naive_decode import face_scores
     v, f = T.unit_cube(0.15, 0.85)
     if rotated:
         a, b = 0.5, 0.3
         rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
         rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
         v = ((v - 0.5) @ (rz @ rx).T * 0.8 + 0.5).astype(np.float32)
-    res = 128
+    _assert_noisy_box_decodes_exactly(v, f, 128, 0, device, max_voxels=0.25)
+
+
+def _assert_noisy_box_decodes_exactly(v, f, res, seed, device, max_voxels):
+    """Decode the box (v, f) at res³ with noise 0.05 (torch seed ``seed``) on its BDF: 8 corners
+    within ``max_voxels``, every face recovered and none extra."""
+    from scipy.spatial import cKDTree
+    from bdf_warp._naive_decode import face_scores
     g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res,
                         aabb=[[0.0] * 3, [1.0] * 3])
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator().manual_seed(seed)
     noise = (0.05 * torch.randn(g.bdf.shape, generator=gen)).to(g.bdf.device)
     g.bdf = torch.where(g.intersected, g.bdf + noise, g.bdf)
     m = decode(g)
     assert m.report["noisy"] == 1
     out = m.vertices.cpu().numpy()
     d, _ = cKDTree(v).query(out)
-    assert len(out) == 8 and d.max() < 0.25 / res, d * res
+    assert len(out) == 8 and d.max() < max_voxels / res, d * res
     s = face_scores(v, f, out, m.triangles.cpu().numpy(), m.quads.cpu().numpy(), 1.0 / res)
     assert s["recall"] == 1.0 and s["precision"] == 1.0, s
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("lo, hi, seed", [((0.05, 0.35, 0.45), (0.95, 0.65, 0.55), 0),
+                                          ((0.02, 0.4, 0.45), (0.98, 0.6, 0.55), 1),
+                                          ((0.02, 0.4, 0.45), (0.98, 0.6, 0.55), 2)])
+def test_regress_moves_noisy_seeds_far_along_gentle_faces(lo, hi, seed, device):
+    """A long thin box at noise 0.05: along its long faces the BDF rises ~1/120 per voxel, so a
+    corner's seed (the node where the noise peaked) sits up to ~12 voxels out along the box. The
+    regression's move back must be accepted by its predicted BDF change at the seed, not capped
+    by noise / the corner's mean slope (with that cap alone: one corner 11.7-12.5 voxels off,
+    face recall 0.33-0.67, in each of these three cases)."""
+    v, f = T.unit_cube(0.0, 1.0)
+    v = (np.array(lo) + v * (np.array(hi) - np.array(lo))).astype(np.float32)
+    _assert_noisy_box_decodes_exactly(v, f, 128, seed, device, max_voxels=0.5)
 
 
 @pytest.mark.parametrize("device", DEVICES)
