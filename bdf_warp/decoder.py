@@ -88,6 +88,8 @@ DEFAULTS = dict(
     nonmanifold="match",
     rescue_isolated=True,
     nms_smooth=0,
+    persistence_smooth=4,
+    persistence_sigmas=5.0,
     persistence=0.25,
     protect="auto",
     nms_climb=2,
@@ -102,6 +104,10 @@ DEFAULTS = dict(
 )
 
 
+# Below this estimated noise sigma (an out-of-range field with hardly any noise, e.g. a shifted
+# exact field) the smoothed persistence test is skipped: a near-zero bar would keep every sampling
+# crease as a seed.
+MIN_NOISE_SIGMA = 1e-3
 # Share of node BDF values outside [1/3, 1] above which a field counts as noisy (report["noisy"]):
 # 0 on every ground-truth grid measured, 0.1-3 % with Gaussian noise of sigma 0.01-0.05.
 NOISY_SHARE = 1e-4
@@ -217,6 +223,16 @@ def decode_dc(grid: BDFGrid) -> BDFMesh:
     return BDFMesh(verts, remap[tris].contiguous(), torch.zeros((0, 4), dtype=torch.int64, device=device), report)
 
 
+def _noise_sigma(fq: torch.Tensor, f_smoothed, nq: int) -> float:
+    """Robust i.i.d. noise estimate: MAD of f - (one box pass of f) over the nodes.
+
+    At a degree-4 node f - smooth(f) = 4/5 (f_u - mean of its neighbours), of variance 0.8 sigma^2
+    under i.i.d. noise, while a clean BDF is piecewise linear and gives ~0 at most nodes.
+    """
+    d = (fq - wp.to_torch(f_smoothed)[:nq]).abs()
+    return float(1.4826 * d.median()) / math.sqrt(0.8)
+
+
 def decode(grid: BDFGrid, **options) -> BDFMesh:
     """Decode a BDF grid into a native mesh.
 
@@ -230,6 +246,17 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   reach without descending more than this (0 = plain k-hop NMS). True vertices are
                   ~0.5 deep (the edge saddle is 1/2); sampling creases and noise make shallow ones.
                   Larger merges more noise but also vertices a couple of voxels apart.
+              persistence_smooth (int, 4), persistence_sigmas (float, 5.0): on a noisy field only,
+                  a basin merges only if its peak also descends less than ``persistence_sigmas``
+                  noise sigmas of the smoothed field to the saddle on the field box-smoothed
+                  ``persistence_smooth`` times (sigma estimated from the field itself,
+                  ``report["noise_sigma"]``). A noise bump is one or two nodes wide and flattens
+                  out; a real vertex that rises only 0.1-0.2 above a long edge passing beside it
+                  (T-junctions, vertices near the end of a long edge) has a region of many nodes and
+                  keeps its rise. Exact fields have ``protect`` for that. 0 = off. Measured, 23
+                  meshes at sigma 0.05, recall / precision: off 0.686 / 0.700; 2 passes, 4 / 5 / 6
+                  sigmas 0.702 / 0.696, 0.700 / 0.701, 0.698 / 0.703; 4 passes, 3 / 4 / 5 sigmas
+                  0.699 / 0.689, 0.700 / 0.697, 0.700 / 0.702; 8 passes, 4 sigmas 0.695 / 0.693.
               protect ("auto" | float, "auto"): nodes with BDF >= protect are seeds that never
                   merge, even beside another such node (the encoder writes exactly 1.0 on every
                   matched vertex, so vertices a couple of voxels apart survive; a tie-break between
@@ -374,7 +401,11 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
     if opt["persistence"] < 0:
         raise ValueError(f"persistence must be >= 0, got {opt['persistence']!r}")
-    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops"):
+    ps = opt["persistence_sigmas"]
+    if not isinstance(ps, (int, float)) or isinstance(ps, bool) or not math.isfinite(ps) or ps < 0:
+        raise ValueError(f"persistence_sigmas must be a finite number >= 0, got {ps!r}")
+    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops",
+                 "persistence_smooth"):
         if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
     if opt["drop_off_surface"] not in ("auto", True, False):
@@ -478,8 +509,17 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         f_flood = K_nms.smooth(f, g["row"], g["col"], nq, opt["flood_smooth"])
         out.update(f_nms=f_nms, f_flood=f_flood)
         if opt["persistence"] > 0:
+            f_test = pers_test = None
+            if noisy and opt["persistence_smooth"] > 0:
+                # one box pass averages 5 nodes; after p passes i.i.d. noise is ~sigma / sqrt(1 + 4p)
+                passes = opt["persistence_smooth"]
+                sigma = _noise_sigma(fq, K_nms.smooth(f, g["row"], g["col"], nq, 1), nq)
+                report["noise_sigma"] = sigma
+                if sigma >= MIN_NOISE_SIGMA:
+                    f_test = K_nms.smooth(f_nms, g["row"], g["col"], nq, passes)
+                    pers_test = opt["persistence_sigmas"] * sigma / math.sqrt(1.0 + 4.0 * passes)
             s = K_nms.persistent_seeds(f_nms, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
-                                       protect=protect)
+                                       protect=protect, f_test=f_test, persistence_test=pers_test)
             report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
         else:
             s = K_nms.find_seeds(f_nms, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f,

@@ -144,10 +144,11 @@ def nms_jump_kernel(ptr_in: wp.array(dtype=wp.int32), ptr_out: wp.array(dtype=wp
 @wp.kernel
 def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
                       basin: wp.array(dtype=wp.int32), persistence: wp.float32, protect: wp.float32,
+                      f_test: wp.array(dtype=wp.float32), persistence_test: wp.float32,
                       best: wp.array(dtype=wp.int64)):
     """For every basin P, the highest saddle (min f over a boundary edge) into a basin Q whose peak
-    beats P's, if P's peak descends less than ``persistence`` to it: best[P] = max (saddle, Q).
-    Peaks with f >= protect never merge."""
+    beats P's, if P's peak descends less than ``persistence`` to it (and less than
+    ``persistence_test`` on f_test): best[P] = max (saddle, Q). Peaks with f >= protect never merge."""
     u = wp.tid()
     p = basin[u]
     kp = nms_pack(f[p], p)
@@ -160,7 +161,7 @@ def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
         if q != p:
             if nms_pack(f[q], q) > kp:
                 sdl = wp.min(f[u], f[v])
-                if sdl >= fp - persistence:
+                if sdl >= fp - persistence and wp.min(f_test[u], f_test[v]) >= f_test[p] - persistence_test:
                     wp.atomic_max(best, p, (wp.int64(wp.cast(wp.max(sdl, 0.0), wp.int32)) << wp.int64(32))
                                   | wp.int64(q))
 
@@ -206,7 +207,7 @@ def _jump(ptr, tmp, n: int):
 
 
 def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float, protect: float = math.inf,
-                     max_rounds: int = 32) -> dict:
+                     max_rounds: int = 32, f_test=None, persistence_test: float | None = None) -> dict:
     """Seeds = peaks of f that survive persistence simplification.
 
     Every node climbs to a local maximum (steepest ascent + pointer jumping): the basins of the
@@ -221,6 +222,11 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     beside another such node (no tie-break): the encoder marks every vertex it matched with
     exactly 1.0, and two vertices 1-2 voxels apart mark adjacent nodes.
 
+    ``f_test`` / ``persistence_test`` (a noisy field): a merge must also descend less than
+    ``persistence_test`` on ``f_test`` (the field smoothed) between the same nodes. A noise bump
+    flattens out under smoothing; a real peak that rises only a little above a ridge beside it
+    (a vertex near a long edge) has a broad region and keeps its rise. Default: f, persistence.
+
     Returns dict like :func:`find_seeds` plus ``merge_rounds``, ``local_maxima``, ``basin`` (Q,)
     int32 (each node's peak node after the merges) and ``basin_seed`` (Q,) int32 (the seed index of
     that peak, -1 below the threshold): on the ground-truth BDF the basins are the vertices'
@@ -232,6 +238,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
         return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0,
                     merge_rounds=0, local_maxima=0, basin=seed_of_node, basin_seed=seed_of_node)
     protect = float(min(protect, 3.0e38))     # a float32 kernel argument: inf -> never reached
+    if f_test is None:
+        f_test, persistence_test = f, persistence
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
@@ -247,7 +255,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         merged.zero_()
-        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, best],
+        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
+                                          float(persistence_test), best],
                   device=dev)
         wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
         if int(merged.numpy()[0]) == 0:

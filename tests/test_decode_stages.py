@@ -139,6 +139,55 @@ def test_persistence_seeds(device):
     assert st2["ns"] <= ns
 
 
+def lattice_csr(n: int):
+    """CSR of an n x n 4-neighbour lattice (row (n*n+1,), col) as int32 numpy arrays."""
+    idx = np.arange(n * n).reshape(n, n)
+    nbrs = [[] for _ in range(n * n)]
+    for a, b in ((idx[:, :-1], idx[:, 1:]), (idx[:-1, :], idx[1:, :])):
+        for u, w in zip(a.ravel(), b.ravel()):
+            nbrs[u].append(w)
+            nbrs[w].append(u)
+    row = np.concatenate([[0], np.cumsum([len(x) for x in nbrs])]).astype(np.int32)
+    col = np.concatenate([sorted(x) for x in nbrs]).astype(np.int32)
+    return row, col
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_noisy_persistence_keeps_a_broad_shallow_peak(device):
+    """A vertex that rises only 0.18 above the gentle slope of its neighbour's long edge (below
+    the raw persistence 0.25) survives a noisy field when the merge is also tested on the
+    smoothed field, while the noise bumps still merge: exactly two seeds, one at each peak
+    (the gentle peak's own noisy maximum wanders several cells, as on a large face)."""
+    import warp as wp
+    from bdf_warp.decoder import _noise_sigma
+    from bdf_warp.kernels import nms as K_nms
+    n = 64
+    row, col = lattice_csr(n)
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
+    a, b = np.array([32.0, 12.0]), np.array([32.0, 42.0])
+    cone_a = 1.0 - 0.006 * np.hypot(yy - a[0], xx - a[1])
+    cone_b = 1.0 - 0.02 * np.hypot(yy - b[0], xx - b[1])
+    clean = np.maximum(cone_a, cone_b).ravel().astype(np.float32)
+    noisy = clean + np.random.default_rng(0).normal(0.0, 0.05, clean.shape).astype(np.float32)
+    nq = n * n
+    with wp.ScopedDevice(device):
+        r, c, fw = wp.array(row), wp.array(col), wp.array(noisy)
+        sigma = _noise_sigma(torch.from_numpy(noisy).to(device), K_nms.smooth(fw, r, c, nq, 1), nq)
+        assert abs(sigma - 0.05) < 0.01
+        plain = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25)
+        f_test = K_nms.smooth(fw, r, c, nq, 4)
+        tested = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25, f_test=f_test,
+                                        persistence_test=5.0 * sigma / math.sqrt(17.0))
+    def peaks(s):
+        p = s["seeds"].numpy()[:s["ns"]]
+        return np.stack([p // n, p % n], 1).astype(float)
+    assert plain["ns"] == 1          # the shallow peak merged into the higher one
+    got = peaks(tested)
+    assert len(got) == 2
+    d_a, d_b = np.hypot(*(got - a).T), np.hypot(*(got - b).T)
+    assert d_b.min() < 4.0 and (d_a < d_b).sum() == 1
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_basins_follow_steepest_ascent(device):
     v, f, g = grid_of("fox", 96, device)
