@@ -141,17 +141,28 @@ def nms_jump_kernel(ptr_in: wp.array(dtype=wp.int32), ptr_out: wp.array(dtype=wp
     ptr_out[u] = ptr_in[ptr_in[u]]
 
 
+@wp.func
+def nms_peak_beats(f: wp.array(dtype=wp.float32), f_test: wp.array(dtype=wp.float32), q: int, p: int) -> bool:
+    """Peak q ranks above peak p: higher f, then (ties: a noisy field clamped to [0, 1] puts many
+    peaks at exactly 1) higher f_test, then the smaller node id. Ranking clamped ties by id alone
+    can put a bump above the broad peak beside it, and then the test on f_test merges neither."""
+    if f[q] != f[p]:
+        return f[q] > f[p]
+    if f_test[q] != f_test[p]:
+        return f_test[q] > f_test[p]
+    return q < p
+
+
 @wp.kernel
 def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
                       basin: wp.array(dtype=wp.int32), persistence: wp.float32, protect: wp.float32,
                       f_test: wp.array(dtype=wp.float32), persistence_test: wp.float32,
                       best: wp.array(dtype=wp.int64)):
     """For every basin P, the highest saddle (min f over a boundary edge) into a basin Q whose peak
-    beats P's, if P's peak descends less than ``persistence`` to it (and less than
+    beats P's (on f_test), if P's peak descends less than ``persistence`` to it (and less than
     ``persistence_test`` on f_test): best[P] = max (saddle, Q). Peaks with f >= protect never merge."""
     u = wp.tid()
     p = basin[u]
-    kp = nms_pack(f[p], p)
     fp = f[p]
     if fp >= protect:
         return
@@ -159,7 +170,7 @@ def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
         v = col[e]
         q = basin[v]
         if q != p:
-            if nms_pack(f[q], q) > kp:
+            if nms_peak_beats(f, f_test, q, p):
                 sdl = wp.min(f[u], f[v])
                 if sdl >= fp - persistence and wp.min(f_test[u], f_test[v]) >= f_test[p] - persistence_test:
                     wp.atomic_max(best, p, (wp.int64(wp.cast(wp.max(sdl, 0.0), wp.int32)) << wp.int64(32))

@@ -153,11 +153,14 @@ def lattice_csr(n: int):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_noisy_persistence_keeps_a_broad_shallow_peak(device):
+@pytest.mark.parametrize("clamp", [False, True])
+def test_noisy_persistence_keeps_a_broad_shallow_peak(device, clamp):
     """A vertex that rises only 0.18 above the gentle slope of its neighbour's long edge (below
     the raw persistence 0.25) survives a noisy field when the merge is also tested on the
     smoothed field, while the noise bumps still merge: exactly two seeds, one at each peak
-    (the gentle peak's own noisy maximum wanders several cells, as on a large face)."""
+    (the gentle peak's own noisy maximum wanders several cells, as on a large face). Clamped to
+    [0, 1] (as `bdf_warp.evaluate.add_bdf_noise` does) many nodes tie at 1: ties rank by the
+    smoothed field, so a bump at 1 beside the peak cannot block the merge."""
     import warp as wp
     from bdf_warp.decoder import _noise_sigma
     from bdf_warp.kernels import nms as K_nms
@@ -169,6 +172,8 @@ def test_noisy_persistence_keeps_a_broad_shallow_peak(device):
     cone_b = 1.0 - 0.02 * np.hypot(yy - b[0], xx - b[1])
     clean = np.maximum(cone_a, cone_b).ravel().astype(np.float32)
     noisy = clean + np.random.default_rng(0).normal(0.0, 0.05, clean.shape).astype(np.float32)
+    if clamp:
+        noisy = np.minimum(noisy, 1.0)
     nq = n * n
     with wp.ScopedDevice(device):
         r, c, fw = wp.array(row), wp.array(col), wp.array(noisy)
