@@ -361,8 +361,11 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   and the Chamfer distance can grow. "auto" = on for clean fields, off for noisy
                   ones (``report["noisy"]``). Measured at 512: exact fields, 23 meshes, precision
                   0.771 -> 0.809, recall unchanged, median CD over 40 meshes 3.64e-5 -> 3.72e-5;
-                  at noise 0.05 vertices sit a few voxels off, so it also drops roughly right
+                  at noise 0.05 vertices sat a few voxels off, so it also dropped roughly right
                   faces (Bob 1120 -> 515 faces, CD x3; 40-mesh median CD 4.8e-5 -> 5.9e-5).
+                  Re-measured with today's noisy placement (sigma 0.05, 40 meshes): recall
+                  unchanged, precision 0.702 -> 0.736, median CD 3.47e-5 -> 4.04e-5: pass True
+                  on noisy fields to trade a closed surface for fewer wrong faces.
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
