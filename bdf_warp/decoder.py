@@ -233,6 +233,20 @@ def _noise_sigma(fq: torch.Tensor, f_smoothed, nq: int) -> float:
     return float(1.4826 * d.median()) / math.sqrt(0.8)
 
 
+def _smoothed_persistence_test(f, f_nms, row, col, nq: int, passes: int, sigmas: float):
+    """The noisy field's second merge test for ``persistent_seeds``: (f_test, persistence_test,
+    sigma), or (None, None, sigma) when the estimated noise is below MIN_NOISE_SIGMA.
+
+    f_test is f_nms box-smoothed ``passes`` times; one pass averages 5 nodes, so after p passes
+    i.i.d. noise is ~sigma / sqrt(1 + 4p), and a merge must descend less than ``sigmas`` of that.
+    """
+    fq = wp.to_torch(f)[:nq]
+    sigma = _noise_sigma(fq, K_nms.smooth(f, row, col, nq, 1), nq)
+    if sigma < MIN_NOISE_SIGMA:
+        return None, None, sigma
+    return K_nms.smooth(f_nms, row, col, nq, passes), sigmas * sigma / math.sqrt(1.0 + 4.0 * passes), sigma
+
+
 def decode(grid: BDFGrid, **options) -> BDFMesh:
     """Decode a BDF grid into a native mesh.
 
@@ -514,13 +528,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         if opt["persistence"] > 0:
             f_test = pers_test = None
             if noisy and opt["persistence_smooth"] > 0:
-                # one box pass averages 5 nodes; after p passes i.i.d. noise is ~sigma / sqrt(1 + 4p)
-                passes = opt["persistence_smooth"]
-                sigma = _noise_sigma(fq, K_nms.smooth(f, g["row"], g["col"], nq, 1), nq)
-                report["noise_sigma"] = sigma
-                if sigma >= MIN_NOISE_SIGMA:
-                    f_test = K_nms.smooth(f_nms, g["row"], g["col"], nq, passes)
-                    pers_test = opt["persistence_sigmas"] * sigma / math.sqrt(1.0 + 4.0 * passes)
+                f_test, pers_test, report["noise_sigma"] = _smoothed_persistence_test(
+                    f, f_nms, g["row"], g["col"], nq, opt["persistence_smooth"], opt["persistence_sigmas"])
             s = K_nms.persistent_seeds(f_nms, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
                                        protect=protect, f_test=f_test, persistence_test=pers_test)
             report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])

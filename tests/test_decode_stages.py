@@ -162,7 +162,7 @@ def test_noisy_persistence_keeps_a_broad_shallow_peak(device, clamp):
     [0, 1] (as `bdf_warp.evaluate.add_bdf_noise` does) many nodes tie at 1: ties rank by the
     smoothed field, so a bump at 1 beside the peak cannot block the merge."""
     import warp as wp
-    from bdf_warp.decoder import _noise_sigma
+    from bdf_warp.decoder import _smoothed_persistence_test
     from bdf_warp.kernels import nms as K_nms
     n = 64
     row, col = lattice_csr(n)
@@ -177,12 +177,11 @@ def test_noisy_persistence_keeps_a_broad_shallow_peak(device, clamp):
     nq = n * n
     with wp.ScopedDevice(device):
         r, c, fw = wp.array(row), wp.array(col), wp.array(noisy)
-        sigma = _noise_sigma(torch.from_numpy(noisy).to(device), K_nms.smooth(fw, r, c, nq, 1), nq)
+        f_test, pers_test, sigma = _smoothed_persistence_test(fw, fw, r, c, nq, DEFAULTS["persistence_smooth"],
+                                                              DEFAULTS["persistence_sigmas"])
         assert abs(sigma - 0.05) < 0.01
         plain = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25)
-        f_test = K_nms.smooth(fw, r, c, nq, 4)
-        tested = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25, f_test=f_test,
-                                        persistence_test=5.0 * sigma / math.sqrt(17.0))
+        tested = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25, f_test=f_test, persistence_test=pers_test)
     def peaks(s):
         p = s["seeds"].numpy()[:s["ns"]]
         return np.stack([p // n, p % n], 1).astype(float)
