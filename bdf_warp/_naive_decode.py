@@ -6,6 +6,8 @@
   tracking (Algorithm 1 of the paper's appendix).
 * :func:`off_surface_naive` - which output faces leave the band of surface voxels
   (kernels/offsurface.py), with Python sets and loops.
+* :func:`fill_holes4_naive` - the 4-edge holes that kernels/faces.py ``fill_holes4`` closes,
+  with Python dicts.
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
 """
 from __future__ import annotations
@@ -143,6 +145,61 @@ def off_surface_naive(coords, lo, h, vertices, triangles, quads, max_steps: int 
     flags = [off(t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
     flags += [off(qd[[0, 1, 2]]) or off(qd[[0, 2, 3]]) for qd in np.asarray(_np(quads)).reshape(-1, 4)]
     return np.array(flags, dtype=bool)
+
+
+def fill_holes4_naive(triangles, quads, positions):
+    """The triangles ``kernels/faces.py`` ``fill_holes4`` adds, as a set of rotation-normalised
+    (a, b, c) tuples.
+
+    A 4-cycle a-b-c-d of boundary edges (used by one face) is a hole when its four edges belong
+    to four different faces and neither diagonal is an edge of any face; candidates sharing a
+    boundary edge are dropped. The hole walks edge (a, b) against the face beside it and is split
+    along the shorter diagonal (``positions`` (V, 3)).
+    """
+    tris = [tuple(int(x) for x in t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
+    faces = tris + [tuple(int(x) for x in q) for q in np.asarray(_np(quads)).reshape(-1, 4)]
+    pos = np.asarray(_np(positions), np.float32)
+    users, directed = {}, {}
+    for fid, fc in enumerate(faces):
+        for i in range(len(fc)):
+            a, b = fc[i], fc[(i + 1) % len(fc)]
+            users.setdefault((min(a, b), max(a, b)), []).append(fid)
+            directed[(a, b)] = fid
+    boundary = {e: fs[0] for e, fs in users.items() if len(fs) == 1}
+    at = {}
+    for a, b in boundary:
+        at.setdefault(a, []).append((a, b))
+        at.setdefault(b, []).append((a, b))
+    other = lambda e, x: e[1] if e[0] == x else e[0]
+    holes, use = [], {}
+    for (a, b) in boundary:
+        for ej in at[a]:
+            for el in at[b]:
+                d, c = other(ej, a), other(el, b)
+                if len({a, b, c, d}) < 4:
+                    continue
+                em = (min(c, d), max(c, d))
+                cyc = [(a, b), ej, el, em]
+                if em not in boundary or min(cyc) != (a, b) or len(set(cyc)) < 4:
+                    continue
+                if len({boundary[e] for e in cyc}) < 4:
+                    continue
+                if (min(a, c), max(a, c)) in users or (min(b, d), max(b, d)) in users:
+                    continue
+                poly = (b, a, d, c) if (a, b) in directed and directed[(a, b)] == boundary[(a, b)] else (a, b, c, d)
+                holes.append((poly, cyc))
+                for e in cyc:
+                    use[e] = use.get(e, 0) + 1
+    out = set()
+    for poly, cyc in holes:
+        if any(use[e] != 1 for e in cyc):
+            continue
+        s = 1 if np.linalg.norm(pos[poly[1]] - pos[poly[3]]) < np.linalg.norm(pos[poly[0]] - pos[poly[2]]) else 0
+        p = [poly[(s + i) % 4] for i in range(4)]
+        for t in ((p[0], p[1], p[2]), (p[0], p[2], p[3])):
+            r = t.index(min(t))
+            out.add(t[r:] + t[:r])
+    return out
 
 
 def weld(vertices, faces):

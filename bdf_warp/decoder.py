@@ -359,8 +359,14 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   belong to 3 different faces with a triangle (``report["filled_holes"]``): the
                   three regions of a small or thin triangle can miss a common junction node
                   although all its edges were found (clean fields: 60 of 70 such holes on c3d_cow
-                  and 109 of 114 on c3d_cheburashka were original faces). False keeps only
-                  junction-supported faces (a real triangular hole stays open).
+                  and 109 of 114 on c3d_cheburashka were original faces); then every hole of
+                  exactly 4 boundary edges of 4 faces, neither diagonal an edge yet, with two
+                  triangles split along the diagonal its BDF samples prefer, reopened when
+                  neither split explains them (``filled_holes4``, ``switched_fill_diagonals``,
+                  ``reopened_holes4``; 23 meshes at 512, exact fields: recall 0.838 -> 0.845,
+                  precision 0.861 -> 0.860). False keeps only junction-supported faces (a real
+                  triangular or square hole stays open; on clean fields the off-surface test
+                  also reopens a filled hole wider than about two voxels).
               flip_edges (bool, True): re-triangulate a quad of two output triangles when the
                   quad's BDF samples are clearly better explained by the other diagonal
                   (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
@@ -387,7 +393,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
-        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, flipped_edges,
+        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
+        switched_fill_diagonals, reopened_holes4, flipped_edges,
         off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
         see ``protect``)) and ``times`` (s per stage).
 
@@ -483,7 +490,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
-                  filled_holes=0, flipped_edges=0, off_surface_faces=0)
+                  filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, flipped_edges=0,
+                  off_surface_faces=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -564,6 +572,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         if opt["fill_holes"]:
             fc["tris"], fc["nt"], report["filled_holes"] = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
                                                                                 fc["nquads"], ns)
+            fill4_first = fc["nt"]      # the 4-edge holes' triangles follow, two per hole
+            fc["tris"], fc["nt"], report["filled_holes4"] = K_faces.fill_holes4(fc["tris"], fc["nt"], fc["quads"],
+                                                                             fc["nquads"], ns, pos)
         out["faces"] = fc
         _sync(device)
         times["faces"] = time.perf_counter() - t0
@@ -587,6 +598,10 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         _sync(device)
         times["place"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        if report["filled_holes4"]:     # needs the placed vertices, before the flips see the new edges
+            fc["tris"], fc["nt"], report["switched_fill_diagonals"], report["reopened_holes4"] = \
+                K_flips.choose_fill_diagonals(fc["tris"], fc["nt"], fill4_first, report["filled_holes4"], pos,
+                                              q["crossing"], f, ff["owner"], nq, ns, float(grid.voxel_size.max()))
         if opt["flip_edges"]:
             fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,

@@ -717,13 +717,16 @@ def faces_hole3_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
 
 
 @wp.kernel
-def faces_hole3_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32),
-                            keep: wp.array(dtype=wp.int32)):
+def faces_hole_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32),
+                           keep: wp.array(dtype=wp.int32)):
     """keep[h] = 1 when none of hole h's edges closes another hole too (filling both would give
     that edge three faces)."""
     h = wp.tid()
-    keep[h] = wp.where(edge_use[hole_edges[h, 0]] == 1 and edge_use[hole_edges[h, 1]] == 1
-                       and edge_use[hole_edges[h, 2]] == 1, 1, 0)
+    k = int(1)
+    for c in range(hole_edges.shape[1]):
+        if edge_use[hole_edges[h, c]] != 1:
+            k = 0
+    keep[h] = k
 
 
 @wp.kernel
@@ -746,6 +749,63 @@ def faces_copy_tris_kernel(src: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtyp
         dst[t, c] = src[t, c]
 
 
+def _boundary(tris, nt: int, quads, nquads: int, nv: int):
+    """The boundary edges (used by exactly one face) of the output faces, with a CSR by vertex.
+
+    Returns None when there are fewer than 3, else a dict: ``bkeys`` (B,) int64 sorted edge keys,
+    ``bface`` (B,) int32 their face (triangles first, then quads), ``nb`` = B, ``vrow`` (V+1,) /
+    ``vcol`` (2B,) int32 the boundary edges at each vertex, ``edges`` / ``ne`` the unique keys of
+    all face edges (for ``faces_has_edge``).
+    """
+    dev = tris.device
+    m = 3 * nt + 4 * nquads
+    if m == 0:
+        return None
+    keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
+    vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
+    wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+    sort_pairs(keys, vals, m, key_bits=63)
+    edges, run_start, nu = unique_sorted(keys, m)
+    flags = wp.empty(nu, dtype=wp.int32, device=dev)
+    offs = wp.empty(nu, dtype=wp.int32, device=dev)
+    wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
+    nb = _exclusive_total(flags, offs, nu)
+    if nb < 3:
+        return None
+    bkeys = wp.empty(nb, dtype=wp.int64, device=dev)
+    bface = wp.empty(nb, dtype=wp.int32, device=dev)
+    vkeys = wp.empty(4 * nb, dtype=wp.int64, device=dev)
+    vvals = wp.empty(4 * nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_boundary_compact_kernel, nu, [keys, vals, run_start, offs, bkeys, bface, vkeys, vvals],
+              device=dev)
+    sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
+    vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
+    vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
+    wp.launch(faces_csr_col_kernel, 2 * nb, [vkeys, vcol], device=dev)
+    return dict(bkeys=bkeys, bface=bface, nb=nb, vrow=vrow, vcol=vcol, edges=edges, ne=nu)
+
+
+def _append_kept(tris, nt: int, holes, keep_src, nh: int, per_hole: int, emit=None):
+    """tris followed by the kept holes' triangles (``per_hole`` each); returns (tris, T', kept)."""
+    dev = tris.device
+    keep = wp.empty(nh, dtype=wp.int32, device=dev)
+    koffs = wp.empty(nh, dtype=wp.int32, device=dev)
+    hole_edges, edge_use = keep_src
+    wp.launch(faces_hole_keep_kernel, nh, [hole_edges, edge_use, keep], device=dev)
+    nk = _exclusive_total(keep, koffs, nh)
+    if nk == 0:
+        return tris, nt, 0
+    out = wp.empty((nt + per_hole * nk, 3), dtype=wp.int32, device=dev)
+    if nt:
+        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
+    if emit is None:
+        wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
+    else:
+        emit(keep, koffs, out)
+    return out, nt + per_hole * nk, nk
+
+
 def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     """Close every hole bounded by exactly 3 boundary edges with a triangle.
 
@@ -761,31 +821,10 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
         (tris (T + H, 3) int32, T + H, H).
     """
     dev = tris.device
-    m = 3 * nt + 4 * nquads
-    if m == 0:
+    bd = _boundary(tris, nt, quads, nquads, nv)
+    if bd is None:
         return tris, nt, 0
-    keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
-    vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
-    wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
-    sort_pairs(keys, vals, m, key_bits=63)
-    _, run_start, nu = unique_sorted(keys, m)
-    flags = wp.empty(nu, dtype=wp.int32, device=dev)
-    offs = wp.empty(nu, dtype=wp.int32, device=dev)
-    wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
-    nb = _exclusive_total(flags, offs, nu)
-    if nb < 3:
-        return tris, nt, 0
-    bkeys = wp.empty(nb, dtype=wp.int64, device=dev)
-    bface = wp.empty(nb, dtype=wp.int32, device=dev)
-    vkeys = wp.empty(4 * nb, dtype=wp.int64, device=dev)
-    vvals = wp.empty(4 * nb, dtype=wp.int32, device=dev)
-    wp.launch(faces_boundary_compact_kernel, nu, [keys, vals, run_start, offs, bkeys, bface, vkeys, vvals],
-              device=dev)
-    sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
-    vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
-    vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)
-    wp.launch(faces_csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
-    wp.launch(faces_csr_col_kernel, 2 * nb, [vkeys, vcol], device=dev)
+    bkeys, bface, nb, vrow, vcol = bd["bkeys"], bd["bface"], bd["nb"], bd["vrow"], bd["vcol"]
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
     hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(faces_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
@@ -797,17 +836,166 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
     wp.launch(faces_hole3_write_kernel, nb,
               [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
-    keep = wp.empty(nh, dtype=wp.int32, device=dev)
-    koffs = wp.empty(nh, dtype=wp.int32, device=dev)
-    wp.launch(faces_hole3_keep_kernel, nh, [hole_edges, edge_use, keep], device=dev)
-    nk = _exclusive_total(keep, koffs, nh)
-    if nk == 0:
+    return _append_kept(tris, nt, holes, (hole_edges, edge_use), nh, 1)
+
+
+@wp.func
+def faces_hole4(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                edges: wp.array(dtype=wp.int64), ne: int, i: int, j: int, l: int) -> wp.vec3i:
+    """For boundary edge i = (a, b), boundary edge j at a and boundary edge l at b: (c, d, m)
+    when j = (a, d), l = (b, c) and m = (c, d) close a 4-edge hole a-b-c-d owned by four
+    different faces, neither diagonal a-c nor b-d is already an edge, and i is the smallest of
+    the four keys (one emitter per hole); else (-1, -1, -1)."""
+    none = wp.vec3i(-1, -1, -1)
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    kj = bkeys[j]
+    kl = bkeys[l]
+    if j == i or l == i or j == l or kj < k or kl < k:
+        return none
+    d = int(kj >> wp.int64(32))
+    if d == a:
+        d = int(kj & LOW32)
+    c = int(kl >> wp.int64(32))
+    if c == b:
+        c = int(kl & LOW32)
+    if d == b or c == a or c == d:
+        return none
+    kcd = faces_pair_key(c, d)
+    m = find_key(bkeys, nb, kcd)
+    if m < 0 or kcd < k:
+        return none
+    fi = bface[i]
+    fj = bface[j]
+    fl = bface[l]
+    fm = bface[m]
+    if fi == fj or fi == fl or fi == fm or fj == fl or fj == fm or fl == fm:
+        return none
+    if faces_has_edge(edges, ne, a, c) == 1 or faces_has_edge(edges, ne, b, d) == 1:
+        return none
+    return wp.vec3i(c, d, m)
+
+
+@wp.kernel
+def faces_hole4_count_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             edges: wp.array(dtype=wp.int64), ne: int, vrow: wp.array(dtype=wp.int32),
+                             vcol: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """counts[i] = 4-edge holes emitted by boundary edge i."""
+    i = wp.tid()
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    n = int(0)
+    for t in range(vrow[a], vrow[a + 1]):
+        for u in range(vrow[b], vrow[b + 1]):
+            if faces_hole4(bkeys, bface, nb, edges, ne, i, vcol[t], vcol[u])[0] >= 0:
+                n += 1
+    counts[i] = n
+
+
+@wp.kernel
+def faces_hole4_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             edges: wp.array(dtype=wp.int64), ne: int, vrow: wp.array(dtype=wp.int32),
+                             vcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32), nt: int,
+                             quads: wp.array2d(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                             holes: wp.array2d(dtype=wp.int32), hole_edges: wp.array2d(dtype=wp.int32),
+                             edge_use: wp.array(dtype=wp.int32)):
+    """Write each 4-edge hole as a polygon that walks edge (a, b) against the face beside it, its
+    four boundary edges, and count per boundary edge the holes that would close it."""
+    i = wp.tid()
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    o = offsets[i]
+    for t in range(vrow[a], vrow[a + 1]):
+        for u in range(vrow[b], vrow[b + 1]):
+            j = vcol[t]
+            l = vcol[u]
+            r = faces_hole4(bkeys, bface, nb, edges, ne, i, j, l)
+            if r[0] >= 0:
+                if faces_traverses(tris, nt, quads, bface[i], a, b) == 1:
+                    holes[o, 0] = b
+                    holes[o, 1] = a
+                    holes[o, 2] = r[1]
+                    holes[o, 3] = r[0]
+                else:
+                    holes[o, 0] = a
+                    holes[o, 1] = b
+                    holes[o, 2] = r[0]
+                    holes[o, 3] = r[1]
+                hole_edges[o, 0] = i
+                hole_edges[o, 1] = j
+                hole_edges[o, 2] = l
+                hole_edges[o, 3] = r[2]
+                wp.atomic_add(edge_use, i, 1)
+                wp.atomic_add(edge_use, j, 1)
+                wp.atomic_add(edge_use, l, 1)
+                wp.atomic_add(edge_use, r[2], 1)
+                o += 1
+
+
+@wp.kernel
+def faces_hole4_emit_kernel(holes: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+                            offsets: wp.array(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
+                            out: wp.array2d(dtype=wp.int32)):
+    """Two triangles per kept 4-edge hole (p0, p1, p2, p3), split along the shorter diagonal
+    (kernels/flips.py re-decides it later from the BDF samples)."""
+    h = wp.tid()
+    if keep[h] == 0:
+        return
+    r = nt + 2 * offsets[h]
+    s = int(0)
+    if wp.length(pos[holes[h, 1]] - pos[holes[h, 3]]) < wp.length(pos[holes[h, 0]] - pos[holes[h, 2]]):
+        s = 1
+    p0 = holes[h, s]
+    p1 = holes[h, s + 1]
+    p2 = holes[h, s + 2]
+    p3 = holes[h, (s + 3) % 4]
+    out[r, 0] = p0
+    out[r, 1] = p1
+    out[r, 2] = p2
+    out[r + 1, 0] = p0
+    out[r + 1, 1] = p2
+    out[r + 1, 2] = p3
+
+
+def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
+    """Close every hole bounded by exactly 4 boundary edges with two triangles.
+
+    Why: like a 3-edge hole (fill_holes3), the four regions of two thin triangles that share an
+    edge can meet without a junction node of either triangle although the quad's four sides were
+    recovered (c3d_cow at 512: 12 such holes, every one two original triangles). A boundary
+    4-cycle a-b-c-d whose edges belong to four different faces and whose diagonals are not mesh
+    edges is filled, split along the shorter diagonal (``pos`` (V,) vec3, the current vertex
+    positions); the edge flips re-decide the diagonal from the BDF. Candidates that share a
+    boundary edge stay open.
+
+    Returns:
+        (tris (T + 2H, 3) int32, T + 2H, H).
+    """
+    dev = tris.device
+    bd = _boundary(tris, nt, quads, nquads, nv)
+    if bd is None or bd["nb"] < 4:
         return tris, nt, 0
-    out = wp.empty((nt + nk, 3), dtype=wp.int32, device=dev)
-    if nt:
-        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
-    wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
-    return out, nt + nk, nk
+    bkeys, bface, nb, vrow, vcol, edges, ne = (bd[k] for k in ("bkeys", "bface", "nb", "vrow", "vcol", "edges",
+                                                               "ne"))
+    counts = wp.empty(nb, dtype=wp.int32, device=dev)
+    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_hole4_count_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, counts], device=dev)
+    nh = _exclusive_total(counts, hoffs, nb)
+    if nh == 0:
+        return tris, nt, 0
+    holes = wp.empty((nh, 4), dtype=wp.int32, device=dev)
+    hole_edges = wp.empty((nh, 4), dtype=wp.int32, device=dev)
+    edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
+    wp.launch(faces_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs, holes,
+                                             hole_edges, edge_use], device=dev)
+
+    def emit(keep, koffs, out):
+        wp.launch(faces_hole4_emit_kernel, nh, [holes, keep, koffs, nt, pos, out], device=dev)
+
+    return _append_kept(tris, nt, holes, (hole_edges, edge_use), nh, 2, emit)
 
 
 @wp.kernel

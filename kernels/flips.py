@@ -32,10 +32,18 @@ from __future__ import annotations
 
 import warp as wp
 
-from .faces import faces_pair_key
+from .faces import _exclusive_total, faces_compact_rows_kernel, faces_pair_key
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
+# a filled 4-edge hole whose better split still leaves a mean squared BDF residual above this (rms
+# 0.12) is reopened: 6 meshes at 512, 10 of 279 right holes and 69 of 242 wrong ones lie above it
+FILL_MAX_MSR = 0.015
+# the grid samples a surface about 1.8 times per voxel^2 (1 % of the right holes of 4+ voxels^2
+# on King, camelhead and cow at 512 had fewer than 0.96, exact or at noise 0.05): a filled quad
+# with under half a sample per voxel^2 covers no surface
+FILL_MIN_AREA = wp.constant(4.0)
+FILL_MIN_DENSITY = wp.constant(0.5)
 NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 
 
@@ -257,6 +265,117 @@ def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.arr
     wp.atomic_add(flipped, 0, 1)
 
 
+def owner_csr(owner, nq: int, ns: int):
+    """The nodes of each seed: (row (ns+1,), nodes (2 nq,)) int32, node ids sorted by owner."""
+    dev = owner.device
+    okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
+    onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
+    wp.launch(flips_owner_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
+    sort_pairs(okeys, onode, nq, key_bits=63)
+    orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
+    wp.launch(flips_csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
+    return orow, onode
+
+
+@wp.kernel
+def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos: wp.array(dtype=wp.vec3),
+                               crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                               orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
+                               max_dist: float, min_samples: int, max_msr: float, voxel_area: float,
+                               changed: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    """Filled hole h = rows (first + 2h, first + 2h + 1) = (p0, p1, p2), (p0, p2, p3): switch to
+    (p1, p2, p3), (p1, p3, p0) when that explains the quad's samples with a smaller sum of squared
+    residuals (no margin: neither diagonal had a junction); keep[row] = 0 for both rows when the
+    better one still leaves a mean squared residual above ``max_msr`` (not two triangles), or when
+    a quad of at least FILL_MIN_AREA voxels^2 holds fewer than FILL_MIN_DENSITY samples per
+    voxel^2 (no surface there: a real hole)."""
+    h = wp.tid()
+    r = first + 2 * h
+    keep[r] = 1
+    keep[r + 1] = 1
+    p0 = tris[r, 0]
+    p1 = tris[r, 1]
+    p2 = tris[r, 2]
+    p3 = tris[r + 1, 2]
+    if tris[r + 1, 0] != p0 or tris[r + 1, 1] != p2:
+        return      # not a pair as fill_holes4 writes it
+    a = pos[p0]
+    b = pos[p1]
+    c = pos[p2]
+    d = pos[p3]
+    ssr_cur = float(0.0)
+    ssr_alt = float(0.0)
+    cnt = int(0)
+    for k in range(4):
+        o = p0
+        if k == 1:
+            o = p1
+        elif k == 2:
+            o = p2
+        elif k == 3:
+            o = p3
+        for j in range(orow[o], orow[o + 1]):
+            node = onode[j]
+            p = crossing[node]
+            cur = flips_pred(p, a, b, c, d)
+            alt = flips_pred(p, b, c, d, a)
+            if cur[1] < -1.0e-3 or alt[1] < -1.0e-3 or cur[2] > max_dist or alt[2] > max_dist:
+                continue
+            fv = float(f[node])
+            ssr_cur += (fv - cur[0]) * (fv - cur[0])
+            ssr_alt += (fv - alt[0]) * (fv - alt[0])
+            cnt += 1
+    area = 0.5 * (wp.length(wp.cross(b - a, c - a)) + wp.length(wp.cross(c - a, d - a))) / voxel_area
+    if area >= FILL_MIN_AREA and float(cnt) < FILL_MIN_DENSITY * area:
+        keep[r] = 0
+        keep[r + 1] = 0
+    elif cnt >= min_samples and wp.min(ssr_cur, ssr_alt) > max_msr * float(cnt):
+        keep[r] = 0
+        keep[r + 1] = 0
+    elif cnt >= min_samples and ssr_alt < ssr_cur:
+        tris[r, 0] = p1
+        tris[r, 1] = p2
+        tris[r, 2] = p3
+        tris[r + 1, 0] = p1
+        tris[r + 1, 1] = p3
+        tris[r + 1, 2] = p0
+        wp.atomic_add(changed, 0, 1)
+
+
+def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing, f, owner, nq: int, ns: int,
+                          voxel: float, max_dist: float = 2.0, min_samples: int = 3,
+                          max_msr: float = FILL_MAX_MSR) -> tuple:
+    """Split each 4-edge hole that kernels/faces.py ``fill_holes4`` closed (rows ``first`` ..
+    ``first + 2 n_holes`` of ``tris``, the last ones) along the diagonal whose triangles predict
+    the BDF of the quad's samples better, and reopen it when neither predicts them (mean squared
+    residual above ``max_msr``: the hole is not two triangles but several faces, or holds the
+    samples of another sheet), or when it covers no surface (too few samples for its area: a real
+    hole, which on a noisy field no off-surface test reopens).
+    Same samples and prediction as the flips, without their significance test: no junction
+    favours either diagonal.
+
+    Returns:
+        (tris, T', holes switched to the other diagonal, holes reopened).
+    """
+    dev = tris.device
+    if n_holes == 0 or nq == 0:
+        return tris, nt, 0, 0
+    changed = wp.zeros(1, dtype=wp.int32, device=dev)
+    keep = wp.ones(nt, dtype=wp.int32, device=dev)
+    orow, onode = owner_csr(owner, nq, ns)
+    wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, crossing, f, orow, onode,
+                                                    float(max_dist * voxel), int(min_samples), float(max_msr),
+                                                    float(voxel * voxel), changed, keep], device=dev)
+    offsets = wp.empty(nt, dtype=wp.int32, device=dev)
+    kept = _exclusive_total(keep, offsets, nt)
+    switched = int(changed.numpy()[0])
+    if kept == nt:
+        return tris, nt, switched, 0
+    out = wp.empty((max(kept, 1), 3), dtype=wp.int32, device=dev)
+    wp.launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out], device=dev)
+    return out, kept, switched, (nt - kept) // 2
+
+
 def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,
                rounds: int = 2, max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3,
                z: float = 2.0, min_samples: int = 3) -> tuple:
@@ -277,12 +396,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     dev = tris.device
     if nt < 2:
         return tris, 0, 0
-    okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
-    onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-    wp.launch(flips_owner_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
-    sort_pairs(okeys, onode, nq, key_bits=63)
-    orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
-    wp.launch(flips_csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
+    orow, onode = owner_csr(owner, nq, ns)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
     examined = 0

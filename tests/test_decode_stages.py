@@ -296,9 +296,18 @@ def test_faces_are_cycles_of_recovered_edges(device):
         a, b = int(a), int(b)
         return (min(a, b) << 32) | max(a, b)
 
-    for t in tris:
+    # the last rows close 4-edge holes, two triangles each, whose shared diagonal is new by design
+    n4 = st["report"]["filled_holes4"] - st["report"]["reopened_holes4"]
+    assert n4 > 0
+    head, pairs = tris[:len(tris) - 2 * n4], tris[len(tris) - 2 * n4:].reshape(-1, 2, 3)
+    for t in head:
         assert len(set(t)) == 3
         assert all(key(t[i], t[(i + 1) % 3]) in keys for i in range(3))
+    for t1, t2 in pairs:
+        ring = [t1[0], t1[1], t1[2], t2[2]]
+        assert len(set(ring)) == 4 and t2[0] == t1[0] and t2[1] == t1[2]
+        assert all(key(ring[i], ring[(i + 1) % 4]) in keys for i in range(4))
+        assert key(ring[0], ring[2]) not in keys and key(ring[1], ring[3]) not in keys
     for q in quads:
         assert len(set(q)) == 4
         assert all(key(q[i], q[(i + 1) % 4]) in keys for i in range(4))
@@ -366,6 +375,116 @@ def test_fill_holes3_closes_three_edge_holes_only(device):
     with on_device(device):
         _, nt3, nh3 = K_faces.fill_holes3(wp.array(fan, dtype=wp.int32, device=device), 5, quads, 0, 9)
     assert nh3 == 0 and nt3 == 5
+
+
+def _closed_with_every_edge_twice(tris):
+    """Each directed edge once and its reverse once: closed and consistently oriented."""
+    half = [(int(t[i]), int(t[(i + 1) % 3])) for t in tris for i in range(3)]
+    return len(set(half)) == len(half) and all((b, a) in set(half) for a, b in half)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fill_holes4_closes_four_edge_holes_only(device):
+    import warp as wp
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp._naive_decode import fill_holes4_naive
+    init_warp()
+    # unit cube, 12 outward triangles; remove both triangles of the top face (z = 1)
+    cube_v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float32)
+    import trimesh
+    cube = trimesh.Trimesh(cube_v, trimesh.convex.convex_hull(cube_v).faces, process=False)
+    faces = np.asarray(cube.faces, np.int32)
+    top = np.all(cube_v[faces][:, :, 2] == 1, axis=1)
+    assert top.sum() == 2
+    keep = faces[~top]
+
+    def fill(tris, nv, pos):
+        with on_device(device):
+            q = wp.empty((1, 4), dtype=wp.int32, device=device)
+            t = wp.array(tris, dtype=wp.int32, device=device)
+            out, nt, nh = K_faces.fill_holes4(t, len(tris), q, 0, nv, wp.array(pos, dtype=wp.vec3, device=device))
+            return out.numpy()[:nt], nh
+
+    got, nh = fill(keep, 8, cube_v)
+    assert nh == 1 and len(got) == 12
+    assert _closed_with_every_edge_twice(got)                  # oriented like the faces around it
+    canon = lambda t: tuple(int(x) for x in np.roll(t, -int(np.argmin(t))))
+    assert {canon(t) for t in got[10:]} == fill_holes4_naive(keep, np.zeros((0, 4), np.int64), cube_v)
+    # the cube without one triangle (a 3-edge hole) and a lone quad of two triangles (its four
+    # boundary edges belong to two faces) stay open
+    assert fill(faces[1:], 8, cube_v)[1] == 0
+    assert fill(faces[top], 8, cube_v)[1] == 0
+    # a tent triangle over the hole that already holds one of its diagonals: filling would
+    # duplicate that edge
+    top_ids = np.unique(faces[top])
+    i, j = next((int(i), int(j)) for i in top_ids for j in top_ids
+                if i < j and np.abs(cube_v[i] - cube_v[j]).sum() == 2)
+    pos9 = np.concatenate([cube_v, np.array([[0.5, 0.5, 2.0]], np.float32)])
+    with_diag = np.concatenate([keep, np.array([[i, j, 8]], np.int32)])
+    assert fill(with_diag, 9, pos9)[1] == 0
+    assert fill_holes4_naive(with_diag, np.zeros((0, 4), np.int64), pos9) == set()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name,res,noise", [("fox", 128, 0.0), ("spaceship_bob", 128, 0.05)])
+def test_fill_holes4_matches_naive_on_decoded_faces(device, name, res, noise):
+    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp._naive_decode import fill_holes4_naive
+    _, _, g = grid_of(name, res, device)
+    if noise:
+        gen = torch.Generator().manual_seed(0)
+        g.bdf = torch.where(g.intersected, g.bdf + (torch.randn(g.bdf.shape, generator=gen) * noise).to(g.bdf.device),
+                            g.bdf)
+    st = _run_stages(g, dict(DEFAULTS, fill_holes=False))
+    fc = st["faces"]
+    t3, n3, _ = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["ns"])
+    t4, n4, h4 = K_faces.fill_holes4(t3, n3, fc["quads"], fc["nquads"], st["ns"], st["pos"])
+    want = fill_holes4_naive(t3.numpy()[:n3], fc["quads"].numpy()[:fc["nquads"]], st["pos"].numpy()[:st["ns"]])
+    assert h4 >= 3 and n4 == n3 + 2 * h4 and len(want) == 2 * h4
+    assert {tuple(int(x) for x in np.roll(t, -int(np.argmin(t)))) for t in t4.numpy()[n3:n4]} == want
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_choose_fill_diagonals_follows_the_samples(device):
+    """A filled 4-edge hole starts on the shorter diagonal; when the BDF samples were drawn from
+    the other triangulation it switches (no significance margin), it stays when they agree, and
+    it is reopened when neither split explains them or no samples cover it."""
+    import warp as wp
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import flips as K_flips
+    init_warp()
+    # kite 0-1-2-3 (counter-clockwise in z = 0): diagonal 1-3 (length 2) is shorter than 0-2 (8)
+    verts = np.array([[0, 0, 0], [5, -1, 0], [8, 0, 0], [5, 1, 0], [4, -3, 0]], np.float32)
+    before = np.array([[0, 4, 1]], np.int32)                     # an unrelated face before the hole
+    filled = np.array([[1, 2, 3], [1, 3, 0]], np.int32)          # as fill_holes4 emits (p0 p1 p2), (p0 p2 p3)
+
+    def run(true_tris, scramble=False, elsewhere=False):
+        p, fv, own = _quad_samples(verts, true_tris)
+        if elsewhere:
+            own[:] = 4
+        if scramble:
+            fv = np.random.default_rng(0).uniform(1 / 3, 1, len(fv)).astype(np.float32)
+        with on_device(device):
+            t = wp.array(np.concatenate([before, filled]), dtype=wp.int32, device=device)
+            out, nt, switched, reopened = K_flips.choose_fill_diagonals(
+                t, 3, 1, 1, wp.array(verts, dtype=wp.vec3, device=device), wp.array(p, dtype=wp.vec3, device=device),
+                wp.array(fv, dtype=wp.float32, device=device), wp.array(own, dtype=wp.int32, device=device), len(p),
+                5, 1.0)
+            return out.numpy()[:nt], switched, reopened
+
+    got, switched, reopened = run(np.array([[0, 1, 2], [0, 2, 3]], np.int32))
+    assert (switched, reopened, len(got)) == (1, 0, 3) and np.array_equal(got[0], before[0])
+    assert {tuple(sorted(t)) for t in got[1:]} == {(0, 1, 2), (0, 2, 3)}
+    assert all(np.cross(verts[t[1]] - verts[t[0]], verts[t[2]] - verts[t[0]])[2] > 0 for t in got[1:])
+    got, switched, reopened = run(filled)
+    assert (switched, reopened) == (0, 0) and np.array_equal(got[1:], filled)
+    # samples that follow no split (values of another sheet, here random): the hole reopens
+    got, switched, reopened = run(np.array([[0, 1, 2], [0, 2, 3]], np.int32), scramble=True)
+    assert reopened == 1 and np.array_equal(got, before)
+    # no samples of the corners inside (a real hole of 8 voxels^2): reopened as well
+    got, switched, reopened = run(np.array([[0, 1, 2], [0, 2, 3]], np.int32), elsewhere=True)
+    assert reopened == 1 and np.array_equal(got, before)
 
 
 def _quad_samples(verts, tri_true, n=24):
