@@ -106,6 +106,45 @@ def flips_side(a: wp.vec3, b: wp.vec3, p: wp.vec3, n: wp.vec3) -> float:
     return wp.dot(wp.cross(b - a, p - a), n)
 
 
+@wp.func
+def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3,
+                   crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                   orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec4:
+    """Over the samples of seeds o0..o3 that lie in quad q0 q1 q2 q3 (inside under both splits,
+    within max_dist of their planes): (sum of squared residuals split along q0-q2, the same
+    along q1-q3, sum of squared differences of the two predictions, number of samples)."""
+    ssr02 = float(0.0)
+    ssr13 = float(0.0)
+    dd = float(0.0)
+    cnt = float(0.0)
+    for k in range(4):
+        o = o0
+        if k == 1:
+            o = o1
+        elif k == 2:
+            o = o2
+        elif k == 3:
+            o = o3
+        for j in range(orow[o], orow[o + 1]):
+            node = onode[j]
+            p = crossing[node]
+            s02 = flips_pred(p, q0, q1, q2, q3)
+            s13 = flips_pred(p, q1, q2, q3, q0)
+            if s02[1] < -1.0e-3 or s13[1] < -1.0e-3:
+                continue
+            if s02[2] > max_dist or s13[2] > max_dist:
+                continue
+            fv = float(f[node])
+            e02 = fv - s02[0]
+            e13 = fv - s13[0]
+            ssr02 += e02 * e02
+            ssr13 += e13 * e13
+            dp = s02[0] - s13[0]
+            dd += dp * dp
+            cnt += 1.0
+    return wp.vec4(ssr02, ssr13, dd, cnt)
+
+
 @wp.kernel
 def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
                       vals: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64), nu: int,
@@ -148,37 +187,13 @@ def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=
     if flips_side(pu, pv, px, n) * flips_side(pu, pv, py, n) >= 0.0:
         return
     wp.atomic_add(stats, 0, 1)
-    ssr_cur = float(0.0)
-    ssr_alt = float(0.0)
-    dd = float(0.0)
-    cnt = int(0)
-    for k in range(4):
-        o = u
-        if k == 1:
-            o = v
-        elif k == 2:
-            o = x
-        elif k == 3:
-            o = y
-        for j in range(orow[o], orow[o + 1]):
-            node = onode[j]
-            p = crossing[node]
-            # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u
-            cur = flips_pred(p, pv, px, pu, py)
-            # alternative: (v, x, y), (x, u, y) = quad (x, u, y, v) split along x-y
-            alt = flips_pred(p, px, pu, py, pv)
-            if cur[1] < -1.0e-3 or alt[1] < -1.0e-3:
-                continue
-            if cur[2] > max_dist or alt[2] > max_dist:
-                continue
-            fv = float(f[node])
-            ec = fv - cur[0]
-            ea = fv - alt[0]
-            ssr_cur += ec * ec
-            ssr_alt += ea * ea
-            dp = cur[0] - alt[0]
-            dd += dp * dp
-            cnt += 1
+    # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u;
+    # alternative: (v, x, y), (x, u, y), the same quad split along x-y
+    fit = flips_quad_fit(u, v, x, y, pv, px, pu, py, crossing, f, orow, onode, max_dist)
+    ssr_cur = fit[0]
+    ssr_alt = fit[1]
+    dd = fit[2]
+    cnt = int(fit[3])
     if cnt < min_samples:
         return
     g = ssr_cur - ssr_alt
@@ -303,28 +318,10 @@ def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos
     b = pos[p1]
     c = pos[p2]
     d = pos[p3]
-    ssr_cur = float(0.0)
-    ssr_alt = float(0.0)
-    cnt = int(0)
-    for k in range(4):
-        o = p0
-        if k == 1:
-            o = p1
-        elif k == 2:
-            o = p2
-        elif k == 3:
-            o = p3
-        for j in range(orow[o], orow[o + 1]):
-            node = onode[j]
-            p = crossing[node]
-            cur = flips_pred(p, a, b, c, d)
-            alt = flips_pred(p, b, c, d, a)
-            if cur[1] < -1.0e-3 or alt[1] < -1.0e-3 or cur[2] > max_dist or alt[2] > max_dist:
-                continue
-            fv = float(f[node])
-            ssr_cur += (fv - cur[0]) * (fv - cur[0])
-            ssr_alt += (fv - alt[0]) * (fv - alt[0])
-            cnt += 1
+    fit = flips_quad_fit(p0, p1, p2, p3, a, b, c, d, crossing, f, orow, onode, max_dist)
+    ssr_cur = fit[0]
+    ssr_alt = fit[1]
+    cnt = int(fit[3])
     area = 0.5 * (wp.length(wp.cross(b - a, c - a)) + wp.length(wp.cross(c - a, d - a))) / voxel_area
     if area >= FILL_MIN_AREA and float(cnt) < FILL_MIN_DENSITY * area:
         keep[r] = 0
