@@ -8,6 +8,8 @@
   (kernels/offsurface.py), with Python sets and loops.
 * :func:`fill_holes4_naive` - the 4-edge holes that kernels/faces.py ``fill_holes4`` closes,
   with Python dicts.
+* :func:`holes_k_naive` - the 5-8 edge holes of kernels/holes.py and the cost of their best
+  triangulation (exhaustive over all triangulations, not the dynamic programme).
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
 """
 from __future__ import annotations
@@ -199,6 +201,106 @@ def fill_holes4_naive(triangles, quads, positions):
         for t in ((p[0], p[1], p[2]), (p[0], p[2], p[3])):
             r = t.index(min(t))
             out.add(t[r:] + t[:r])
+    return out
+
+
+def _triangulations(i, j):
+    """All triangulations of polygon vertices i..j (as lists of (i, m, j) index triples)."""
+    if j - i < 2:
+        return [[]]
+    out = []
+    for m in range(i + 1, j):
+        for left in _triangulations(i, m):
+            for right in _triangulations(m, j):
+                out.append(left + right + [(i, m, j)])
+    return out
+
+
+def triangles_fit_naive(triangles, positions, crossing, f, nodes, max_dist):
+    """(sum of squared residuals, samples, area) of samples ``nodes`` under ``triangles``: each
+    sample counts in every triangle whose projection holds it (barycentrics >= -1e-3) within
+    ``max_dist`` of its plane; residual = f - its largest barycentric there."""
+    pos = np.asarray(_np(positions), np.float64)
+    p = np.asarray(_np(crossing), np.float64)[nodes]
+    fv = np.asarray(_np(f), np.float64)[nodes]
+    ssr, cnt, area = 0.0, 0, 0.0
+    for t in triangles:
+        a, b, c = pos[list(t)]
+        n = np.cross(b - a, c - a)
+        n2 = float(n @ n)
+        area += 0.5 * np.sqrt(n2)
+        if n2 <= 0:
+            return np.inf, 0, area
+        wa = np.cross(c - b, p - b) @ n / n2
+        wb = np.cross(a - c, p - c) @ n / n2
+        w = np.stack([wa, wb, 1 - wa - wb], 1)
+        inside = (w.min(1) >= -1e-3) & (np.abs((p - a) @ n) / np.sqrt(n2) <= max_dist)
+        r = fv[inside] - w[inside].max(1)
+        ssr += float(r @ r)
+        cnt += int(inside.sum())
+    return ssr, cnt, area
+
+
+def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_dist=2.0, kmin=5, kmax=8):
+    """The holes that kernels/holes.py ``fill_holes_k`` finds, with their best triangulation.
+
+    A hole: a boundary loop (edges of one face) of kmin..kmax vertices, each with exactly two
+    boundary edges, whose edges belong to different faces; written from its smallest edge key
+    (a < b) walking a -> b, reversed when the face beside (a, b) walks a -> b. Returns
+    {loop tuple: (best cost, samples, area in voxels^2, triangles)} over all triangulations whose
+    chords are not mesh edges (cost inf when there is none).
+    """
+    tris = [tuple(int(x) for x in t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
+    faces = tris + [tuple(int(x) for x in q) for q in np.asarray(_np(quads)).reshape(-1, 4)]
+    users, directed = {}, set()
+    for fid, fc in enumerate(faces):
+        for i in range(len(fc)):
+            a, b = fc[i], fc[(i + 1) % len(fc)]
+            users.setdefault((min(a, b), max(a, b)), []).append(fid)
+            directed.add((a, b))
+    boundary = {e: fs[0] for e, fs in users.items() if len(fs) == 1}
+    at = {}
+    for e in boundary:
+        for x in e:
+            at.setdefault(x, []).append(e)
+    owner = np.asarray(_np(owner))
+    out, done = {}, set()
+    for start in sorted(boundary):
+        if start in done:
+            continue
+        loop, edges, x = [start[0], start[1]], [start], start[1]
+        ok = True
+        while ok:
+            if len(at.get(x, [])) != 2:
+                ok = False
+                break
+            e = at[x][0] if at[x][1] == edges[-1] else at[x][1]
+            y = e[0] if e[1] == x else e[1]
+            edges.append(e)
+            if y == loop[0]:
+                break
+            loop.append(y)
+            x = y
+            if len(loop) > kmax:
+                ok = False
+        done.update(edges)
+        if not ok or not kmin <= len(loop) <= kmax or len({boundary[e] for e in edges}) < len(edges):
+            continue
+        if (loop[0], loop[1]) in directed:
+            loop = loop[::-1]
+        k = len(loop)
+        nodes = np.nonzero(np.isin(owner, loop))[0]
+        best = (np.inf, 0, 0.0, [])
+        for tri_idx in _triangulations(0, k - 1):
+            chords = [(i, j) for (i, m, j0) in tri_idx for (i, j) in ((i, m), (m, j0), (i, j0))
+                      if j - i >= 2 and not (i == 0 and j == k - 1)]
+            if any((min(loop[i], loop[j]), max(loop[i], loop[j])) in users for i, j in chords):
+                continue
+            tt = [(loop[i], loop[m], loop[j]) for i, m, j in tri_idx]
+            c, n, area = triangles_fit_naive(tt, positions, crossing, f, nodes, max_dist * voxel)
+            if c < best[0]:
+                best = (c, n, area / voxel ** 2, tt)
+        out[tuple(loop)] = best
     return out
 
 

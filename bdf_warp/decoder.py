@@ -29,6 +29,7 @@ from .kernels import dual_graph as K_graph
 from .kernels import faces as K_faces
 from .kernels import flips as K_flips
 from .kernels import nms as K_nms
+from .kernels import holes as K_holes
 from .kernels import offsurface as K_offsurface
 from .kernels import sssp as K_sssp
 
@@ -355,7 +356,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   Measured, 6 meshes at sigma 0.05: mean recall 0.655 -> 0.675, F@0.5 unchanged
                   (starting the fit there too: 0.681 but F@0.5 0.744 -> 0.715).
               keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
-              fill_holes (bool, True): close every hole bounded by exactly 3 boundary edges that
+              fill_holes (bool | int, True = 8): the largest hole closed (3..8 edges; False: none).
+                  Close every hole bounded by exactly 3 boundary edges that
                   belong to 3 different faces with a triangle (``report["filled_holes"]``): the
                   three regions of a small or thin triangle can miss a common junction node
                   although all its edges were found (clean fields: 60 of 70 such holes on c3d_cow
@@ -364,7 +366,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   triangles split along the diagonal its BDF samples prefer, reopened when
                   neither split explains them (``filled_holes4``, ``switched_fill_diagonals``,
                   ``reopened_holes4``; 23 meshes at 512, exact fields: recall 0.838 -> 0.845,
-                  precision 0.861 -> 0.860). False keeps only junction-supported faces (a real
+                  precision 0.861 -> 0.860); then, after placement, the holes of 5-8 edges with
+                  the triangulation that best predicts their samples (kernels/holes.py,
+                  ``filled_holes_k``; recall 0.845 -> 0.848). False keeps only junction-supported faces (a real
                   triangular or square hole stays open; on clean fields the off-surface test
                   also reopens a filled hole wider than about two voxels).
               flip_edges (bool, True): re-triangulate a quad of two output triangles when the
@@ -394,7 +398,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
         isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
-        switched_fill_diagonals, reopened_holes4, flipped_edges,
+        switched_fill_diagonals, reopened_holes4, filled_holes_k, flipped_edges,
         off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
         see ``protect``)) and ``times`` (s per stage).
 
@@ -434,9 +438,13 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
     if opt["drop_off_surface"] not in ("auto", True, False):
         raise ValueError(f"drop_off_surface must be 'auto', True or False, got {opt['drop_off_surface']!r}")
-    for name in ("fill_holes", "flip_edges", "rescue_isolated"):
+    for name in ("flip_edges", "rescue_isolated"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
+    fh = opt["fill_holes"]
+    if not (isinstance(fh, bool) or (isinstance(fh, int) and 3 <= fh <= K_holes.MAX_K)):
+        raise ValueError(f"fill_holes must be a bool or an int 3..{K_holes.MAX_K} (the largest hole filled), "
+                         f"got {fh!r}")
     if opt["owners"] not in ("basins", "seeds"):
         raise ValueError(f"owners must be 'basins' or 'seeds', got {opt['owners']!r}")
     if opt["nonmanifold"] not in ("match", "all"):
@@ -490,7 +498,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
-                  filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, flipped_edges=0,
+                  filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, filled_holes_k=0, flipped_edges=0,
                   off_surface_faces=0)
     times = {}
     report["times"] = times
@@ -569,9 +577,11 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         report["edges"] = e["ne"]
         fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
                                    pos, nq)
-        if opt["fill_holes"]:
+        fill = K_holes.MAX_K if opt["fill_holes"] is True else int(opt["fill_holes"])   # largest hole filled
+        if fill >= 3:
             fc["tris"], fc["nt"], report["filled_holes"] = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
                                                                                 fc["nquads"], ns)
+        if fill >= 4:
             fill4_first = fc["nt"]      # the 4-edge holes' triangles follow, two per hole
             fc["tris"], fc["nt"], report["filled_holes4"] = K_faces.fill_holes4(fc["tris"], fc["nt"], fc["quads"],
                                                                              fc["nquads"], ns, pos)
@@ -602,6 +612,10 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             fc["tris"], fc["nt"], report["switched_fill_diagonals"], report["reopened_holes4"] = \
                 K_flips.choose_fill_diagonals(fc["tris"], fc["nt"], fill4_first, report["filled_holes4"], pos,
                                               q["crossing"], f, ff["owner"], nq, ns, float(grid.voxel_size.max()))
+        if fill >= K_holes.MIN_K:
+            fc["tris"], fc["nt"], report["filled_holes_k"], _ = K_holes.fill_holes_k(
+                fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns, pos, q["crossing"], f, ff["owner"], nq,
+                float(grid.voxel_size.max()), max_k=fill)
         if opt["flip_edges"]:
             fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,

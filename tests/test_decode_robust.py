@@ -119,6 +119,9 @@ def test_bad_input_types_and_values():
         decode(g, placement="magic")
     with pytest.raises(ValueError, match="nonmanifold"):
         decode(g, nonmanifold="maybe")
+    for bad_fill in (2, 9, "yes", 4.0):
+        with pytest.raises(ValueError, match="fill_holes"):
+            decode(g, fill_holes=bad_fill)
     bad = g.to("cpu")
     bad.bdf = bad.bdf.clone()
     bad.bdf[5, 1] = math.nan
@@ -180,3 +183,16 @@ def test_memory_estimate_fails_before_allocating(monkeypatch):
         decode(grid)
     monkeypatch.setattr(enc, "available_bytes", lambda device: need)
     assert len(decode(grid).triangles) > 0
+
+
+def test_fill_holes_limits_the_hole_sizes_closed():
+    """fill_holes=False closes nothing, 3 / 4 stop at 3- / 4-edge holes, True (= 8) closes the
+    most; each step only adds faces."""
+    g = fox_grid("cpu", 96)
+    runs = {k: decode(g, fill_holes=k, flip_edges=False, drop_off_surface=False).report for k in (False, 3, 4, True)}
+    assert runs[False]["filled_holes"] == runs[False]["filled_holes4"] == runs[False]["filled_holes_k"] == 0
+    assert runs[3]["filled_holes"] > 0 and runs[3]["filled_holes4"] == 0
+    assert runs[4]["filled_holes4"] > 0 and runs[4]["filled_holes_k"] == 0
+    assert runs[True]["filled_holes_k"] > 0
+    faces = [runs[k]["faces"] for k in (False, 3, 4, True)]
+    assert faces == sorted(faces) and len(set(faces)) == 4

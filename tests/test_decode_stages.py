@@ -487,6 +487,52 @@ def test_choose_fill_diagonals_follows_the_samples(device):
     assert reopened == 1 and np.array_equal(got, before)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name,res,noise", [("fox", 128, 0.0), ("fox", 64, 0.05), ("block_coin", 128, 0.0)])
+def test_fill_holes_k_matches_exhaustive_naive(device, name, res, noise):
+    """The 5-8 edge holes found equal the naive loop walk's; each filled one takes a
+    triangulation as good as the best of all its triangulations (the naive enumerates them) and
+    walks its sides against the faces beside it; the keep / reopen rule agrees wherever the
+    naive cost is not within 10 % of a threshold."""
+    from bdf_warp.kernels import flips as K_flips
+    from bdf_warp.kernels import holes as K_holes
+    from bdf_warp._naive_decode import holes_k_naive, triangles_fit_naive
+    _, _, g = grid_of(name, res, device)
+    if noise:
+        gen = torch.Generator().manual_seed(0)
+        g.bdf = torch.where(g.intersected, g.bdf + (torch.randn(g.bdf.shape, generator=gen) * noise).to(g.bdf.device),
+                            g.bdf)
+    st = _run_stages(g, dict(DEFAULTS, fill_holes=4, flip_edges=False, drop_off_surface=False))
+    fc, q, nq, h = st["faces"], st["quads"], st["nq"], float(g.voxel_size.max())
+    out, nt2, filled, found = K_holes.fill_holes_k(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["ns"],
+                                                   st["pos"], q["crossing"], q["quad_bdf"], st["flood"]["owner"], nq, h)
+    tris, quads = fc["tris"].numpy()[:fc["nt"]], fc["quads"].numpy()[:fc["nquads"]]
+    pos, cross = st["pos"].numpy()[:st["ns"]], q["crossing"].numpy()[:nq]
+    fv, own = q["quad_bdf"].numpy()[:nq], st["flood"]["owner"].numpy()[:nq]
+    want = holes_k_naive(tris, quads, pos, cross, fv, own, h)
+    assert found == len(want) and found >= 2
+    added = out.numpy()[fc["nt"]:nt2]
+    directed = {(int(t[i]), int(t[(i + 1) % 3])) for t in tris for i in range(3)}
+    n_filled = 0
+    for loop, (cost, cnt, area, _) in want.items():
+        mine = [tuple(int(x) for x in t) for t in added if set(int(x) for x in t) <= set(loop)]
+        msr = cost / max(cnt, 1)
+        reopen = (area >= 4 and cnt < 0.5 * area) or (cnt >= 3 and msr > K_flips.FILL_MAX_MSR) or cost == np.inf
+        clear = abs(msr - K_flips.FILL_MAX_MSR) > 0.1 * K_flips.FILL_MAX_MSR and abs(cnt - 0.5 * area) > 0.05 * area
+        if mine:
+            n_filled += 1
+            assert len(mine) == len(loop) - 2
+            nodes = np.nonzero(np.isin(own, loop))[0]
+            got = triangles_fit_naive(mine, pos, cross, fv, nodes, 2.0 * h)[0]
+            assert got <= cost * (1 + 1e-3) + 1e-6
+            sides = {(loop[i], loop[(i + 1) % len(loop)]) for i in range(len(loop))}
+            mine_directed = {(t[i], t[(i + 1) % 3]) for t in mine for i in range(3)}
+            assert sides <= mine_directed and not (mine_directed & directed)
+        if clear:
+            assert bool(mine) == (not reopen)
+    assert n_filled == filled
+
+
 def _quad_samples(verts, tri_true, n=24):
     """Samples (position, BDF under tri_true, owner = dominant vertex) on a lattice over the quad."""
     pts, vals, own = [], [], []

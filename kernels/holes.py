@@ -1,0 +1,264 @@
+"""Holes of 5 to 8 edges, closed after vertex placement by the triangulation the BDF samples prefer.
+
+Why: where several thin triangles meet without junction nodes, the faces stage leaves a hole
+whose boundary edges were all recovered (igl_camelhead at 512: 23 holes of 5 edges, 27 of 6, 8
+of 7-8, most of them original faces). A hole of 3 or 4 edges has at most two triangulations
+(kernels/faces.py fill_holes3 / fill_holes4); a k-gon has many (14 for a hexagon), so they are
+chosen with the samples: under a triangulation the predicted BDF of a sample is the largest
+barycentric of its projection into the triangle holding it, and a sample lies in one triangle
+of any triangulation, so the sum of squared residuals splits over the triangles and the best
+triangulation is a polygon dynamic programme (O(k^3) triangles per hole).
+
+Pipeline (count -> scan -> write, one thread per boundary edge or hole):
+
+1. boundary edges of the output faces with a CSR by vertex (faces._boundary);
+2. from each boundary edge, walk the boundary while every vertex has exactly two boundary
+   edges; a walk that closes after 5-8 vertices, started at the loop's smallest edge key, whose
+   edges belong to as many different faces, is a hole; it is written walking its first edge
+   against the face beside it (consistent orientation);
+3. per hole, the dynamic programme over the samples of its vertices (chords that are already
+   mesh edges are not allowed); the hole stays open when no triangulation exists, when the
+   best one leaves a mean squared residual above flips.FILL_MAX_MSR, or when it holds fewer
+   than flips.FILL_MIN_DENSITY samples per voxel^2 (no surface there);
+4. the kept holes' k - 2 triangles are appended to the triangles.
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from .faces import LOW32, _boundary, _exclusive_total, faces_copy_tris_kernel, faces_has_edge, faces_traverses
+from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_csr
+
+MAX_K = 8
+MIN_K = 5
+vec8i = wp.types.vector(length=MAX_K, dtype=wp.int32)
+mat88 = wp.types.matrix(shape=(MAX_K, MAX_K), dtype=wp.float32)
+
+
+@wp.func
+def holes_walk(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), vrow: wp.array(dtype=wp.int32),
+               vcol: wp.array(dtype=wp.int32), i: int, max_k: int) -> vec8i:
+    """The loop that boundary edge i = (a, b) starts, as vertices a, b, ... (unused slots -1), when
+    every vertex on it has two boundary edges, it closes after MIN_K..max_k vertices, i is its
+    smallest key and its edges belong to different faces; else all -1."""
+    none = vec8i(-1, -1, -1, -1, -1, -1, -1, -1)
+    loop = vec8i(-1, -1, -1, -1, -1, -1, -1, -1)
+    faces = vec8i(-1, -1, -1, -1, -1, -1, -1, -1)
+    k0 = bkeys[i]
+    a = int(k0 >> wp.int64(32))
+    x = int(k0 & LOW32)
+    loop[0] = a
+    loop[1] = x
+    faces[0] = bface[i]
+    prev = i
+    n = int(2)
+    for step in range(MAX_K):
+        if vrow[x + 1] - vrow[x] != 2:
+            return none
+        e = vcol[vrow[x]]
+        if e == prev:
+            e = vcol[vrow[x] + 1]
+        if bkeys[e] < k0:
+            return none
+        for t in range(n - 1):
+            if faces[t] == bface[e]:
+                return none
+        faces[n - 1] = bface[e]
+        y = int(bkeys[e] >> wp.int64(32))
+        if y == x:
+            y = int(bkeys[e] & LOW32)
+        if y == a:
+            if n < MIN_K:
+                return none
+            return loop
+        if n == max_k:
+            return none
+        loop[n] = y
+        n += 1
+        prev = e
+        x = y
+    return none
+
+
+@wp.kernel
+def holes_count_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32),
+                       vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32), max_k: int,
+                       counts: wp.array(dtype=wp.int32)):
+    """counts[i] = 1 when boundary edge i starts a hole."""
+    i = wp.tid()
+    counts[i] = wp.where(holes_walk(bkeys, bface, vrow, vcol, i, max_k)[0] >= 0, 1, 0)
+
+
+@wp.kernel
+def holes_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32),
+                       vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32), max_k: int,
+                       tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                       offsets: wp.array(dtype=wp.int32), holes: wp.array2d(dtype=wp.int32),
+                       sizes: wp.array(dtype=wp.int32)):
+    """holes[o] = the loop's vertices, walking its first edge against the face beside it."""
+    i = wp.tid()
+    loop = holes_walk(bkeys, bface, vrow, vcol, i, max_k)
+    if loop[0] < 0:
+        return
+    o = offsets[i]
+    k = int(0)
+    for t in range(MAX_K):
+        if loop[t] >= 0:
+            k += 1
+    sizes[o] = k
+    reverse = faces_traverses(tris, nt, quads, bface[i], loop[0], loop[1]) == 1
+    for t in range(MAX_K):
+        holes[o, t] = -1
+    for t in range(k):
+        if reverse:
+            holes[o, t] = loop[k - 1 - t]
+        else:
+            holes[o, t] = loop[t]
+
+
+@wp.func
+def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, holes: wp.array2d(dtype=wp.int32),
+                       crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                       orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
+                       max_dist: float) -> wp.vec2:
+    """(sum of squared residuals, samples) of the hole's samples that lie in triangle u v w."""
+    ssr = float(0.0)
+    cnt = float(0.0)
+    for t in range(k):
+        o = holes[hole, t]
+        for j in range(orow[o], orow[o + 1]):
+            node = onode[j]
+            b = flips_bary(crossing[node], u, v, w)
+            if wp.min(b[0], wp.min(b[1], b[2])) < -1.0e-3 or b[3] > max_dist:
+                continue
+            r = float(f[node]) - wp.max(b[0], wp.max(b[1], b[2]))
+            ssr += r * r
+            cnt += 1.0
+    return wp.vec2(ssr, cnt)
+
+
+@wp.kernel
+def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
+                             pos: wp.array(dtype=wp.vec3), crossing: wp.array(dtype=wp.vec3),
+                             f: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32),
+                             onode: wp.array(dtype=wp.int32), edges: wp.array(dtype=wp.int64), ne: int,
+                             max_dist: float, max_msr: float, voxel_area: float,
+                             out: wp.array3d(dtype=wp.int32), ntri: wp.array(dtype=wp.int32)):
+    """out[h, 0..k-3] = the triangles of the best triangulation of hole h; ntri[h] = k - 2, or 0
+    when it stays open."""
+    h = wp.tid()
+    k = sizes[h]
+    ntri[h] = 0
+    inf = float(1.0e30)
+    cost = mat88()           # cost[i, j]: best sum of squared residuals of polygon i..j
+    count = mat88()          # its samples
+    split = mat88()          # its apex m
+    area = mat88()           # its area (world units^2)
+    for span in range(2, k):
+        for i in range(k - span):
+            j = i + span
+            cost[i, j] = inf
+            chord = not (i == 0 and j == k - 1)
+            if chord and faces_has_edge(edges, ne, holes[h, i], holes[h, j]) == 1:
+                continue      # the chord is already a mesh edge: a face on it would duplicate it
+            for m in range(i + 1, j):
+                if cost[i, m] >= inf or cost[m, j] >= inf:
+                    continue
+                u = pos[holes[h, i]]
+                v = pos[holes[h, m]]
+                w = pos[holes[h, j]]
+                fit = holes_triangle_fit(u, v, w, h, k, holes, crossing, f, orow, onode, max_dist)
+                c = cost[i, m] + cost[m, j] + fit[0]
+                if c < cost[i, j]:
+                    cost[i, j] = c
+                    count[i, j] = count[i, m] + count[m, j] + fit[1]
+                    split[i, j] = float(m)
+                    area[i, j] = area[i, m] + area[m, j] + 0.5 * wp.length(wp.cross(v - u, w - u))
+    c = cost[0, k - 1]
+    n = count[0, k - 1]
+    a = area[0, k - 1] / voxel_area
+    if c >= inf or (a >= FILL_MIN_AREA and n < FILL_MIN_DENSITY * a) or (n >= 3.0 and c > max_msr * n):
+        return
+    # unwind the splits with an explicit stack of (i, j)
+    si = vec8i()
+    sj = vec8i()
+    si[0] = 0
+    sj[0] = k - 1
+    top = int(1)
+    t = int(0)
+    while top > 0:
+        top -= 1
+        i = si[top]
+        j = sj[top]
+        if j - i < 2:
+            continue
+        m = int(split[i, j])
+        out[h, t, 0] = holes[h, i]
+        out[h, t, 1] = holes[h, m]
+        out[h, t, 2] = holes[h, j]
+        t += 1
+        si[top] = i
+        sj[top] = m
+        si[top + 1] = m
+        sj[top + 1] = j
+        top += 2
+    ntri[h] = k - 2
+
+
+@wp.kernel
+def holes_append_kernel(src: wp.array3d(dtype=wp.int32), ntri: wp.array(dtype=wp.int32),
+                        offsets: wp.array(dtype=wp.int32), nt: int, dst: wp.array2d(dtype=wp.int32)):
+    h = wp.tid()
+    for t in range(ntri[h]):
+        for c in range(3):
+            dst[nt + offsets[h] + t, c] = src[h, t, c]
+
+
+def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, owner, nq: int, voxel: float,
+                 max_dist: float = 2.0, max_msr: float = FILL_MAX_MSR, max_k: int = MAX_K):
+    """Close the holes of MIN_K..MAX_K edges (module docstring) with the triangulation that best
+    predicts their BDF samples.
+
+    Args:
+        tris: (T', 3) int32, the first ``nt`` rows are triangles; quads, nquads: (Q', 4) int32.
+        nv: vertices; pos: (nv,) vec3 placed vertex positions (world).
+        crossing, f, owner: (nq,) sample positions, BDF values and owning vertex of the dual nodes.
+        voxel: voxel size (world); ``max_dist`` is in voxels.
+        max_k: the largest hole filled (MIN_K..MAX_K).
+
+    Returns:
+        (tris (T + N, 3) int32, T + N, holes filled, holes found).
+    """
+    dev = tris.device
+    bd = _boundary(tris, nt, quads, nquads, nv)
+    if not MIN_K <= max_k <= MAX_K:
+        raise ValueError(f"max_k must be in {MIN_K}..{MAX_K}, got {max_k}")
+    if bd is None or bd["nb"] < MIN_K or nq == 0:
+        return tris, nt, 0, 0
+    bkeys, bface, nb, vrow, vcol = bd["bkeys"], bd["bface"], bd["nb"], bd["vrow"], bd["vcol"]
+    counts = wp.empty(nb, dtype=wp.int32, device=dev)
+    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_count_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), counts], device=dev)
+    nh = _exclusive_total(counts, hoffs, nb)
+    if nh == 0:
+        return tris, nt, 0, 0
+    holes = wp.empty((nh, MAX_K), dtype=wp.int32, device=dev)
+    sizes = wp.empty(nh, dtype=wp.int32, device=dev)
+    wp.launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
+              device=dev)
+    orow, onode = owner_csr(owner, nq, nv)
+    new = wp.empty((nh, MAX_K - 2, 3), dtype=wp.int32, device=dev)
+    ntri = wp.empty(nh, dtype=wp.int32, device=dev)
+    wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, crossing, f, orow, onode, bd["edges"], bd["ne"],
+                                             float(max_dist * voxel), float(max_msr), float(voxel * voxel), new,
+                                             ntri], device=dev)
+    toffs = wp.empty(nh, dtype=wp.int32, device=dev)
+    added = _exclusive_total(ntri, toffs, nh)
+    if added == 0:
+        return tris, nt, 0, nh
+    out = wp.empty((nt + added, 3), dtype=wp.int32, device=dev)
+    if nt:
+        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
+    wp.launch(holes_append_kernel, nh, [new, ntri, toffs, nt, out], device=dev)
+    filled = int((wp.to_torch(ntri) > 0).sum())
+    return out, nt + added, filled, nh
