@@ -260,5 +260,5 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     if nt:
         wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
     wp.launch(holes_append_kernel, nh, [new, ntri, toffs, nt, out], device=dev)
-    filled = int((wp.to_torch(ntri) > 0).sum())
+    filled = int((ntri.numpy() > 0).sum())
     return out, nt + added, filled, nh

@@ -284,7 +284,8 @@ def test_regress_moves_noisy_seeds_far_along_gentle_faces(lo, hi, seed, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_faces_are_cycles_of_recovered_edges(device):
     _, _, g = grid_of("fox", 96, device)
-    st = _run_stages(g, dict(DEFAULTS, flip_edges=False))  # flips add diagonals by design
+    # flips add diagonals by design; the 5-8 edge holes (tested alone) would add chords after the pairs
+    st = _run_stages(g, dict(DEFAULTS, flip_edges=False, fill_holes=4))
     e = st["edges"]
     keys = set(e["keys"].numpy()[:e["ne"]].tolist())
     fc = st["faces"]
