@@ -155,7 +155,7 @@ def fill_holes4_naive(triangles, quads, positions):
 
     A 4-cycle a-b-c-d of boundary edges (used by one face) is a hole when its four edges belong
     to four different faces and neither diagonal is an edge of any face; candidates sharing a
-    boundary edge are dropped. The hole walks edge (a, b) against the face beside it and is split
+    boundary edge or a diagonal are dropped. The hole walks edge (a, b) against the face beside it and is split
     along the shorter diagonal (``positions`` (V, 3)).
     """
     tris = [tuple(int(x) for x in t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
@@ -192,9 +192,16 @@ def fill_holes4_naive(triangles, quads, positions):
                 holes.append((poly, cyc))
                 for e in cyc:
                     use[e] = use.get(e, 0) + 1
+    diagonals = {}
+    for poly, _ in holes:
+        for d in ((poly[0], poly[2]), (poly[1], poly[3])):
+            d = (min(d), max(d))
+            diagonals[d] = diagonals.get(d, 0) + 1
     out = set()
     for poly, cyc in holes:
         if any(use[e] != 1 for e in cyc):
+            continue
+        if any(diagonals[(min(d), max(d))] > 1 for d in ((poly[0], poly[2]), (poly[1], poly[3]))):
             continue
         s = 1 if np.linalg.norm(pos[poly[1]] - pos[poly[3]]) < np.linalg.norm(pos[poly[0]] - pos[poly[2]]) else 0
         p = [poly[(s + i) % 4] for i in range(4)]
@@ -229,7 +236,8 @@ def triangles_fit_naive(triangles, positions, crossing, f, nodes, max_dist):
         n = np.cross(b - a, c - a)
         n2 = float(n @ n)
         area += 0.5 * np.sqrt(n2)
-        if n2 <= 0:
+        e = max(float((b - a) @ (b - a)), float((c - b) @ (c - b)), float((a - c) @ (a - c)))
+        if n2 <= 1e-12 * e * e:
             return np.inf, 0, area
         wa = np.cross(c - b, p - b) @ n / n2
         wb = np.cross(a - c, p - c) @ n / n2
@@ -241,14 +249,17 @@ def triangles_fit_naive(triangles, positions, crossing, f, nodes, max_dist):
     return ssr, cnt, area
 
 
-def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_dist=2.0, kmin=5, kmax=8):
+def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_dist=2.0, kmin=5, kmax=8,
+                  miss_penalty=0.015):
     """The holes that kernels/holes.py ``fill_holes_k`` finds, with their best triangulation.
 
     A hole: a boundary loop (edges of one face) of kmin..kmax vertices, each with exactly two
     boundary edges, whose edges belong to different faces; written from its smallest edge key
-    (a < b) walking a -> b, reversed when the face beside (a, b) walks a -> b. Returns
-    {loop tuple: (best cost, samples, area in voxels^2, triangles)} over all triangulations whose
-    chords are not mesh edges (cost inf when there is none).
+    (a < b) walking a -> b, reversed when the face beside (a, b) walks a -> b. The best
+    triangulation minimises the sum of squared residuals minus ``miss_penalty`` per covered
+    sample, over all triangulations without degenerate triangles whose chords are not mesh
+    edges. Returns {loop tuple: (objective, sum of squared residuals, samples, area in
+    voxels^2, triangles)} (objective inf when there is none).
     """
     tris = [tuple(int(x) for x in t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
     faces = tris + [tuple(int(x) for x in q) for q in np.asarray(_np(quads)).reshape(-1, 4)]
@@ -269,7 +280,7 @@ def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_di
         if start in done:
             continue
         loop, edges, x = [start[0], start[1]], [start], start[1]
-        ok = True
+        ok = len(at[start[0]]) == 2
         while ok:
             if len(at.get(x, [])) != 2:
                 ok = False
@@ -290,7 +301,7 @@ def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_di
             loop = loop[::-1]
         k = len(loop)
         nodes = np.nonzero(np.isin(owner, loop))[0]
-        best = (np.inf, 0, 0.0, [])
+        best = (np.inf, np.inf, 0, 0.0, [])
         for tri_idx in _triangulations(0, k - 1):
             chords = [(i, j) for (i, m, j0) in tri_idx for (i, j) in ((i, m), (m, j0), (i, j0))
                       if j - i >= 2 and not (i == 0 and j == k - 1)]
@@ -298,8 +309,8 @@ def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_di
                 continue
             tt = [(loop[i], loop[m], loop[j]) for i, m, j in tri_idx]
             c, n, area = triangles_fit_naive(tt, positions, crossing, f, nodes, max_dist * voxel)
-            if c < best[0]:
-                best = (c, n, area / voxel ** 2, tt)
+            if c - miss_penalty * n < best[0]:
+                best = (c - miss_penalty * n, c, n, area / voxel ** 2, tt)
         out[tuple(loop)] = best
     return out
 

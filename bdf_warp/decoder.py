@@ -368,7 +368,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   ``reopened_holes4``; 23 meshes at 512, exact fields: recall 0.838 -> 0.845,
                   precision 0.861 -> 0.860); then, after placement, the holes of 5-8 edges with
                   the triangulation that best predicts their samples (kernels/holes.py,
-                  ``filled_holes_k``; recall 0.845 -> 0.848). False keeps only junction-supported faces (a real
+                  ``filled_holes_k``; recall 0.845 -> 0.847). False keeps only junction-supported faces (a real
                   triangular or square hole stays open; on clean fields the off-surface test
                   also reopens a filled hole wider than about two voxels).
               flip_edges (bool, True): re-triangulate a quad of two output triangles when the

@@ -786,13 +786,16 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     return dict(bkeys=bkeys, bface=bface, nb=nb, vrow=vrow, vcol=vcol, edges=edges, ne=nu)
 
 
-def _append_kept(tris, nt: int, holes, keep_src, nh: int, per_hole: int, emit=None):
-    """tris followed by the kept holes' triangles (``per_hole`` each); returns (tris, T', kept)."""
+def _append_kept(tris, nt: int, holes, keep_src, nh: int, per_hole: int, emit=None, veto=None):
+    """tris followed by the kept holes' triangles (``per_hole`` each); returns (tris, T', kept).
+    ``veto(keep)`` may clear more keep flags."""
     dev = tris.device
     keep = wp.empty(nh, dtype=wp.int32, device=dev)
     koffs = wp.empty(nh, dtype=wp.int32, device=dev)
     hole_edges, edge_use = keep_src
     wp.launch(faces_hole_keep_kernel, nh, [hole_edges, edge_use, keep], device=dev)
+    if veto is not None:
+        veto(keep)
     nk = _exclusive_total(keep, koffs, nh)
     if nk == 0:
         return tris, nt, 0
@@ -936,6 +939,28 @@ def faces_hole4_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
 
 
 @wp.kernel
+def faces_hole4_diagonal_keys_kernel(holes: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+                                     vals: wp.array(dtype=wp.int32)):
+    """Both diagonal keys of every candidate hole."""
+    h = wp.tid()
+    keys[2 * h] = faces_pair_key(holes[h, 0], holes[h, 2])
+    keys[2 * h + 1] = faces_pair_key(holes[h, 1], holes[h, 3])
+    vals[2 * h] = h
+    vals[2 * h + 1] = h
+
+
+@wp.kernel
+def faces_hole4_shared_diagonal_kernel(keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32), n: int,
+                                       keep: wp.array(dtype=wp.int32)):
+    """keep[h] = 0 when a diagonal of hole h is a diagonal of another candidate too (two holes on
+    the same opposite corners: filling both would put that diagonal on more than two faces)."""
+    i = wp.tid()
+    k = keys[i]
+    if (i > 0 and keys[i - 1] == k) or (i + 1 < n and keys[i + 1] == k):
+        keep[vals[i]] = 0
+
+
+@wp.kernel
 def faces_hole4_emit_kernel(holes: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
                             offsets: wp.array(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
                             out: wp.array2d(dtype=wp.int32)):
@@ -969,7 +994,7 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
     4-cycle a-b-c-d whose edges belong to four different faces and whose diagonals are not mesh
     edges is filled, split along the shorter diagonal (``pos`` (V,) vec3, the current vertex
     positions); the edge flips re-decide the diagonal from the BDF. Candidates that share a
-    boundary edge stay open.
+    boundary edge or a diagonal (the same two opposite corners) stay open.
 
     Returns:
         (tris (T + 2H, 3) int32, T + 2H, H).
@@ -995,7 +1020,14 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
     def emit(keep, koffs, out):
         wp.launch(faces_hole4_emit_kernel, nh, [holes, keep, koffs, nt, pos, out], device=dev)
 
-    return _append_kept(tris, nt, holes, (hole_edges, edge_use), nh, 2, emit)
+    def veto(keep):
+        dkeys = wp.empty(4 * nh, dtype=wp.int64, device=dev)
+        dvals = wp.empty(4 * nh, dtype=wp.int32, device=dev)
+        wp.launch(faces_hole4_diagonal_keys_kernel, nh, [holes, dkeys, dvals], device=dev)
+        sort_pairs(dkeys, dvals, 2 * nh, key_bits=63)
+        wp.launch(faces_hole4_shared_diagonal_kernel, 2 * nh, [dkeys, dvals, 2 * nh, keep], device=dev)
+
+    return _append_kept(tris, nt, holes, (hole_edges, edge_use), nh, 2, emit, veto)
 
 
 @wp.kernel

@@ -16,8 +16,10 @@ Pipeline (count -> scan -> write, one thread per boundary edge or hole):
    edges; a walk that closes after 5-8 vertices, started at the loop's smallest edge key, whose
    edges belong to as many different faces, is a hole; it is written walking its first edge
    against the face beside it (consistent orientation);
-3. per hole, the dynamic programme over the samples of its vertices (chords that are already
-   mesh edges are not allowed); the hole stays open when no triangulation exists, when the
+3. per hole, the dynamic programme over the samples of its vertices (objective: squared
+   residuals minus FILL_MAX_MSR per sample covered, so that samples left outside every triangle
+   of a fold or sliver do not pay off; degenerate triangles and chords that are already mesh
+   edges are not allowed); the hole stays open when no triangulation exists, when the
    best one leaves a mean squared residual above flips.FILL_MAX_MSR, or when it holds fewer
    than flips.FILL_MIN_DENSITY samples per voxel^2 (no surface there);
 4. the kept holes' k - 2 triangles are appended to the triangles.
@@ -47,6 +49,8 @@ def holes_walk(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32),
     k0 = bkeys[i]
     a = int(k0 >> wp.int64(32))
     x = int(k0 & LOW32)
+    if vrow[a + 1] - vrow[a] != 2:
+        return none
     loop[0] = a
     loop[1] = x
     faces[0] = bface[i]
@@ -120,8 +124,12 @@ def holes_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp
 def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, holes: wp.array2d(dtype=wp.int32),
                        crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
                        orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
-                       max_dist: float) -> wp.vec2:
-    """(sum of squared residuals, samples) of the hole's samples that lie in triangle u v w."""
+                       max_dist: float) -> wp.vec3:
+    """(sum of squared residuals, samples, 1) of the hole's samples that lie in triangle u v w;
+    (0, 0, 0) for a degenerate triangle (it would cover no sample at no cost)."""
+    e = wp.max(wp.length_sq(v - u), wp.max(wp.length_sq(w - v), wp.length_sq(u - w)))
+    if wp.length_sq(wp.cross(v - u, w - u)) <= 1.0e-12 * e * e:
+        return wp.vec3(0.0, 0.0, 0.0)
     ssr = float(0.0)
     cnt = float(0.0)
     for t in range(k):
@@ -134,7 +142,7 @@ def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, ho
             r = float(f[node]) - wp.max(b[0], wp.max(b[1], b[2]))
             ssr += r * r
             cnt += 1.0
-    return wp.vec2(ssr, cnt)
+    return wp.vec3(ssr, cnt, 1.0)
 
 
 @wp.kernel
@@ -150,7 +158,11 @@ def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(
     k = sizes[h]
     ntri[h] = 0
     inf = float(1.0e30)
-    cost = mat88()           # cost[i, j]: best sum of squared residuals of polygon i..j
+    # cost[i, j]: the best objective of polygon i..j, the sum over its triangles of squared
+    # residuals minus max_msr per sample covered (a sample that falls in no triangle, outside a
+    # fold or a sliver, must not make a triangulation look better)
+    cost = mat88()
+    ssr = mat88()            # its plain sum of squared residuals
     count = mat88()          # its samples
     split = mat88()          # its apex m
     area = mat88()           # its area (world units^2)
@@ -168,16 +180,19 @@ def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(
                 v = pos[holes[h, m]]
                 w = pos[holes[h, j]]
                 fit = holes_triangle_fit(u, v, w, h, k, holes, crossing, f, orow, onode, max_dist)
-                c = cost[i, m] + cost[m, j] + fit[0]
+                if fit[2] == 0.0:
+                    continue
+                c = cost[i, m] + cost[m, j] + fit[0] - max_msr * fit[1]
                 if c < cost[i, j]:
                     cost[i, j] = c
+                    ssr[i, j] = ssr[i, m] + ssr[m, j] + fit[0]
                     count[i, j] = count[i, m] + count[m, j] + fit[1]
                     split[i, j] = float(m)
                     area[i, j] = area[i, m] + area[m, j] + 0.5 * wp.length(wp.cross(v - u, w - u))
-    c = cost[0, k - 1]
+    c = ssr[0, k - 1]
     n = count[0, k - 1]
     a = area[0, k - 1] / voxel_area
-    if c >= inf or (a >= FILL_MIN_AREA and n < FILL_MIN_DENSITY * a) or (n >= 3.0 and c > max_msr * n):
+    if cost[0, k - 1] >= inf or (a >= FILL_MIN_AREA and n < FILL_MIN_DENSITY * a) or (n >= 3.0 and c > max_msr * n):
         return
     # unwind the splits with an explicit stack of (i, j)
     si = vec8i()

@@ -425,10 +425,17 @@ def test_fill_holes4_closes_four_edge_holes_only(device):
     with_diag = np.concatenate([keep, np.array([[i, j, 8]], np.int32)])
     assert fill(with_diag, 9, pos9)[1] == 0
     assert fill_holes4_naive(with_diag, np.zeros((0, 4), np.int64), pos9) == set()
+    # four triangles whose boundary holds three 4-cycles through shared corners (0-1-2-3,
+    # 0-4-2-5, 1-4-3-5): filling them would put diagonal 0-2 on four faces; they share
+    # diagonals pairwise, so none is closed
+    pinwheel = np.array([[0, 1, 4], [0, 3, 5], [1, 2, 5], [2, 3, 4]], np.int32)
+    pos6 = np.array([[0, 0, 0], [2, 0, 0], [1, 0.5, 0], [0, 2, 0], [1, 2, 1], [2, 2, 1]], np.float32)
+    assert fill(pinwheel, 6, pos6)[1] == 0
+    assert fill_holes4_naive(pinwheel, np.zeros((0, 4), np.int64), pos6) == set()
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("name,res,noise", [("fox", 128, 0.0), ("spaceship_bob", 128, 0.05)])
+@pytest.mark.parametrize("name,res,noise", [("fox", 128, 0.0), ("fox", 128, 0.05)])
 def test_fill_holes4_matches_naive_on_decoded_faces(device, name, res, noise):
     from bdf_warp.kernels import faces as K_faces
     from bdf_warp._naive_decode import fill_holes4_naive
@@ -510,22 +517,23 @@ def test_fill_holes_k_matches_exhaustive_naive(device, name, res, noise):
     tris, quads = fc["tris"].numpy()[:fc["nt"]], fc["quads"].numpy()[:fc["nquads"]]
     pos, cross = st["pos"].numpy()[:st["ns"]], q["crossing"].numpy()[:nq]
     fv, own = q["quad_bdf"].numpy()[:nq], st["flood"]["owner"].numpy()[:nq]
-    want = holes_k_naive(tris, quads, pos, cross, fv, own, h)
+    want = holes_k_naive(tris, quads, pos, cross, fv, own, h, miss_penalty=K_flips.FILL_MAX_MSR)
     assert found == len(want) and found >= 2
     added = out.numpy()[fc["nt"]:nt2]
     directed = {(int(t[i]), int(t[(i + 1) % 3])) for t in tris for i in range(3)}
     n_filled = 0
-    for loop, (cost, cnt, area, _) in want.items():
+    for loop, (objective, cost, cnt, area, _) in want.items():
         mine = [tuple(int(x) for x in t) for t in added if set(int(x) for x in t) <= set(loop)]
         msr = cost / max(cnt, 1)
-        reopen = (area >= 4 and cnt < 0.5 * area) or (cnt >= 3 and msr > K_flips.FILL_MAX_MSR) or cost == np.inf
+        reopen = (area >= 4 and cnt < 0.5 * area) or (cnt >= 3 and msr > K_flips.FILL_MAX_MSR) or objective == np.inf
         clear = abs(msr - K_flips.FILL_MAX_MSR) > 0.1 * K_flips.FILL_MAX_MSR and abs(cnt - 0.5 * area) > 0.05 * area
         if mine:
             n_filled += 1
             assert len(mine) == len(loop) - 2
             nodes = np.nonzero(np.isin(own, loop))[0]
-            got = triangles_fit_naive(mine, pos, cross, fv, nodes, 2.0 * h)[0]
-            assert got <= cost * (1 + 1e-3) + 1e-6
+            got_ssr, got_n, _ = triangles_fit_naive(mine, pos, cross, fv, nodes, 2.0 * h)
+            got = got_ssr - K_flips.FILL_MAX_MSR * got_n
+            assert got <= objective + 1e-3 * abs(objective) + 1e-6
             sides = {(loop[i], loop[(i + 1) % len(loop)]) for i in range(len(loop))}
             mine_directed = {(t[i], t[(i + 1) % 3]) for t in mine for i in range(3)}
             assert sides <= mine_directed and not (mine_directed & directed)
