@@ -28,8 +28,8 @@ from .kernels import dc_quads as K_quads
 from .kernels import dual_graph as K_graph
 from .kernels import faces as K_faces
 from .kernels import flips as K_flips
-from .kernels import nms as K_nms
 from .kernels import holes as K_holes
+from .kernels import nms as K_nms
 from .kernels import offsurface as K_offsurface
 from .kernels import sssp as K_sssp
 
@@ -368,9 +368,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   ``reopened_holes4``; 23 meshes at 512, exact fields: recall 0.838 -> 0.845,
                   precision 0.861 -> 0.860); then, after placement, the holes of 5-8 edges with
                   the triangulation that best predicts their samples (kernels/holes.py,
-                  ``filled_holes_k``; recall 0.845 -> 0.847). False keeps only junction-supported faces (a real
-                  triangular or square hole stays open; on clean fields the off-surface test
-                  also reopens a filled hole wider than about two voxels).
+                  ``filled_holes_k``; recall 0.845 -> 0.847). False keeps only junction-supported
+                  faces (a real triangular or square hole stays open; on clean fields the
+                  off-surface test also reopens a filled hole wider than about two voxels).
               flip_edges (bool, True): re-triangulate a quad of two output triangles when the
                   quad's BDF samples are clearly better explained by the other diagonal
                   (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
@@ -498,8 +498,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
-                  filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, filled_holes_k=0, flipped_edges=0,
-                  off_surface_faces=0)
+                  filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, filled_holes_k=0,
+                  flipped_edges=0, off_surface_faces=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -595,12 +595,17 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             f_anchor = K_nms.smooth(f, g["row"], g["col"], nq, opt["anchor_smooth"])
             start = K_nms.anchor_nodes(g["row"], g["col"], f_anchor, ff["owner"], s["seeds"], ns,
                                        opt["anchor_hops"])
+        # the nodes of each seed, sorted once for the placement, the hole fills and the flips
+        owner_rows = None
+        if opt["placement"] in ("fit", "regress") or fill >= 4 or opt["flip_edges"]:
+            owner_rows = K_flips.owner_csr(ff["owner"], nq, ns)
         if opt["placement"] in ("fit", "regress"):
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
                                        radius_voxels=opt["fit_radius"], mode=opt["placement"],
                                        normal=q["normal"],
-                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start)
+                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start,
+                                       owner_rows=owner_rows)
         elif opt["placement"] == "crossing":
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=0, start=start)
@@ -611,15 +616,16 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         if report["filled_holes4"]:     # needs the placed vertices, before the flips see the new edges
             fc["tris"], fc["nt"], report["switched_fill_diagonals"], report["reopened_holes4"] = \
                 K_flips.choose_fill_diagonals(fc["tris"], fc["nt"], fill4_first, report["filled_holes4"], pos,
-                                              q["crossing"], f, ff["owner"], nq, ns, float(grid.voxel_size.max()))
+                                              q["crossing"], f, ff["owner"], nq, ns, float(grid.voxel_size.max()),
+                                              owner_rows=owner_rows)
         if fill >= K_holes.MIN_K:
             fc["tris"], fc["nt"], report["filled_holes_k"], _ = K_holes.fill_holes_k(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns, pos, q["crossing"], f, ff["owner"], nq,
-                float(grid.voxel_size.max()), max_k=fill)
+                float(grid.voxel_size.max()), max_k=fill, owner_rows=owner_rows)
         if opt["flip_edges"]:
             fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,
-                float(grid.voxel_size.max()))
+                float(grid.voxel_size.max()), owner_rows=owner_rows)
             _sync(device)
         times["flips"] = time.perf_counter() - t0
         t0 = time.perf_counter()

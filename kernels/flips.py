@@ -281,7 +281,9 @@ def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.arr
 
 
 def owner_csr(owner, nq: int, ns: int):
-    """The nodes of each seed: (row (ns+1,), nodes (2 nq,)) int32, node ids sorted by owner."""
+    """The nodes of each seed: (row (ns+1,), nodes (2 nq,)) int32, node ids sorted by owner.
+    The decoder builds it once after the flood and passes it (``owner_rows``) to the placement,
+    the hole fills and the flips, which otherwise each sort the nodes again."""
     dev = owner.device
     okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
     onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
@@ -341,7 +343,7 @@ def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos
 
 def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing, f, owner, nq: int, ns: int,
                           voxel: float, max_dist: float = 2.0, min_samples: int = 3,
-                          max_msr: float = FILL_MAX_MSR) -> tuple:
+                          max_msr: float = FILL_MAX_MSR, owner_rows=None) -> tuple:
     """Split each 4-edge hole that kernels/faces.py ``fill_holes4`` closed (rows ``first`` ..
     ``first + 2 n_holes`` of ``tris``, the last ones) along the diagonal whose triangles predict
     the BDF of the quad's samples better, and reopen it when neither predicts them (mean squared
@@ -359,7 +361,7 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
         return tris, nt, 0, 0
     changed = wp.zeros(1, dtype=wp.int32, device=dev)
     keep = wp.ones(nt, dtype=wp.int32, device=dev)
-    orow, onode = owner_csr(owner, nq, ns)
+    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
     wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, crossing, f, orow, onode,
                                                     float(max_dist * voxel), int(min_samples), float(max_msr),
                                                     float(voxel * voxel), changed, keep], device=dev)
@@ -375,7 +377,7 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
 
 def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,
                rounds: int = 2, max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3,
-               z: float = 2.0, min_samples: int = 3) -> tuple:
+               z: float = 2.0, min_samples: int = 3, owner_rows=None) -> tuple:
     """Flip interior edges whose quad's samples prefer the other diagonal (see the module docstring).
 
     Args:
@@ -393,7 +395,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     dev = tris.device
     if nt < 2:
         return tris, 0, 0
-    orow, onode = owner_csr(owner, nq, ns)
+    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
     examined = 0

@@ -230,7 +230,7 @@ def holes_append_kernel(src: wp.array3d(dtype=wp.int32), ntri: wp.array(dtype=wp
 
 
 def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, owner, nq: int, voxel: float,
-                 max_dist: float = 2.0, max_msr: float = FILL_MAX_MSR, max_k: int = MAX_K):
+                 max_dist: float = 2.0, max_msr: float = FILL_MAX_MSR, max_k: int = MAX_K, owner_rows=None):
     """Close the holes of MIN_K..MAX_K edges (module docstring) with the triangulation that best
     predicts their BDF samples.
 
@@ -240,6 +240,7 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
         crossing, f, owner: (nq,) sample positions, BDF values and owning vertex of the dual nodes.
         voxel: voxel size (world); ``max_dist`` is in voxels.
         max_k: the largest hole filled (MIN_K..MAX_K).
+        owner_rows: optional flips.owner_csr of ``owner``, when the caller already has it.
 
     Returns:
         (tris (T + N, 3) int32, T + N, holes filled, holes found).
@@ -261,7 +262,7 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     sizes = wp.empty(nh, dtype=wp.int32, device=dev)
     wp.launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
               device=dev)
-    orow, onode = owner_csr(owner, nq, nv)
+    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, nv)
     new = wp.empty((nh, MAX_K - 2, 3), dtype=wp.int32, device=dev)
     ntri = wp.empty(nh, dtype=wp.int32, device=dev)
     wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, crossing, f, orow, onode, bd["edges"], bd["ne"],

@@ -672,7 +672,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
                    iterations: int = 3, min_f: float | None = None, min_bary: float | None = None,
                    radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
                    min_samples: int = 6, normal=None, outlier: float = 3.0,
-                   noise_radius: float = 0.0, start=None) -> wp.array:
+                   noise_radius: float = 0.0, start=None, owner_rows=None) -> wp.array:
     """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
 
     Inside a face (s, a, b) the BDF of a point p that s dominates is
@@ -706,6 +706,8 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         mode: "fit" or "regress"; normal: (Q,) vec3 DC quad normals (needed by "regress").
         start: optional (S,) int32 nodes whose crossings replace the reset target (the radius is
             still measured from the seed's crossing in "regress").
+        owner_rows: optional (row (S+1,), nodes) int32 CSR of the nodes of each seed, sorted by
+            node (kernels/flips.py ``owner_csr``), when the caller already has it.
 
     Returns:
         (S,) vec3 positions.
@@ -727,10 +729,13 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     anchor = wp.clone(x)
     if start is not None:
         wp.launch(nms_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
-    keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
-    vals = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_group_keys_kernel, nq, [owner, keys, vals], device=dev)
-    nrow, ncol = _csr(keys, vals, nq, ns)
+    if owner_rows is None:
+        keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
+        vals = wp.empty(2 * nq, dtype=wp.int32, device=dev)
+        wp.launch(nms_group_keys_kernel, nq, [owner, keys, vals], device=dev)
+        nrow, ncol = _csr(keys, vals, nq, ns)
+    else:
+        nrow, ncol = owner_rows
     fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
     fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
     wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
