@@ -786,26 +786,25 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     return dict(bkeys=bkeys, bface=bface, nb=nb, vrow=vrow, vcol=vcol, edges=edges, ne=nu)
 
 
-def _append_kept(tris, nt: int, holes, keep_src, nh: int, per_hole: int, emit=None, veto=None):
-    """tris followed by the kept holes' triangles (``per_hole`` each); returns (tris, T', kept).
-    ``veto(keep)`` may clear more keep flags."""
+def _hole_keep(hole_edges, edge_use, nh: int):
+    """(nh,) int32 keep flags: 1 when none of the hole's boundary edges closes another hole too."""
+    keep = wp.empty(nh, dtype=wp.int32, device=hole_edges.device)
+    wp.launch(faces_hole_keep_kernel, nh, [hole_edges, edge_use, keep], device=hole_edges.device)
+    return keep
+
+
+def _append_kept(tris, nt: int, keep, nh: int, per_hole: int, emit):
+    """tris followed by ``per_hole`` triangles for each kept hole, which ``emit(koffs, out)`` writes
+    at rows nt + per_hole * koffs[h] of ``out``; returns (tris, T', kept)."""
     dev = tris.device
-    keep = wp.empty(nh, dtype=wp.int32, device=dev)
     koffs = wp.empty(nh, dtype=wp.int32, device=dev)
-    hole_edges, edge_use = keep_src
-    wp.launch(faces_hole_keep_kernel, nh, [hole_edges, edge_use, keep], device=dev)
-    if veto is not None:
-        veto(keep)
     nk = _exclusive_total(keep, koffs, nh)
     if nk == 0:
         return tris, nt, 0
     out = wp.empty((nt + per_hole * nk, 3), dtype=wp.int32, device=dev)
     if nt:
         wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
-    if emit is None:
-        wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
-    else:
-        emit(keep, koffs, out)
+    emit(koffs, out)
     return out, nt + per_hole * nk, nk
 
 
@@ -839,7 +838,12 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
     wp.launch(faces_hole3_write_kernel, nb,
               [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
-    return _append_kept(tris, nt, holes, (hole_edges, edge_use), nh, 1)
+    keep = _hole_keep(hole_edges, edge_use, nh)
+
+    def emit(koffs, out):
+        wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
+
+    return _append_kept(tris, nt, keep, nh, 1, emit)
 
 
 @wp.func
@@ -1017,17 +1021,18 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
     wp.launch(faces_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs, holes,
                                              hole_edges, edge_use], device=dev)
 
-    def emit(keep, koffs, out):
+    keep = _hole_keep(hole_edges, edge_use, nh)
+    # and none of its diagonals is another candidate's (both would add that diagonal)
+    dkeys = wp.empty(4 * nh, dtype=wp.int64, device=dev)
+    dvals = wp.empty(4 * nh, dtype=wp.int32, device=dev)
+    wp.launch(faces_hole4_diagonal_keys_kernel, nh, [holes, dkeys, dvals], device=dev)
+    sort_pairs(dkeys, dvals, 2 * nh, key_bits=63)
+    wp.launch(faces_hole4_shared_diagonal_kernel, 2 * nh, [dkeys, dvals, 2 * nh, keep], device=dev)
+
+    def emit(koffs, out):
         wp.launch(faces_hole4_emit_kernel, nh, [holes, keep, koffs, nt, pos, out], device=dev)
 
-    def veto(keep):
-        dkeys = wp.empty(4 * nh, dtype=wp.int64, device=dev)
-        dvals = wp.empty(4 * nh, dtype=wp.int32, device=dev)
-        wp.launch(faces_hole4_diagonal_keys_kernel, nh, [holes, dkeys, dvals], device=dev)
-        sort_pairs(dkeys, dvals, 2 * nh, key_bits=63)
-        wp.launch(faces_hole4_shared_diagonal_kernel, 2 * nh, [dkeys, dvals, 2 * nh, keep], device=dev)
-
-    return _append_kept(tris, nt, holes, (hole_edges, edge_use), nh, 2, emit, veto)
+    return _append_kept(tris, nt, keep, nh, 2, emit)
 
 
 @wp.kernel
