@@ -65,6 +65,77 @@ def dual_graph_naive(quad_vox):
     return np.array(sorted(edges), np.int64).reshape(-1, 2)
 
 
+def dual_graph_matched_naive(coords, quad_edge, f, normal, bend=(0.0, 0.0), rescue=True):
+    """Undirected dual-graph edges (E, 2) int64 (u < v) with non-manifold sides matched.
+
+    Loops over every side (voxel p, p + e_d) in Python: its 4 slots are the b- and c-edges of p,
+    the b-edge of p - e_c and the c-edge of p - e_b (b = d+1, c = d+2 mod 3). Sides of <= 2 quads
+    connect their pair; 4 quads -> the perfect matching of least summed cost, 3 -> the cheapest
+    pair, cost = |f(u) - f(v)| + w (1 - |cos(n_u, n_v)|) with w = bend[0] (3 quads) or bend[1]
+    (4); ties -> first in slot order. With ``rescue``, a quad left with no edge joins its cheapest
+    partner at each of its non-manifold sides (3-quad weight).
+
+    Returns ``(edges, gaps)``: gaps (S,) float64, per non-manifold side, the cost margin between
+    the chosen and the next option (near 0 means float rounding may pick either).
+    """
+    coords = _np(coords).astype(np.int64)
+    qe = _np(quad_edge).astype(np.int64)
+    f = _np(f).astype(np.float64)
+    nrm = _np(normal).astype(np.float64)
+    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+    index = {tuple(c): i for i, c in enumerate(coords)}
+    quad_of = {int(e): q for q, e in enumerate(qe)}
+
+    def cost(u, v, w):
+        return abs(f[u] - f[v]) + w * (1.0 - abs(float(nrm[u] @ nrm[v])))
+
+    def slots(p, d):
+        b, c = (d + 1) % 3, (d + 2) % 3
+        ob, oc = np.eye(3, dtype=np.int64)[b], np.eye(3, dtype=np.int64)[c]
+        pc, pb = index.get(tuple(coords[p] - oc), -1), index.get(tuple(coords[p] - ob), -1)
+        cand = [3 * p + b, 3 * p + c, 3 * pc + b if pc >= 0 else -1, 3 * pb + c if pb >= 0 else -1]
+        return [quad_of.get(e, -1) if e >= 0 else -1 for e in cand]
+
+    pairs_of = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    chosen, nonmanifold, gaps = {}, [], []
+    for p in range(len(coords)):
+        for d in range(3):
+            if tuple(coords[p] + np.eye(3, dtype=np.int64)[d]) not in index:
+                continue
+            s = slots(p, d)
+            present = [x for x in range(4) if s[x] >= 0]
+            if len(present) <= 2:
+                sel = [(x, y) for x, y in pairs_of if s[x] >= 0 and s[y] >= 0]
+            elif len(present) == 4:
+                w = bend[1]
+                opts = [((0, 1), (2, 3)), ((0, 2), (1, 3)), ((0, 3), (1, 2))]
+                c = [cost(s[a], s[b], w) + cost(s[x], s[y], w) for (a, b), (x, y) in opts]
+                k = int(np.argmin(c))
+                sel = list(opts[k])
+                gaps.append(sorted(c)[1] - c[k])
+            else:
+                cand = [(x, y) for x, y in pairs_of if s[x] >= 0 and s[y] >= 0]
+                c = [cost(s[x], s[y], bend[0]) for x, y in cand]
+                k = int(np.argmin(c))
+                sel = [cand[k]]
+                gaps.append(sorted(c)[1] - c[k])
+            chosen[(p, d)] = {(min(s[x], s[y]), max(s[x], s[y])) for x, y in sel}
+            if len(present) > 2:
+                nonmanifold.append((p, d, s))
+    edges = set().union(*chosen.values()) if chosen else set()
+    if rescue:
+        has_edge = set(u for e in edges for u in e)
+        extra = set()
+        for p, d, s in nonmanifold:
+            for x in range(4):
+                if s[x] >= 0 and s[x] not in has_edge:
+                    c = [(cost(s[x], s[y], bend[0]), y) for y in range(4) if y != x and s[y] >= 0]
+                    y = min(c, key=lambda t: t[0])[1]    # first minimum: smallest slot
+                    extra.add((min(s[x], s[y]), max(s[x], s[y])))
+        edges |= extra
+    return np.array(sorted(edges), np.int64).reshape(-1, 2), np.array(gaps, np.float64)
+
+
 def flood_fill_naive(n_nodes: int, edges, f, seeds, alpha: float, source_owner=None):
     """Multi-source flood fill with scipy's Dijkstra.
 

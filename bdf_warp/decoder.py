@@ -87,6 +87,7 @@ DEFAULTS = dict(
     anchor_smooth=2,
     anchor_hops=8,
     nonmanifold="match",
+    nonmanifold_bend="auto",
     rescue_isolated=True,
     nms_smooth=0,
     persistence_smooth=4,
@@ -112,6 +113,12 @@ MIN_NOISE_SIGMA = 1e-3
 # Share of node BDF values outside [1/3, 1] above which a field counts as noisy (report["noisy"]):
 # 0 on every ground-truth grid measured, 0.1-3 % with Gaussian noise of sigma 0.01-0.05.
 NOISY_SHARE = 1e-4
+# Bend weights (w3, w4) of the non-manifold matching (option nonmanifold_bend). Chosen on the 23
+# low/mid meshes at 512: exact fields peak near (0.2, 0.1) (recall 0.856; (2, 0.4) 0.852 with
+# precision 0.857); noise 0.05 keeps rising to (2, 0.4) (recall 0.750) and is flat beyond
+# ((5, 0.5) 0.749, (20, 2) 0.749). Sweep: benchmarks/results/decode-quality-log.md, step 18.
+NONMANIFOLD_BEND = (0.2, 0.1)
+NONMANIFOLD_BEND_NOISY = (2.0, 0.4)
 
 
 def _check_grid(grid) -> None:
@@ -314,11 +321,19 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   conditional while node (no host sync per round); falls back to a host loop.
             Graph and faces
               nonmanifold ("match" | "all", "match"): at a quad side shared by 3-4 quads (touching or
-                  crossing surfaces, thin parts) connect only the pairs with the most similar BDF
-                  (a perfect matching) instead of all pairs: fewer fronts leak across sheets
-                  (precision) at a small recall cost on thin parts.
+                  crossing surfaces, thin parts) connect only the pairs most likely on one sheet
+                  (a perfect matching; see nonmanifold_bend) instead of all pairs: fewer fronts
+                  leak across sheets (precision) at a small recall cost on thin parts.
+              nonmanifold_bend ("auto" | (w3, w4), "auto"): how much the matching also trusts
+                  geometry: a pair's cost is its BDF jump plus w times the bend between the two
+                  quads' planes (1 - |cos|), w3 at sides of 3 quads, w4 at sides of 4. Where two
+                  surfaces cross, the quads of one sheet are nearly coplanar while the BDF of both
+                  can be alike; noise in the BDF makes the jump alone a coin toss. "auto" =
+                  NONMANIFOLD_BEND (exact fields) or NONMANIFOLD_BEND_NOISY (``report["noisy"]``).
+                  Measured, 23 meshes at 512 (recall / precision): exact 0.847 / 0.860 ->
+                  0.856 / 0.866, noise 0.05 0.706 / 0.701 -> 0.750 / 0.772; (0, 0) is the BDF alone.
               rescue_isolated (bool, True): with "match", a quad the matching leaves with no
-                  edge at all (every side of it open or non-manifold) joins its closest-BDF
+                  edge at all (every side of it open or non-manifold) joins its cheapest
                   partner at each of its non-manifold sides. Such quads are rare (0.08 % of
                   quat_King's nodes) but often carry a vertex's peak, whose seed then had no
                   neighbours and no faces. Measured, 23 meshes at 512: recall 0.819 -> 0.823 exact,
@@ -449,6 +464,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         raise ValueError(f"owners must be 'basins' or 'seeds', got {opt['owners']!r}")
     if opt["nonmanifold"] not in ("match", "all"):
         raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
+    _check_bend(opt["nonmanifold_bend"])
     mi = opt["max_iterations"]
     if mi is not None and (not isinstance(mi, int) or isinstance(mi, bool) or mi < 1):
         raise ValueError(f"max_iterations must be None or an int >= 1, got {mi!r}")
@@ -460,6 +476,16 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     _check_grid(grid)
     _check_memory(grid)
     return mesh_from_stages(_run_stages(grid, opt), grid.device, opt["keep_isolated"])
+
+
+def _check_bend(bend):
+    """``nonmanifold_bend`` is "auto" or two finite weights >= 0."""
+    if isinstance(bend, str) and bend == "auto":
+        return
+    ok = isinstance(bend, (tuple, list)) and len(bend) == 2 and all(
+        isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w >= 0 for w in bend)
+    if not ok:
+        raise ValueError(f"nonmanifold_bend must be 'auto' or two finite weights >= 0 (w3, w4), got {bend!r}")
 
 
 def mesh_from_stages(st: dict, device, keep_isolated: bool = False) -> BDFMesh:
@@ -519,8 +545,18 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             return out
 
         t0 = time.perf_counter()
+        # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
+        # noise (a model's output) puts values outside it. The share outside decides "auto".
+        fq = wp.to_torch(q["quad_bdf"])[:nq]
+        out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
+        noisy = out_of_range > NOISY_SHARE
+        report.update(out_of_range=out_of_range, noisy=int(noisy))
+        bend = opt["nonmanifold_bend"]
+        if bend == "auto":
+            bend = NONMANIFOLD_BEND_NOISY if noisy else NONMANIFOLD_BEND
         g = K_graph.build_dual_graph(w["coords"], keys, q["quad_of_edge"], grid.resolution, nq, f=q["quad_bdf"],
-                                     match=opt["nonmanifold"] == "match", rescue=opt["rescue_isolated"])
+                                     match=opt["nonmanifold"] == "match", rescue=opt["rescue_isolated"],
+                                     normal=q["normal"], bend=bend)
         out["graph"] = g
         report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"],
                       nonmanifold_sides=g["nonmanifold_sides"])
@@ -529,12 +565,6 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
 
         t0 = time.perf_counter()
         f = q["quad_bdf"]
-        # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
-        # noise (a model's output) puts values outside it. The share outside decides "auto".
-        fq = wp.to_torch(f)[:nq]
-        out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
-        noisy = out_of_range > NOISY_SHARE
-        report.update(out_of_range=out_of_range, noisy=int(noisy))
         protect = opt["protect"]
         if protect == "auto":
             protect = math.inf if noisy else 1.0

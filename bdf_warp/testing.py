@@ -62,6 +62,23 @@ def square_patch(n: int = 3, z: float = 0.43):
     return v, np.array(f, dtype=np.int64)
 
 
+def crossing_sheets(n: int = 5):
+    """Two tilted n x n-quad sheets (2 n^2 triangles each) that cross along a line, inside the unit cube.
+
+    Their crossing puts 4 quads on many dual-graph sides, where only the quads' planes tell
+    the two sheets apart (the BDF of both can be alike): the case ``nonmanifold_bend`` is for.
+    """
+    t = np.linspace(0.05, 0.95, n + 1)
+    u, w = (x.ravel() for x in np.meshgrid(t, t, indexing="ij"))
+    va = np.stack([u, w, 0.513 + 0.1 * (u - 0.5) + 0.05 * (w - 0.5)], 1)
+    vb = np.stack([u, 0.521 - 0.1 * (u - 0.5) + 0.03 * (w - 0.5), w], 1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return (np.concatenate([va, vb]).astype(np.float32),
+            np.concatenate([f, f + len(va)]).astype(np.int64))
+
+
 def nonmanifold_fan():
     """Three triangles sharing one edge (a non-manifold edge)."""
     v = np.array([[0.2, 0.5, 0.2], [0.2, 0.5, 0.8], [0.85, 0.55, 0.5], [0.15, 0.9, 0.45], [0.3, 0.1, 0.55]],

@@ -5,9 +5,12 @@ adjacent corners are exactly the intersected edges of the square face between th
 with b = d+1, c = d+2 (mod 3) those are the b-edges of p and p - e_c and the c-edges of p and
 p - e_b. A manifold surface crosses a square face 0 or 2 times, so a side is shared by 0 or 2
 quads; 1 means an open boundary and 3-4 a non-manifold side (surfaces touching or crossing,
-thin parts), which is counted and either fully connected or resolved by BDF continuity. Two distinct quads share at most one side, so no edge repeats.
+thin parts), which is counted and either fully connected or resolved by sheet continuity:
+along one sheet the BDF is continuous and the quads' planes turn slowly, so the matching
+prefers pairs with a small BDF jump plus a weighted bend (``dual_pair_cost``). Two distinct quads
+share at most one side, so no edge repeats.
 The matching can leave a quad with no edge at all; with ``rescue`` such a quad joins its
-closest-BDF partner at each of its non-manifold sides. Each side's pairs are chosen once
+cheapest partner at each of its non-manifold sides. Each side's pairs are chosen once
 (``dual_graph_pairs_kernel``, which also counts degrees), patched by the rescue, then written.
 
 The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sort of 64-bit
@@ -74,12 +77,28 @@ def dual_side_count(s: wp.vec4i) -> int:
 
 
 @wp.func
-def dual_side_pairs(s: wp.vec4i, f: wp.array(dtype=wp.float32), match: int) -> int:
+def dual_pair_cost(f: wp.array(dtype=wp.float32), nrm: wp.array(dtype=wp.vec3), u: int, v: int,
+                   bend: float) -> float:
+    """How unlikely quads u and v are to lie on one sheet: the BDF jump plus ``bend`` times the
+    bend between their planes (1 - |cos|: corner order does not fix a normal's sign)."""
+    c = wp.abs(f[u] - f[v])
+    if bend > 0.0:
+        a = nrm[u]
+        b = nrm[v]
+        den = wp.sqrt(wp.dot(a, a) * wp.dot(b, b))
+        if den > 1.0e-30:
+            c += bend * (1.0 - wp.abs(wp.dot(a, b)) / den)
+    return c
+
+
+@wp.func
+def dual_side_pairs(s: wp.vec4i, f: wp.array(dtype=wp.float32), nrm: wp.array(dtype=wp.vec3), match: int,
+                    bend3: float, bend4: float) -> int:
     """Bit mask over the 6 slot pairs (0,1),(0,2),(0,3),(1,2),(1,3),(2,3) of a side to connect.
 
-    match == 0 connects every pair. match == 1 resolves non-manifold sides by BDF continuity
-    (the BDF is continuous along one sheet and jumps between sheets): 4 quads -> the perfect
-    matching with the smallest sum of |f(u) - f(v)|, 3 quads -> the closest pair only.
+    match == 0 connects every pair. match == 1 resolves non-manifold sides by sheet continuity
+    (``dual_pair_cost`` with weight bend3 / bend4): 4 quads -> the perfect matching with the
+    smallest summed cost, 3 quads -> the cheapest pair only. Ties: first in slot order.
     """
     m = dual_side_count(s)
     mask = int(0)
@@ -92,9 +111,9 @@ def dual_side_pairs(s: wp.vec4i, f: wp.array(dtype=wp.float32), match: int) -> i
     if match == 0 or m <= 2:
         return mask
     if m == 4:
-        c0 = wp.abs(f[s[0]] - f[s[1]]) + wp.abs(f[s[2]] - f[s[3]])
-        c1 = wp.abs(f[s[0]] - f[s[2]]) + wp.abs(f[s[1]] - f[s[3]])
-        c2 = wp.abs(f[s[0]] - f[s[3]]) + wp.abs(f[s[1]] - f[s[2]])
+        c0 = dual_pair_cost(f, nrm, s[0], s[1], bend4) + dual_pair_cost(f, nrm, s[2], s[3], bend4)
+        c1 = dual_pair_cost(f, nrm, s[0], s[2], bend4) + dual_pair_cost(f, nrm, s[1], s[3], bend4)
+        c2 = dual_pair_cost(f, nrm, s[0], s[3], bend4) + dual_pair_cost(f, nrm, s[1], s[2], bend4)
         if c0 <= c1 and c0 <= c2:
             return (1 << 0) | (1 << 5)
         if c1 <= c2:
@@ -107,7 +126,7 @@ def dual_side_pairs(s: wp.vec4i, f: wp.array(dtype=wp.float32), match: int) -> i
     for x in range(4):
         for y in range(x + 1, 4):
             if s[x] >= 0 and s[y] >= 0:
-                d = wp.abs(f[s[x]] - f[s[y]])
+                d = dual_pair_cost(f, nrm, s[x], s[y], bend3)
                 if d < best_d:
                     best_d = d
                     best = bit
@@ -128,7 +147,8 @@ def dual_popcount6(mask: int) -> int:
 @wp.kernel
 def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                            f: wp.array(dtype=wp.float32), match: int, count_degree: int,
+                            f: wp.array(dtype=wp.float32), nrm: wp.array(dtype=wp.vec3), match: int,
+                            bend3: float, bend4: float, count_degree: int,
                             pairs: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
                             stats: wp.array(dtype=wp.int32), degree: wp.array(dtype=wp.int32)):
     """Side t = 3p + d (voxel p and p + e_d): pairs[t] = its connected slot pairs (``dual_side_pairs``),
@@ -136,7 +156,7 @@ def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
     t = wp.tid()
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     m = dual_side_count(sq)
-    mask = dual_side_pairs(sq, f, match)
+    mask = dual_side_pairs(sq, f, nrm, match, bend3, bend4)
     pairs[t] = mask
     counts[t] = 2 * dual_popcount6(mask)
     if m == 1:
@@ -156,9 +176,11 @@ def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
 @wp.kernel
 def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                              resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
-                             f: wp.array(dtype=wp.float32), degree: wp.array(dtype=wp.int32),
+                             f: wp.array(dtype=wp.float32), nrm: wp.array(dtype=wp.vec3), bend: float,
+                             degree: wp.array(dtype=wp.int32),
                              pairs: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
-    """At a non-manifold side, a quad the matching left with no edge anywhere joins its closest-BDF partner."""
+    """At a non-manifold side, a quad the matching left with no edge anywhere joins its cheapest
+    partner (``dual_pair_cost`` with the 3-quad weight)."""
     t = wp.tid()
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     if dual_side_count(sq) <= 2:
@@ -170,7 +192,7 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
             best_d = float(1.0e30)
             for y in range(4):
                 if y != x and sq[y] >= 0:
-                    dd = wp.abs(f[sq[x]] - f[sq[y]])
+                    dd = dual_pair_cost(f, nrm, sq[x], sq[y], bend)
                     if dd < best_d:
                         best_d = dd
                         best = y
@@ -231,7 +253,7 @@ def dual_graph_col_kernel(edge_keys: wp.array(dtype=wp.int64), col: wp.array(dty
 
 
 def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=None, match: bool = False,
-                     rescue: bool = True) -> dict:
+                     rescue: bool = True, normal=None, bend=(0.0, 0.0)) -> dict:
     """Dual graph of the quads in CSR form.
 
     Args:
@@ -241,8 +263,10 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         resolution: R.
         nq: number of quads (nodes).
         f: (nq,) float32 node BDF, needed when ``match`` is set.
-        match: resolve non-manifold sides by BDF continuity (see ``dual_side_pairs``) instead of
+        match: resolve non-manifold sides by sheet continuity (see ``dual_side_pairs``) instead of
             connecting every pair.
+        normal: (nq,) vec3 quad area normals (``build_quads``); None ignores ``bend``.
+        bend: (w3, w4) weights of the bend term at sides of 3 and 4 quads (0, 0: BDF alone).
         rescue: with ``match``, reconnect the quads the matching left with no edge
             (``dual_graph_rescue_kernel``).
 
@@ -261,16 +285,20 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         if match:
             raise ValueError("match=True needs the node BDF values f")
         f = wp.zeros(1, dtype=wp.float32, device=dev)
+    w3, w4 = (float(x) for x in bend) if normal is not None else (0.0, 0.0)
+    if normal is None:
+        normal = wp.zeros(1, dtype=wp.vec3, device=dev)
     pairs = wp.zeros(max(m, 1), dtype=wp.int32, device=dev)
     if m and nq:
         rescue = bool(rescue and mode == 1)
         degree = wp.zeros(nq if rescue else 1, dtype=wp.int32, device=dev)
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, mode, int(rescue), pairs,
+        wp.launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, mode, w3, w4,
+                                               int(rescue), pairs,
                                                counts, stats, degree], device=dev)
         if rescue:
-            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, degree, pairs,
+            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree, pairs,
                                                     counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])

@@ -119,6 +119,9 @@ def test_bad_input_types_and_values():
         decode(g, placement="magic")
     with pytest.raises(ValueError, match="nonmanifold"):
         decode(g, nonmanifold="maybe")
+    for bad_bend in ("yes", (0.1,), (0.1, -1.0), (0.1, math.inf), (True, 0.1), 0.5):
+        with pytest.raises(ValueError, match="nonmanifold_bend"):
+            decode(g, nonmanifold_bend=bad_bend)
     for bad_fill in (2, 9, "yes", 4.0):
         with pytest.raises(ValueError, match="fill_holes"):
             decode(g, fill_holes=bad_fill)

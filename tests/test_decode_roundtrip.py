@@ -36,6 +36,7 @@ SYNTHETIC = {
     "patch_with_hole": (square_patch_with_hole, 32, 0.85, 0.95),
     "open_cube": (open_cube, 32, 1.0, 1.0),
     "nonmanifold_fan": (T.nonmanifold_fan, 32, 0.6, 0.6),
+    "crossing_sheets": (T.crossing_sheets, 64, 1.0, 1.0),
 }
 
 
@@ -79,6 +80,17 @@ def test_synthetic_roundtrip(name, device):
     lo, hi = v.min(0) - 2 * h, v.max(0) + 2 * h
     pv = m.vertices.cpu().numpy()
     assert ((pv >= lo) & (pv <= hi)).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_crossing_sheets_need_the_bend_term(device):
+    # the synthetic round trip above recovers every face of two crossing sheets; with the BDF
+    # jump alone the matching joins the sheets at some crossing sides and faces are lost
+    v, f = T.crossing_sheets()
+    _, m0, s0, _ = roundtrip(v, f, 64, device, nonmanifold_bend=(0.0, 0.0))
+    _, m1, s1, _ = roundtrip(v, f, 64, device)
+    assert m0.report["nonmanifold_sides"] == m1.report["nonmanifold_sides"] > 20
+    assert s0["recall"] < s1["recall"] == 1.0
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -136,11 +148,13 @@ def test_bundled_roundtrip(name, device):
 def test_basin_owners_recover_more_faces_than_the_seed_flood(device):
     """owners="basins" against the paper's flood from the seed nodes (owners="seeds").
 
-    Measured (CPU, 256^3): fox recall 0.794 -> 0.822, flag 0.895 -> 0.956; precision also up.
-    (At 128^3 block_coin and spaceship_bob lose 0.01-0.03: the basin of a vertex whose faces are
-    a voxel or two across is only a few nodes.)
+    Measured (CPU, 256^3): fox recall 0.864 -> 0.888; flag, with the BDF-only non-manifold
+    matching, 0.895 -> 0.956; precision also up. (With the default bend term the flag's seed flood
+    gets 0.965 against 0.974, so the flag is checked with bend 0. At 128^3 block_coin and
+    spaceship_bob lose 0.01-0.03: the basin of a vertex whose faces are a voxel or two across is
+    only a few nodes.)
     """
-    for name, gain in (("fox", 0.015), ("flag", 0.04)):
+    for name, gain, bend in (("fox", 0.015, "auto"), ("flag", 0.04, (0.0, 0.0))):
         v, f = T.load_bundled(name)
         v = v.astype(np.float64)
         lo, hi = v.min(0), v.max(0)
@@ -149,7 +163,7 @@ def test_basin_owners_recover_more_faces_than_the_seed_flood(device):
         h = float(g.voxel_size.max())
         s = {}
         for owners in ("seeds", "basins"):
-            m = decode(g, owners=owners)
+            m = decode(g, owners=owners, nonmanifold_bend=bend)
             s[owners] = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(),
                                     m.quads.cpu().numpy(), h)
         assert s["basins"]["recall"] >= s["seeds"]["recall"] + gain, (name, s)

@@ -8,7 +8,7 @@ import torch
 import bdf_warp
 from bdf_warp.testing import devices
 from bdf_warp import testing as T
-from bdf_warp._naive_decode import dc_quads_naive, dual_graph_naive, vertex_fscore
+from bdf_warp._naive_decode import dc_quads_naive, dual_graph_matched_naive, dual_graph_naive, vertex_fscore
 from bdf_warp.decoder import DEFAULTS, _run_stages, decode
 from bdf_warp.kernels import sssp as K_sssp
 
@@ -75,11 +75,30 @@ def test_nonmanifold_matching_keeps_a_subgraph(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("bend", [(0.0, 0.0), (0.2, 0.1), (2.0, 0.4)])
+@pytest.mark.parametrize("name,res", [("spaceship_bob", 48), ("flag", 40)])
+def test_nonmanifold_matching_matches_naive(name, res, bend, device):
+    _, _, g = grid_of(name, res, device)
+    st = _run_stages(g, {**DEFAULTS, "nonmanifold_bend": bend})
+    q, nq = st["quads"], st["nq"]
+    ref, gaps = dual_graph_matched_naive(g.coords, q["quad_edge"].numpy()[:nq], q["quad_bdf"].numpy()[:nq],
+                                         q["normal"].numpy()[:nq], bend)
+    assert len(gaps) == st["report"]["nonmanifold_sides"] > 0
+    e = csr_edges(st)[2]
+    got = {tuple(x) for x in e[e[:, 0] < e[:, 1]]}
+    # exact ties go the same way on both (slot order); only a float near-tie may differ
+    near_ties = int(((gaps > 0) & (gaps < 1e-5)).sum())
+    assert len(got ^ {tuple(x) for x in ref}) <= 4 * near_ties
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_matching_rescues_quads_it_would_isolate(device):
     _, _, g = grid_of("spaceship_bob", 128, device)
     a = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
-    b = _run_stages(g, {**DEFAULTS, "rescue_isolated": False})
-    c = _run_stages(g, dict(DEFAULTS))
+    # the BDF-only matching (bend 0) isolates some of this mesh's quads; the default bend none
+    bdf_only = {**DEFAULTS, "nonmanifold_bend": (0.0, 0.0)}
+    b = _run_stages(g, {**bdf_only, "rescue_isolated": False})
+    c = _run_stages(g, bdf_only)
     nq = a["nq"]
     ea, eb, ec = ({tuple(x) for x in csr_edges(st)[2]} for st in (a, b, c))
     deg_b = np.diff(csr_edges(b)[0])
@@ -654,7 +673,7 @@ def test_drop_off_surface_removes_only_faces_across_empty_space(device):
     s_kept = face_scores(v, f, kept.vertices.cpu().numpy(), kept.triangles.cpu().numpy(), kept.quads.cpu().numpy(), h)
     s_full = face_scores(v, f, full.vertices.cpu().numpy(), full.triangles.cpu().numpy(), full.quads.cpu().numpy(), h)
     assert s_kept["recall"] == s_full["recall"]            # no true face was removed
-    assert s_kept["precision"] > s_full["precision"] + 0.03   # measured 0.445 -> 0.492 (CPU)
+    assert s_kept["precision"] > s_full["precision"] + 0.015  # measured 0.555 -> 0.580 (CPU)
     # a clean closed mesh loses nothing
     assert decode(grid_of("fox", 128, device)[2]).report["off_surface_faces"] == 0
     # "auto" leaves noisy fields alone (their vertices sit voxels off, so roughly right faces would go)
