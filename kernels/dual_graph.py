@@ -295,11 +295,10 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
         wp.launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, mode, w3, w4,
-                                               int(rescue), pairs,
-                                               counts, stats, degree], device=dev)
+                                               int(rescue), pairs, counts, stats, degree], device=dev)
         if rescue:
-            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree, pairs,
-                                                    counts], device=dev)
+            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree,
+                                                    pairs, counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
