@@ -386,6 +386,71 @@ def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_di
     return out
 
 
+def repair_orientation_naive(triangles, quads, rounds: int = 8):
+    """Reference of kernels/orient.py: majority-vote orientation repair, plain Python.
+
+    Every edge used by exactly two faces votes agree (walked both ways) or disagree (walked the
+    same way) to both; across a disagreeing edge the face of lower score (disagree - agree; ties:
+    larger id) is blocked; every unblocked face of positive score reverses; until none reverses or
+    ``rounds`` rounds. Returns (triangles, quads, reversed, inconsistent edges left).
+    """
+    tris = [list(map(int, t)) for t in np.asarray(triangles).reshape(-1, 3)]
+    qs = [list(map(int, q)) for q in np.asarray(quads).reshape(-1, 4)]
+    faces = tris + qs
+    uses = {}
+    for fi, face in enumerate(faces):
+        for i in range(len(face)):
+            a, b = face[i], face[(i + 1) % len(face)]
+            uses.setdefault((min(a, b), max(a, b)), []).append((fi, i))
+
+    def vote():
+        agree = np.zeros(len(faces), int)
+        disagree = np.zeros(len(faces), int)
+        bad = 0
+        for lst in uses.values():
+            if len(lst) != 2 or lst[0][0] == lst[1][0]:
+                continue
+            (f1, i1), (f2, i2) = lst
+            if faces[f1][i1] == faces[f2][i2]:
+                disagree[[f1, f2]] += 1
+                bad += 1
+            else:
+                agree[[f1, f2]] += 1
+        return agree, disagree, bad
+
+    def reverse(face):
+        # (a, b, c) -> (a, c, b); (a, b, c, d) -> (a, d, c, b): the first vertex stays put
+        return [face[0]] + face[1:][::-1]
+
+    reversed_count = 0
+    for done in range(rounds + 1):
+        agree, disagree, bad = vote()
+        if bad == 0 or done == rounds:
+            break
+        score = disagree - agree
+        blocked = np.zeros(len(faces), bool)
+        for lst in uses.values():
+            if len(lst) == 2 and lst[0][0] != lst[1][0] and faces[lst[0][0]][lst[0][1]] == faces[lst[1][0]][lst[1][1]]:
+                fa, fb = lst[0][0], lst[1][0]
+                # the lower score (ties: the larger id) waits a round
+                blocked[fb if (score[fa], -fa) > (score[fb], -fb) else fa] = True
+        flip = np.nonzero((score > 0) & ~blocked)[0]
+        if len(flip) == 0:
+            break
+        for fi in flip:
+            faces[fi] = reverse(faces[fi])
+        # the half-edge positions move with the reversal: rebuild them
+        uses = {}
+        for fi, face in enumerate(faces):
+            for i in range(len(face)):
+                a, b = face[i], face[(i + 1) % len(face)]
+                uses.setdefault((min(a, b), max(a, b)), []).append((fi, i))
+        reversed_count += len(flip)
+    nt = len(tris)
+    return (np.array(faces[:nt], np.int64).reshape(-1, 3), np.array(faces[nt:], np.int64).reshape(-1, 4),
+            reversed_count, bad)
+
+
 def weld(vertices, faces):
     """Weld vertices by exact float32 position; drop faces that collapse. Returns (v, f)."""
     v = np.asarray(vertices, np.float32)

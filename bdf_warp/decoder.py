@@ -31,6 +31,7 @@ from .kernels import flips as K_flips
 from .kernels import holes as K_holes
 from .kernels import nms as K_nms
 from .kernels import offsurface as K_offsurface
+from .kernels import orient as K_orient
 from .kernels import sssp as K_sssp
 
 
@@ -99,6 +100,7 @@ DEFAULTS = dict(
     keep_isolated=False,
     fill_holes=True,
     flip_edges=True,
+    repair_orientation=True,
     drop_off_surface="auto",
     owners="basins",
     use_graph=True,
@@ -392,6 +394,14 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   can meet the short way. Measured, 23 meshes at 512: recall 0.725 -> 0.753 on
                   exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse. A flip needs a
                   gain of 2 noise standard deviations (3 gave 0.837 instead of 0.839 later).
+                  Pairs whose orientation disagrees (a sliver's vote went wrong) and pairs folded
+                  over their edge by less than a voxel are candidates too (session 12: recall
+                  0.856 -> 0.859 exact, 0.750 -> 0.752 at noise 0.05, no mesh worse).
+              repair_orientation (bool, True): reverse the faces most of whose neighbours walk
+                  their shared edges the same way (kernels/orient.py; ``report["reoriented_faces"]``,
+                  ``report["inconsistent_edges"]`` left after, ``inconsistent_edges_voted``
+                  before). Face recall does not see orientation; renderers and normals do
+                  (23 meshes at 512, exact: 31.1k such edges -> 6.0k; 1-28 ms on the CPU).
               drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
                   (a sample of the face with no grid voxel within one voxel;
                   ``report["off_surface_faces"]``, kernels/offsurface.py). Where separate parts
@@ -414,6 +424,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
         isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
         switched_fill_diagonals, reopened_holes4, filled_holes_k, flipped_edges,
+        reoriented_faces, inconsistent_edges, inconsistent_edges_voted,
         off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
         see ``protect``)) and ``times`` (s per stage).
 
@@ -453,7 +464,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
     if opt["drop_off_surface"] not in ("auto", True, False):
         raise ValueError(f"drop_off_surface must be 'auto', True or False, got {opt['drop_off_surface']!r}")
-    for name in ("flip_edges", "rescue_isolated"):
+    for name in ("flip_edges", "repair_orientation", "rescue_isolated"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
     fh = opt["fill_holes"]
@@ -525,7 +536,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
                   filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, filled_holes_k=0,
-                  flipped_edges=0, off_surface_faces=0)
+                  flipped_edges=0, reoriented_faces=0, inconsistent_edges=0, inconsistent_edges_voted=0,
+                  off_surface_faces=0)
     times = {}
     report["times"] = times
     out = dict(report=report)
@@ -658,6 +670,12 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                 float(grid.voxel_size.max()), owner_rows=owner_rows)
             _sync(device)
         times["flips"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if opt["repair_orientation"]:
+            report["reoriented_faces"], report["inconsistent_edges"], report["inconsistent_edges_voted"] = \
+                K_orient.repair_orientation(fc["tris"], fc["nt"], fc["quads"], fc["nquads"])
+            _sync(device)
+        times["orient"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         drop = opt["drop_off_surface"]
         if drop is True or (drop == "auto" and not noisy):

@@ -12,9 +12,11 @@ inside it) with a clearly lower sum of squared residuals is the right one.
 One round (all data-parallel, deterministic):
 
 1. undirected edge keys of the output faces, sorted; an interior edge = a run of exactly two
-   triangle half-edges with opposite directions (consistent orientation);
+   triangle half-edges. Where both walk it the same way (a sliver whose orientation vote went
+   wrong), the larger triangle's orientation is the pair's (``flips_ordered``);
 2. per interior edge ``(u, v)`` with opposite vertices ``x, y``: skip when ``x - y`` is already an
-   edge (a flip would duplicate it) or the quad is not convex in its mean plane; otherwise sum
+   edge (a flip would duplicate it) or the quad is not convex in its mean plane (a pair folded
+   over ``u - v`` by less than ``fold_tol`` voxels still counts); otherwise sum
    the squared residuals of both triangulations over the samples owned by ``u, v, x, y`` that lie
    in the quad (inside under both, within ``max_dist`` of the planes). It is a candidate when the
    other diagonal is better by ``gain > rel_margin * ssr + abs_margin`` and by ``z`` standard
@@ -24,7 +26,7 @@ One round (all data-parallel, deterministic):
    the other 4 edges of its two triangles, so flipped quads share no triangle; two winners that
    would create the same new edge keep the smaller index only;
 4. winners rewrite their two triangles in place: ``(u, v, x), (v, u, y)`` -> ``(v, x, y), (x, u, y)``
-   (orientation kept). Every edge keeps its face count, so manifoldness is unchanged.
+   (the reference triangle's orientation). Every edge keeps its face count, so manifoldness is unchanged.
 
 Gains are summed per edge in one thread (no atomics), so the result is bit-identical on a device.
 """
@@ -145,6 +147,33 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
     return wp.vec4(ssr02, ssr13, dd, cnt)
 
 
+@wp.func
+def flips_ordered(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), h1: int, h2: int) -> wp.vec2i:
+    """The two half-edges (3 t + i) of an interior edge u-v, the reference triangle first: the one
+    that walks u -> v while the other walks v -> u (consistent orientation), or, where both walk
+    it the same way (a sliver the orientation vote got wrong), the larger one, whose orientation
+    the flipped pair takes. (-1, -1) when the two triangles do not share the edge."""
+    t1 = h1 / 3
+    i1 = h1 % 3
+    t2 = h2 / 3
+    i2 = h2 % 3
+    u = tris[t1, i1]
+    v = tris[t1, (i1 + 1) % 3]
+    a = tris[t2, i2]
+    b = tris[t2, (i2 + 1) % 3]
+    if a == v and b == u:
+        return wp.vec2i(h1, h2)
+    if a != u or b != v:
+        return wp.vec2i(-1, -1)
+    x = tris[t1, (i1 + 2) % 3]
+    y = tris[t2, (i2 + 2) % 3]
+    area1 = wp.length(wp.cross(pos[v] - pos[u], pos[x] - pos[u]))
+    area2 = wp.length(wp.cross(pos[v] - pos[u], pos[y] - pos[u]))
+    if area2 > area1:
+        return wp.vec2i(h2, h1)
+    return wp.vec2i(h1, h2)
+
+
 @wp.kernel
 def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
                       vals: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64), nu: int,
@@ -152,25 +181,24 @@ def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=
                       crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
                       orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
                       max_dist: float, rel_margin: float, abs_margin: float, z: float, min_samples: int,
-                      gain: wp.array(dtype=wp.float32), stats: wp.array(dtype=wp.int32)):
+                      fold_tol: float, gain: wp.array(dtype=wp.float32), stats: wp.array(dtype=wp.int32)):
     r = wp.tid()
     gain[r] = -1.0
     s0 = run_start[r]
     if run_start[r + 1] - s0 != 2:
         return
-    h1 = vals[s0]
-    h2 = vals[s0 + 1]
-    if h1 >= 3 * nt or h2 >= 3 * nt:
+    if vals[s0] >= 3 * nt or vals[s0 + 1] >= 3 * nt:
         return
-    t1 = h1 / 3
-    i1 = h1 % 3
-    t2 = h2 / 3
-    i2 = h2 % 3
+    hh = flips_ordered(tris, pos, vals[s0], vals[s0 + 1])
+    if hh[0] < 0:
+        return
+    t1 = hh[0] / 3
+    i1 = hh[0] % 3
+    t2 = hh[1] / 3
+    i2 = hh[1] % 3
     u = tris[t1, i1]
     v = tris[t1, (i1 + 1) % 3]
     x = tris[t1, (i1 + 2) % 3]
-    if tris[t2, i2] != v or tris[t2, (i2 + 1) % 3] != u:
-        return      # inconsistent orientation (both triangles walk u -> v)
     y = tris[t2, (i2 + 2) % 3]
     if x == y:
         return
@@ -181,11 +209,19 @@ def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=
     px = pos[x]
     py = pos[y]
     n = wp.cross(pv - pu, px - pu) + wp.cross(pu - pv, py - pv)
-    # convex in the mean plane: u, v on opposite sides of x-y and x, y on opposite sides of u-v
+    # convex in the mean plane: u, v on opposite sides of x-y (the new pair does not fold), and x, y
+    # on opposite sides of u-v unless one of them lies within fold_tol of the line u-v: a sliver
+    # laid over its neighbour by the vertices' placement error (the pole fans of c3d_teapot). A
+    # genuine sharp ridge folds too, but with its apex far from the edge.
     if flips_side(px, py, pu, n) * flips_side(px, py, pv, n) >= 0.0:
         return
     if flips_side(pu, pv, px, n) * flips_side(pu, pv, py, n) >= 0.0:
-        return
+        e = pv - pu
+        el = wp.length(e)
+        dx = wp.length(wp.cross(e, px - pu))
+        dy = wp.length(wp.cross(e, py - pu))
+        if wp.min(dx, dy) >= fold_tol * el:
+            return
     wp.atomic_add(stats, 0, 1)
     # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u;
     # alternative: (v, x, y), (x, u, y), the same quad split along x-y
@@ -251,7 +287,8 @@ def flips_select_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtyp
 @wp.kernel
 def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.array(dtype=wp.int32),
                        run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
-                       tris: wp.array2d(dtype=wp.int32), flipped: wp.array(dtype=wp.int32)):
+                       tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3),
+                       flipped: wp.array(dtype=wp.int32)):
     i = wp.tid()
     k = sorted_new[i]
     if k == NO_KEY:
@@ -261,12 +298,11 @@ def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.arr
             return      # the same new edge from two quads: the first (smaller index) only
     r = sorted_edge[i]
     s0 = run_start[r]
-    h1 = vals[s0]
-    h2 = vals[s0 + 1]
-    t1 = h1 / 3
-    i1 = h1 % 3
-    t2 = h2 / 3
-    i2 = h2 % 3
+    hh = flips_ordered(tris, pos, vals[s0], vals[s0 + 1])
+    t1 = hh[0] / 3
+    i1 = hh[0] % 3
+    t2 = hh[1] / 3
+    i2 = hh[1] % 3
     u = tris[t1, i1]
     v = tris[t1, (i1 + 1) % 3]
     x = tris[t1, (i1 + 2) % 3]
@@ -377,7 +413,7 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
 
 def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,
                rounds: int = 2, max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3,
-               z: float = 2.0, min_samples: int = 3, owner_rows=None) -> tuple:
+               z: float = 2.0, min_samples: int = 3, fold_tol: float = 1.0, owner_rows=None) -> tuple:
     """Flip interior edges whose quad's samples prefer the other diagonal (see the module docstring).
 
     Args:
@@ -388,6 +424,10 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         z: significance of the gain in noise standard deviations. 2 rather than 3 (session 7,
             23 meshes at 512): recall 0.837 -> 0.839 on exact fields, 0.565 -> 0.566 at noise 0.05,
             precision up as well; rel_margin 0.1, more rounds or max_dist 3 gained nothing.
+        fold_tol: a pair folded over its edge (x, y on one side of u-v) is still a candidate when x or
+            y lies within this many voxels of the line u-v (session 12, 6 game/scan meshes at 512,
+            recall: 0 / 0.5 / 1 / 2 / unlimited -> 0.7730 / 0.7761 / 0.7772 / 0.7774 / 0.7778, but
+            unlimited flipped c3d_suzanne's sharp ridges: 0.966 -> 0.941; 1 keeps it).
 
     Returns:
         (tris, number of flips, number of convex interior quads examined in the first round).
@@ -410,7 +450,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         wp.launch(flips_gain_kernel, nu,
                   [keys, run_start, vals, unique, nu, tris, nt, pos, crossing, f, orow, onode,
                    float(max_dist * voxel), float(rel_margin), float(abs_margin), float(z), int(min_samples),
-                   gain, stats], device=dev)
+                   float(fold_tol * voxel), gain, stats], device=dev)
         st = stats.numpy()
         if rnd == 0:
             examined = int(st[0])
@@ -420,7 +460,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         order = wp.empty(2 * nu, dtype=wp.int32, device=dev)
         wp.launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
         sort_pairs(new_keys, order, nu, key_bits=63)
-        wp.launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, flipped], device=dev)
+        wp.launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, pos, flipped], device=dev)
     return tris, int(flipped.numpy()[0]), examined
 
 

@@ -303,8 +303,9 @@ def test_regress_moves_noisy_seeds_far_along_gentle_faces(lo, hi, seed, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_faces_are_cycles_of_recovered_edges(device):
     _, _, g = grid_of("fox", 96, device)
-    # flips add diagonals by design; the 5-8 edge holes (tested alone) would add chords after the pairs
-    st = _run_stages(g, dict(DEFAULTS, flip_edges=False, fill_holes=4))
+    # flips add diagonals by design; the 5-8 edge holes (tested alone) would add chords after the
+    # pairs; the orientation repair (tested alone) would reorder the pairs' rows
+    st = _run_stages(g, dict(DEFAULTS, flip_edges=False, fill_holes=4, repair_orientation=False))
     e = st["edges"]
     keys = set(e["keys"].numpy()[:e["ne"]].tolist())
     fc = st["faces"]
@@ -622,6 +623,81 @@ def test_flip_edges_restores_the_diagonal_the_samples_prefer(device):
     got, nflip = run(with_dup)
     verts = verts_saved
     assert nflip == 0
+    # a sliver whose orientation vote went wrong walks the shared edge the same way as its
+    # neighbour: still flipped, and the pair takes the larger triangle's orientation
+    got, nflip = run(np.array([[1, 3, 0], [1, 3, 2]], np.int32))
+    assert nflip == 1 and edges(got) == edges(true_tris)
+    assert all(z > 0 for z in normals_z(got))
+    # a dart (vertex 2 just on vertex 0's side of the wrong diagonal 1-3): the wrong pair is folded,
+    # the right one is not; the samples decide as elsewhere
+    verts = np.array([[0, 0, 0], [4, -0.6, 0], [3.9, 0, 0], [4, 0.6, 0]], np.float32)
+    p, fv, own = _quad_samples(verts, true_tris)
+    got, nflip = run(wrong_tris)
+    assert nflip == 1 and edges(got) == edges(true_tris)
+    assert all(z > 0 for z in normals_z(got))
+
+
+def _reverse_some(tris, rng, share):
+    out = tris.copy()
+    pick = rng.random(len(out)) < share
+    out[pick] = out[pick][:, [0, 2, 1]]
+    return out, pick
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("share,seed", [(0.05, 0), (0.2, 1), (0.45, 2)])
+def test_repair_orientation_matches_naive(device, share, seed):
+    """The majority-vote repair gives the numpy reference's faces exactly; on a closed sphere with
+    a few isolated faces reversed it restores the outward orientation everywhere."""
+    import trimesh
+    import warp as wp
+    from bdf_warp._naive_decode import repair_orientation_naive
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import orient as K_orient
+    init_warp()
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    tris0 = np.asarray(sphere.faces, np.int32)
+    rng = np.random.default_rng(seed)
+    tris, pick = _reverse_some(tris0, rng, share)
+    quads = np.zeros((0, 4), np.int32)
+    want_t, want_q, want_rev, want_bad = repair_orientation_naive(tris, quads)
+    with on_device(device):
+        t = wp.array(tris, dtype=wp.int32, device=device)
+        q = wp.empty((1, 4), dtype=wp.int32, device=device)
+        rev, bad, before = K_orient.repair_orientation(t, len(tris), q, 0)
+        got = t.numpy()
+    np.testing.assert_array_equal(got, want_t)
+    assert (rev, bad) == (want_rev, want_bad)
+    # before the repair, an edge is inconsistent exactly when one of its two faces was reversed
+    adj = trimesh.Trimesh(sphere.vertices, tris0, process=False).face_adjacency
+    assert before == int((pick[adj[:, 0]] != pick[adj[:, 1]]).sum())
+    if share <= 0.05:
+        assert bad == 0
+        assert trimesh.Trimesh(sphere.vertices, got, process=False).is_winding_consistent
+        np.testing.assert_array_equal(np.sort(got, 1), np.sort(tris0, 1))
+        assert trimesh.Trimesh(sphere.vertices, got, process=False).volume > 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_repair_orientation_reverses_quads(device):
+    """A quad walked against its two triangle neighbours is reversed (a, b, c, d) -> (a, d, c, b)."""
+    import warp as wp
+    from bdf_warp._naive_decode import repair_orientation_naive
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import orient as K_orient
+    init_warp()
+    # square 0-1-2-3 (a quad) between triangles (1, 0, 4) below and (3, 2, 5) above, all facing +z
+    tris = np.array([[1, 0, 4], [3, 2, 5]], np.int32)
+    quads = np.array([[0, 3, 2, 1]], np.int32)       # walked clockwise: against both neighbours
+    with on_device(device):
+        t = wp.array(tris, dtype=wp.int32, device=device)
+        q = wp.array(quads, dtype=wp.int32, device=device)
+        rev, bad, before = K_orient.repair_orientation(t, 2, q, 1)
+        got_q = q.numpy()
+    assert (rev, bad, before) == (1, 0, 2)
+    np.testing.assert_array_equal(got_q, [[0, 1, 2, 3]])
+    want_t, want_q, _, _ = repair_orientation_naive(tris, quads)
+    np.testing.assert_array_equal(got_q, want_q)
 
 
 def _decoded_faces(st):
