@@ -56,26 +56,37 @@ def orient_half_edge(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2
     return wp.vec3i(fi, a, b)
 
 
+@wp.func
+def orient_edge_pair(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                     tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                     parity: wp.array(dtype=wp.int32), r: int) -> wp.vec3i:
+    """Edge run r: (face a, face b, 1 when both walk the edge the same way, else 0); the last
+    entry is -1 when the edge does not have exactly two different faces."""
+    s0 = run_start[r]
+    if run_start[r + 1] - s0 != 2:
+        return wp.vec3i(-1, -1, -1)
+    a = orient_half_edge(tris, nt, quads, parity, vals[s0])
+    b = orient_half_edge(tris, nt, quads, parity, vals[s0 + 1])
+    if a[0] == b[0]:
+        return wp.vec3i(-1, -1, -1)
+    if a[1] == b[1]:
+        return wp.vec3i(a[0], b[0], 1)
+    return wp.vec3i(a[0], b[0], 0)
+
+
 @wp.kernel
 def orient_vote_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
                        tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
                        parity: wp.array(dtype=wp.int32), agree: wp.array(dtype=wp.int32),
                        disagree: wp.array(dtype=wp.int32), inconsistent: wp.array(dtype=wp.int32)):
-    r = wp.tid()
-    s0 = run_start[r]
-    if run_start[r + 1] - s0 != 2:
-        return
-    a = orient_half_edge(tris, nt, quads, parity, vals[s0])
-    b = orient_half_edge(tris, nt, quads, parity, vals[s0 + 1])
-    if a[0] == b[0]:
-        return
-    if a[1] == b[1]:
-        wp.atomic_add(disagree, a[0], 1)
-        wp.atomic_add(disagree, b[0], 1)
+    e = orient_edge_pair(run_start, vals, tris, nt, quads, parity, wp.tid())
+    if e[2] == 1:
+        wp.atomic_add(disagree, e[0], 1)
+        wp.atomic_add(disagree, e[1], 1)
         wp.atomic_add(inconsistent, 0, 1)
-    else:
-        wp.atomic_add(agree, a[0], 1)
-        wp.atomic_add(agree, b[0], 1)
+    elif e[2] == 0:
+        wp.atomic_add(agree, e[0], 1)
+        wp.atomic_add(agree, e[1], 1)
 
 
 @wp.kernel
@@ -84,16 +95,11 @@ def orient_block_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtyp
                         parity: wp.array(dtype=wp.int32), agree: wp.array(dtype=wp.int32),
                         disagree: wp.array(dtype=wp.int32), blocked: wp.array(dtype=wp.int32)):
     """Across a disagreeing edge, block the face with the lower score (ties: the larger id)."""
-    r = wp.tid()
-    s0 = run_start[r]
-    if run_start[r + 1] - s0 != 2:
+    e = orient_edge_pair(run_start, vals, tris, nt, quads, parity, wp.tid())
+    if e[2] != 1:
         return
-    a = orient_half_edge(tris, nt, quads, parity, vals[s0])
-    b = orient_half_edge(tris, nt, quads, parity, vals[s0 + 1])
-    if a[0] == b[0] or a[1] != b[1]:
-        return
-    fa = a[0]
-    fb = b[0]
+    fa = e[0]
+    fb = e[1]
     sa = disagree[fa] - agree[fa]
     sb = disagree[fb] - agree[fb]
     if sa > sb or (sa == sb and fa < fb):
