@@ -170,7 +170,8 @@ def evaluate_group(path, resolution: int, noises=(0.0,), device=None, baseline: 
                 else:
                     dm = metrics.compare(v, f, dv, df, None, voxel_size=voxel, n_points=n_points)
                     base[key] = {f"dec_{k}": dm[k] for k in ("cd", "hd", "nc", "faces_out", "boundary_edges",
-                                                             "nonmanifold_edges", "components", "face_recall")}
+                                                             "nonmanifold_edges", "components", "inconsistent_edges",
+                                                             "face_recall")}
             row.update(base[key])
         row["why"] = why
         row["lost_vertices"] = grid.report.get("lost_vertices", 0)

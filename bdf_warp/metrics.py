@@ -157,14 +157,21 @@ def component_labels(n_vertices: int, triangles: np.ndarray) -> np.ndarray:
 
 
 def topology_metrics(vertices: np.ndarray, triangles: np.ndarray) -> dict:
-    """Counts of boundary edges, non-manifold edges and connected components."""
+    """Counts of boundary edges, non-manifold edges, connected components, and inconsistent edges:
+    edges of exactly two triangles that both walk them the same way (a face oriented against its
+    neighbour)."""
     if len(triangles) == 0:
-        return {"boundary_edges": 0, "nonmanifold_edges": 0, "components": 0}
-    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
+        return {"boundary_edges": 0, "nonmanifold_edges": 0, "components": 0, "inconsistent_edges": 0}
+    d = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    e = np.sort(d, axis=1)
+    _, inv, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    forward = np.bincount(inv, weights=(d[:, 0] < d[:, 1]), minlength=len(counts))
+    inconsistent = (counts == 2) & (forward != 1)
     labels = component_labels(len(vertices), triangles)
     return {"boundary_edges": int((counts == 1).sum()), "nonmanifold_edges": int((counts > 2).sum()),
-            "components": int(len(np.unique(labels[np.unique(triangles)])))}
+            "components": int(len(np.unique(labels[np.unique(triangles)]))),
+            "inconsistent_edges": int(inconsistent.sum())}
 
 
 def compare(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads=None, voxel_size: float | None = None,
@@ -177,7 +184,8 @@ def compare(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads=None
         voxel_size: the grid's voxel length in world units (for F-scores and face snapping).
     Returns:
         dict with cd, hd, nc, f@0.5v ... f@3v, face_recall, face_precision, faces_out, faces_ref,
-        vertices_out, vertices_ref, quad_share, boundary_edges, nonmanifold_edges, components.
+        vertices_out, vertices_ref, quad_share, boundary_edges, nonmanifold_edges, components,
+        inconsistent_edges.
     """
     rv, rf = weld(ref_vertices, ref_faces)
     ov, ot = weld(out_vertices, _np(out_triangles, np.int64).reshape(-1, 3))

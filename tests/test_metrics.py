@@ -66,6 +66,11 @@ def test_topology_counts():
     assert top["boundary_edges"] == 8 and top["nonmanifold_edges"] == 0 and top["components"] == 1
     v2, f2 = tetrahedron()
     assert metrics.topology_metrics(v2, f2)["boundary_edges"] == 0
+    assert top["inconsistent_edges"] == 0 and metrics.topology_metrics(v2, f2)["inconsistent_edges"] == 0
+    # reversing one face of the closed tetrahedron makes its 3 edges inconsistent
+    f3 = f2.copy()
+    f3[0] = f3[0, [0, 2, 1]]
+    assert metrics.topology_metrics(v2, f3)["inconsistent_edges"] == 3
 
 
 def test_weld_merges_seams():
