@@ -2,9 +2,9 @@
 
 Why: kernels/faces.py orients each face by the DC normals voting at its junction. A sliver, or a
 face whose junction lies across a fold, can get the wrong sign, and then both faces of an edge
-walk it in the same direction: c3d_teapot at 512 had 450 such edges among 9.5k, mostly where a
-pole fan's thin triangles meet the next ring. A renderer then shades those faces from behind and
-a user's normals flip.
+walk it in the same direction: c3d_teapot at 512 had 402 such edges among 9.5k (61 after the
+repair), mostly where a pole fan's thin triangles meet the next ring. A renderer then shades
+those faces from behind and a user's normals flip.
 
 Each round is data-parallel and deterministic (integer votes):
 
