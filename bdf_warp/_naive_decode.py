@@ -386,7 +386,7 @@ def holes_k_naive(triangles, quads, positions, crossing, f, owner, voxel, max_di
     return out
 
 
-def repair_orientation_naive(triangles, quads, rounds: int = 8):
+def repair_orientation_naive(triangles, quads, rounds: int = 8, unify: bool = True):
     """Reference of kernels/orient.py: majority-vote orientation repair, plain Python.
 
     Every edge used by exactly two faces votes agree (walked both ways) or disagree (walked the
@@ -418,6 +418,16 @@ def repair_orientation_naive(triangles, quads, rounds: int = 8):
                 agree[[f1, f2]] += 1
         return agree, disagree, bad
 
+    def nbrs_after(fs):
+        """(walked the same way?, ...) for every two-face edge of fs."""
+        u = {}
+        for fi, face in enumerate(fs):
+            for i in range(len(face)):
+                a, b = face[i], face[(i + 1) % len(face)]
+                u.setdefault((min(a, b), max(a, b)), []).append((fi, i))
+        return [(fs[l[0][0]][l[0][1]] == fs[l[1][0]][l[1][1]], 0) for l in u.values()
+                if len(l) == 2 and l[0][0] != l[1][0]]
+
     def reverse(face):
         # (a, b, c) -> (a, c, b); (a, b, c, d) -> (a, d, c, b): the first vertex stays put
         return [face[0]] + face[1:][::-1]
@@ -446,6 +456,42 @@ def repair_orientation_naive(triangles, quads, rounds: int = 8):
                 a, b = face[i], face[(i + 1) % len(face)]
                 uses.setdefault((min(a, b), max(a, b)), []).append((fi, i))
         reversed_count += len(flip)
+    if unify and bad:
+        # each patch (faces joined by two-face edges) one way: parities by BFS from its smallest
+        # face, its minority side reversed (ties: the side opposite the root); a patch whose
+        # inconsistent edges would not fall (an odd cycle) is left alone. On such a patch the
+        # kernel's parities depend on its hook order, so only orientable patches are compared.
+        nbrs = {fi: [] for fi in range(len(faces))}
+        for lst in uses.values():
+            if len(lst) == 2 and lst[0][0] != lst[1][0]:
+                (f1, i1), (f2, i2) = lst
+                same = int(faces[f1][i1] == faces[f2][i2])
+                nbrs[f1].append((f2, same))
+                nbrs[f2].append((f1, same))
+        seen = {}
+        for root in range(len(faces)):
+            if root in seen:
+                continue
+            seen[root] = 0
+            patch, queue = [root], [root]
+            while queue:
+                g = queue.pop()
+                for h, same in nbrs[g]:
+                    if h not in seen:
+                        seen[h] = seen[g] ^ same
+                        patch.append(h)
+                        queue.append(h)
+            opposite = sum(seen[g] for g in patch)
+            side = 1 if 2 * opposite <= len(patch) else 0
+            bad_before = sum(1 for g in patch for h, same in nbrs[g] if same and g < h)
+            bad_after = sum(1 for g in patch for h, same in nbrs[g] if (same ^ (seen[g] == side) ^ (seen[h] == side))
+                            and g < h)
+            if bad_after < bad_before:
+                for g in patch:
+                    if seen[g] == side:
+                        faces[g] = reverse(faces[g])
+                        reversed_count += 1
+        bad = sum(1 for a, b in nbrs_after(faces) if a)
     nt = len(tris)
     return (np.array(faces[:nt], np.int64).reshape(-1, 3), np.array(faces[nt:], np.int64).reshape(-1, 4),
             reversed_count, bad)

@@ -398,10 +398,12 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   over their edge by less than a voxel are candidates too (session 12: recall
                   0.856 -> 0.859 exact, 0.750 -> 0.752 at noise 0.05, no mesh worse).
               repair_orientation (bool, True): reverse the faces most of whose neighbours walk
-                  their shared edges the same way (kernels/orient.py; ``report["reoriented_faces"]``,
+                  their shared edges the same way, then orient each patch of faces joined by
+                  two-face edges one way (kernels/orient.py; ``report["reoriented_faces"]``,
                   ``report["inconsistent_edges"]`` left after, ``inconsistent_edges_voted``
                   before). Face recall does not see orientation; renderers and normals do
-                  (23 meshes at 512, exact: 31.1k such edges -> 6.0k; 1-28 ms on the CPU).
+                  (23 meshes at 512, exact: 31.1k such edges -> 344, 19 meshes fully consistent;
+                  1-398 ms on the CPU).
               drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
                   (a sample of the face with no grid voxel within one voxel;
                   ``report["off_surface_faces"]``, kernels/offsurface.py). Where separate parts

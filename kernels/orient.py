@@ -1,9 +1,10 @@
-"""Orientation repair: reverse the output faces whose neighbours mostly walk their shared edges the same way.
+"""Orientation repair: reverse the output faces that walk their shared edges the same way as their neighbours.
 
 Why: kernels/faces.py orients each face by the DC normals voting at its junction. A sliver, or a
 face whose junction lies across a fold, can get the wrong sign, and then both faces of an edge
 walk it in the same direction: c3d_teapot at 512 had 402 such edges among 9.5k (61 after the
-repair), mostly where a pole fan's thin triangles meet the next ring. A renderer then shades
+majority rounds below, 0 after ``unify_patches``), mostly where a pole fan's thin triangles meet
+the next ring. A renderer then shades
 those faces from behind and a user's normals flip.
 
 Each round is data-parallel and deterministic (integer votes):
@@ -20,8 +21,16 @@ Reversing a face of score s removes s inconsistent edges and the reversed faces 
 disagreeing edge, so the count falls every round and the loop ends. The edge runs are sorted
 once: the rounds only toggle a parity per face (the half-edge ids keep pointing at the original
 rows), and the faces are rewritten at the end. Rounds stop when no face reverses, at most
-``rounds`` times. Where the disagreeing faces form a patch larger than its
-border (a whole part the vote got wrong) nothing changes: a majority rule only mends small islands.
+``rounds`` times.
+
+A majority rule only mends small islands: where a whole region's vote went wrong (the thin
+triangles of c3d_beetle-alt, 1498 inconsistent edges left), its border faces agree with most of
+their neighbours. So ``unify_patches`` then orients each patch of faces joined by two-face edges
+one way, keeping the side that holds more faces. 23 meshes at 512, share of the output's area
+facing like the reference (nearest reference sample's normal): mean 0.903 -> 0.921, up on 12
+(beetle-alt 0.658 -> 0.995, camelhead 0.932 -> 0.999, Challenger 0.650 -> 0.758), down on 3
+where crossing or two-sided parts join into one patch (teapot 0.976 -> 0.937, House1 0.599 ->
+0.530, kenney_plat_flag 0.630 -> 0.464).
 """
 from __future__ import annotations
 
@@ -29,6 +38,8 @@ import warp as wp
 
 from .flips import flips_half_edges_kernel
 from .sparse_hash import sort_pairs, unique_sorted
+
+NO_OFFER = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 
 
 @wp.func
@@ -136,13 +147,163 @@ def orient_rewrite_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.a
         quads[q, 3] = b
 
 
-def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8) -> tuple:
-    """Reverse the faces most of whose two-face edges disagree with them (module docstring).
+@wp.kernel
+def orient_iota_kernel(label: wp.array(dtype=wp.int32)):
+    f = wp.tid()
+    label[f] = f
+
+
+@wp.kernel
+def orient_hook_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                       tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                       parity: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.int32),
+                       rel: wp.array(dtype=wp.int32), best: wp.array(dtype=wp.int64)):
+    """Across a two-face edge, offer each face the other's root with the parity the edge implies
+    (the same orientation as the neighbour when they agree, the opposite when they disagree); only a
+    smaller root is offered, so a face's parity changes only with its root and the labels fall."""
+    e = orient_edge_pair(run_start, vals, tris, nt, quads, parity, wp.tid())
+    if e[2] < 0:
+        return
+    fa = e[0]
+    fb = e[1]
+    la = label[fa]
+    lb = label[fb]
+    if la < lb:
+        wp.atomic_min(best, fb, (wp.int64(la) << wp.int64(1)) | wp.int64(rel[fa] ^ e[2]))
+    elif lb < la:
+        wp.atomic_min(best, fa, (wp.int64(lb) << wp.int64(1)) | wp.int64(rel[fb] ^ e[2]))
+
+
+@wp.kernel
+def orient_adopt_kernel(best: wp.array(dtype=wp.int64), label: wp.array(dtype=wp.int32),
+                        rel: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp.int32)):
+    f = wp.tid()
+    k = best[f]
+    if k == NO_OFFER:
+        return
+    nl = wp.int32(k >> wp.int64(1))
+    if nl < label[f]:
+        label[f] = nl
+        rel[f] = wp.int32(k & wp.int64(1))
+        changed[0] = 1
+
+
+@wp.kernel
+def orient_jump_kernel(label: wp.array(dtype=wp.int32), rel: wp.array(dtype=wp.int32),
+                       label_out: wp.array(dtype=wp.int32), rel_out: wp.array(dtype=wp.int32)):
+    """Pointer jumping: root of the root, parities composed."""
+    f = wp.tid()
+    r = label[f]
+    label_out[f] = label[r]
+    rel_out[f] = rel[f] ^ rel[r]
+
+
+@wp.kernel
+def orient_count_kernel(label: wp.array(dtype=wp.int32), rel: wp.array(dtype=wp.int32),
+                        opposite: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.int32)):
+    f = wp.tid()
+    wp.atomic_add(size, label[f], 1)
+    wp.atomic_add(opposite, label[f], rel[f])
+
+
+@wp.kernel
+def orient_patch_edges_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                              tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                              parity: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.int32),
+                              bad: wp.array(dtype=wp.int32)):
+    """bad[root] += the patch's edges that both faces walk the same way."""
+    e = orient_edge_pair(run_start, vals, tris, nt, quads, parity, wp.tid())
+    if e[2] == 1:
+        wp.atomic_add(bad, label[e[0]], 1)
+
+
+@wp.kernel
+def orient_unify_kernel(label: wp.array(dtype=wp.int32), rel: wp.array(dtype=wp.int32),
+                        opposite: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.int32),
+                        parity: wp.array(dtype=wp.int32), flipped: wp.array(dtype=wp.int32)):
+    """Turn the patch's minority (faces opposite to the root, or the root's side if those are more)."""
+    f = wp.tid()
+    r = label[f]
+    flip_opposite = 2 * opposite[r] <= size[r]
+    if (rel[f] == 1 and flip_opposite) or (rel[f] == 0 and not flip_opposite):
+        parity[f] = 1 - parity[f]
+        flipped[f] = 1
+
+
+@wp.kernel
+def orient_undo_kernel(label: wp.array(dtype=wp.int32), bad_before: wp.array(dtype=wp.int32),
+                       bad_after: wp.array(dtype=wp.int32), flipped: wp.array(dtype=wp.int32),
+                       parity: wp.array(dtype=wp.int32), undone: wp.array(dtype=wp.int32)):
+    """A patch whose edges came out worse (odd cycles: self-intersections, non-orientable
+    joins) keeps its majority-rule orientation."""
+    f = wp.tid()
+    r = label[f]
+    if flipped[f] == 1 and bad_after[r] >= bad_before[r]:
+        parity[f] = 1 - parity[f]
+        wp.atomic_add(undone, 0, 1)
+
+
+def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: int,
+                  max_rounds: int = 256) -> int:
+    """Orient each patch (faces joined by two-face edges) one way, toggling ``parity`` in place.
+
+    Roots by min-label hooking with pointer jumping (a patch's root is its smallest face id), each
+    face's parity relative to its root composed along the way; then the patch's minority side is
+    reversed (ties: the side opposite the root). Where a patch holds an odd cycle (crossing parts
+    joined by the DC surface, a non-orientable join) no orientation fits all its edges, and the
+    parities depend on the order of the hooks; such a patch keeps the majority rule's result
+    unless its inconsistent edges fall. Returns the number of faces reversed."""
+    dev = parity.device
+    label = wp.empty(nf, dtype=wp.int32, device=dev)
+    wp.launch(orient_iota_kernel, nf, [label], device=dev)
+    rel = wp.zeros(nf, dtype=wp.int32, device=dev)
+    label2 = wp.empty_like(label)
+    rel2 = wp.empty_like(rel)
+    best = wp.empty(nf, dtype=wp.int64, device=dev)
+    changed = wp.zeros(1, dtype=wp.int32, device=dev)
+    edge_args = [run_start, vals, tris, nt, quads, parity, label]
+    for _ in range(max_rounds):
+        best.fill_(wp.int64(0x7FFFFFFFFFFFFFFF))
+        changed.zero_()
+        wp.launch(orient_hook_kernel, nu, edge_args + [rel, best], device=dev)
+        wp.launch(orient_adopt_kernel, nf, [best, label, rel, changed], device=dev)
+        for _ in range(2):
+            wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2], device=dev)
+            label, label2 = label2, label
+            rel, rel2 = rel2, rel
+        edge_args[-1] = label
+        if int(changed.numpy()[0]) == 0:
+            break
+    for _ in range(32):     # finish the jumps: every face points at its root
+        wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2], device=dev)
+        label, label2 = label2, label
+        rel, rel2 = rel2, rel
+    edge_args[-1] = label
+    opposite = wp.zeros(nf, dtype=wp.int32, device=dev)
+    size = wp.zeros(nf, dtype=wp.int32, device=dev)
+    wp.launch(orient_count_kernel, nf, [label, rel, opposite, size], device=dev)
+    bad_before = wp.zeros(nf, dtype=wp.int32, device=dev)
+    wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_before], device=dev)
+    flipped = wp.zeros(nf, dtype=wp.int32, device=dev)
+    wp.launch(orient_unify_kernel, nf, [label, rel, opposite, size, parity, flipped], device=dev)
+    bad_after = wp.zeros(nf, dtype=wp.int32, device=dev)
+    wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_after], device=dev)
+    undone = wp.zeros(1, dtype=wp.int32, device=dev)
+    wp.launch(orient_undo_kernel, nf, [label, bad_before, bad_after, flipped, parity, undone], device=dev)
+    total = int(flipped.numpy().sum())
+    return total - int(undone.numpy()[0])
+
+
+def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify: bool = True) -> tuple:
+    """Reverse the faces most of whose two-face edges disagree with them, then orient each patch
+    one way (module docstring).
 
     Args:
         tris: (T', 3) int32 Warp array, the first ``nt`` rows are triangles (rewritten in place).
         quads: (Q', 4) int32 Warp array, the first ``nquads`` rows are quads (rewritten in place).
-        rounds: at most this many rounds.
+        rounds: at most this many majority rounds.
+        unify: after them, orient every patch of faces joined by two-face edges one way
+            (``unify_patches``).
 
     Returns:
         (faces reversed in all, two-face edges still walked the same way by both faces,
@@ -184,5 +345,14 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8) -> tu
         done += 1
         if int(reversed_count.numpy()[0]) == last:
             break
+    if now and unify:
+        n_unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf)
+        inconsistent.zero_()
+        agree.zero_()
+        disagree.zero_()
+        wp.launch(orient_vote_kernel, nu, edge_args + [inconsistent], device=dev)
+        now = int(inconsistent.numpy()[0])
+    else:
+        n_unified = 0
     wp.launch(orient_rewrite_kernel, nf, [tris, nt, quads, parity], device=dev)
-    return int(reversed_count.numpy()[0]), now, before
+    return int(reversed_count.numpy()[0]) + n_unified, now, before

@@ -139,14 +139,14 @@ def test_bundled_roundtrip(name, device):
     assert s["recall"] >= min_recall, s
     assert s["precision"] >= min_precision, s
     # the orientation repair leaves fewer inconsistent edges than the junction votes gave, and the
-    # output says so (measured at these resolutions: block_coin, fox 1.0; flag 0.976 (0.951 without
-    # the repair); spaceship_bob 0.923 (0.694))
+    # output says so (measured at these resolutions: block_coin, flag, fox 1.0 (0.983, 0.951, 0.994
+    # without the repair); spaceship_bob, whose parts cross, 0.982 (0.694))
     r = m.report
     assert r["inconsistent_edges"] <= r["inconsistent_edges_voted"]
     unrepaired = decode(g, repair_orientation=False)
     assert orientation_consistency(m.triangles.cpu().numpy()) >= \
         orientation_consistency(unrepaired.triangles.cpu().numpy())
-    if name in ("fox", "block_coin"):
+    if name in ("fox", "block_coin", "flag"):
         assert r["inconsistent_edges"] == 0 and orientation_consistency(m.triangles.cpu().numpy()) == 1.0
     if name == "fox":
         # watertight input: vertices mostly recovered

@@ -679,6 +679,66 @@ def test_repair_orientation_matches_naive(device, share, seed):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("subdivisions", [2, 3])
+def test_repair_orientation_unifies_a_reversed_cap(device, subdivisions):
+    """A cap of a sphere reversed whole (its border faces agree with most neighbours, so the
+    majority rounds cannot mend it) is turned back by the patch unification: every edge consistent,
+    outward (the larger side wins), the same faces as the numpy reference; without it, it stays."""
+    import trimesh
+    import warp as wp
+    from bdf_warp._naive_decode import repair_orientation_naive
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import orient as K_orient
+    init_warp()
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    tris = np.asarray(sphere.faces, np.int32).copy()
+    cap = sphere.triangles_center[:, 2] > 0.3
+    tris[cap] = tris[cap][:, [0, 2, 1]]
+    quads = np.zeros((0, 4), np.int32)
+
+    def run(unify):
+        with on_device(device):
+            t = wp.array(tris, dtype=wp.int32, device=device)
+            out = K_orient.repair_orientation(t, len(tris), wp.empty((1, 4), dtype=wp.int32, device=device), 0,
+                                              unify=unify)
+            return t.numpy(), out
+
+    got, (rev, bad, before) = run(True)
+    assert before > 0 and bad == 0
+    m = trimesh.Trimesh(sphere.vertices, got, process=False)
+    assert m.is_winding_consistent and m.volume > 0
+    want_t, _, want_rev, want_bad = repair_orientation_naive(tris, quads)
+    np.testing.assert_array_equal(got, want_t)
+    assert (rev, bad) == (want_rev, want_bad)
+    got0, (_, bad0, _) = run(False)
+    assert bad0 > 0 and not trimesh.Trimesh(sphere.vertices, got0, process=False).is_winding_consistent
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_repair_orientation_leaves_a_moebius_strip_no_worse(device):
+    """A Moebius strip has no consistent orientation: whatever the hooks give, the repair never
+    leaves more inconsistent edges than it found."""
+    import warp as wp
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import orient as K_orient
+    init_warp()
+    n = 12
+    # vertices i (top) and n + i (bottom) around a ring; the strip's ends join with a half twist
+    tris = []
+    for i in range(n):
+        a, b, c, d = i, i + 1, n + i, n + i + 1
+        if i == n - 1:
+            b, d = n, 0          # the twist: top meets bottom
+        tris += [[a, c, b], [b, c, d]]
+    tris = np.array(tris, np.int32)
+    with on_device(device):
+        t = wp.array(tris, dtype=wp.int32, device=device)
+        rev, bad, before = K_orient.repair_orientation(t, len(tris), wp.empty((1, 4), dtype=wp.int32, device=device),
+                                                       0)
+    assert 1 <= bad <= max(before, 1)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_repair_orientation_reverses_quads(device):
     """A quad walked against its two triangle neighbours is reversed (a, b, c, d) -> (a, d, c, b)."""
     import warp as wp
