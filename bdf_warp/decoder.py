@@ -402,7 +402,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   two-face edges one way (kernels/orient.py; ``report["reoriented_faces"]``,
                   ``report["inconsistent_edges"]`` left after, ``inconsistent_edges_voted``
                   before). Face recall does not see orientation; renderers and normals do
-                  (23 meshes at 512, exact: 31.1k such edges -> 344, 19 meshes fully consistent;
+                  (23 meshes at 512, exact: 31.1k such edges -> 344, 16 meshes fully consistent;
                   1-398 ms on the CPU).
               drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
                   (a sample of the face with no grid voxel within one voxel;
