@@ -39,7 +39,8 @@ import warp as wp
 from .flips import flips_half_edges_kernel
 from .sparse_hash import sort_pairs, unique_sorted
 
-NO_OFFER = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
+NO_OFFER_VALUE = 0x7FFFFFFFFFFFFFFF     # "no smaller root offered" (best's fill value)
+NO_OFFER = wp.constant(wp.int64(NO_OFFER_VALUE))
 
 
 @wp.func
@@ -190,12 +191,15 @@ def orient_adopt_kernel(best: wp.array(dtype=wp.int64), label: wp.array(dtype=wp
 
 @wp.kernel
 def orient_jump_kernel(label: wp.array(dtype=wp.int32), rel: wp.array(dtype=wp.int32),
-                       label_out: wp.array(dtype=wp.int32), rel_out: wp.array(dtype=wp.int32)):
-    """Pointer jumping: root of the root, parities composed."""
+                       label_out: wp.array(dtype=wp.int32), rel_out: wp.array(dtype=wp.int32),
+                       changed: wp.array(dtype=wp.int32)):
+    """Pointer jumping: root of the root, parities composed; changed[0] = 1 if a label moved."""
     f = wp.tid()
     r = label[f]
     label_out[f] = label[r]
     rel_out[f] = rel[f] ^ rel[r]
+    if label[r] != r:
+        changed[0] = 1
 
 
 @wp.kernel
@@ -220,7 +224,8 @@ def orient_patch_edges_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.arra
 @wp.kernel
 def orient_unify_kernel(label: wp.array(dtype=wp.int32), rel: wp.array(dtype=wp.int32),
                         opposite: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.int32),
-                        parity: wp.array(dtype=wp.int32), flipped: wp.array(dtype=wp.int32)):
+                        parity: wp.array(dtype=wp.int32), flipped: wp.array(dtype=wp.int32),
+                        n_flipped: wp.array(dtype=wp.int32)):
     """Turn the patch's minority (faces opposite to the root, or the root's side if those are more)."""
     f = wp.tid()
     r = label[f]
@@ -228,19 +233,20 @@ def orient_unify_kernel(label: wp.array(dtype=wp.int32), rel: wp.array(dtype=wp.
     if (rel[f] == 1 and flip_opposite) or (rel[f] == 0 and not flip_opposite):
         parity[f] = 1 - parity[f]
         flipped[f] = 1
+        wp.atomic_add(n_flipped, 0, 1)
 
 
 @wp.kernel
 def orient_undo_kernel(label: wp.array(dtype=wp.int32), bad_before: wp.array(dtype=wp.int32),
                        bad_after: wp.array(dtype=wp.int32), flipped: wp.array(dtype=wp.int32),
-                       parity: wp.array(dtype=wp.int32), undone: wp.array(dtype=wp.int32)):
+                       parity: wp.array(dtype=wp.int32), n_flipped: wp.array(dtype=wp.int32)):
     """A patch whose edges came out worse (odd cycles: self-intersections, non-orientable
     joins) keeps its majority-rule orientation."""
     f = wp.tid()
     r = label[f]
     if flipped[f] == 1 and bad_after[r] >= bad_before[r]:
         parity[f] = 1 - parity[f]
-        wp.atomic_add(undone, 0, 1)
+        wp.atomic_add(n_flipped, 0, -1)
 
 
 def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: int,
@@ -262,22 +268,27 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     best = wp.empty(nf, dtype=wp.int64, device=dev)
     changed = wp.zeros(1, dtype=wp.int32, device=dev)
     edge_args = [run_start, vals, tris, nt, quads, parity, label]
+    def jump():
+        nonlocal label, label2, rel, rel2
+        wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2, changed], device=dev)
+        label, label2 = label2, label
+        rel, rel2 = rel2, rel
+
     for _ in range(max_rounds):
-        best.fill_(wp.int64(0x7FFFFFFFFFFFFFFF))
+        best.fill_(NO_OFFER_VALUE)
         changed.zero_()
         wp.launch(orient_hook_kernel, nu, edge_args + [rel, best], device=dev)
         wp.launch(orient_adopt_kernel, nf, [best, label, rel, changed], device=dev)
-        for _ in range(2):
-            wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2], device=dev)
-            label, label2 = label2, label
-            rel, rel2 = rel2, rel
+        jump()
+        jump()
         edge_args[-1] = label
         if int(changed.numpy()[0]) == 0:
             break
-    for _ in range(32):     # finish the jumps: every face points at its root
-        wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2], device=dev)
-        label, label2 = label2, label
-        rel, rel2 = rel2, rel
+    while True:     # finish the jumps: every face points at its root
+        changed.zero_()
+        jump()
+        if int(changed.numpy()[0]) == 0:
+            break
     edge_args[-1] = label
     opposite = wp.zeros(nf, dtype=wp.int32, device=dev)
     size = wp.zeros(nf, dtype=wp.int32, device=dev)
@@ -285,13 +296,12 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     bad_before = wp.zeros(nf, dtype=wp.int32, device=dev)
     wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_before], device=dev)
     flipped = wp.zeros(nf, dtype=wp.int32, device=dev)
-    wp.launch(orient_unify_kernel, nf, [label, rel, opposite, size, parity, flipped], device=dev)
+    n_flipped = wp.zeros(1, dtype=wp.int32, device=dev)
+    wp.launch(orient_unify_kernel, nf, [label, rel, opposite, size, parity, flipped, n_flipped], device=dev)
     bad_after = wp.zeros(nf, dtype=wp.int32, device=dev)
     wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_after], device=dev)
-    undone = wp.zeros(1, dtype=wp.int32, device=dev)
-    wp.launch(orient_undo_kernel, nf, [label, bad_before, bad_after, flipped, parity, undone], device=dev)
-    total = int(flipped.numpy().sum())
-    return total - int(undone.numpy()[0])
+    wp.launch(orient_undo_kernel, nf, [label, bad_before, bad_after, flipped, parity, n_flipped], device=dev)
+    return int(n_flipped.numpy()[0])
 
 
 def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify: bool = True) -> tuple:
@@ -324,7 +334,8 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
     blocked = wp.empty(nf, dtype=wp.int32, device=dev)
     parity = wp.zeros(nf, dtype=wp.int32, device=dev)
     inconsistent = wp.zeros(1, dtype=wp.int32, device=dev)
-    reversed_count = wp.zeros(1, dtype=wp.int32, device=dev)
+    round_reversed = wp.zeros(1, dtype=wp.int32, device=dev)
+    total_reversed = 0
     edge_args = [run_start, vals, tris, nt, quads, parity, agree, disagree]
     before = None
     done = 0
@@ -338,13 +349,15 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
             before = now
         if now == 0 or done == rounds:
             break
-        last = int(reversed_count.numpy()[0])
+        round_reversed.zero_()
         blocked.zero_()
         wp.launch(orient_block_kernel, nu, edge_args + [blocked], device=dev)
-        wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, reversed_count], device=dev)
+        wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, round_reversed], device=dev)
         done += 1
-        if int(reversed_count.numpy()[0]) == last:
+        k = int(round_reversed.numpy()[0])
+        if k == 0:
             break
+        total_reversed += k
     if now and unify:
         n_unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf)
         inconsistent.zero_()
@@ -355,4 +368,4 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
     else:
         n_unified = 0
     wp.launch(orient_rewrite_kernel, nf, [tris, nt, quads, parity], device=dev)
-    return int(reversed_count.numpy()[0]) + n_unified, now, before
+    return total_reversed + n_unified, now, before
