@@ -403,7 +403,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   ``report["inconsistent_edges"]`` left after, ``inconsistent_edges_voted``
                   before). Face recall does not see orientation; renderers and normals do
                   (23 meshes at 512, exact: 31.1k such edges -> 344, 16 meshes fully consistent;
-                  1-398 ms on the CPU).
+                  1-254 ms on the CPU).
               drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
                   (a sample of the face with no grid voxel within one voxel;
                   ``report["off_surface_faces"]``, kernels/offsurface.py). Where separate parts
