@@ -16,6 +16,12 @@ DESIGN.md) gets the first cause that applies:
 - ``edge: other``: an edge is missing with no third owner along it;
 - ``face``: all three edges were recovered but no face was built on them.
 
+Independently of the cause, each reference face is *thin* when its smallest altitude (twice its
+area over its longest edge) is under ``THIN_VOXELS`` voxels: the owner regions of its vertices
+then meet along less than a voxel, about one dual node, so the grid barely separates its edges.
+``thin`` counts those faces, ``thin missed`` the missed ones, and ``recall ≥ 2 vx`` is the recall
+over the other faces.
+
 The share of each cause is printed per mesh and summed over meshes.
 """
 from __future__ import annotations
@@ -41,6 +47,15 @@ CAUSES = ("peak", "vertex", "edge: other part", "edge: same part", "edge: other"
 SNAP_VOXELS = 1.5          # face_scores' snap
 ALONG = np.linspace(0.2, 0.8, 13)
 NEAR_VOXELS = 0.75
+THIN_VOXELS = 2.0
+
+
+def min_altitudes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) smallest altitude of each triangle, in the units of ``vertices`` (0 for degenerate ones)."""
+    p = vertices[faces].astype(np.float64)
+    longest = np.max([np.linalg.norm(p[:, (i + 1) % 3] - p[:, i], axis=1) for i in range(3)], axis=0)
+    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return np.where(longest > 0, area2 / np.maximum(longest, 1e-30), 0.0)
 
 
 def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None) -> dict:
@@ -51,7 +66,9 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
         options: decode options (defaults otherwise).
 
     Returns:
-        dict with ``faces``, ``recall`` and one count per cause in ``CAUSES``.
+        dict with ``faces``, ``recall``, one count per cause in ``CAUSES``, ``thin`` and
+        ``thin_missed`` (faces of smallest altitude under ``THIN_VOXELS`` voxels, all / missed) and
+        ``recall_resolved`` (recall over the other faces; nan when there are none).
     """
     v = torch.from_numpy(vertices)
     f = torch.from_numpy(faces)
@@ -62,6 +79,9 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     h = float(grid.voxel_size.max())
     scores = face_scores(vertices, faces, mesh.vertices.numpy(), mesh.triangles.numpy(), mesh.quads.numpy(), h)
     out = dict(faces=len(faces), recall=scores["recall"], **{c: 0 for c in CAUSES})
+    unique_faces = np.unique(np.sort(faces, 1), axis=0)
+    thin = min_altitudes(vertices, unique_faces) < THIN_VOXELS * h
+    out.update(thin=int(thin.sum()), thin_missed=int(thin.sum()), recall_resolved=0.0 if (~thin).any() else float("nan"))
     if "flood" not in st:
         out["vertex"] = len(faces)
         return out
@@ -98,7 +118,10 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     comp = component_labels(len(vertices), faces)
     node_tree = cKDTree(center)
     causes = Counter()
-    for fa in np.sort(faces, 1):
+    found = np.array([tuple(fa) in out_faces for fa in unique_faces.tolist()], bool)
+    out["thin_missed"] = int((thin & ~found).sum())
+    out["recall_resolved"] = float(found[~thin].mean()) if (~thin).any() else float("nan")
+    for fa in unique_faces:
         if tuple(fa.tolist()) in out_faces:
             continue
         if no_peak[fa].any():
@@ -137,20 +160,25 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="write the Markdown table here too")
     a = ap.parse_args(argv)
     names = a.meshes or meshes_of(a.category)
-    head = "| mesh | faces | recall | missed | " + " | ".join(CAUSES) + " |"
-    lines = [head, "|" + "---|" * (4 + len(CAUSES))]
+    head = "| mesh | faces | recall | missed | " + " | ".join(CAUSES) + " | thin | thin missed | recall ≥ 2 vx |"
+    lines = [head, "|" + "---|" * (7 + len(CAUSES))]
     total = Counter()
+    resolved = []
     for name in names:
         v, f = load_mesh(MESHES / name)
         r = classify_missed(v, f, a.res)
         missed = sum(r[c] for c in CAUSES)
-        total.update({c: r[c] for c in CAUSES})
+        total.update({c: r[c] for c in CAUSES + ("thin", "thin_missed", "faces")})
+        resolved.append(r["recall_resolved"])
         lines.append(f"| {name} | {r['faces']} | {r['recall']:.3f} | {missed} | "
-                     + " | ".join(f"{r[c]} ({r[c] / max(missed, 1):.0%})" for c in CAUSES) + " |")
+                     + " | ".join(f"{r[c]} ({r[c] / max(missed, 1):.0%})" for c in CAUSES)
+                     + f" | {r['thin']} ({r['thin'] / max(r['faces'], 1):.0%}) | {r['thin_missed']} "
+                     f"({r['thin_missed'] / max(missed, 1):.0%}) | {r['recall_resolved']:.3f} |")
         print(lines[-1], flush=True)
-    n = max(sum(total.values()), 1)
+    n = max(sum(total[c] for c in CAUSES), 1)
     lines.append(f"| **all {len(names)}** | | | {n} | " + " | ".join(f"{total[c]} ({total[c] / n:.0%})" for c in CAUSES)
-                 + " |")
+                 + f" | {total['thin']} ({total['thin'] / max(total['faces'], 1):.0%}) | {total['thin_missed']} "
+                 f"({total['thin_missed'] / n:.0%}) | {np.nanmean(resolved):.3f} (mean) |")
     print(lines[-1])
     if a.out:
         with open(a.out, "w") as fh:

@@ -55,3 +55,15 @@ def test_why_missed_gives_every_missed_face_one_cause():
     n_unique = len({tuple(sorted(t)) for t in f.tolist()})
     assert missed == n_unique - round(r["recall"] * n_unique)
     assert missed > 0 and all(r[c] >= 0 for c in CAUSES)
+    # the thin split partitions the same faces: resolved misses are the misses that are not thin
+    resolved = n_unique - r["thin"]
+    assert 0 <= r["thin_missed"] <= min(missed, r["thin"])
+    assert missed - r["thin_missed"] == resolved - round(r["recall_resolved"] * resolved)
+
+
+def test_min_altitudes_of_known_triangles():
+    import numpy as np
+    from benchmarks.why_missed import min_altitudes
+    v = np.array([[0, 0, 0], [4, 0, 0], [0, 3, 0], [1, 0, 0], [2, 0, 0]], np.float32)
+    alt = min_altitudes(v, np.array([[0, 1, 2], [0, 3, 4]]))
+    assert np.allclose(alt, [12 / 5, 0.0])          # 3-4-5 triangle: altitude onto the hypotenuse; collinear
