@@ -104,13 +104,19 @@ def decimate_bounded(vertices: np.ndarray, triangles: np.ndarray, target_faces: 
 
 
 def diagnose(vertices: np.ndarray, faces: np.ndarray, voxel: float, report: dict) -> str:
-    """Why a mesh may fall short: sub-voxel faces, vertices no grid edge reaches, crowded edges."""
+    """Why a mesh may fall short: sub-voxel and thin faces, vertices no grid edge reaches, crowded edges."""
     p = vertices[faces]
     longest = np.max(np.linalg.norm(p - p[:, [1, 2, 0]], axis=2), axis=1)
     small = float((longest < voxel).mean())
+    # faces under 2 voxels wide: their vertices' regions meet along less than a voxel (23 meshes at
+    # 512: recall 0.09 under 1 voxel, 0.53 at 1-2, 0.85 at 2-4; benchmarks/why_missed.py)
+    from .metrics import min_altitudes
+    thin = float((min_altitudes(vertices, faces) < 2.0 * voxel).mean())
     why = []
     if small > 0.01:
         why.append(f"{small:.0%} of faces smaller than a voxel")
+    if thin > 0.01:
+        why.append(f"{thin:.0%} of faces narrower than 2 voxels")
     if report.get("lost_vertices"):
         why.append(f"{report['lost_vertices']} vertices > 1 voxel from any crossing")
     if report.get("shared_peaks"):

@@ -143,6 +143,21 @@ def face_metrics(ref_v, ref_f, out_v, out_tris, out_quads, voxel: float, snap_vo
             "faces_out": n_out, "faces_ref": len(gt)}
 
 
+def min_altitudes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Smallest altitude of each triangle (twice its area over its longest edge).
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int.
+
+    Returns:
+        (F,) float64 in the units of ``vertices``; 0 for degenerate triangles.
+    """
+    p = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    longest = np.max([np.linalg.norm(p[:, (i + 1) % 3] - p[:, i], axis=1) for i in range(3)], axis=0)
+    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return np.where(longest > 0, area2 / np.maximum(longest, 1e-30), 0.0)
+
+
 def component_labels(n_vertices: int, triangles: np.ndarray) -> np.ndarray:
     """(V,) int64 connected-component label per vertex (vertices joined by triangle edges).
 

@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 import bdf_warp
 from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
 from bdf_warp._naive_decode import face_scores
-from bdf_warp.metrics import component_labels
+from bdf_warp.metrics import component_labels, min_altitudes
 
 from .common import load_mesh
 from .eval_decode import MESHES, meshes_of
@@ -49,13 +49,6 @@ ALONG = np.linspace(0.2, 0.8, 13)
 NEAR_VOXELS = 0.75
 THIN_VOXELS = 2.0
 
-
-def min_altitudes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F,) smallest altitude of each triangle, in the units of ``vertices`` (0 for degenerate ones)."""
-    p = vertices[faces].astype(np.float64)
-    longest = np.max([np.linalg.norm(p[:, (i + 1) % 3] - p[:, i], axis=1) for i in range(3)], axis=0)
-    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    return np.where(longest > 0, area2 / np.maximum(longest, 1e-30), 0.0)
 
 
 def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None) -> dict:

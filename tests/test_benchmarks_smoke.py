@@ -63,7 +63,7 @@ def test_why_missed_gives_every_missed_face_one_cause():
 
 def test_min_altitudes_of_known_triangles():
     import numpy as np
-    from benchmarks.why_missed import min_altitudes
+    from bdf_warp.metrics import min_altitudes
     v = np.array([[0, 0, 0], [4, 0, 0], [0, 3, 0], [1, 0, 0], [2, 0, 0]], np.float32)
     alt = min_altitudes(v, np.array([[0, 1, 2], [0, 3, 4]]))
     assert np.allclose(alt, [12 / 5, 0.0])          # 3-4-5 triangle: altitude onto the hypotenuse; collinear

@@ -90,3 +90,15 @@ def test_decimation_baseline_is_time_bounded():
     assert why is None and 150 <= len(df) <= 250 and dv.dtype == np.float32
     dv, df, why = decimate_bounded(v, f, 200, timeout_s=1e-4)
     assert dv is None and df is None and "stopped after" in why
+
+
+def test_diagnose_names_thin_faces():
+    import numpy as np
+    from bdf_warp.evaluate import diagnose
+    # a strip of needles 10 voxels long and 1 voxel wide, then the same strip 8 voxels wide
+    x = np.arange(11, dtype=np.float64)
+    for width, thin in ((1.0, True), (8.0, False)):
+        v = np.concatenate([np.stack([x * 10, np.zeros(11), np.zeros(11)], 1),
+                            np.stack([x * 10 + 5, np.full(11, width), np.zeros(11)], 1)])
+        f = np.array([[i, i + 1, 11 + i] for i in range(10)] + [[i + 1, 12 + i, 11 + i] for i in range(10)])
+        assert ("narrower than 2 voxels" in diagnose(v, f, 1.0, {})) is thin
