@@ -84,6 +84,7 @@ DEFAULTS = dict(
     placement="regress",
     fit_iterations=3,
     fit_radius=1.0,
+    fit_reach="auto",
     fit_noise_radius=8.0,
     anchor_smooth=2,
     anchor_hops=8,
@@ -106,6 +107,19 @@ DEFAULTS = dict(
     use_graph=True,
     max_iterations=None,
 )
+
+
+# fit_reach="auto" (voxels): exact fields fit each vertex from the samples within this distance;
+# noisy fields from all (23 meshes at 512, recall / F@0.5: exact, all samples 0.8587 / 0.8979, 32
+# 0.8592 / 0.9026, 64 0.8593 / 0.9037; noisy, all 0.7522 / 0.7864, 32 0.7481 / 0.7839, 64 0.7506 /
+# 0.7882: far samples average the noise down, and under noise the float32 drift is negligible).
+FIT_REACH_EXACT = 64.0
+
+
+def _fit_reach(reach, noisy: bool) -> float:
+    if reach == "auto":
+        return math.inf if noisy else FIT_REACH_EXACT
+    return float(reach)
 
 
 # Below this estimated noise sigma (an out-of-range field with hardly any noise, e.g. a shifted
@@ -363,6 +377,14 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   sits up to ~5 voxels off at sigma 0.05 (c3d_suzanne). Measured at sigma 0.05,
                   6 clean meshes / 8 harder ones, mean recall: radius 3: 0.941 / 0.476, 8: 0.951 /
                   0.501, 16: 0.947 / 0.501.
+              fit_reach ("auto" | voxels > 0, "auto"): "regress" fits a vertex from the samples
+                  of its faces within this distance of it; "auto" = 64 on exact fields, every
+                  sample (math.inf) on noisy ones. Why: the corner of a face hundreds of voxels
+                  wide owns 10^5-10^6 samples, and the float32 sums over them drift (a cube's
+                  corners at 512³: up to 0.71 voxel off, at 2048³ all eight reset to their seeds;
+                  with the reach: 0.006 voxel). On noisy fields the far samples average the noise
+                  down (23 meshes at 512, noise 0.05, recall: all 0.752, 64 voxels 0.751, 32
+                  0.748); exact, all 0.8587, 32 0.8592, 64 0.8593, F@0.5 0.898 -> 0.904.
               anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
                   fit is rejected falls back to the crossing of the node reached by climbing (at
                   most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
@@ -452,6 +474,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     fr = opt["fit_radius"]
     if not isinstance(fr, (int, float)) or not math.isfinite(fr) or fr <= 0:
         raise ValueError(f"fit_radius must be a finite number > 0 (voxels), got {fr!r}")
+    fre = opt["fit_reach"]
+    if fre != "auto" and (not isinstance(fre, (int, float)) or isinstance(fre, bool) or math.isnan(fre) or fre <= 0):
+        raise ValueError(f"fit_reach must be 'auto' or a number > 0 (voxels; math.inf: every sample), got {fre!r}")
     fnr = opt["fit_noise_radius"]
     if not isinstance(fnr, (int, float)) or isinstance(fnr, bool) or not math.isfinite(fnr) or fnr < 0:
         raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
@@ -649,7 +674,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
                                        radius_voxels=opt["fit_radius"], mode=opt["placement"],
                                        normal=q["normal"],
                                        noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start,
-                                       owner_rows=owner_rows)
+                                       owner_rows=owner_rows, reach_voxels=_fit_reach(opt["fit_reach"], noisy))
         elif opt["placement"] == "crossing":
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=0, start=start)

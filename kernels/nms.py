@@ -518,8 +518,8 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                  node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
                  nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
                  tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
-                 node_normal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, s: int,
-                 t: int) -> vec12:
+                 node_normal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
+                 s: int, t: int) -> vec12:
     """Regression of the BDF over the samples of vertex s in face t (offsets from x_s):
     (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
     variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
@@ -557,6 +557,8 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
         if wp.abs(wp.dot(nu, n)) < NORMAL_AGREE * wp.length(nu):
             continue
         d = node_pos[u] - x0
+        if wp.length(d) > reach:
+            continue
         z = wp.vec3(wp.dot(d, e1), wp.dot(d, e2), 1.0)
         M = M + wp.outer(z, z)
         r = r + f[u] * z
@@ -595,7 +597,7 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
                        tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
                        node_normal: wp.array(dtype=wp.vec3), plane_sigma: wp.float32,
                        min_f: wp.float32, min_samples: int, outlier: wp.float32, reg: wp.float32,
-                       radius: wp.float32, noise_radius: wp.float32):
+                       radius: wp.float32, noise_radius: wp.float32, reach: wp.float32):
     """One round of the regression placement of vertex s (see place_vertices, mode "regress")."""
     s = wp.tid()
     x0 = x_in[s]
@@ -603,7 +605,7 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
     vmin = float(1.0e30)
     for j in range(frow[s], frow[s + 1]):
         c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
-                         s, fcol[j])
+                         reach, s, fcol[j])
         if c[11] > 0.0:
             vmin = wp.min(vmin, c[10])
     A = wp.mat33(reg, 0.0, 0.0, 0.0, reg, 0.0, 0.0, 0.0, reg)
@@ -614,7 +616,7 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
     G = wp.mat33(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     for j in range(frow[s], frow[s + 1]):
         c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
-                         s, fcol[j])
+                         reach, s, fcol[j])
         # a face whose samples do not follow one linear BDF (a wrong face, samples of another
         # sheet) fits much worse than the noise: leave it out
         if c[11] <= 0.0 or c[10] > outlier * vmin + 1.0e-5:
@@ -672,7 +674,8 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
                    iterations: int = 3, min_f: float | None = None, min_bary: float | None = None,
                    radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
                    min_samples: int = 6, normal=None, outlier: float = 3.0,
-                   noise_radius: float = 0.0, start=None, owner_rows=None) -> wp.array:
+                   noise_radius: float = 0.0, start=None, owner_rows=None,
+                   reach_voxels: float = None) -> wp.array:
     """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
 
     Inside a face (s, a, b) the BDF of a point p that s dominates is
@@ -708,12 +711,18 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             still measured from the seed's crossing in "regress").
         owner_rows: optional (row (S+1,), nodes) int32 CSR of the nodes of each seed, sorted by
             node (kernels/flips.py ``owner_csr``), when the caller already has it.
+        reach_voxels: "regress" only: samples farther than this from the vertex are left out of
+            its face fits (None: all). The corner of a face hundreds of voxels wide owns 10^5-10^6
+            samples, and the float32 normal equations summed over them drift by up to a voxel.
 
     Returns:
         (S,) vec3 positions.
     """
     dev = crossing.device
     regress = mode == "regress"
+    if reach_voxels is None:
+        reach_voxels = math.inf
+    reach_voxels = min(float(reach_voxels), 1.0e30)     # a float32 kernel argument
     if min_f is None:
         min_f = 0.0 if regress else 0.7
     if min_bary is None:
@@ -749,7 +758,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
                                                face_of, normal, float(0.1 * voxel), float(min_f), int(min_samples),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
-                                               float(noise_radius)], device=dev)
+                                               float(noise_radius), float(reach_voxels * voxel)], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):

@@ -266,6 +266,19 @@ def test_regress_places_noisy_cube_corners_on_their_planes(rotated, device):
     _assert_noisy_box_decodes_exactly(v, f, 128, 0, device, max_voxels=0.25)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_regress_places_corners_of_faces_hundreds_of_voxels_wide(device):
+    """A corner of a face 500 voxels wide owns ~10^5 samples; summed in float32 the fit drifted
+    (khronos_BoxTextured: a corner 0.7 voxel off at 512, 0.35-1.27 at 1024, all eight at 2048).
+    Only the samples within ``fit_reach`` voxels of the vertex enter its fit."""
+    from scipy.spatial import cKDTree
+    v, f = T.unit_cube(0.0, 1.0)       # the default aabb: faces 509 voxels wide, 1.5 off the lattice
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=512)
+    h = float(g.voxel_size.max())
+    d, _ = cKDTree(v).query(decode(g).vertices.cpu().numpy())
+    assert len(d) == 8 and d.max() < 0.05 * h, d / h      # full reach: 0.71 voxel
+
+
 def _assert_noisy_box_decodes_exactly(v, f, res, seed, device, max_voxels):
     """Decode the box (v, f) at res³ with noise 0.05 (torch seed ``seed``) on its BDF: 8 corners
     within ``max_voxels``, every face recovered and none extra."""
