@@ -1,7 +1,7 @@
 """Decoder quality over ../shared/meshes: face recall / precision and vertex F-scores per mesh and mean.
 
     python -m benchmarks.eval_decode [--res 512] [--category low mid] [--noise 0.05]
-        [--options '{"alpha": 100}'] [--device cpu] [--out FILE.jsonl]
+        [--options '{"alpha": 100}'] [--device cpu] [--out FILE.jsonl]  (--out is overwritten)
 
 Ground-truth grids come from ``bdf_warp.encode`` (default aabb) of each welded, unit-cube mesh;
 ``--noise`` adds Gaussian noise of that sigma to the BDF of intersected edges (seed 0).
@@ -61,7 +61,7 @@ def main(argv=None):
     names = a.meshes or meshes_of(a.category)
     options = json.loads(a.options)
     rows = []
-    out = open(a.out, "a") if a.out else None
+    out = open(a.out, "w") if a.out else None     # one run per file: a rerun replaces it
     for name in names:
         r = evaluate(name, a.res, torch.device(a.device), a.noise, options)
         rows.append(r)
