@@ -123,11 +123,12 @@ def orient_block_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtyp
 @wp.kernel
 def orient_toggle_kernel(agree: wp.array(dtype=wp.int32), disagree: wp.array(dtype=wp.int32),
                          blocked: wp.array(dtype=wp.int32), parity: wp.array(dtype=wp.int32),
-                         reversed_count: wp.array(dtype=wp.int32)):
+                         counts: wp.array(dtype=wp.int32)):
+    """Reverse the unblocked faces that most of their edges disagree with; counts[1] += reversed."""
     fi = wp.tid()
     if disagree[fi] > agree[fi] and blocked[fi] == 0:
         parity[fi] = 1 - parity[fi]
-        wp.atomic_add(reversed_count, 0, 1)
+        wp.atomic_add(counts, 1, 1)
 
 
 @wp.kernel
@@ -333,8 +334,9 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
     disagree = wp.empty(nf, dtype=wp.int32, device=dev)
     blocked = wp.empty(nf, dtype=wp.int32, device=dev)
     parity = wp.zeros(nf, dtype=wp.int32, device=dev)
-    inconsistent = wp.zeros(1, dtype=wp.int32, device=dev)
-    round_reversed = wp.zeros(1, dtype=wp.int32, device=dev)
+    # counts[0]: edges walked the same way (the vote), counts[1]: faces the last toggle reversed;
+    # both are read together, one host read per round
+    counts = wp.zeros(2, dtype=wp.int32, device=dev)
     total_reversed = 0
     edge_args = [run_start, vals, tris, nt, quads, parity, agree, disagree]
     before = None
@@ -342,29 +344,25 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
     while True:
         agree.zero_()
         disagree.zero_()
-        inconsistent.zero_()
-        wp.launch(orient_vote_kernel, nu, edge_args + [inconsistent], device=dev)
-        now = int(inconsistent.numpy()[0])
+        wp.launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
+        now, k = (int(c) for c in counts.numpy())
+        total_reversed += k
         if before is None:
             before = now
-        if now == 0 or done == rounds:
+        if now == 0 or done == rounds or (done and k == 0):
             break
-        round_reversed.zero_()
+        counts.zero_()
         blocked.zero_()
         wp.launch(orient_block_kernel, nu, edge_args + [blocked], device=dev)
-        wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, round_reversed], device=dev)
+        wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, counts], device=dev)
         done += 1
-        k = int(round_reversed.numpy()[0])
-        if k == 0:
-            break
-        total_reversed += k
     if now and unify:
         n_unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf)
-        inconsistent.zero_()
+        counts.zero_()
         agree.zero_()
         disagree.zero_()
-        wp.launch(orient_vote_kernel, nu, edge_args + [inconsistent], device=dev)
-        now = int(inconsistent.numpy()[0])
+        wp.launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
+        now = int(counts.numpy()[0])
     else:
         n_unified = 0
     wp.launch(orient_rewrite_kernel, nf, [tris, nt, quads, parity], device=dev)
