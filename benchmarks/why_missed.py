@@ -40,7 +40,7 @@ from bdf_warp._naive_decode import face_scores
 from bdf_warp.metrics import component_labels, min_altitudes
 
 from .common import load_mesh
-from .eval_decode import MESHES, meshes_of
+from .eval_decode import MESHES, meshes_of, noisy_bdf
 from .representable import peak_flags
 
 CAUSES = ("peak", "vertex", "edge: other part", "edge: same part", "edge: other", "face")
@@ -51,7 +51,8 @@ THIN_VOXELS = 2.0
 
 
 
-def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None) -> dict:
+def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None,
+                    noise: float = 0.0) -> dict:
     """Decode the ground-truth grid of a welded mesh and give each missed face its cause.
 
     Args:
@@ -66,6 +67,8 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     v = torch.from_numpy(vertices)
     f = torch.from_numpy(faces)
     grid = bdf_warp.encode(v, f, resolution=resolution, device="cpu")
+    if noise:
+        grid.bdf = noisy_bdf(grid, noise)
     opt = {**DEFAULTS, **(options or {})}
     st = _run_stages(grid, opt)
     mesh = mesh_from_stages(st, grid.device, opt["keep_isolated"])
@@ -150,6 +153,7 @@ def main(argv=None):
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--category", nargs="+", default=["low", "mid"])
     ap.add_argument("--meshes", nargs="*", default=None, help="names under ../shared/meshes (default: by category)")
+    ap.add_argument("--noise", type=float, default=0.0, help="sigma of the Gaussian BDF noise (as eval_decode)")
     ap.add_argument("--out", default=None, help="write the Markdown table here too")
     a = ap.parse_args(argv)
     names = a.meshes or meshes_of(a.category)
@@ -159,7 +163,7 @@ def main(argv=None):
     resolved = []
     for name in names:
         v, f = load_mesh(MESHES / name)
-        r = classify_missed(v, f, a.res)
+        r = classify_missed(v, f, a.res, noise=a.noise)
         missed = sum(r[c] for c in CAUSES)
         total.update({c: r[c] for c in CAUSES + ("thin", "thin_missed", "faces")})
         resolved.append(r["recall_resolved"])
@@ -175,8 +179,10 @@ def main(argv=None):
     print(lines[-1])
     if a.out:
         with open(a.out, "w") as fh:
-            fh.write(f"# Why faces are missed at {a.res}³, ground-truth fields "
-                     "(`python -m benchmarks.why_missed`)\n\n")
+            field = f"noisy fields (sigma {a.noise})" if a.noise else "ground-truth fields"
+            flag = f" --noise {a.noise}" if a.noise else ""
+            fh.write(f"# Why faces are missed at {a.res}³, {field} "
+                     f"(`python -m benchmarks.why_missed{flag}`)\n\n")
             fh.write(__doc__.split("\n\n", 2)[2].split("The share")[0])
             fh.write("\n".join(lines) + "\n")
 
