@@ -3,8 +3,9 @@
 #   make test   # venv + install + the test suite (Warp CPU always, CUDA when present)
 PYTHON ?= python3
 VENV   ?= .venv
-# CPU build by default (small); on a GPU machine: make demo TORCH="torch==2.13.0" with your CUDA index
+# torch as your index serves it; small CPU-only build: make demo TORCH_INDEX=https://download.pytorch.org/whl/cpu
 TORCH  ?= torch==2.13.0
+TORCH_INDEX ?=
 BIN     = $(VENV)/bin
 export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 
@@ -13,7 +14,7 @@ export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q "$(TORCH)"
+	$(BIN)/pip install -q "$(TORCH)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -e ".[test]"
 	touch $@
 
