@@ -14,6 +14,22 @@ GRID_FIELDS = ("coords", "dual", "intersected", "bdf", "split")
 GRID_FORMAT_VERSION = 1
 
 
+def _read_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# read once at import: os.umask can only be read by setting it, which would race writer threads
+_UMASK = _read_umask()
+
+
+def new_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file (0o666 less the umask at import): mkstemp's
+    temp files are 0o600, and a grid renamed from one should not stay private."""
+    return 0o666 & ~_UMASK
+
+
 @dataclass
 class BDFGrid:
     """A sparse voxel grid in TRELLIS.2's flexible-dual-grid convention with BDF values.
@@ -118,6 +134,7 @@ class BDFGrid:
         try:
             with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w") as z:
                 write_npz_members(z, arrays, compress_level)
+            os.chmod(tmp, new_file_mode())
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):

@@ -54,7 +54,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .grid import write_npz_members
+from .grid import new_file_mode, write_npz_members
 from .io import MESH_SUFFIXES, LoadError, load_mesh  # noqa: F401  (load_mesh re-exported)
 
 #: TRELLIS.2's aabb: normalised meshes live in [-0.5, 0.5]^3.
@@ -236,6 +236,7 @@ def _atomic_write_text(path: str, text: str) -> None:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -51,3 +51,12 @@ def test_bad_compress_level_is_rejected(grid, tmp_path, bad):
     with pytest.raises(ValueError, match="compress_level"):
         grid.save(tmp_path / "x.npz", compress_level=bad)
     assert not list(tmp_path.iterdir())             # nothing written
+
+
+def test_saved_grid_has_the_mode_of_a_new_file(grid, tmp_path):
+    # the atomic write goes through a 0600 temp file; the grid must not stay private
+    path = tmp_path / "g.npz"
+    grid.save(path)
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"")
+    assert os.stat(path).st_mode & 0o777 == os.stat(plain).st_mode & 0o777
