@@ -323,7 +323,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   0.968 / 1.000, at noise 0.05 0.156 / 0.192 / 0.874 / 0.990 -> 0.207 / 0.401 /
                   0.912 / 0.996. "seeds": the paper's flood from the seed nodes alone. With
                   ``persistence`` 0 (k-hop NMS, no basins) the flood always starts at the seeds.
-              alpha (float, 100.0): w(u, v) = exp(alpha (f(v) - f(u))), exponent clamped to
+              alpha (float >= 0, 100.0): w(u, v) = exp(alpha (f(v) - f(u))), exponent clamped to
                   [-40, 40]. Large alpha makes descending steps nearly free and ascending ones
                   costly, so fronts settle on the BDF valleys (the true edges) even on long thin
                   triangles; small alpha tends to hop-distance Voronoi cells. Noisy fields prefer less.
@@ -471,6 +471,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     for name in ("threshold", "alpha", "persistence"):
         if not isinstance(opt[name], (int, float)) or not math.isfinite(opt[name]):
             raise ValueError(f"{name} must be a finite number, got {opt[name]!r}")
+    if opt["alpha"] < 0:
+        # a negative alpha makes climbing cheap: the fronts would race up the peaks, not settle in valleys
+        raise ValueError(f"alpha must be >= 0 (0: hop-count Voronoi cells), got {opt['alpha']!r}")
     fr = opt["fit_radius"]
     if not isinstance(fr, (int, float)) or not math.isfinite(fr) or fr <= 0:
         raise ValueError(f"fit_radius must be a finite number > 0 (voxels), got {fr!r}")

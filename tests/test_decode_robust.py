@@ -115,6 +115,8 @@ def test_bad_input_types_and_values():
         decode(g, delta=-1.0)
     with pytest.raises(ValueError, match="alpha"):
         decode(g, alpha=math.nan)
+    with pytest.raises(ValueError, match="alpha"):
+        decode(g, alpha=-1.0)
     with pytest.raises(ValueError, match="placement"):
         decode(g, placement="magic")
     with pytest.raises(ValueError, match="nonmanifold"):
