@@ -156,6 +156,14 @@ def cmd_eval(args) -> int:
     rows = evaluate.run(args.sources, args.res, args.noise, args.out, _device(args.device),
                         None if args.baseline == "none" else args.baseline, n_points=args.points,
                         baseline_timeout_s=args.baseline_timeout)
+    for r in rows:      # one line per mesh x resolution x noise, with the reasons for a shortfall
+        name = os.path.relpath(r["mesh"]) if "mesh" in r else "?"
+        if "error" in r:
+            print(f"{name} res={r.get('resolution')} noise={r.get('noise')} error: {r['error']}")
+            continue
+        cells = " ".join(f"{k}={evaluate._fmt(r[k])}" for k in ("resolution", "noise", "face_recall",
+                                                               "face_precision", "f@1v") if k in r)
+        print(f"{name} {cells}" + (f"  why: {r['why']}" if r.get("why") else ""))
     for s in evaluate.summarize(rows):
         print(" ".join(f"{k}={evaluate._fmt(v)}" for k, v in s.items()))
     failed = sum("error" in r for r in rows)

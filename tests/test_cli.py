@@ -33,7 +33,7 @@ def test_encode_decode_roundtrip_files(tmp_path):
     assert png_is_not_blank(tmp_path / "g.png")
 
 
-def test_eval_folder_with_a_broken_file(tmp_path):
+def test_eval_folder_with_a_broken_file(tmp_path, capsys):
     src = tmp_path / "meshes"
     src.mkdir()
     shutil.copy(assets.path("flag"), src / "flag.ply")
@@ -50,6 +50,8 @@ def test_eval_folder_with_a_broken_file(tmp_path):
     good = [r for r in rows if os.path.basename(r["mesh"]) == "flag.ply"]
     assert all("face_recall" in r and "dec_cd" in r for r in good)
     assert out.with_suffix(".csv").exists() and "Summary" in out.read_text()
+    printed = capsys.readouterr().out        # one line per row on stdout too, errors named
+    assert printed.count("flag.ply resolution=40") == 2 and printed.count("broken.obj res=40") == 2
 
 
 @pytest.mark.parametrize("argv", [
