@@ -55,6 +55,10 @@ def test_why_missed_gives_every_missed_face_one_cause():
     n_unique = len({tuple(sorted(t)) for t in f.tolist()})
     assert missed == n_unique - round(r["recall"] * n_unique)
     assert missed > 0 and all(r[c] >= 0 for c in CAUSES)
+    # on a noisy field the causes still add up, and the noise costs faces
+    rn = classify_missed(v, f, 128, noise=0.05)
+    missed_noisy = sum(rn[c] for c in CAUSES)
+    assert missed_noisy == n_unique - round(rn["recall"] * n_unique) and missed_noisy > missed
     # the thin split partitions the same faces: resolved misses are the misses that are not thin
     resolved = n_unique - r["thin"]
     assert 0 <= r["thin_missed"] <= min(missed, r["thin"])
