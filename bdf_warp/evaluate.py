@@ -42,13 +42,18 @@ def load_normalized(path) -> tuple[np.ndarray, np.ndarray]:
     return load_mesh(path, weld=True, normalize=True)
 
 
-def add_bdf_noise(grid, sigma: float, seed: int = 0):
-    """Copy of ``grid`` with N(0, sigma) added to the BDF of intersected edges, clamped to [0, 1]."""
+def add_bdf_noise(grid, sigma: float, seed: int = 0, clamp: bool = True):
+    """Copy of ``grid`` with N(0, sigma) added to the BDF of intersected edges (CPU generator
+    seeded ``seed``), clamped to [0, 1] unless ``clamp`` is False (benchmarks.eval_decode's
+    convention, which leaves the decoder values above 1 to rank)."""
     if sigma <= 0:
         return grid
     g = torch.Generator(device="cpu").manual_seed(seed)
     noise = (torch.randn(grid.bdf.shape, generator=g) * sigma).to(grid.device)
-    bdf = torch.where(grid.intersected, (grid.bdf + noise).clamp(0.0, 1.0), torch.zeros_like(grid.bdf))
+    noisy = grid.bdf + noise
+    if clamp:
+        noisy = noisy.clamp(0.0, 1.0)
+    bdf = torch.where(grid.intersected, noisy, torch.zeros_like(grid.bdf))
     from .grid import BDFGrid
     return BDFGrid(grid.coords, grid.dual, grid.intersected, bdf, grid.split, grid.resolution, grid.aabb,
                    dict(grid.report))

@@ -18,6 +18,7 @@ import torch
 
 import bdf_warp
 from bdf_warp._naive_decode import face_scores, vertex_fscore
+from bdf_warp.evaluate import add_bdf_noise
 
 from .common import MESHES, load_mesh
 
@@ -27,20 +28,12 @@ def meshes_of(categories):
     return [r[0] for r in rows if r[3] in categories]
 
 
-def noisy_bdf(grid, sigma: float, seed: int = 0):
-    """The grid's BDF with N(0, sigma) added on intersected edges (fixed seed; not clamped)."""
-    gen = torch.Generator().manual_seed(seed)
-    nz = (torch.randn(grid.bdf.shape, generator=gen) * sigma).to(grid.bdf.device)
-    return torch.where(grid.intersected, grid.bdf + nz, grid.bdf)
-
-
 def evaluate(name, res, device, noise, options):
     v, f = load_mesh(MESHES / name)
     t0 = time.perf_counter()
     g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res)
     enc = time.perf_counter() - t0
-    if noise:
-        g.bdf = noisy_bdf(g, noise)
+    g = add_bdf_noise(g, noise, clamp=False)
     t0 = time.perf_counter()
     m = bdf_warp.decode(g, **options)
     dec = time.perf_counter() - t0

@@ -37,10 +37,11 @@ from scipy.spatial import cKDTree
 import bdf_warp
 from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
 from bdf_warp._naive_decode import face_scores
+from bdf_warp.evaluate import add_bdf_noise
 from bdf_warp.metrics import component_labels, min_altitudes
 
 from .common import load_mesh
-from .eval_decode import MESHES, meshes_of, noisy_bdf
+from .eval_decode import MESHES, meshes_of
 from .representable import peak_flags
 
 CAUSES = ("peak", "vertex", "edge: other part", "edge: same part", "edge: other", "face")
@@ -50,14 +51,14 @@ NEAR_VOXELS = 0.75
 THIN_VOXELS = 2.0
 
 
-
 def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None,
                     noise: float = 0.0) -> dict:
-    """Decode the ground-truth grid of a welded mesh and give each missed face its cause.
+    """Decode the grid of a welded mesh and give each missed face its cause.
 
     Args:
         vertices: (V, 3) float32 welded; faces: (F, 3) int64; resolution: grid size R;
-        options: decode options (defaults otherwise).
+        options: decode options (defaults otherwise); noise: sigma of the Gaussian noise added
+            to the ground-truth BDF first (0: the exact field).
 
     Returns:
         dict with ``faces``, ``recall``, one count per cause in ``CAUSES``, ``thin`` and
@@ -67,8 +68,7 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     v = torch.from_numpy(vertices)
     f = torch.from_numpy(faces)
     grid = bdf_warp.encode(v, f, resolution=resolution, device="cpu")
-    if noise:
-        grid.bdf = noisy_bdf(grid, noise)
+    grid = add_bdf_noise(grid, noise, clamp=False)      # as eval_decode --noise
     opt = {**DEFAULTS, **(options or {})}
     st = _run_stages(grid, opt)
     mesh = mesh_from_stages(st, grid.device, opt["keep_isolated"])
