@@ -589,23 +589,35 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
 
 
 @wp.kernel
+def nms_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                        node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                        nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
+                        fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
+                        tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
+                        node_normal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
+                        reach: wp.float32, fits: wp.array(dtype=vec12)):
+    """fits[j] = the face fit of (vertex, face) pair j of the faces-by-vertex CSR (sorted keys
+    vertex << 32 | face). One thread per pair, not per vertex: each fit loops over all nodes of
+    its vertex, and the regression reads every fit twice."""
+    j = wp.tid()
+    fits[j] = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
+                           reach, wp.int32(fkeys[j] >> wp.int64(32)), fcol[j])
+
+
+@wp.kernel
 def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
                        anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
-                       node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
-                       nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
-                       frow: wp.array(dtype=wp.int32), fcol: wp.array(dtype=wp.int32),
-                       tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
-                       node_normal: wp.array(dtype=wp.vec3), plane_sigma: wp.float32,
-                       min_f: wp.float32, min_samples: int, outlier: wp.float32, reg: wp.float32,
-                       radius: wp.float32, noise_radius: wp.float32, reach: wp.float32):
-    """One round of the regression placement of vertex s (see place_vertices, mode "regress")."""
+                       node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
+                       fits: wp.array(dtype=vec12), plane_sigma: wp.float32, outlier: wp.float32,
+                       reg: wp.float32, radius: wp.float32, noise_radius: wp.float32):
+    """One round of the regression placement of vertex s (see place_vertices, mode "regress"),
+    from the face fits of nms_pair_fit_kernel."""
     s = wp.tid()
     x0 = x_in[s]
     # pass 1: the smallest residual variance over the faces of s ~ the field's noise
     vmin = float(1.0e30)
     for j in range(frow[s], frow[s + 1]):
-        c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
-                         reach, s, fcol[j])
+        c = fits[j]
         if c[11] > 0.0:
             vmin = wp.min(vmin, c[10])
     A = wp.mat33(reg, 0.0, 0.0, 0.0, reg, 0.0, 0.0, 0.0, reg)
@@ -615,8 +627,7 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
     min_slope = float(1.0e30)
     G = wp.mat33(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     for j in range(frow[s], frow[s + 1]):
-        c = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
-                         reach, s, fcol[j])
+        c = fits[j]
         # a face whose samples do not follow one linear BDF (a wrong face, samples of another
         # sheet) fits much worse than the noise: leave it out
         if c[11] <= 0.0 or c[10] > outlier * vmin + 1.0e-5:
@@ -688,7 +699,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     voxel of the true vertex, by the encoder's peak rule) and is reset there when the solution
     moves more than ``radius_voxels`` away or has fewer than 3 samples.
 
-    ``mode="regress"`` (kernels ``nms_sample_face_kernel`` / ``nms_regress_kernel``) instead fits,
+    ``mode="regress"`` (kernels ``nms_sample_face_kernel``, ``nms_pair_fit_kernel``, ``nms_regress_kernel``) fits,
     per face of s, f ~ g . (p - x_s) + g0 by ordinary least squares over the samples that lie in
     the face and in the corner region of s (where f = w_s is linear), and puts x_s where the
     level lines f = 1 of its faces meet, on the faces' planes (mean DC normal of the samples).
@@ -748,17 +759,20 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
     fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
     wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
-    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)
+    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)     # fkeys stay sorted: pair j's vertex = fkeys[j] >> 32
     y = wp.empty_like(x)
     if regress:
         face_of = wp.empty(nq, dtype=wp.int32, device=dev)
+        fits = wp.empty(3 * nt, dtype=vec12, device=dev)
         for _ in range(iterations):
             wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, tris, float(min_bary), face_of],
                       device=dev)
-            wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
-                                               face_of, normal, float(0.1 * voxel), float(min_f), int(min_samples),
+            wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, face_of,
+                                                    normal, float(min_f), int(min_samples),
+                                                    float(reach_voxels * voxel), fits], device=dev)
+            wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
-                                               float(noise_radius), float(reach_voxels * voxel)], device=dev)
+                                               float(noise_radius)], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):
