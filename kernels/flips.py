@@ -119,6 +119,15 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
     ssr13 = float(0.0)
     dd = float(0.0)
     cnt = float(0.0)
+    # a sample that passes both tests below lies in the quad's bounding box grown by max_dist (the
+    # plane distance) and 2e-3 of its extent (the barycentric tolerance): most samples of the four
+    # seeds lie in their other faces, and this cheap test skips them (same result, ~3x faster)
+    lo = wp.min(wp.min(q0, q1), wp.min(q2, q3))
+    hi = wp.max(wp.max(q0, q1), wp.max(q2, q3))
+    ext = hi - lo
+    pad = max_dist + 1.0e-2 * wp.max(ext[0], wp.max(ext[1], ext[2]))
+    lo = lo - wp.vec3(pad, pad, pad)
+    hi = hi + wp.vec3(pad, pad, pad)
     for k in range(4):
         o = o0
         if k == 1:
@@ -130,6 +139,8 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
         for j in range(orow[o], orow[o + 1]):
             node = onode[j]
             p = crossing[node]
+            if p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]:
+                continue
             s02 = flips_pred(p, q0, q1, q2, q3)
             s13 = flips_pred(p, q1, q2, q3, q0)
             if s02[1] < -1.0e-3 or s13[1] < -1.0e-3:
