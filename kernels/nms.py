@@ -416,6 +416,32 @@ def nms_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.
     return vec5(m[0], m[1], m[2], wp.dot(m, pa), wp.min(wv, wp.min(wa_, wb)))
 
 
+@wp.func
+def nms_fan_score(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                  p: wp.vec3) -> float:
+    """nms_fan_constraint's score alone (the smallest barycentric of p in face t, -1e9 when t is
+    degenerate), for the per-sample face choice, which needs nothing else."""
+    a = tris[t, 0]
+    b = tris[t, 1]
+    if a == s:
+        a = tris[t, 2]
+    elif b == s:
+        b = tris[t, 2]
+    v = x_in[s]
+    pa = x_in[a]
+    pb = x_in[b]
+    n = wp.cross(pa - v, pb - v)
+    nl = wp.length(n)
+    if nl < 1.0e-20 or wp.length(pb - pa) < 1.0e-20:
+        return -1.0e9
+    n = n / nl
+    q = p - n * wp.dot(p - v, n)
+    wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
+    wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
+    wb = 1.0 - wv - wa_
+    return wp.min(wv, wp.min(wa_, wb))
+
+
 @wp.kernel
 def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
                       anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
@@ -497,9 +523,9 @@ def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=
     best = float(-1.0e9)
     bt = int(-1)
     for j in range(frow[s], frow[s + 1]):
-        c = nms_fan_constraint(x_in, tris, fcol[j], s, p)
-        if c[4] > best:
-            best = c[4]
+        c = nms_fan_score(x_in, tris, fcol[j], s, p)
+        if c > best:
+            best = c
             bt = fcol[j]
     if best >= min_bary and bt >= 0:
         # keep only samples geometrically in the corner region of s (w_s the largest
