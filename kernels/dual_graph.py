@@ -26,6 +26,9 @@ STAT_NONMANIFOLD = 1    # sides used by 3 or 4 quads
 STAT_SLOTS = 2
 
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
+# pairs[side] holds the connected slot pairs in bits 0-5 and the side's quad count above
+PAIR_BITS = wp.constant(63)
+SIDE_COUNT_SHIFT = wp.constant(8)
 
 
 @wp.func
@@ -151,13 +154,14 @@ def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
                             bend3: float, bend4: float, count_degree: int,
                             pairs: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
                             stats: wp.array(dtype=wp.int32), degree: wp.array(dtype=wp.int32)):
-    """Side t = 3p + d (voxel p and p + e_d): pairs[t] = its connected slot pairs (``dual_side_pairs``),
-    counts[t] = directed graph edges (2 per pair); with count_degree, degree[q] += 1 per pair of q."""
+    """Side t = 3p + d (voxel p and p + e_d): pairs[t] = its connected slot pairs (``dual_side_pairs``,
+    bits 0-5) | its number of quads << SIDE_COUNT_SHIFT, counts[t] = directed graph edges (2 per
+    pair); with count_degree, degree[q] += 1 per pair of q."""
     t = wp.tid()
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     m = dual_side_count(sq)
     mask = dual_side_pairs(sq, f, nrm, match, bend3, bend4)
-    pairs[t] = mask
+    pairs[t] = mask | (m << SIDE_COUNT_SHIFT)
     counts[t] = 2 * dual_popcount6(mask)
     if m == 1:
         wp.atomic_add(stats, STAT_BOUNDARY, 1)
@@ -182,6 +186,8 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
     """At a non-manifold side, a quad the matching left with no edge anywhere joins its cheapest
     partner (``dual_pair_cost`` with the 3-quad weight)."""
     t = wp.tid()
+    if pairs[t] >> SIDE_COUNT_SHIFT <= 2:     # the side's quad count, from the pairs kernel
+        return
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
     if dual_side_count(sq) <= 2:
         return
@@ -202,7 +208,7 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
             e = e | (1 << (a * (7 - a) // 2 + b - a - 1))
     if e != 0:
         pairs[t] = pairs[t] | e
-        counts[t] = 2 * dual_popcount6(pairs[t])
+        counts[t] = 2 * dual_popcount6(pairs[t] & PAIR_BITS)
 
 
 @wp.kernel
@@ -212,7 +218,7 @@ def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
                             edge_keys: wp.array(dtype=wp.int64)):
     """Write both directions of every connected quad pair on a side as (u << 32 | v) keys."""
     t = wp.tid()
-    mask = pairs[t]
+    mask = pairs[t] & PAIR_BITS
     if mask == 0:
         return
     p = t // 3
