@@ -383,63 +383,66 @@ vec5 = wp.types.vector(length=5, dtype=wp.float32)
 
 
 @wp.func
-def nms_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
-                       p: wp.vec3) -> vec5:
-    """For sample p and face t of vertex s: (m, m . p_a, score): m is the unit in-plane normal of
-    the edge (p_a, p_b) opposite s, pointing to s; score is the smallest barycentric of p."""
+def nms_face_others(tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec2i:
+    """The two vertices of face t other than s, in the face's order."""
     a = tris[t, 0]
     b = tris[t, 1]
     if a == s:
         a = tris[t, 2]
     elif b == s:
         b = tris[t, 2]
+    return wp.vec2i(a, b)
+
+
+@wp.func
+def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                     p: wp.vec3) -> wp.vec4:
+    """(w_s, w_a, w_b, 1) of p projected on face t (s first); (0, 0, 0, 0) when the face is
+    degenerate (no plane, or its edge opposite s has no length)."""
+    o = nms_face_others(tris, t, s)
     v = x_in[s]
-    pa = x_in[a]
-    pb = x_in[b]
+    pa = x_in[o[0]]
+    pb = x_in[o[1]]
     n = wp.cross(pa - v, pb - v)
     nl = wp.length(n)
-    if nl < 1.0e-20:
-        return vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
+    if nl < 1.0e-20 or wp.length(pb - pa) < 1.0e-20:
+        return wp.vec4(0.0, 0.0, 0.0, 0.0)
     n = n / nl
-    # barycentrics of p projected on the face plane
     q = p - n * wp.dot(p - v, n)
     wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
     wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
-    wb = 1.0 - wv - wa_
-    e = pb - pa
-    el = wp.length(e)
-    if el < 1.0e-20:
-        return vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
-    m = wp.cross(n, e / el)
-    if wp.dot(m, v - pa) < 0.0:
-        m = -m
-    return vec5(m[0], m[1], m[2], wp.dot(m, pa), wp.min(wv, wp.min(wa_, wb)))
+    return wp.vec4(wv, wa_, 1.0 - wv - wa_, 1.0)
 
 
 @wp.func
 def nms_fan_score(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
                   p: wp.vec3) -> float:
-    """nms_fan_constraint's score alone (the smallest barycentric of p in face t, -1e9 when t is
-    degenerate), for the per-sample face choice, which needs nothing else."""
-    a = tris[t, 0]
-    b = tris[t, 1]
-    if a == s:
-        a = tris[t, 2]
-    elif b == s:
-        b = tris[t, 2]
-    v = x_in[s]
-    pa = x_in[a]
-    pb = x_in[b]
-    n = wp.cross(pa - v, pb - v)
-    nl = wp.length(n)
-    if nl < 1.0e-20 or wp.length(pb - pa) < 1.0e-20:
+    """The smallest barycentric of p in face t of s; -1e9 when t is degenerate."""
+    w = nms_barycentrics(x_in, tris, t, s, p)
+    if w[3] == 0.0:
         return -1.0e9
-    n = n / nl
-    q = p - n * wp.dot(p - v, n)
-    wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
-    wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
-    wb = 1.0 - wv - wa_
-    return wp.min(wv, wp.min(wa_, wb))
+    return wp.min(w[0], wp.min(w[1], w[2]))
+
+
+@wp.func
+def nms_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                       p: wp.vec3) -> vec5:
+    """For sample p and face t of vertex s: (m, m . p_a, score): m is the unit in-plane normal of
+    the edge (p_a, p_b) opposite s, pointing to s; score is ``nms_fan_score``."""
+    score = nms_fan_score(x_in, tris, t, s, p)
+    if score <= -1.0e9:
+        return vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
+    o = nms_face_others(tris, t, s)
+    v = x_in[s]
+    pa = x_in[o[0]]
+    pb = x_in[o[1]]
+    n = wp.cross(pa - v, pb - v)
+    n = n / wp.length(n)
+    e = pb - pa
+    m = wp.cross(n, e / wp.length(e))
+    if wp.dot(m, v - pa) < 0.0:
+        m = -m
+    return vec5(m[0], m[1], m[2], wp.dot(m, pa), score)
 
 
 @wp.kernel
@@ -483,28 +486,6 @@ def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.ve
     if wp.length(xn - anchor[s]) > radius:
         xn = anchor[s]
     x_out[s] = xn
-@wp.func
-def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
-                     p: wp.vec3) -> wp.vec3:
-    """Barycentrics (w_s, w_a, w_b) of p projected on face t, s first."""
-    a = tris[t, 0]
-    b = tris[t, 1]
-    if a == s:
-        a = tris[t, 2]
-    elif b == s:
-        b = tris[t, 2]
-    v = x_in[s]
-    pa = x_in[a]
-    pb = x_in[b]
-    n = wp.cross(pa - v, pb - v)
-    nl = wp.length(n)
-    if nl < 1.0e-20:
-        return wp.vec3(0.0, 1.0, 1.0)
-    n = n / nl
-    q = p - n * wp.dot(p - v, n)
-    wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
-    wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
-    return wp.vec3(wv, wa_, 1.0 - wv - wa_)
 
 
 @wp.kernel
@@ -552,12 +533,9 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
     face plane, ``n . d = plane offset``."""
     out = vec12()
     x0 = x_in[s]
-    a = tris[t, 0]
-    c = tris[t, 1]
-    if a == s:
-        a = tris[t, 2]
-    elif c == s:
-        c = tris[t, 2]
+    o = nms_face_others(tris, t, s)
+    a = o[0]
+    c = o[1]
     n = wp.cross(x_in[a] - x0, x_in[c] - x0)
     nl = wp.length(n)
     el = wp.length(x_in[a] - x0)
