@@ -10,6 +10,9 @@
   with Python dicts.
 * :func:`holes_k_naive` - the 5-8 edge holes of kernels/holes.py and the cost of their best
   triangulation (exhaustive over all triangulations, not the dynamic programme).
+* :func:`sample_faces_naive` / :func:`face_fit_naive` - the regression placement's two steps
+  (kernels/nms.py ``sample_faces`` / ``face_fits``): which face of its owner holds each sample,
+  and the least-squares BDF plane of one (vertex, face) pair, in float64 numpy.
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
 """
 from __future__ import annotations
@@ -291,6 +294,117 @@ def _triangulations(i, j):
         for left in _triangulations(i, m):
             for right in _triangulations(m, j):
                 out.append(left + right + [(i, m, j)])
+    return out
+
+
+def _face_others(tri, s):
+    """The two vertices of triangle ``tri`` other than s, in the face's order (as nms_face_others)."""
+    a, b, c = (int(x) for x in tri)
+    return (c, b) if a == s else (a, c) if b == s else (a, b)
+
+
+def _projected_barycentrics(x, tri, s, p):
+    """(w_s, w_a, w_b) of points p (N, 3) projected on triangle ``tri`` of vertex s; None if degenerate."""
+    a, b = _face_others(tri, s)
+    v, pa, pb = x[s], x[a], x[b]
+    n = np.cross(pa - v, pb - v)
+    nl = np.linalg.norm(n)
+    if nl < 1e-20 or np.linalg.norm(pb - pa) < 1e-20:
+        return None
+    n = n / nl
+    q = p - np.outer((p - v) @ n, n)
+    wv = np.cross(pa - q, pb - q) @ n / nl
+    wa = np.cross(pb - q, v - q) @ n / nl
+    return np.stack([wv, wa, 1.0 - wv - wa], 1)
+
+
+def sample_faces_naive(positions, owner, crossing, triangles, min_bary):
+    """face_of (Q,) int64 of the regression placement: among the faces of a sample's owner, the one
+    whose projection holds it best (largest smallest barycentric; ties: the smaller face id) if
+    that reaches ``min_bary`` and the owner's barycentric is its largest there, else -1.
+
+    positions (S, 3) vertex positions, owner (Q,) seed per node, crossing (Q, 3), triangles (T, 3).
+    Returns (face_of, margin): margin (Q,) is how far the sample is from changing its answer (the
+    smallest of: best minus second-best score, |best - min_bary|, w_s minus the other two), so a
+    test can leave out the near-ties float32 may decide either way (a sample at the vertex ties
+    every face at 0)."""
+    x = np.asarray(_np(positions), np.float64)
+    own = np.asarray(_np(owner), np.int64)
+    p = np.asarray(_np(crossing), np.float64)
+    tri = np.asarray(_np(triangles), np.int64)
+    out = np.full(len(own), -1, np.int64)
+    margin = np.full(len(own), np.inf)
+    faces_of = [[] for _ in range(len(x))]
+    for t, face in enumerate(tri):
+        for s in set(face.tolist()):
+            faces_of[s].append(t)
+    for s in range(len(x)):
+        nodes = np.nonzero(own == s)[0]
+        if len(nodes) == 0 or not faces_of[s]:
+            continue
+        best = np.full(len(nodes), -1e9)
+        second = np.full(len(nodes), -1e9)
+        best_w = np.zeros((len(nodes), 3))
+        best_t = np.full(len(nodes), -1, np.int64)
+        for t in sorted(faces_of[s]):
+            w = _projected_barycentrics(x, tri[t], s, p[nodes])
+            if w is None:
+                continue
+            score = w.min(1)
+            better = score > best
+            second = np.where(better, best, np.maximum(second, score))
+            best[better], best_w[better], best_t[better] = score[better], w[better], t
+        ok = (best >= min_bary) & (best_t >= 0) & (best_w[:, 0] >= best_w[:, 1]) & (best_w[:, 0] >= best_w[:, 2])
+        out[nodes[ok]] = best_t[ok]
+        margin[nodes] = np.minimum.reduce([best - second, np.abs(best - min_bary),
+                                           best_w[:, 0] - np.maximum(best_w[:, 1], best_w[:, 2])])
+    return out, np.abs(margin)
+
+
+def face_fit_naive(positions, s, t, triangles, seeds, crossing, f, owner, face_of, normal, min_f, min_samples,
+                   reach, normal_agree=0.95):
+    """The 12 numbers of kernels/nms.py ``nms_face_fit`` for vertex s in face t, in float64: ordinary
+    least squares f ~ g1 (d . e1) + g2 (d . e2) + g0 over the samples of s in face t (d = sample - x_s,
+    e1, e2 in the face plane) with f >= min_f, a DC normal within ``normal_agree`` of the face's and
+    |d| <= reach; then (unit gradient m (3), level offset (1 - g0) / |g|, level weight, mean sample
+    normal (3), plane offset, samples, residual variance, |g|). All zeros when there is no fit."""
+    x = np.asarray(_np(positions), np.float64)
+    tri = np.asarray(_np(triangles), np.int64)
+    out = np.zeros(12)
+    a, c = _face_others(tri[t], s)
+    x0 = x[s]
+    n = np.cross(x[a] - x0, x[c] - x0)
+    nl, el = np.linalg.norm(n), np.linalg.norm(x[a] - x0)
+    if nl < 1e-20 or el < 1e-20:
+        return out
+    n, e1 = n / nl, (x[a] - x0) / el
+    e2 = np.cross(n, e1)
+    nodes = np.nonzero((np.asarray(_np(owner)) == s) & (np.asarray(_np(face_of)) == t))[0]
+    nodes = nodes[nodes != int(_np(seeds)[s])]
+    fv = np.asarray(_np(f), np.float64)[nodes]
+    nu = np.asarray(_np(normal), np.float64)[nodes]
+    d = np.asarray(_np(crossing), np.float64)[nodes] - x0
+    keep = (fv >= min_f) & (np.abs(nu @ n) >= normal_agree * np.linalg.norm(nu, axis=1)) & \
+        (np.linalg.norm(d, axis=1) <= reach)
+    fv, nu, d = fv[keep], nu[keep], d[keep]
+    cnt = len(fv)
+    if cnt < min_samples:
+        return out
+    z = np.stack([d @ e1, d @ e2, np.ones(cnt)], 1)
+    M, r = z.T @ z, z.T @ fv
+    if abs(np.linalg.det(M)) < 1e-30:
+        return out
+    Mi = np.linalg.inv(M)
+    sol = Mi @ r
+    g = sol[0] * e1 + sol[1] * e2
+    gl = np.linalg.norm(g)
+    nsum = (nu * np.where(nu @ n < 0, -1.0, 1.0)[:, None]).sum(0)
+    nsl = np.linalg.norm(nsum)
+    if gl < 1e-12 or Mi[2, 2] <= 0 or nsl <= 0:
+        return out
+    var = max((fv @ fv - sol @ r) / max(cnt - 3, 1), 1e-6)
+    pn = nsum / nsl
+    out[:] = [*(g / gl), (1 - sol[2]) / gl, gl * gl / (Mi[2, 2] * var), *pn, pn @ d.mean(0), cnt, var, gl]
     return out
 
 

@@ -685,6 +685,32 @@ def _csr(keys, vals, count: int, n_groups: int):
     return row, col
 
 
+def faces_by_vertex(tris, nt: int, ns: int):
+    """CSR of the faces of each vertex: (row (ns+1,), col (3 nt,) face ids, keys (3 nt,) int64
+    vertex << 32 | face, sorted). Pair j of the CSR is (keys[j] >> 32, col[j])."""
+    dev = tris.device
+    fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
+    fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
+    wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
+    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)
+    return frow, fcol, fkeys
+
+
+def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float, face_of) -> None:
+    """face_of[u] (Q,) int32 = the face of u's owner whose corner region of the owner holds sample u
+    (``nms_sample_face_kernel``), -1 for none. x: (S,) vec3 vertex positions."""
+    wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, tris, float(min_bary), face_of],
+              device=x.device)
+
+
+def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
+              min_samples: int, reach: float, fits) -> None:
+    """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
+    over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed."""
+    wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, face_of, normal,
+                                            float(min_f), int(min_samples), float(reach), fits], device=x.device)
+
+
 def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, voxel: float,
                    iterations: int = 3, min_f: float | None = None, min_bary: float | None = None,
                    radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
@@ -760,20 +786,15 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         nrow, ncol = _csr(keys, vals, nq, ns)
     else:
         nrow, ncol = owner_rows
-    fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
-    fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
-    wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
-    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)     # fkeys stay sorted: pair j's vertex = fkeys[j] >> 32
+    frow, fcol, fkeys = faces_by_vertex(tris, nt, ns)
     y = wp.empty_like(x)
     if regress:
         face_of = wp.empty(nq, dtype=wp.int32, device=dev)
         fits = wp.empty(3 * nt, dtype=vec12, device=dev)
         for _ in range(iterations):
-            wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, tris, float(min_bary), face_of],
-                      device=dev)
-            wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, face_of,
-                                                    normal, float(min_f), int(min_samples),
-                                                    float(reach_voxels * voxel), fits], device=dev)
+            sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
+            face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
+                      reach_voxels * voxel, fits)
             wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
                                                float(noise_radius)], device=dev)

@@ -240,6 +240,67 @@ def test_basins_follow_steepest_ascent(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_regression_steps_match_naive(noise, device):
+    """The regression placement's two kernels against float64 numpy (``sample_faces_naive``,
+    ``face_fit_naive``) on the fox's decoded vertices and faces: the face chosen per sample, and
+    every (vertex, face) fit. A sample on the edge between two faces or a fit sample at the normal
+    or reach bound can go either way in float32, so a few rows may differ."""
+    import warp as wp
+    from bdf_warp._naive_decode import face_fit_naive, sample_faces_naive
+    from bdf_warp.evaluate import add_bdf_noise
+    from bdf_warp.kernels import flips as K_flips
+    from bdf_warp.kernels import nms as K_nms
+    _, _, g = grid_of("fox", 128, device)
+    g = add_bdf_noise(g, noise, clamp=False)
+    st = _run_stages(g, dict(DEFAULTS))
+    nq, ns, nt = st["nq"], st["ns"], st["faces"]["nt"]
+    h = float(g.voxel_size.max())
+    x, owner, tris = st["pos"], st["flood"]["owner"], st["faces"]["tris"]
+    crossing, f, normal = st["quads"]["crossing"], st["quads"]["quad_bdf"], st["quads"]["normal"]
+    seeds = st["seeds"]["seeds"]
+    with wp.ScopedDevice(x.device):
+        frow, fcol, fkeys = K_nms.faces_by_vertex(tris, nt, ns)
+        face_of = wp.empty(nq, dtype=wp.int32)
+        K_nms.sample_faces(x, owner, crossing, nq, frow, fcol, tris, -0.02, face_of)
+        nrow, ncol = K_flips.owner_csr(owner, nq, ns)
+        fits = wp.empty(3 * nt, dtype=K_nms.vec12)
+        K_nms.face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, 0.0, 6,
+                        64.0 * h, fits)
+    np_ = lambda a, n: a.numpy()[:n]
+    X, O, TR = np_(x, ns), np_(owner, nq), np_(tris, nt)
+    CR, F, NRM, SEEDS = np_(crossing, nq), np_(f, nq), np_(normal, nq), np_(seeds, ns)
+    got_face = np_(face_of, nq)
+    want_face, margin = sample_faces_naive(X, O, CR, TR, -0.02)
+    clear = margin > 1e-4
+    assert (got_face >= 0).mean() > 0.5 and clear.mean() > 0.9
+    assert (got_face[clear] == want_face[clear]).all(), (got_face[clear] != want_face[clear]).sum()
+    keys, got = np_(fkeys, 3 * nt), np_(fits, 3 * nt)
+    fitted = same = 0
+    for j in range(3 * nt):
+        s, t = int(keys[j] >> 32), int(keys[j] & 0xFFFFFFFF)
+        want = face_fit_naive(X, s, t, TR, SEEDS, CR, F, O, got_face, NRM, 0.0, 6, 64.0 * h)
+        if want[11] == 0 and got[j][11] == 0:
+            continue
+        fitted += 1
+        if want[9] != got[j][9]:        # another sample count: a bound went the other way
+            continue
+        same += 1
+        np.testing.assert_allclose(got[j][[0, 1, 2, 5, 6, 7, 9, 11]], want[[0, 1, 2, 5, 6, 7, 9, 11]],
+                                   rtol=1e-3, atol=1e-3)
+        np.testing.assert_allclose(got[j][[3, 8]], want[[3, 8]], atol=1e-2 * h)     # offsets (world)
+        # weight and variance: the kernel's variance is a float32 difference of sums, good to ~2e-4
+        # absolute, so on an exact field (median variance 7e-6) only that bound is testable and the
+        # weight (1 / variance) not at all. Summed in float64 they match to 1e-3, but the decoder
+        # came out slightly worse (23 meshes at 512: F@0.5 0.9037 -> 0.9022 exact, noisy recall
+        # 0.7522 -> 0.7509): its thresholds were measured on the float32 variance.
+        assert abs(got[j][10] - want[10]) < 3e-4
+        if want[10] > 1e-3:
+            np.testing.assert_allclose(got[j][[4, 10]], want[[4, 10]], rtol=0.1)
+    assert fitted > 100 and same > 0.99 * fitted, (fitted, same)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_fit_placement_beats_quad_centres(device):
     v, f, g = grid_of("fox", 256, device)
     h = float(g.voxel_size.max())
