@@ -711,10 +711,20 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
                                             float(min_f), int(min_samples), float(reach), fits], device=x.device)
 
 
+# "regress": a face fit whose residual variance exceeds this many times the smallest of its vertex's
+# faces is left out (samples of another sheet, a wrong face). 23 low/mid meshes at 512, recall /
+# precision / F@0.5: 3 (until session 15) exact 0.8593 / 0.8692 / 0.9037, noise 0.05 0.7522 /
+# 0.7741 / 0.7864; 8: 0.8598 / 0.8698 / 0.9076 and 0.7561 / 0.7781 / 0.8001; 15: 0.8591 / 0.8691 /
+# 0.9104 and 0.7560 / 0.7778 / 0.8013. On exact fields the float32 variance is mostly rounding
+# (tests/test_decode_stages.py::test_regression_steps_match_naive), so a tight factor there drops
+# good faces at random.
+FIT_OUTLIER = 8.0
+
+
 def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, voxel: float,
                    iterations: int = 3, min_f: float | None = None, min_bary: float | None = None,
                    radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
-                   min_samples: int = 6, normal=None, outlier: float = 3.0,
+                   min_samples: int = 6, normal=None, outlier: float = FIT_OUTLIER,
                    noise_radius: float = 0.0, start=None, owner_rows=None,
                    reach_voxels: float = None) -> wp.array:
     """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
