@@ -1,6 +1,8 @@
 """Mesh I/O through trimesh: any format it reads, scenes merged, exact weld, optional normalisation."""
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
@@ -16,6 +18,28 @@ class LoadError(ValueError):
     def __init__(self, kind: str, message: str):
         super().__init__(f"{kind}: {message}")
         self.kind = kind
+
+
+_RETRY_LOCK = threading.Lock()
+LOAD_RETRIES = 3
+
+
+def _trimesh_load(path: str):
+    """trimesh.load as one merged mesh, retried on SystemError: that is an interpreter fault, not
+    a broken file. CPython 3.11 raised "AST constructor recursion depth mismatch" when two of
+    preprocess's loader threads parsed at once (a PLY in tests/test_preprocess.py, once in many
+    runs); the retries run one at a time."""
+    import trimesh
+    try:
+        return trimesh.load(path, force="mesh", process=False)
+    except SystemError:
+        with _RETRY_LOCK:
+            for attempt in range(LOAD_RETRIES):
+                try:
+                    return trimesh.load(path, force="mesh", process=False)
+                except SystemError:
+                    if attempt == LOAD_RETRIES - 1:
+                        raise
 
 
 def read_welded(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -36,9 +60,8 @@ def read_welded(path: str) -> tuple[np.ndarray, np.ndarray]:
         LoadError (a ValueError): the file cannot be read, holds no triangles, or has NaN/Inf
             vertices.
     """
-    import trimesh
     try:
-        m = trimesh.load(path, force="mesh", process=False)
+        m = _trimesh_load(path)
     except Exception as e:  # trimesh raises many types for broken files
         raise LoadError("unreadable", f"trimesh could not read {path}: {type(e).__name__}: {e}") from e
     faces = getattr(m, "faces", None)
@@ -79,8 +102,7 @@ def load_mesh(path, weld: bool = True, normalize: bool = False) -> tuple[np.ndar
     """
     v, f = read_welded(str(path))
     if not weld:
-        import trimesh
-        m = trimesh.load(str(path), force="mesh", process=False)
+        m = _trimesh_load(str(path))
         v, f = np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)
     if normalize:
         v64 = v.astype(np.float64)

@@ -283,3 +283,30 @@ def test_torchrun_two_ranks_match_single_process(src, tmp_path):
     s = json.loads((multi / P.SUMMARY).read_text())
     assert s["world_size"] == 2 and (s["ok"], s["failed"]) == (2 * len(GOOD), 2 * len(BAD))
     check_clean(multi)
+
+
+def test_an_interpreter_fault_while_parsing_is_retried(monkeypatch):
+    """A SystemError from trimesh is CPython's (its AST constructor was not thread-safe, and two
+    loader threads once failed a good PLY that way): the load is retried, not recorded as an
+    unreadable file. A real parse error still is."""
+    import trimesh
+    from bdf_warp import io
+    real = trimesh.load
+    calls = []
+
+    def flaky(*a, **k):
+        calls.append(1)
+        if len(calls) == 1:
+            raise SystemError("AST constructor recursion depth mismatch (before=51, after=53)")
+        return real(*a, **k)
+
+    monkeypatch.setattr(trimesh, "load", flaky)
+    v, f = io.read_welded(str(asset_path("flag")))
+    assert len(calls) == 2 and len(f) > 0
+
+    def always(*a, **k):
+        raise SystemError("still broken")
+
+    monkeypatch.setattr(trimesh, "load", always)
+    with pytest.raises(io.LoadError, match="unreadable.*SystemError"):
+        io.read_welded(str(asset_path("flag")))
