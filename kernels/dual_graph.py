@@ -189,8 +189,6 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
     if pairs[t] >> SIDE_COUNT_SHIFT <= 2:     # the side's quad count, from the pairs kernel
         return
     sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
-    if dual_side_count(sq) <= 2:
-        return
     e = int(0)
     for x in range(4):
         if sq[x] >= 0 and degree[sq[x]] == 0:
