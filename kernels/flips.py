@@ -78,9 +78,9 @@ def flips_csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(d
 
 
 @wp.func
-def flips_bary(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec4:
-    """(w_a, w_b, w_c, distance to the plane) of p's projection into triangle abc; w = -1 if degenerate."""
-    n = wp.cross(b - a, c - a)
+def flips_bary_n(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, n: wp.vec3) -> wp.vec4:
+    """``flips_bary`` with the triangle's normal n = (b - a) x (c - a) computed by the caller (once
+    per triangle, not per sample)."""
     n2 = wp.dot(n, n)
     if n2 <= 0.0:
         return wp.vec4(-1.0, -1.0, -1.0, 1.0e30)
@@ -92,10 +92,17 @@ def flips_bary(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec4:
 
 
 @wp.func
-def flips_pred(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, d: wp.vec3) -> wp.vec3:
-    """Triangulation (a, b, c), (a, c, d) of quad abcd: (predicted BDF, min barycentric, plane distance)."""
-    w1 = flips_bary(p, a, b, c)
-    w2 = flips_bary(p, a, c, d)
+def flips_bary(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec4:
+    """(w_a, w_b, w_c, distance to the plane) of p's projection into triangle abc; w = -1 if degenerate."""
+    return flips_bary_n(p, a, b, c, wp.cross(b - a, c - a))
+
+
+@wp.func
+def flips_pred(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, d: wp.vec3, nabc: wp.vec3, nacd: wp.vec3) -> wp.vec3:
+    """Triangulation (a, b, c), (a, c, d) of quad abcd, with the two triangles' normals
+    (``flips_bary_n``): (predicted BDF, min barycentric, plane distance)."""
+    w1 = flips_bary_n(p, a, b, c, nabc)
+    w2 = flips_bary_n(p, a, c, d, nacd)
     m1 = wp.min(w1[0], wp.min(w1[1], w1[2]))
     m2 = wp.min(w2[0], wp.min(w2[1], w2[2]))
     if m1 >= m2:
@@ -110,11 +117,12 @@ def flips_side(a: wp.vec3, b: wp.vec3, p: wp.vec3, n: wp.vec3) -> float:
 
 @wp.func
 def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3,
-                   crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
-                   orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec4:
+                   ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                   orow: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec4:
     """Over the samples of seeds o0..o3 that lie in quad q0 q1 q2 q3 (inside under both splits,
     within max_dist of their planes): (sum of squared residuals split along q0-q2, the same
-    along q1-q3, sum of squared differences of the two predictions, number of samples)."""
+    along q1-q3, sum of squared differences of the two predictions, number of samples).
+    ocross, of: sample positions and BDF in owner order (``owner_samples``)."""
     ssr02 = float(0.0)
     ssr13 = float(0.0)
     dd = float(0.0)
@@ -128,6 +136,10 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
     pad = max_dist + 1.0e-2 * wp.max(ext[0], wp.max(ext[1], ext[2]))
     lo = lo - wp.vec3(pad, pad, pad)
     hi = hi + wp.vec3(pad, pad, pad)
+    n012 = wp.cross(q1 - q0, q2 - q0)
+    n023 = wp.cross(q2 - q0, q3 - q0)
+    n123 = wp.cross(q2 - q1, q3 - q1)
+    n130 = wp.cross(q3 - q1, q0 - q1)
     for k in range(4):
         o = o0
         if k == 1:
@@ -137,17 +149,16 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
         elif k == 3:
             o = o3
         for j in range(orow[o], orow[o + 1]):
-            node = onode[j]
-            p = crossing[node]
+            p = ocross[j]
             if p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]:
                 continue
-            s02 = flips_pred(p, q0, q1, q2, q3)
-            s13 = flips_pred(p, q1, q2, q3, q0)
-            if s02[1] < -1.0e-3 or s13[1] < -1.0e-3:
+            s02 = flips_pred(p, q0, q1, q2, q3, n012, n023)
+            if s02[1] < -1.0e-3 or s02[2] > max_dist:
+                continue    # outside under the first split: the second needs no test
+            s13 = flips_pred(p, q1, q2, q3, q0, n123, n130)
+            if s13[1] < -1.0e-3 or s13[2] > max_dist:
                 continue
-            if s02[2] > max_dist or s13[2] > max_dist:
-                continue
-            fv = float(f[node])
+            fv = float(of[j])
             e02 = fv - s02[0]
             e13 = fv - s13[0]
             ssr02 += e02 * e02
@@ -189,8 +200,8 @@ def flips_ordered(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3)
 def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
                       vals: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64), nu: int,
                       tris: wp.array2d(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
-                      crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
-                      orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
+                      ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                      orow: wp.array(dtype=wp.int32),
                       max_dist: float, rel_margin: float, abs_margin: float, z: float, min_samples: int,
                       fold_tol: float, gain: wp.array(dtype=wp.float32), stats: wp.array(dtype=wp.int32)):
     r = wp.tid()
@@ -236,7 +247,7 @@ def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=
     wp.atomic_add(stats, 0, 1)
     # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u;
     # alternative: (v, x, y), (x, u, y), the same quad split along x-y
-    fit = flips_quad_fit(u, v, x, y, pv, px, pu, py, crossing, f, orow, onode, max_dist)
+    fit = flips_quad_fit(u, v, x, y, pv, px, pu, py, ocross, of, orow, max_dist)
     ssr_cur = fit[0]
     ssr_alt = fit[1]
     dd = fit[2]
@@ -342,9 +353,31 @@ def owner_csr(owner, nq: int, ns: int):
 
 
 @wp.kernel
+def flips_gather_samples_kernel(onode: wp.array(dtype=wp.int32), crossing: wp.array(dtype=wp.vec3),
+                                f: wp.array(dtype=wp.float32), ocross: wp.array(dtype=wp.vec3),
+                                of: wp.array(dtype=wp.float32)):
+    j = wp.tid()
+    ocross[j] = crossing[onode[j]]
+    of[j] = f[onode[j]]
+
+
+def owner_samples(onode, crossing, f, nq: int):
+    """Sample positions and BDF in owner order, (nq,) vec3 and (nq,) float32: the quad fits read
+    each seed's samples as one contiguous run instead of gathering them from all over the node
+    arrays (same values; with the hoisted normals of ``flips_quad_fit`` and its early reject, the
+    gain kernel on bunny10k at 512^3, CPU: 1.13 -> 0.90 s)."""
+    dev = crossing.device
+    ocross = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
+    of = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
+    if nq:
+        wp.launch(flips_gather_samples_kernel, nq, [onode, crossing, f, ocross, of], device=dev)
+    return ocross, of
+
+
+@wp.kernel
 def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos: wp.array(dtype=wp.vec3),
-                               crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
-                               orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
+                               ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                               orow: wp.array(dtype=wp.int32),
                                max_dist: float, min_samples: int, max_msr: float, voxel_area: float,
                                changed: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
     """Filled hole h = rows (first + 2h, first + 2h + 1) = (p0, p1, p2), (p0, p2, p3): switch to
@@ -367,7 +400,7 @@ def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos
     b = pos[p1]
     c = pos[p2]
     d = pos[p3]
-    fit = flips_quad_fit(p0, p1, p2, p3, a, b, c, d, crossing, f, orow, onode, max_dist)
+    fit = flips_quad_fit(p0, p1, p2, p3, a, b, c, d, ocross, of, orow, max_dist)
     ssr_cur = fit[0]
     ssr_alt = fit[1]
     cnt = int(fit[3])
@@ -409,7 +442,8 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     changed = wp.zeros(1, dtype=wp.int32, device=dev)
     keep = wp.ones(nt, dtype=wp.int32, device=dev)
     orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
-    wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, crossing, f, orow, onode,
+    ocross, of = owner_samples(onode, crossing, f, nq)
+    wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, ocross, of, orow,
                                                     float(max_dist * voxel), int(min_samples), float(max_msr),
                                                     float(voxel * voxel), changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
@@ -447,6 +481,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     if nt < 2:
         return tris, 0, 0
     orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
+    ocross, of = owner_samples(onode, crossing, f, nq)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
     examined = 0
@@ -459,7 +494,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         gain = wp.empty(nu, dtype=wp.float32, device=dev)
         stats = wp.zeros(2, dtype=wp.int32, device=dev)
         wp.launch(flips_gain_kernel, nu,
-                  [keys, run_start, vals, unique, nu, tris, nt, pos, crossing, f, orow, onode,
+                  [keys, run_start, vals, unique, nu, tris, nt, pos, ocross, of, orow,
                    float(max_dist * voxel), float(rel_margin), float(abs_margin), float(z), int(min_samples),
                    float(fold_tol * voxel), gain, stats], device=dev)
         st = stats.numpy()
