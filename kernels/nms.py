@@ -395,10 +395,9 @@ def nms_face_others(tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec2
 
 
 @wp.func
-def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
-                     p: wp.vec3) -> wp.vec4:
-    """(w_s, w_a, w_b, 1) of p projected on face t (s first); (0, 0, 0, 0) when the face is
-    degenerate (no plane, or its edge opposite s has no length)."""
+def nms_fan_frame(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec4:
+    """(unit normal n, |(p_a - x_s) x (p_b - x_s)|) of face t seen from its vertex s; all zero
+    when the face is degenerate (no plane, or its edge opposite s has no length)."""
     o = nms_face_others(tris, t, s)
     v = x_in[s]
     pa = x_in[o[0]]
@@ -408,6 +407,22 @@ def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.in
     if nl < 1.0e-20 or wp.length(pb - pa) < 1.0e-20:
         return wp.vec4(0.0, 0.0, 0.0, 0.0)
     n = n / nl
+    return wp.vec4(n[0], n[1], n[2], nl)
+
+
+@wp.func
+def nms_barycentrics_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                            p: wp.vec3, frame: wp.vec4) -> wp.vec4:
+    """``nms_barycentrics`` with the face's ``nms_fan_frame`` computed by the caller (once per
+    face, not once per sample)."""
+    nl = frame[3]
+    if nl == 0.0:
+        return wp.vec4(0.0, 0.0, 0.0, 0.0)
+    n = wp.vec3(frame[0], frame[1], frame[2])
+    o = nms_face_others(tris, t, s)
+    v = x_in[s]
+    pa = x_in[o[0]]
+    pb = x_in[o[1]]
     q = p - n * wp.dot(p - v, n)
     wv = wp.dot(wp.cross(pa - q, pb - q), n) / nl
     wa_ = wp.dot(wp.cross(pb - q, v - q), n) / nl
@@ -415,13 +430,28 @@ def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.in
 
 
 @wp.func
-def nms_fan_score(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
-                  p: wp.vec3) -> float:
-    """The smallest barycentric of p in face t of s; -1e9 when t is degenerate."""
-    w = nms_barycentrics(x_in, tris, t, s, p)
+def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                     p: wp.vec3) -> wp.vec4:
+    """(w_s, w_a, w_b, 1) of p projected on face t (s first); (0, 0, 0, 0) when the face is
+    degenerate (no plane, or its edge opposite s has no length)."""
+    return nms_barycentrics_framed(x_in, tris, t, s, p, nms_fan_frame(x_in, tris, t, s))
+
+
+@wp.func
+def nms_fan_score_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                         p: wp.vec3, frame: wp.vec4) -> float:
+    """``nms_fan_score`` with the face's ``nms_fan_frame`` given."""
+    w = nms_barycentrics_framed(x_in, tris, t, s, p, frame)
     if w[3] == 0.0:
         return -1.0e9
     return wp.min(w[0], wp.min(w[1], w[2]))
+
+
+@wp.func
+def nms_fan_score(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+                  p: wp.vec3) -> float:
+    """The smallest barycentric of p in face t of s; -1e9 when t is degenerate."""
+    return nms_fan_score_framed(x_in, tris, t, s, p, nms_fan_frame(x_in, tris, t, s))
 
 
 @wp.func
@@ -491,7 +521,8 @@ def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.ve
 @wp.kernel
 def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=wp.int32),
                            node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
-                           fcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
+                           fcol: wp.array(dtype=wp.int32), frames: wp.array(dtype=wp.vec4),
+                           tris: wp.array2d(dtype=wp.int32),
                            min_bary: wp.float32, face_of: wp.array(dtype=wp.int32)):
     """face_of[u] = the face of u's owner that contains sample u best (largest smallest
     barycentric), -1 when none reaches ``min_bary``."""
@@ -504,17 +535,17 @@ def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=
     best = float(-1.0e9)
     bt = int(-1)
     for j in range(frow[s], frow[s + 1]):
-        c = nms_fan_score(x_in, tris, fcol[j], s, p)
+        c = nms_fan_score_framed(x_in, tris, fcol[j], s, p, frames[j])
         if c > best:
             best = c
-            bt = fcol[j]
+            bt = j
     if best >= min_bary and bt >= 0:
         # keep only samples geometrically in the corner region of s (w_s the largest
         # barycentric), where the BDF is w_s: ragged flood-fill owners (noise) do not leak
         # the neighbours' values into the regression, and no threshold on f biases it
-        w = nms_barycentrics(x_in, tris, bt, s, p)
+        w = nms_barycentrics_framed(x_in, tris, fcol[bt], s, p, frames[bt])
         if w[0] >= w[1] and w[0] >= w[2]:
-            face_of[u] = bt
+            face_of[u] = fcol[bt]
 
 
 vec12 = wp.types.vector(length=12, dtype=wp.float32)
@@ -696,11 +727,24 @@ def faces_by_vertex(tris, nt: int, ns: int):
     return frow, fcol, fkeys
 
 
+@wp.kernel
+def nms_fan_frames_kernel(x_in: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
+                          fcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
+                          frames: wp.array(dtype=wp.vec4)):
+    s = wp.tid()
+    for j in range(frow[s], frow[s + 1]):
+        frames[j] = nms_fan_frame(x_in, tris, fcol[j], s)
+
+
 def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float, face_of) -> None:
     """face_of[u] (Q,) int32 = the face of u's owner whose corner region of the owner holds sample u
-    (``nms_sample_face_kernel``), -1 for none. x: (S,) vec3 vertex positions."""
-    wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, tris, float(min_bary), face_of],
-              device=x.device)
+    (``nms_sample_face_kernel``), -1 for none. x: (S,) vec3 vertex positions.
+    The faces' frames are computed once per call, not once per (sample, face)."""
+    dev = x.device
+    frames = wp.empty(max(fcol.shape[0], 1), dtype=wp.vec4, device=dev)
+    wp.launch(nms_fan_frames_kernel, x.shape[0], [x, frow, fcol, tris, frames], device=dev)
+    wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
+              device=dev)
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
