@@ -27,20 +27,31 @@ MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 10
 
 
 @wp.func
-def near_surface(keys: wp.array(dtype=wp.int64), n: int, resolution: int, p: wp.vec3) -> int:
-    """1 when the voxel holding ``p`` (voxel units) or one of its 26 neighbours is in the grid."""
+def near_surface_voxel(keys: wp.array(dtype=wp.int64), n: int, resolution: int, p: wp.vec3) -> wp.vec3i:
+    """A grid voxel among the one holding ``p`` (voxel units) and its 26 neighbours, the holder
+    first; (-2, -2, -2) when there is none (p is off the surface)."""
     i = int(wp.floor(p[0]))
     j = int(wp.floor(p[1]))
     k = int(wp.floor(p[2]))
     if find_voxel(keys, n, wp.int32(i), wp.int32(j), wp.int32(k), wp.int32(resolution)) >= 0:
-        return 1
+        return wp.vec3i(i, j, k)
     for di in range(-1, 2):
         for dj in range(-1, 2):
             for dk in range(-1, 2):
                 if find_voxel(keys, n, wp.int32(i + di), wp.int32(j + dj), wp.int32(k + dk),
                               wp.int32(resolution)) >= 0:
-                    return 1
-    return 0
+                    return wp.vec3i(i + di, j + dj, k + dk)
+    return wp.vec3i(-2, -2, -2)
+
+
+@wp.func
+def beside(p: wp.vec3, q: wp.vec3i) -> int:
+    """1 when grid voxel q is the voxel holding p or one of its 26 neighbours."""
+    if wp.abs(int(wp.floor(p[0])) - q[0]) > 1 or wp.abs(int(wp.floor(p[1])) - q[1]) > 1:
+        return 0
+    if wp.abs(int(wp.floor(p[2])) - q[2]) > 1:
+        return 0
+    return 1
 
 
 @wp.func
@@ -112,9 +123,15 @@ def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.
     m = lattice_steps(a, b, c)
     u = r - row_offsets[t]
     inv = 1.0 / float(m)
+    # consecutive samples are at most ~a voxel apart: a grid voxel found for one is usually beside
+    # the next too, which then needs no search (same answer, ~1 search per few samples)
+    found = wp.vec3i(-2, -2, -2)
     for v in range(m - u + 1):
         x = a + (b - a) * (float(u) * inv) + (c - a) * (float(v) * inv)
-        if near_surface(keys, nkeys, resolution, x) == 0:
+        if found[0] != -2 and beside(x, found) == 1:
+            continue
+        found = near_surface_voxel(keys, nkeys, resolution, x)
+        if found[0] == -2:
             off[fid] = 1
             return
 
