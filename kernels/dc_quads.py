@@ -16,7 +16,7 @@ a heuristic elsewhere (open or self-intersecting surfaces, edges crossed twice).
 """
 import warp as wp
 
-from .sparse_hash import find_voxel, sort_pairs
+from .sparse_hash import find_voxel_near, sort_pairs
 
 # Line keys for parity: axis (2 bits) | the two other coords (20 bits each) | position (20 bits).
 LINE_BITS = 20
@@ -67,7 +67,8 @@ def dc_quads_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dty
     ok = int(1)
     for corner in range(1, 4):
         o = dc_corner_offset(a, corner)
-        if find_voxel(keys, n, coords[v, 0] + o[0], coords[v, 1] + o[1], coords[v, 2] + o[2], resolution) < 0:
+        if find_voxel_near(keys, n, coords[v, 0] + o[0], coords[v, 1] + o[1], coords[v, 2] + o[2], resolution,
+                           v) < 0:
             ok = 0
     if ok == 1:
         flags[t] = 1
@@ -95,8 +96,8 @@ def dc_quads_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dty
     quad_vox[q, 0] = v
     for corner in range(1, 4):
         o = dc_corner_offset(a, corner)
-        quad_vox[q, corner] = wp.int32(find_voxel(keys, n, coords[v, 0] + o[0], coords[v, 1] + o[1],
-                                                  coords[v, 2] + o[2], resolution))
+        quad_vox[q, corner] = wp.int32(find_voxel_near(keys, n, coords[v, 0] + o[0], coords[v, 1] + o[1],
+                                                       coords[v, 2] + o[2], resolution, v))
 
 
 @wp.func

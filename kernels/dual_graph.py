@@ -18,7 +18,7 @@ The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sor
 """
 import warp as wp
 
-from .sparse_hash import find_voxel, sort_pairs
+from .sparse_hash import find_voxel_near, sort_pairs
 
 # stats slots
 STAT_BOUNDARY = 0       # sides used by exactly one quad
@@ -47,10 +47,10 @@ def dual_side_quads(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.
     ob[b] = 1
     oc = wp.vec3i(0, 0, 0)
     oc[c] = 1
-    pc = find_voxel(keys, n, i - oc[0], j - oc[1], k - oc[2], resolution)
+    pc = find_voxel_near(keys, n, i - oc[0], j - oc[1], k - oc[2], resolution, p)
     if pc >= 0:
         out[2] = quad_of_edge[3 * pc + b]
-    pb = find_voxel(keys, n, i - ob[0], j - ob[1], k - ob[2], resolution)
+    pb = find_voxel_near(keys, n, i - ob[0], j - ob[1], k - ob[2], resolution, p)
     if pb >= 0:
         out[3] = quad_of_edge[3 * pb + c]
     return out
@@ -64,7 +64,7 @@ def dual_side_at(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int
     d = t - 3 * p
     o = wp.vec3i(0, 0, 0)
     o[d] = 1
-    if find_voxel(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution) < 0:
+    if find_voxel_near(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution, p) < 0:
         return wp.vec4i(-1, -1, -1, -1)
     return dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
 

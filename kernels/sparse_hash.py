@@ -42,6 +42,60 @@ def find_key(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64) -> int:
 
 
 @wp.func
+def find_key_near(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64, hint: int) -> int:
+    """``find_key`` by galloping out from index ``hint`` (0 <= hint < n): O(log distance) and
+    reads near the hint. Neighbours of voxel v sit close to v in the sorted keys (the z
+    neighbours next to it), so lookups from v are cheaper and cache-friendlier this way."""
+    lo = int(0)
+    hi = n
+    if keys[hint] == key:
+        return hint
+    if keys[hint] < key:
+        # keys[lo - 1] < key; grow until keys[hi] >= key or hi reaches n
+        lo = hint + 1
+        step = int(1)
+        hi = hint + 1
+        while hi < n:
+            if keys[hi] >= key:
+                break
+            lo = hi + 1
+            step = step * 2
+            hi = hint + step
+        hi = wp.min(hi, n)
+    else:
+        # keys[hi] > key; grow down until keys[lo] <= key or lo passes 0
+        hi = hint
+        step = int(1)
+        lo = hint - 1
+        while lo >= 0:
+            if keys[lo] <= key:
+                break
+            hi = lo
+            step = step * 2
+            lo = hint - step
+        lo = wp.max(lo, 0)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < n:
+        if keys[lo] == key:
+            return lo
+    return -1
+
+
+@wp.func
+def find_voxel_near(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
+                    resolution: wp.int32, hint: int) -> int:
+    """``find_voxel`` searching out from index ``hint`` (``find_key_near``)."""
+    if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
+        return -1
+    return find_key_near(keys, n, voxel_key(i, j, k), hint)
+
+
+@wp.func
 def find_voxel(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
                resolution: wp.int32) -> int:
     """Index of voxel (i, j, k) in the sorted key array, or -1 (also when out of the grid)."""

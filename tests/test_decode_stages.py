@@ -37,6 +37,36 @@ def csr_edges(st):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_find_key_near_matches_searchsorted(device):
+    """The galloping lookup of the quad and dual-graph stages, from every kind of hint (first,
+    last, near, far), for keys present, absent between keys and beyond both ends."""
+    import warp as wp
+    from bdf_warp.kernels.sparse_hash import find_key_near
+
+    @wp.kernel
+    def lookup(keys: wp.array(dtype=wp.int64), n: int, query: wp.array(dtype=wp.int64),
+               hint: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+        t = wp.tid()
+        out[t] = wp.int32(find_key_near(keys, n, query[t], int(hint[t])))
+
+    rng = np.random.default_rng(0)
+    keys = np.unique(rng.integers(0, 1 << 40, 5000)).astype(np.int64)
+    n = len(keys)
+    query = np.concatenate([keys, keys + 1, [-5, keys[0] - 1, keys[-1] + 1, 1 << 41]]).astype(np.int64)
+    m = len(query)
+    near = np.clip(np.searchsorted(keys, query) + rng.integers(-3, 4, m), 0, n - 1)
+    hint = np.stack([np.zeros(m), np.full(m, n - 1), near, rng.integers(0, n, m)], 1).reshape(-1).astype(np.int32)
+    query = np.repeat(query, 4)
+    pos = np.searchsorted(keys, query)
+    want = np.where((pos < n) & (keys[np.minimum(pos, n - 1)] == query), pos, -1)
+    with wp.ScopedDevice(device):
+        out = wp.empty(len(query), dtype=wp.int32)
+        wp.launch(lookup, len(query), [wp.array(keys), n, wp.array(query), wp.array(hint), out])
+        got = out.numpy()
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", ["fox", "flag"])
 def test_quads_and_dual_graph_match_naive(name, device):
     _, _, g = grid_of(name, 40, device)
