@@ -25,10 +25,9 @@ def key_coord(key: wp.int64, axis: int) -> wp.int32:
 
 
 @wp.func
-def find_key(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64) -> int:
-    """Index of ``key`` in the sorted ``keys[0:n]``, or -1."""
-    lo = int(0)
-    hi = n
+def find_key_between(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64, lo: int, hi: int) -> int:
+    """Index of ``key`` in the sorted ``keys[0:n]``, or -1, given that it can only lie in
+    [lo, hi] (binary search for the first key >= ``key`` in [lo, hi))."""
     while lo < hi:
         mid = (lo + hi) // 2
         if keys[mid] < key:
@@ -39,6 +38,12 @@ def find_key(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64) -> int:
         if keys[lo] == key:
             return lo
     return -1
+
+
+@wp.func
+def find_key(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64) -> int:
+    """Index of ``key`` in the sorted ``keys[0:n]``, or -1."""
+    return find_key_between(keys, n, key, 0, n)
 
 
 @wp.func
@@ -74,16 +79,7 @@ def find_key_near(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64, hint: i
             step = step * 2
             lo = hint - step
         lo = wp.max(lo, 0)
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if keys[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    if lo < n:
-        if keys[lo] == key:
-            return lo
-    return -1
+    return find_key_between(keys, n, key, lo, hi)
 
 
 @wp.func
