@@ -742,7 +742,8 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
     The faces' frames are computed once per call, not once per (sample, face)."""
     dev = x.device
     frames = wp.empty(max(fcol.shape[0], 1), dtype=wp.vec4, device=dev)
-    wp.launch(nms_fan_frames_kernel, x.shape[0], [x, frow, fcol, tris, frames], device=dev)
+    # one thread per vertex of the CSR (x may hold a placeholder row when there are none)
+    wp.launch(nms_fan_frames_kernel, frow.shape[0] - 1, [x, frow, fcol, tris, frames], device=dev)
     wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
               device=dev)
 
