@@ -18,6 +18,10 @@ import warp as wp
 
 from .sparse_hash import find_voxel_near, sort_pairs
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 # Line keys for parity: axis (2 bits) | the two other coords (20 bits each) | position (20 bits).
 LINE_BITS = 20
 MAX_LINE_RES = 1 << LINE_BITS

@@ -20,6 +20,10 @@ import warp as wp
 
 from .sparse_hash import find_voxel_near, sort_pairs
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 # stats slots
 STAT_BOUNDARY = 0       # sides used by exactly one quad
 STAT_NONMANIFOLD = 1    # sides used by 3 or 4 quads

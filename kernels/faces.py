@@ -21,6 +21,10 @@ import warp as wp
 
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 ID_BITS = 21
 ID_MASK = wp.constant(wp.int64((1 << ID_BITS) - 1))

@@ -37,6 +37,10 @@ import warp as wp
 from .faces import _exclusive_total, faces_compact_rows_kernel, faces_pair_key
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 # a filled 4-edge hole whose better split still leaves a mean squared BDF residual above this (rms
 # 0.12) is reopened: 6 meshes at 512, 10 of 279 right holes and 69 of 242 wrong ones lie above it

@@ -7,6 +7,10 @@ import warp as wp
 
 from .sparse_hash import voxel_key
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 
 @wp.kernel
 def hermite_pick_kernel(run_start: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),

@@ -31,6 +31,10 @@ import warp as wp
 from .faces import LOW32, _boundary, _exclusive_total, faces_copy_tris_kernel, faces_has_edge, faces_traverses
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_csr
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 MAX_K = 8
 MIN_K = 5
 vec8i = wp.types.vector(length=MAX_K, dtype=wp.int32)

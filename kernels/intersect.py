@@ -15,7 +15,8 @@ import warp as wp
 from .sparse_hash import find_segment
 
 # float64 predicates must round the same way on CPU and CUDA: no FMA contraction
-wp.set_module_options({"fuse_fp": False})
+# forward-only kernels: no adjoints to generate, which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 
 @wp.func

@@ -16,6 +16,10 @@ import warp as wp
 from .dual_graph import dual_graph_col_kernel, dual_graph_csr_kernel
 from .sparse_hash import sort_pairs
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 # Regression placement: a sample joins a face's fit only when its DC normal is within ~18 degrees
 # of the face's normal. Across a sharp edge the samples of the next face lie on another plane and
 # follow another linear BDF; while the vertices are still off (a noisy field), they fall inside

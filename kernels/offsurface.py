@@ -23,6 +23,10 @@ import warp as wp
 from .faces import _exclusive_total, faces_compact_rows_kernel
 from .sparse_hash import find_segment, find_voxel
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 1024 (edges <= R sqrt(3))
 
 

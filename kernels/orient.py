@@ -39,6 +39,10 @@ import warp as wp
 from .flips import flips_half_edges_kernel
 from .sparse_hash import sort_pairs, unique_sorted
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 NO_OFFER_VALUE = 0x7FFFFFFFFFFFFFFF     # "no smaller root offered" (best's fill value)
 NO_OFFER = wp.constant(wp.int64(NO_OFFER_VALUE))
 

@@ -6,7 +6,8 @@ atomic min over (quantised distance << 32 | edge index), which is deterministic 
 import warp as wp
 
 # float64 predicates must round the same way on CPU and CUDA: no FMA contraction
-wp.set_module_options({"fuse_fp": False})
+# forward-only kernels: no adjoints to generate, which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 DIST_SCALE = 1048576.0     # 2^20: distances are kept to 1e-6 voxel
 DIST_CLAMP = 2047.0        # so that the quantised distance fits in 31 bits

@@ -5,6 +5,10 @@ binary searches (O(log N), branch-light, deterministic on every device).
 """
 import warp as wp
 
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 AXIS_BITS = 21                      # 21 bits an axis: R <= 2_097_151
 AXIS_MASK = (1 << AXIS_BITS) - 1
 KEY_BITS = 3 * AXIS_BITS            # keys use bits [0, 63)

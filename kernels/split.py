@@ -7,7 +7,8 @@ integer atomics are order-independent, so the result is deterministic on every d
 import warp as wp
 
 # float64 predicates must round the same way on CPU and CUDA: no FMA contraction
-wp.set_module_options({"fuse_fp": False})
+# forward-only kernels: no adjoints to generate, which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 
 
