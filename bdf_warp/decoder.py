@@ -205,9 +205,9 @@ def estimate_decode_bytes(grid: BDFGrid) -> int:
 
 def _check_memory(grid: BDFGrid) -> None:
     """Fail before the first allocation rather than out of memory halfway through the stages."""
-    from .encoder import InsufficientMemoryError, available_bytes
+    from .encoder import InsufficientMemoryError, free_bytes_for
     need = estimate_decode_bytes(grid)
-    have = available_bytes(grid.device)
+    have = free_bytes_for(grid.device, need)
     if need > have:
         raise InsufficientMemoryError(
             f"decoding {len(grid)} voxels needs about {need / 2**30:.2f} GiB on {grid.device} but only "
@@ -445,7 +445,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         ``quads`` (U, 4) int64 (4-cycles whose diagonal front was not recovered) and ``report``:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
-        unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
+        flood_graph (1 when the flood fill ran as one CUDA graph), unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
         isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
         switched_fill_diagonals, reopened_holes4, filled_holes_k, flipped_edges,
         reoriented_faces, inconsistent_edges, inconsistent_edges_voted,
@@ -516,7 +516,13 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         raise ValueError(f"placement must be one of {sorted(PLACEMENTS)}, got {opt['placement']!r}")
     _check_grid(grid)
     _check_memory(grid)
-    return mesh_from_stages(_run_stages(grid, opt), grid.device, opt["keep_isolated"])
+    # the intermediates are freed inside on_device, so on CUDA their memory goes back on the
+    # caller's torch stream, after the torch ops of mesh_from_stages that read it
+    with on_device(grid.device):
+        st = _run_stages(grid, opt)
+        mesh = mesh_from_stages(st, grid.device, opt["keep_isolated"])
+        del st
+    return mesh
 
 
 def _check_bend(bend):
@@ -561,7 +567,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     """
     device = grid.device
     report = dict(voxels=len(grid), quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
-                  nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, unreached=0,
+                  nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, flood_graph=0,
+                  unreached=0,
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
                   nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
@@ -639,7 +646,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(opt["delta"]),
                                max_iters=opt["max_iterations"], use_graph=opt["use_graph"], source_owner=sources)
         out.update(weights=wts, flood=ff)
-        report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"])
+        report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"],
+                      flood_graph=int(ff["graph"]))
         _sync(device)
         times["sssp"] = time.perf_counter() - t0
 

@@ -110,6 +110,19 @@ def available_bytes(device: torch.device) -> int:
     return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
 
 
+def free_bytes_for(device: torch.device, need: int) -> int:
+    """Free bytes on ``device``; on CUDA, when short of ``need``, first hands torch's cached blocks back.
+
+    The driver counts blocks that torch's caching allocator holds but does not use as taken, and
+    Warp's allocations cannot use them; a training step before the call leaves many of them.
+    """
+    have = available_bytes(device)
+    if need > have and device.type == "cuda" and torch.cuda.memory_reserved(device) > 0:
+        torch.cuda.empty_cache()
+        have = available_bytes(device)
+    return have
+
+
 def estimate_encode_bytes(v: torch.Tensor, f: torch.Tensor, resolution: int, h: float) -> int:
     """Peak bytes the encoder will allocate on the device for this mesh and resolution."""
     c = estimate_crossings(v, f, h)
@@ -187,7 +200,7 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
         raise ValueError(f"method must be 'scan' or 'bvh', got {method!r}")
     v32, f32, R, box, h32, device = _prepare(vertices, faces, resolution, aabb, device)
     need = estimate_encode_bytes(v32, f32, R, float(h32.min()))
-    have = available_bytes(device)
+    have = free_bytes_for(device, need)
     if need > have:
         raise InsufficientMemoryError(
             f"encoding {f32.shape[0]} faces at resolution {R} needs about {need / 2**30:.2f} GiB on "

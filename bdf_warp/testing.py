@@ -14,15 +14,15 @@ SHARED = Path(os.environ.get("BDF_WARP_SHARED", Path(__file__).resolve().parents
 
 
 def devices() -> list[str]:
-    """Devices to test on: "cpu" always, "cuda" when both torch and Warp see a GPU."""
-    out = ["cpu"]
-    if torch.cuda.is_available():
-        import warp as wp
+    """Devices to test on: "cpu" when Warp has its CPU backend (always, but for GPU-only Warp builds),
+    "cuda" when both torch and Warp see a GPU."""
+    import warp as wp
 
-        from ._wp import init_warp
-        init_warp()
-        if wp.is_cuda_available():
-            out.append("cuda")
+    from ._wp import init_warp
+    init_warp()
+    out = ["cpu"] if wp.is_cpu_available() else []
+    if torch.cuda.is_available() and wp.is_cuda_available():
+        out.append("cuda")
     return out
 
 

@@ -27,8 +27,13 @@ The one-thread ``sssp_advance_kernel`` updates it, so a CUDA graph (wp.capture_w
 the whole loop with no host sync.
 """
 import sys
+import warnings
 
 import warp as wp
+
+# no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
+# adjoints (forward-only kernels), which halves compile time
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 INF_LABEL = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
@@ -72,7 +77,10 @@ def sssp_weights_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.in
     u = wp.tid()
     fu = f[u]
     for e in range(row[u], row[u + 1]):
-        w[e] = wp.exp(wp.clamp(alpha * (f[col[e]] - fu), -EXP_CLAMP, EXP_CLAMP))
+        # exp in float64, rounded once to float32: CUDA's expf is 2 ulp off the CPU's, which would
+        # move near-tied fronts; this gives the same weights on both
+        x = wp.clamp(alpha * (f[col[e]] - fu), -EXP_CLAMP, EXP_CLAMP)
+        w[e] = wp.float32(wp.exp(wp.float64(x)))
 
 
 @wp.kernel
@@ -198,6 +206,28 @@ def edge_weights(row, col, f, nq: int, ne: int, alpha: float) -> wp.array:
     return w
 
 
+_CAPTURE_STREAMS = {}
+
+
+def _capture_stream(dev) -> wp.Stream:
+    """One Warp stream per CUDA device for the graph capture (created once, reused)."""
+    if dev.ordinal not in _CAPTURE_STREAMS:
+        _CAPTURE_STREAMS[dev.ordinal] = wp.Stream(dev)
+    return _CAPTURE_STREAMS[dev.ordinal]
+
+
+def _warn_no_graph(exc: Exception) -> None:
+    """Say once per process that the flood fill runs as a host loop (one sync per iteration)."""
+    global _WARNED_NO_GRAPH
+    if not _WARNED_NO_GRAPH:
+        _WARNED_NO_GRAPH = True
+        warnings.warn(f"bdf_warp flood fill: CUDA graph capture failed ({type(exc).__name__}: {exc}); "
+                      "running the loop with a host sync per iteration instead", RuntimeWarning, stacklevel=3)
+
+
+_WARNED_NO_GRAPH = False
+
+
 def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf"),
                max_iters: int | None = None, use_graph: bool = True, source_owner=None) -> dict:
     """Multi-source SSSP from all seeds at once.
@@ -264,11 +294,15 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
             if dev.is_cuda and use_graph and wp.is_conditional_graph_supported():
                 try:
                     wp.load_module(module=sys.modules[__name__], device=dev)   # no module loads while capturing
-                    with wp.ScopedCapture(device=dev, stream=dev.stream, force_module_load=False) as cap_ctx:
-                        wp.capture_while(cond, body)
-                    wp.capture_launch(cap_ctx.graph)
+                    # capture on a stream of our own: torch's default (legacy NULL) stream, which the
+                    # caller's stream usually is, cannot be captured; it waits for ours on exit
+                    with wp.ScopedStream(_capture_stream(dev), sync_enter=True, sync_exit=True):
+                        with wp.ScopedCapture(device=dev, stream=dev.stream, force_module_load=False) as cap_ctx:
+                            wp.capture_while(cond, body)
+                        wp.capture_launch(cap_ctx.graph)
                     ran_graph = True
-                except Exception:   # older drivers: fall back to the host loop below
+                except Exception as exc:   # older drivers: fall back to the host loop below
+                    _warn_no_graph(exc)
                     ran_graph = False
                     wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
                     start_sources()

@@ -157,7 +157,7 @@ def test_deterministic(device):
     a, b = decode(g), decode(g)
     assert torch.equal(a.vertices, b.vertices) and torch.equal(a.triangles, b.triangles)
     assert torch.equal(a.quads, b.quads)
-    if device == "cuda":
+    if device == "cuda" and "cpu" in DEVICES:   # the same mesh on both backends
         c = decode(g.to("cpu"))
         assert torch.equal(a.triangles.cpu(), c.triangles)
         torch.testing.assert_close(a.vertices.cpu(), c.vertices, rtol=0, atol=1e-6)

@@ -452,6 +452,8 @@ def test_faces_are_cycles_of_recovered_edges(device):
 def test_cuda_graph_loop_matches_host_loop():
     _, _, g = grid_of("fox", 64, "cuda")
     st = _run_stages(g, dict(DEFAULTS))
+    # the decoder's own flood ran as a graph although torch's current stream is the legacy default
+    assert st["flood"]["graph"] and st["report"]["flood_graph"] == 1
     gr = st["graph"]
     out = {}
     for use_graph in (True, False):
