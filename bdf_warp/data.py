@@ -21,7 +21,8 @@ Feature layout (TRELLIS.2's): ``collate`` concatenates, per voxel,
     bdf                 3 channels   the BDF values (0 where an edge is not intersected)
 
 (``features=SHAPE_VAE_FEATURES`` gives TRELLIS.2's 6-channel input alone; ``"split"`` adds the
-split weight as one more channel).
+split weight as one more channel). ``batch.grids(prediction)`` goes the other way: a model's
+(N, C) output over the batch's voxels back to one BDFGrid per sample, for ``decode``.
 
 Sharding: under ``torch.distributed`` (torchrun), either give the datasets ``shard=True``
 (each rank keeps ``items[rank::world_size]``) or let :class:`BucketBatchSampler` shard the
@@ -94,6 +95,9 @@ class SparseBatch:
         counts: tuple[int, ...] (B,). Voxels per sample, on the host (no device sync to read).
         resolution: int. The grids' resolution R.
         channels: tuple[str, ...]. The grid fields that make up ``features``, in order.
+        aabbs: Tensor (B, 2, 3) float32 on the CPU, or None. Each sample's grid box
+            (``BDFGrid.aabb``), kept by ``collate`` so that :meth:`grids` can place a
+            prediction back in its sample's world frame.
     """
 
     coords: torch.Tensor
@@ -102,6 +106,7 @@ class SparseBatch:
     counts: tuple
     resolution: int
     channels: tuple = DEFAULT_FEATURES
+    aabbs: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.counts)
@@ -128,12 +133,12 @@ class SparseBatch:
         return SparseBatch(self.coords.to(device, non_blocking=non_blocking),
                            self.features.to(device, non_blocking=non_blocking),
                            self.offsets.to(device, non_blocking=non_blocking),
-                           self.counts, self.resolution, self.channels)
+                           self.counts, self.resolution, self.channels, self.aabbs)
 
     def pin_memory(self) -> "SparseBatch":
         """Page-locked copy (``DataLoader(pin_memory=True)`` calls this)."""
         return SparseBatch(self.coords.pin_memory(), self.features.pin_memory(), self.offsets.pin_memory(),
-                           self.counts, self.resolution, self.channels)
+                           self.counts, self.resolution, self.channels, self.aabbs)
 
     def sample(self, b: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Views (no copies) of sample ``b``: (coords (n, 3) int32, features (n, C) float32)."""
@@ -145,6 +150,90 @@ class SparseBatch:
         a = sum(self.counts[:b])
         e = a + self.counts[b]
         return self.coords[a:e, 1:], self.features[a:e]
+
+    def grids(self, features: torch.Tensor | None = None, *, aabb: Any = None,
+              intersected_threshold: float = 0.0) -> list[BDFGrid]:
+        """One BDFGrid per sample from per-voxel features (a model's prediction): ready for ``decode``.
+
+        The inverse of :func:`collate`: ``batch.grids()`` gives back the collated grids exactly,
+        and ``batch.grids(prediction)`` turns a model's output over the batch's voxels into grids.
+        Per channel group (named by ``channels``):
+
+        - ``dual``: ``x + 0.5``, clamped to [0, 1] (the offset inside the voxel);
+        - ``intersected``: ``x > intersected_threshold`` (the centred flag is +0.5 / -0.5, so the
+          default 0 splits it in the middle; a logit works the same way);
+        - ``bdf``: ``x`` on intersected edges, 0 elsewhere (a prediction may stray outside
+          [1/3, 1]: the decoder treats such a field as noisy);
+        - ``split``: ``x``, clamped to >= 1e-6 (the weights must be positive).
+
+        A group missing from ``channels`` gets its neutral value: dual 0.5 (voxel centres), bdf 0
+        (``decode_dc`` still works; ``decode`` needs the BDF), split 1. ``intersected`` is required.
+        Each sample's voxels are sorted into the lexicographic order grids keep. Nothing here
+        synchronises with the device.
+
+        Args:
+            features: (N, C) float tensor on the batch's device, ``C`` = this batch's channel
+                width; default ``self.features``.
+            aabb: (2, 3) box for every sample; default ``self.aabbs`` (from ``collate``), else
+                TRELLIS.2's ``[-0.5, 0.5]^3`` (the frame of ``MeshDataset`` and a model trained on it).
+            intersected_threshold: float, the cut on the intersected channels.
+
+        Returns:
+            list of ``batch_size`` BDFGrid on the batch's device (their tensors are new, not views).
+
+        Raises:
+            TypeError: ``features`` is not a tensor.
+            ValueError: ``features`` of the wrong shape, dtype or device, no ``intersected``
+                channels, or a bad ``aabb`` (``decode`` checks the values, e.g. NaN).
+        """
+        if features is None:
+            features = self.features
+        if not isinstance(features, torch.Tensor):
+            raise TypeError(f"features must be a torch.Tensor, got {type(features).__name__}")
+        width = sum(FEATURE_WIDTHS[c] for c in self.channels)
+        if features.dim() != 2 or features.shape != (self.num_voxels, width):
+            raise ValueError(f"features must be ({self.num_voxels}, {width}) for channels {self.channels}, "
+                             f"got {tuple(features.shape)}")
+        if features.device != self.device:
+            raise ValueError(f"features are on {features.device} but the batch is on {self.device}")
+        if not features.is_floating_point():
+            raise ValueError(f"features must be floating point, got {features.dtype}")
+        if "intersected" not in self.channels:
+            raise ValueError(f"the batch's channels {self.channels} hold no 'intersected' flags: "
+                             "nothing says where the surface crosses the grid")
+        boxes = self._boxes(aabb)
+        x = features.float()
+        n, dev = self.num_voxels, self.device
+        cols = {c: x[:, self.channel_slice(c)] for c in self.channels}
+        inter = cols["intersected"] > float(intersected_threshold)
+        dual = (cols["dual"] + 0.5).clamp(0.0, 1.0) if "dual" in cols else torch.full((n, 3), 0.5, device=dev)
+        bdf = torch.where(inter, cols["bdf"], 0.0) if "bdf" in cols else torch.zeros((n, 3), device=dev)
+        split = cols["split"].clamp_min(1e-6) if "split" in cols else torch.ones((n, 1), device=dev)
+        fields = dict(dual=dual, intersected=inter, bdf=bdf, split=split)
+        R = self.resolution
+        out, a = [], 0
+        for b, count in enumerate(self.counts):
+            c = self.coords[a:a + count, 1:]
+            # lexicographic order (a model may emit its voxels in any order); stable, no sync
+            key = (c[:, 0].long() * R + c[:, 1].long()) * R + c[:, 2].long()
+            order = torch.argsort(key, stable=True)
+            out.append(BDFGrid(coords=c[order].contiguous(),
+                               **{k: v[a:a + count][order].contiguous() for k, v in fields.items()},
+                               resolution=R, aabb=boxes[b].clone(), report={}))
+            a += count
+        return out
+
+    def _boxes(self, aabb: Any) -> torch.Tensor:
+        """(B, 2, 3) float32 CPU boxes for :meth:`grids`."""
+        if aabb is None:
+            if self.aabbs is not None:
+                return self.aabbs
+            aabb = TRELLIS_AABB
+        box = torch.as_tensor(np.asarray(aabb, dtype=np.float32)) if not isinstance(aabb, torch.Tensor) \
+            else aabb.detach().to("cpu", torch.float32)
+        if box.shape != (2, 3) or not bool(torch.isfinite(box).all()) or not bool((box[1] > box[0]).all()):
+            raise ValueError(f"aabb must be a finite (2, 3) box [lo, hi] with hi > lo, got {aabb!r}")
+        return box.expand(len(self), 2, 3)
 
     def channel_slice(self, name: str) -> slice:
         """Columns of ``features`` that hold the grid field ``name``."""
@@ -230,7 +319,8 @@ def collate(grids: Sequence[BDFGrid], features: Sequence[str] = DEFAULT_FEATURES
             if f in _CENTRED:
                 view.sub_(0.5)
             col += w
-    return SparseBatch(coords, feats, offsets, counts, res, features)
+    aabbs = torch.stack([g.aabb.detach().to("cpu", torch.float32) for g in grids])
+    return SparseBatch(coords, feats, offsets, counts, res, features, aabbs)
 
 
 def _offsets(counts: Sequence[int], device: torch.device) -> torch.Tensor:

@@ -137,6 +137,64 @@ def test_collate_errors(device):
             D.collate([g[0], g[1].to("cpu")])
 
 
+def test_batch_grids_inverts_collate(device):
+    """batch.grids() gives back the collated grids (dual to the rounding of the -0.5 centring),
+    each in its own frame, with the empty sample kept."""
+    grids = grids_on(device)
+    moved = bdf_warp.encode(torch.from_numpy(np.array([[0, 0, 0], [2, 0, 0], [0, 3, 0]], np.float32)).to(device),
+                            torch.tensor([[0, 1, 2]], device=device), resolution=RES)     # another aabb
+    grids = grids + [moved, empty_grid(device)]
+    b = D.collate(grids, features=("dual", "intersected", "bdf", "split"))
+    back = b.grids()
+    assert len(back) == len(grids)
+    for g, r in zip(grids, back):
+        assert r.device == g.device and r.resolution == g.resolution and torch.equal(r.aabb, g.aabb)
+        for k in ("coords", "intersected", "bdf", "split"):
+            assert torch.equal(getattr(r, k), getattr(g, k)), k
+        torch.testing.assert_close(r.dual, g.dual, rtol=0, atol=6e-8)
+        r.validate()
+    # a batch without split or bdf channels: neutral values, and decode_dc still works on it
+    b6 = D.collate(grids[:1], features=D.SHAPE_VAE_FEATURES)
+    r = b6.grids()[0]
+    assert bool((r.split == 1).all()) and bool((r.bdf == 0).all())
+    assert torch.equal(r.intersected, grids[0].intersected)
+    assert len(bdf_warp.decode_dc(r).triangles) == len(bdf_warp.decode_dc(grids[0]).triangles)
+
+
+def test_batch_grids_from_a_prediction(device):
+    """A model's output over the batch's voxels: thresholded flags, clamped duals, BDF only on
+    intersected edges, voxels re-sorted, the default frame when the batch has no boxes."""
+    g = grids_on(device)[0]
+    b = D.collate([g], features=("dual", "intersected", "bdf", "split"))
+    n = b.num_voxels
+    gen = torch.Generator().manual_seed(0)
+    pred = (b.features.cpu() + 0.3 * torch.randn(b.features.shape, generator=gen)).to(device)
+    r = b.grids(pred, intersected_threshold=0.1)[0]
+    x = pred[:, b.channel_slice("intersected")]
+    assert torch.equal(r.intersected, x > 0.1)
+    assert float(r.dual.min()) >= 0.0 and float(r.dual.max()) <= 1.0
+    assert bool((r.bdf[~r.intersected] == 0).all())
+    assert torch.equal(r.bdf[r.intersected], pred[:, b.channel_slice("bdf")][r.intersected])
+    assert float(r.split.min()) > 0 and bool((r.split == pred[:, -1:].clamp_min(1e-6)).all())
+    m = bdf_warp.decode(r)                     # a noisy field decodes (no crash, a mesh)
+    assert m.vertices.device == g.device
+    # voxels a model emits out of order come back sorted, their features with them
+    perm = torch.randperm(n, generator=gen).to(device)
+    shuffled = D.SparseBatch(b.coords[perm], b.features[perm], b.offsets, b.counts, b.resolution, b.channels)
+    s = shuffled.grids()[0]
+    assert torch.equal(s.coords, g.coords) and torch.equal(s.bdf, g.bdf)
+    assert torch.equal(s.aabb, torch.tensor(P.TRELLIS_AABB, dtype=torch.float32))   # no boxes: TRELLIS.2's
+    assert torch.equal(b.grids(aabb=[[0, 0, 0], [2, 2, 2]])[0].aabb, torch.tensor([[0.0] * 3, [2.0] * 3]))
+    with pytest.raises(ValueError, match="must be"):
+        b.grids(pred[:, :4])
+    with pytest.raises(ValueError, match="intersected"):
+        D.collate([g], features=("dual", "bdf")).grids()
+    with pytest.raises(ValueError, match="aabb"):
+        b.grids(aabb=[[0, 0, 0], [0, 1, 1]])
+    with pytest.raises(TypeError, match="torch.Tensor"):
+        b.grids(pred.cpu().numpy())
+
+
 # -- GridDataset ---------------------------------------------------------------------------------
 def test_grid_dataset(prepared):
     src, out = prepared
