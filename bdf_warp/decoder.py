@@ -445,11 +445,11 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         ``quads`` (U, 4) int64 (4-cycles whose diagonal front was not recovered) and ``report``:
         counts per stage (voxels, quads, missing_quads, nodes, graph_edges, boundary_sides,
         nonmanifold_sides, local_maxima, merge_rounds, seeds, iterations, relaxations, capped,
-        flood_graph (1 when the flood fill ran as one CUDA graph), unreached, edges, junction3/4/5, open3, k4, faces, triangles, quads_out, vertices,
-        isolated_seeds, boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
+        flood_graph (1 when the flood fill ran as one CUDA graph), unreached, edges,
+        junction3/4/5, open3, k4, faces, triangles, quads_out, vertices, isolated_seeds,
+        boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
         switched_fill_diagonals, reopened_holes4, filled_holes_k, flipped_edges,
-        reoriented_faces, inconsistent_edges, inconsistent_edges_voted,
-        off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
+        reoriented_faces, inconsistent_edges, inconsistent_edges_voted, off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
         see ``protect``)) and ``times`` (s per stage).
 
     Raises:
