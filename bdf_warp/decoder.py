@@ -449,8 +449,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         junction3/4/5, open3, k4, faces, triangles, quads_out, vertices, isolated_seeds,
         boundary_edges, nonmanifold_edges, holes, filled_holes, filled_holes4,
         switched_fill_diagonals, reopened_holes4, filled_holes_k, flipped_edges,
-        reoriented_faces, inconsistent_edges, inconsistent_edges_voted, off_surface_faces, out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1,
-        see ``protect``)) and ``times`` (s per stage).
+        reoriented_faces, inconsistent_edges, inconsistent_edges_voted, off_surface_faces,
+        out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1, see
+        ``protect``)) and ``times`` (s per stage).
 
     Raises:
         TypeError: not a BDFGrid, or an unknown option.
