@@ -53,6 +53,67 @@ def dc_quads_naive(coords, intersected):
     return np.array(vox, np.int64).reshape(-1, 4), np.array(edges, np.int64)
 
 
+def restore_dropped_crossings_naive(coords, intersected, bdf):
+    """Reference of kernels/repair.py: put back every edge whose four lattice faces have an
+    odd number of intersected edges, that is not intersected and whose four voxels exist; its
+    BDF is the mean over the other intersected edges of those faces (float32, in face order).
+
+    Edges are (axis a, start s) with owner voxel s - 1 + e_a; faces (normal n, min corner q).
+    Returns ``(intersected (N, 3) bool, bdf (N, 3) float32, restored count)``.
+    """
+    coords = _np(coords).astype(np.int64)
+    inter = _np(intersected).astype(bool)
+    bdf = _np(bdf).astype(np.float32)
+    eye = np.eye(3, dtype=np.int64)
+    row = {tuple(c): i for i, c in enumerate(coords)}
+
+    def faces_of(a, s):
+        """The 4 faces holding edge (a, s), face 0 first as the kernel orders them."""
+        out = []
+        for p in (x for x in range(3) if x != a):
+            out += [(3 - a - p, tuple(s)), (3 - a - p, tuple(s - eye[p]))]
+        return out
+
+    def edges_of(n, q):
+        x1, x2 = (x for x in range(3) if x != n)
+        q = np.array(q)
+        return [(x1, q), (x1, q + eye[x2]), (x2, q), (x2, q + eye[x1])]
+
+    def flag_row(a, s):
+        r = row.get(tuple(s - 1 + eye[a]), -1)
+        return r if r >= 0 and inter[r, a] else -1
+
+    parity = {}
+    for v, a in zip(*np.nonzero(inter)):
+        for fc in faces_of(int(a), coords[v] + 1 - eye[a]):
+            parity[fc] = parity.get(fc, 0) ^ 1
+    odd = {fc for fc, bit in parity.items() if bit}
+    out_i, out_b, restored = inter.copy(), bdf.copy(), 0
+    candidates = {(a, tuple(s)) for fc in odd for a, s in edges_of(*fc)}
+    for a, s in sorted(candidates):
+        s = np.array(s)
+        if flag_row(a, s) >= 0 or not all(fc in odd for fc in faces_of(a, s)):
+            continue
+        owner = s - 1 + eye[a]
+        p1, p2 = (x for x in range(3) if x != a)
+        rows = [row.get(tuple(owner + d1 * eye[p1] + d2 * eye[p2]), -1) for d2 in (0, 1) for d1 in (0, 1)]
+        if min(rows) < 0:
+            continue
+        total, count = np.float32(0.0), 0
+        for fc in faces_of(a, s):
+            for b, t in edges_of(*fc):
+                if b == a and np.array_equal(t, s):
+                    continue
+                r = flag_row(b, t)
+                if r >= 0:
+                    total = np.float32(total + bdf[r, b])
+                    count += 1
+        out_i[rows[0], a] = True
+        out_b[rows[0], a] = np.float32(total / np.float32(count)) if count else np.float32(0.5)
+        restored += 1
+    return out_i, out_b, restored
+
+
 def dual_graph_naive(quad_vox):
     """Undirected dual-graph edges (E, 2) int64 (u < v): quads sharing a side (adjacent corners)."""
     sides = {}

@@ -32,6 +32,7 @@ from .kernels import holes as K_holes
 from .kernels import nms as K_nms
 from .kernels import offsurface as K_offsurface
 from .kernels import orient as K_orient
+from .kernels import repair as K_repair
 from .kernels import sssp as K_sssp
 
 
@@ -77,6 +78,7 @@ class BDFMesh:
 # Defaults; see decode()'s docstring for what each trades and README/benchmarks for how
 # they were measured.
 DEFAULTS = dict(
+    repair_crossings=True,
     nms_hops=1,
     threshold=0.6,
     alpha=100.0,
@@ -181,13 +183,21 @@ def _empty_mesh(device, report) -> BDFMesh:
                    torch.zeros((0, 4), dtype=torch.int64, device=device), report)
 
 
-def _quads_and_keys(grid, w):
+def _quads_and_keys(grid, w, repair: bool = False):
+    """Sorted voxel keys and the DC quads; ``repair`` first restores dropped crossings
+    (kernels/repair.py), counted in ``q["restored"]``."""
     keys, unsorted = K_quads.voxel_keys(w["coords"])
     if unsorted:
         raise ValueError(f"grid.coords must be strictly increasing in lexicographic order "
                          f"(found {unsorted} out-of-order or repeated rows)")
     lo, h = _frame(grid)
-    q = K_quads.build_quads(w["coords"], keys, w["intersected"], w["bdf"], w["dual"], grid.resolution, lo, h)
+    intersected, bdf, restored = w["intersected"], w["bdf"], 0
+    if repair:
+        slots = torch.nonzero(wp.to_torch(intersected).reshape(-1)).reshape(-1)
+        intersected, bdf, restored = K_repair.restore_dropped_crossings(
+            w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots))
+    q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h)
+    q["restored"] = restored
     return keys, q
 
 
@@ -279,6 +289,13 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         **options: (defaults in ``DEFAULTS``, chosen on ground-truth grids of ../shared/meshes at
             512^3; see the README / benchmarks for the numbers)
 
+            Grid
+              repair_crossings (bool, True): restore an intersected flag that is missing where
+                  all four lattice faces around its edge have an odd number of intersected
+                  edges and its four voxels are in the grid (a flag a model dropped), with the
+                  mean BDF of the intersected edges on those faces (``report["restored_crossings"]``).
+                  Ground-truth grids have no such edge. Fox at 256, flags dropped at random:
+                  1 % of them, recall 0.871 -> 0.882 (0.890 with none dropped); 5 %, 0.794 -> 0.845.
             Seeds (vertices)
               persistence (float, 0.25): a local BDF maximum is merged into a higher one it can
                   reach without descending more than this (0 = plain k-hop NMS). True vertices are
@@ -495,7 +512,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
             raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
     if opt["drop_off_surface"] not in ("auto", True, False):
         raise ValueError(f"drop_off_surface must be 'auto', True or False, got {opt['drop_off_surface']!r}")
-    for name in ("flip_edges", "repair_orientation", "rescue_isolated"):
+    for name in ("repair_crossings", "flip_edges", "repair_orientation", "rescue_isolated"):
         if not isinstance(opt[name], bool):
             raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
     fh = opt["fill_holes"]
@@ -568,7 +585,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     """
     device = grid.device
     report = dict(voxels=len(grid), quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
-                  nonmanifold_sides=0, seeds=0, iterations=0, relaxations=0, capped=0, flood_graph=0,
+                  nonmanifold_sides=0, restored_crossings=0, seeds=0, iterations=0, relaxations=0, capped=0,
+                  flood_graph=0,
                   unreached=0,
                   edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
                   junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
@@ -585,10 +603,10 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     out["tensors"] = tensors      # keeps the zero-copy views' storage alive
     with on_device(device):
         t0 = time.perf_counter()
-        keys, q = _quads_and_keys(grid, w)
+        keys, q = _quads_and_keys(grid, w, repair=opt["repair_crossings"])
         nq = q["nq"]
         out.update(keys=keys, quads=q, nq=nq)
-        report.update(quads=nq, missing_quads=q["missing"], nodes=nq)
+        report.update(quads=nq, missing_quads=q["missing"], nodes=nq, restored_crossings=q["restored"])
         _sync(device)
         times["quads"] = time.perf_counter() - t0
         if nq == 0:

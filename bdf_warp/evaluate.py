@@ -59,6 +59,24 @@ def add_bdf_noise(grid, sigma: float, seed: int = 0, clamp: bool = True):
                    dict(grid.report))
 
 
+def drop_intersected(grid, share: float, seed: int = 0):
+    """Copy of ``grid`` with a random ``share`` of its intersected flags cleared (and their BDF
+    zeroed), the flags a model might miss; CPU generator seeded ``seed``. Returns the grid and
+    the (K, 2) int64 (voxel row, axis) pairs dropped, on the CPU."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"share must be in [0, 1], got {share!r}")
+    on = grid.intersected.nonzero().cpu()
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    dropped = on[torch.randperm(len(on), generator=g)[:int(share * len(on))]]
+    inter = grid.intersected.clone()
+    idx = dropped.to(grid.device)
+    inter[idx[:, 0], idx[:, 1]] = False
+    bdf = torch.where(inter, grid.bdf, torch.zeros_like(grid.bdf))
+    from .grid import BDFGrid
+    return BDFGrid(grid.coords, grid.dual, inter, bdf, grid.split, grid.resolution, grid.aabb,
+                   dict(grid.report)), dropped
+
+
 def decimate(vertices: np.ndarray, triangles: np.ndarray, target_faces: int):
     """Quadric decimation (VTK through pyvista) of a triangle mesh to about ``target_faces``."""
     import pyvista as pv

@@ -2,4 +2,4 @@
 
 #: Every kernel module (one per codec stage), for tools that compile them all ahead of time.
 MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
-           "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips", "holes", "orient", "offsurface"]
+           "repair", "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips", "holes", "orient", "offsurface"]

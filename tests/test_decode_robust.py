@@ -172,7 +172,7 @@ def test_report_counts(device):
     for key in ("nodes", "seeds", "edges", "faces", "nonmanifold_sides", "nonmanifold_edges", "boundary_edges",
                 "holes", "iterations", "relaxations", "times"):
         assert key in r, key
-    assert r["nodes"] == int(g.intersected.sum()) - r["missing_quads"]
+    assert r["nodes"] == int(g.intersected.sum()) + r["restored_crossings"] - r["missing_quads"]
     assert r["faces"] == m.triangles.shape[0] + m.quads.shape[0]
     assert r["relaxations"] > 0 and r["iterations"] > 0
 

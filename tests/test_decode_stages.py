@@ -36,6 +36,60 @@ def csr_edges(st):
     return row, col, e
 
 
+def drop_flags(g, share, seed=0):
+    """Grid g on the CPU with ``share`` of its intersected flags cleared, and the set of
+    (row, axis) pairs dropped."""
+    from bdf_warp.evaluate import drop_intersected
+    out, k = drop_intersected(g.to("cpu"), share, seed)
+    return out, {(int(r), int(a)) for r, a in k}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_restore_dropped_crossings_matches_naive(device):
+    """The repair stage against its numpy reference: the same flags, the same BDF; what it
+    restores is among the dropped flags, and most of them come back."""
+    import warp as wp
+
+    from bdf_warp._naive_decode import restore_dropped_crossings_naive
+    from bdf_warp._wp import on_device, wa
+    from bdf_warp.decoder import _quads_and_keys, _views
+    from bdf_warp.kernels import repair as K_repair
+    _, _, g = grid_of("fox", 64, device)
+    for share in (0.0, 0.05):
+        cpu, dropped = drop_flags(g, share)
+        d = cpu.to(device)
+        ref_i, ref_b, ref_n = restore_dropped_crossings_naive(d.coords, d.intersected, d.bdf)
+        t, w = _views(d)
+        with on_device(d.device):
+            keys, q = _quads_and_keys(d, w, repair=True)
+            slots = torch.nonzero(t["intersected"].reshape(-1)).reshape(-1)
+            out_i, out_b, n = K_repair.restore_dropped_crossings(w["coords"], keys, len(d), w["intersected"],
+                                                                 w["bdf"], d.resolution, wa(slots))
+            out_i, out_b = wp.to_torch(out_i).cpu().numpy(), wp.to_torch(out_b).cpu().numpy()
+        assert n == ref_n == q["restored"]
+        assert np.array_equal(out_i, ref_i)
+        np.testing.assert_allclose(out_b, ref_b, rtol=1e-6, atol=0)
+        new = {(int(r), int(a)) for r, a in zip(*np.nonzero(out_i & ~cpu.intersected.numpy()))}
+        assert len(new) == n
+        if share == 0:
+            assert n <= 2                        # an exact grid has (almost) none
+        else:
+            assert new <= dropped and n > 0.6 * len(dropped)
+            vals = np.array([out_b[r, a] for r, a in new])   # means of exact values: in [1/3, 1]
+            assert vals.min() >= 1 / 3 - 1e-6 and vals.max() <= 1.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_repair_crossings_closes_the_holes_of_dropped_flags(device):
+    v, f, g = grid_of("fox", 96, device)
+    d, dropped = drop_flags(g, 0.03)
+    d = d.to(device)
+    off, on = decode(d, repair_crossings=False), decode(d)
+    assert on.report["restored_crossings"] > 0.6 * len(dropped) and off.report["restored_crossings"] == 0
+    assert on.report["boundary_edges"] < off.report["boundary_edges"]
+    assert on.report["nodes"] == off.report["nodes"] + on.report["restored_crossings"]
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_find_key_near_matches_searchsorted(device):
     """The galloping lookup of the quad and dual-graph stages, from every kind of hint (first,
