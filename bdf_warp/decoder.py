@@ -294,8 +294,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   all four lattice faces around its edge have an odd number of intersected
                   edges and its four voxels are in the grid (a flag a model dropped), with the
                   mean BDF of the intersected edges on those faces (``report["restored_crossings"]``).
-                  Ground-truth grids have no such edge. Fox at 256, flags dropped at random:
-                  1 % of them, recall 0.871 -> 0.882 (0.890 with none dropped); 5 %, 0.794 -> 0.845.
+                  Ground-truth grids have almost none (47 in 13M edges, 23 meshes at 512, means
+                  unchanged). Flags cleared at random, 23 meshes at 512, recall without / with:
+                  1 %, 0.847 / 0.853; 5 %, 0.792 / 0.822 (0.860 intact).
             Seeds (vertices)
               persistence (float, 0.25): a local BDF maximum is merged into a higher one it can
                   reach without descending more than this (0 = plain k-hop NMS). True vertices are
