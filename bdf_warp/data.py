@@ -168,8 +168,9 @@ class SparseBatch:
 
         A group missing from ``channels`` gets its neutral value: dual 0.5 (voxel centres), bdf 0
         (``decode_dc`` still works; ``decode`` needs the BDF), split 1. ``intersected`` is required.
-        Each sample's voxels are sorted into the lexicographic order grids keep. Nothing here
-        synchronises with the device.
+        Each sample's voxels are sorted into the lexicographic order grids keep. Samples are
+        cut by ``counts`` (``coords[:, 0]`` is not read). Values are detached from autograd.
+        Nothing here synchronises with the device.
 
         Args:
             features: (N, C) float tensor on the batch's device, ``C`` = this batch's channel
@@ -202,7 +203,7 @@ class SparseBatch:
             raise ValueError(f"the batch's channels {self.channels} hold no 'intersected' flags: "
                              "nothing says where the surface crosses the grid")
         boxes = self._boxes(aabb)
-        x = features.float()
+        x = features.detach().float()     # grids hold values, not the model's autograd graph
         n, dev = self.num_voxels, self.device
         cols = {c: x[:, self.channel_slice(c)] for c in self.channels}
         inter = cols["intersected"] > float(intersected_threshold)
@@ -227,7 +228,12 @@ class SparseBatch:
         """(B, 2, 3) float32 CPU boxes for :meth:`grids`."""
         if aabb is None:
             if self.aabbs is not None:
-                return self.aabbs
+                boxes = torch.as_tensor(self.aabbs, dtype=torch.float32).cpu()
+                if boxes.shape != (len(self), 2, 3) or not bool(torch.isfinite(boxes).all()) \
+                        or not bool((boxes[:, 1] > boxes[:, 0]).all()):
+                    raise ValueError(f"batch.aabbs must be finite ({len(self)}, 2, 3) boxes [lo, hi] with "
+                                     f"hi > lo, got shape {tuple(boxes.shape)}")
+                return boxes
             aabb = TRELLIS_AABB
         box = torch.as_tensor(np.asarray(aabb, dtype=np.float32)) if not isinstance(aabb, torch.Tensor) \
             else aabb.detach().to("cpu", torch.float32)

@@ -24,23 +24,30 @@ from .sparse_hash import find_key, find_voxel, sort_pairs, unique_sorted
 # adjoints (forward-only kernels), which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
-FACE_AXIS_BITS = 20                 # lattice coordinates + 1 in [0, R + 1]: R < 2^20 - 1
-FACE_KEY_BITS = 3 * FACE_AXIS_BITS + 2
-MAX_REPAIR_RES = (1 << FACE_AXIS_BITS) - 2
+@wp.func
+def face_key(n: int, qx: int, qy: int, qz: int, m: int) -> wp.int64:
+    """Face (normal n, min corner q), -1 <= q <= R per axis, as the mixed-radix number
+    ((n m + qx + 1) m + qy + 1) m + qz + 1 with m = R + 2: non-negative, ordered by normal
+    first, and below 3 m^3 < 2^62 for every resolution the grid allows (R <= 2^20)."""
+    mm = wp.int64(m)
+    return ((wp.int64(n) * mm + wp.int64(qx + 1)) * mm + wp.int64(qy + 1)) * mm + wp.int64(qz + 1)
 
 
 @wp.func
-def face_key(n: int, qx: int, qy: int, qz: int) -> wp.int64:
-    """Pack face (normal n, min corner q), q >= -1 per axis, into a non-negative int64."""
-    return ((wp.int64(n) << wp.int64(60)) | (wp.int64(qx + 1) << wp.int64(40))
-            | (wp.int64(qy + 1) << wp.int64(20)) | wp.int64(qz + 1))
+def face_normal(key: wp.int64, m: int) -> int:
+    """The normal axis of a face key."""
+    mm = wp.int64(m)
+    return int(key // (mm * mm * mm))
 
 
 @wp.func
-def face_corner(key: wp.int64, axis: int) -> int:
+def face_corner(key: wp.int64, axis: int, m: int) -> int:
     """One axis of a face key's min corner."""
-    shift = wp.int64((2 - axis) * 20)
-    return int((key >> shift) & wp.int64(1048575)) - 1
+    mm = wp.int64(m)
+    d = wp.int64(1)
+    for _ in range(2 - axis):
+        d = d * mm
+    return int((key // d) % mm) - 1
 
 
 @wp.func
@@ -60,11 +67,11 @@ def other_axes(a: int) -> wp.vec2i:
 
 
 @wp.func
-def edge_face(a: int, s: wp.vec3i, k: int) -> wp.int64:
+def edge_face(a: int, s: wp.vec3i, k: int, m: int) -> wp.int64:
     """Face ``k`` (0..3) of edge (a, s): for p = other_axes(a)[k // 2], face (3 - a - p, s - (k % 2) e_p)."""
     p = other_axes(a)[k // 2]
     d = k % 2
-    return face_key(3 - a - p, s[0] - d * unit(p, 0), s[1] - d * unit(p, 1), s[2] - d * unit(p, 2))
+    return face_key(3 - a - p, s[0] - d * unit(p, 0), s[1] - d * unit(p, 1), s[2] - d * unit(p, 2), m)
 
 
 @wp.func
@@ -79,7 +86,7 @@ def edge_flag(keys: wp.array(dtype=wp.int64), n: int, intersected: wp.array2d(dt
 
 
 @wp.kernel
-def repair_face_keys_kernel(coords: wp.array2d(dtype=wp.int32), slots: wp.array(dtype=wp.int64),
+def repair_face_keys_kernel(coords: wp.array2d(dtype=wp.int32), slots: wp.array(dtype=wp.int64), m: int,
                             face_keys: wp.array(dtype=wp.int64)):
     """The 4 face keys of each intersected edge (slot = 3 * voxel row + axis)."""
     t = wp.tid()
@@ -88,7 +95,7 @@ def repair_face_keys_kernel(coords: wp.array2d(dtype=wp.int32), slots: wp.array(
     a = int(slot % wp.int64(3))
     s = wp.vec3i(coords[v, 0] + 1 - unit(a, 0), coords[v, 1] + 1 - unit(a, 1), coords[v, 2] + 1 - unit(a, 2))
     for k in range(4):
-        face_keys[4 * t + k] = edge_face(a, s, k)
+        face_keys[4 * t + k] = edge_face(a, s, k, m)
 
 
 @wp.kernel
@@ -117,16 +124,17 @@ def repair_restore_kernel(odd_faces: wp.array(dtype=wp.int64), n_odd: int, keys:
     intersected and its 4 voxels exist. Reads the input flags, writes the copies."""
     u = wp.tid()
     key = odd_faces[u]
-    n = int(key >> wp.int64(60))
-    q = wp.vec3i(face_corner(key, 0), face_corner(key, 1), face_corner(key, 2))
+    m = resolution + 2
+    n = face_normal(key, m)
+    q = wp.vec3i(face_corner(key, 0, m), face_corner(key, 1, m), face_corner(key, 2, m))
     inplane = other_axes(n)
     for j in range(2):
         a = inplane[j]
-        if edge_face(a, q, 0) != key:
+        if edge_face(a, q, 0, m) != key:
             continue
         all_odd = int(1)
         for k in range(1, 4):
-            if find_key(odd_faces, n_odd, edge_face(a, q, k)) < 0:
+            if find_key(odd_faces, n_odd, edge_face(a, q, k, m)) < 0:
                 all_odd = 0
         if all_odd == 0:
             continue
@@ -154,9 +162,9 @@ def repair_restore_kernel(odd_faces: wp.array(dtype=wp.int64), n_odd: int, keys:
         total = float(0.0)
         count = int(0)
         for k in range(4):
-            fk = edge_face(a, q, k)
-            fn = int(fk >> wp.int64(60))
-            c = wp.vec3i(face_corner(fk, 0), face_corner(fk, 1), face_corner(fk, 2))
+            fk = edge_face(a, q, k, m)
+            fn = face_normal(fk, m)
+            c = wp.vec3i(face_corner(fk, 0, m), face_corner(fk, 1, m), face_corner(fk, 2, m))
             ax = other_axes(fn)
             for e in range(4):
                 ea = ax[e // 2]
@@ -191,12 +199,11 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
     ne = int(slots.shape[0])
     if ne == 0 or n_vox == 0:
         return intersected, bdf, 0
-    if resolution > MAX_REPAIR_RES:
-        raise ValueError(f"repair_crossings supports resolutions up to {MAX_REPAIR_RES}, got {resolution}")
+    m = resolution + 2
     fkeys = wp.empty(8 * ne, dtype=wp.int64, device=device)
-    wp.launch(repair_face_keys_kernel, ne, [coords, slots, fkeys], device=device)
+    wp.launch(repair_face_keys_kernel, ne, [coords, slots, m, fkeys], device=device)
     vals = wp.empty(8 * ne, dtype=wp.int32, device=device)
-    sort_pairs(fkeys, vals, 4 * ne, FACE_KEY_BITS)
+    sort_pairs(fkeys, vals, 4 * ne, int(3 * m ** 3 - 1).bit_length())
     faces, run_start, n_faces = unique_sorted(fkeys, 4 * ne)
     odd = wp.empty(n_faces, dtype=wp.int32, device=device)
     wp.launch(repair_odd_flags_kernel, n_faces, [run_start, odd], device=device)

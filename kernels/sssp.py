@@ -27,7 +27,6 @@ The one-thread ``sssp_advance_kernel`` updates it, so a CUDA graph (wp.capture_w
 the whole loop with no host sync.
 """
 import sys
-import threading
 import warnings
 
 import warp as wp
@@ -211,12 +210,11 @@ _CAPTURE_STREAMS = {}
 
 
 def _capture_stream(dev) -> wp.Stream:
-    """A Warp stream for the graph capture, one per CUDA device and thread (two threads must not
-    capture on one stream at once); created once, reused."""
-    key = (dev.ordinal, threading.get_ident())
-    if key not in _CAPTURE_STREAMS:
-        _CAPTURE_STREAMS[key] = wp.Stream(dev)
-    return _CAPTURE_STREAMS[key]
+    """The Warp stream for the graph capture, one per CUDA device, created once. (Warp's current
+    stream is a per-device setting, not per thread: run one decode per device at a time.)"""
+    if dev.ordinal not in _CAPTURE_STREAMS:
+        _CAPTURE_STREAMS[dev.ordinal] = wp.Stream(dev)
+    return _CAPTURE_STREAMS[dev.ordinal]
 
 
 def _warn_no_graph(exc: Exception) -> None:

@@ -169,7 +169,10 @@ def test_batch_grids_from_a_prediction(device):
     n = b.num_voxels
     gen = torch.Generator().manual_seed(0)
     pred = (b.features.cpu() + 0.3 * torch.randn(b.features.shape, generator=gen)).to(device)
+    pred.requires_grad_(True)                  # a live model's output: the grids must not keep its graph
     r = b.grids(pred, intersected_threshold=0.1)[0]
+    assert not any(getattr(r, k).requires_grad for k in ("dual", "bdf", "split"))
+    pred = pred.detach()
     x = pred[:, b.channel_slice("intersected")]
     assert torch.equal(r.intersected, x > 0.1)
     assert float(r.dual.min()) >= 0.0 and float(r.dual.max()) <= 1.0
@@ -193,6 +196,9 @@ def test_batch_grids_from_a_prediction(device):
         b.grids(aabb=[[0, 0, 0], [0, 1, 1]])
     with pytest.raises(TypeError, match="torch.Tensor"):
         b.grids(pred.cpu().numpy())
+    bad = D.SparseBatch(b.coords, b.features, b.offsets, b.counts, b.resolution, b.channels, b.aabbs[0])
+    with pytest.raises(ValueError, match="aabbs"):
+        bad.grids()
 
 
 # -- GridDataset ---------------------------------------------------------------------------------

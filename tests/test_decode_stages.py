@@ -80,6 +80,27 @@ def test_restore_dropped_crossings_matches_naive(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_restore_dropped_crossings_at_the_largest_resolution(device):
+    """Face keys are mixed-radix in R + 2, so the stage works up to the grid's resolution limit:
+    a cube grid moved to the far corner of a (2^20 - 1)^3 grid, one flag dropped, comes back."""
+    from bdf_warp.grid import BDFGrid
+    from bdf_warp.validate import MAX_RESOLUTION
+    v, f = T.unit_cube(0.1, 0.9)
+    g = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=8, aabb=[[0, 0, 0], [1, 1, 1]])
+    shift = MAX_RESOLUTION - 8
+    big = BDFGrid(g.coords + shift, g.dual, g.intersected, g.bdf, g.split, MAX_RESOLUTION,
+                  torch.tensor([[0.0] * 3, [float(MAX_RESOLUTION) / 8] * 3]))
+    for grid in (g, big):
+        d, dropped = drop_flags(grid, 0.0)
+        r, a = grid.intersected.nonzero()[5].tolist()
+        d.intersected[r, a] = False
+        d.bdf[r, a] = 0.0
+        m = decode(d.to(device))
+        assert m.report["restored_crossings"] == 1
+        assert m.report["triangles"] == decode(grid.to(device)).report["triangles"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_repair_crossings_closes_the_holes_of_dropped_flags(device):
     v, f, g = grid_of("fox", 96, device)
     d, dropped = drop_flags(g, 0.03)
