@@ -14,16 +14,30 @@ SHARED = Path(os.environ.get("BDF_WARP_SHARED", Path(__file__).resolve().parents
 
 
 def devices() -> list[str]:
-    """Devices to test on: "cpu" when Warp has its CPU backend (always, but for GPU-only Warp builds),
-    "cuda" when both torch and Warp see a GPU."""
+    """Devices to test on: "cpu" when Warp can compile CPU kernels (always, but for Warp
+    installs without its CPU compiler, like the staged GPU payload), "cuda" when both torch and
+    Warp see a GPU."""
     import warp as wp
 
     from ._wp import init_warp
     init_warp()
-    out = ["cpu"] if wp.is_cpu_available() else []
+    out = ["cpu"] if cpu_jit_available() else []
     if torch.cuda.is_available() and wp.is_cuda_available():
         out.append("cuda")
     return out
+
+
+def cpu_jit_available() -> bool:
+    """Whether Warp can build CPU kernels here. ``wp.is_cpu_available()`` is True even when
+    Warp's CPU compiler library (warp-clang) is missing, so look for that library itself."""
+    import warp as wp
+
+    from ._wp import init_warp
+    init_warp()
+    if not wp.is_cpu_available():
+        return False
+    runtime = getattr(getattr(getattr(wp, "_src", None), "context", None), "runtime", None)
+    return runtime is None or getattr(runtime, "llvm", True) is not None
 
 
 def load_bundled(name: str):

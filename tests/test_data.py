@@ -13,6 +13,9 @@ from bdf_warp import preprocess as P
 from bdf_warp.assets import BUNDLED
 from bdf_warp.assets import path as asset_path
 from bdf_warp.grid import BDFGrid
+from bdf_warp.testing import devices
+
+DEVICES = devices()      # "cpu" first where Warp can build CPU kernels
 
 RES = 32
 NAMES = sorted(BUNDLED)
@@ -27,7 +30,7 @@ def prepared(tmp_path_factory):
     src.mkdir()
     for name in NAMES:
         shutil.copy(asset_path(name), src)
-    P.preprocess(src, root / "out", [RES, 40], device="cpu", progress=False)
+    P.preprocess(src, root / "out", [RES, 40], device=DEVICES[0], progress=False)
     return src, root / "out"
 
 

@@ -86,7 +86,8 @@ def test_restore_dropped_crossings_at_the_largest_resolution(device):
     from bdf_warp.grid import BDFGrid
     from bdf_warp.validate import MAX_RESOLUTION
     v, f = T.unit_cube(0.1, 0.9)
-    g = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=8, aabb=[[0, 0, 0], [1, 1, 1]])
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=8,
+                        aabb=[[0, 0, 0], [1, 1, 1]]).to("cpu")
     shift = MAX_RESOLUTION - 8
     big = BDFGrid(g.coords + shift, g.dual, g.intersected, g.bdf, g.split, MAX_RESOLUTION,
                   torch.tensor([[0.0] * 3, [float(MAX_RESOLUTION) / 8] * 3]))

@@ -157,8 +157,10 @@ def test_grid_aligned_cube_exact_counts(device):
 def test_vertex_peaks_and_lost_count(mesh, device):
     """Each welded vertex peaks its nearest crossing; 'lost' counts those more than 1 voxel away."""
     v, f = tetrahedron() if mesh == "tetrahedron" else load_bundled("flag")
-    grid = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=32)
-    cr = bdf_warp.crossings(v, f, resolution=32)
+    vt, ft = torch.from_numpy(v).to(device), torch.from_numpy(f).to(device)
+    grid = bdf_warp.encode(vt, ft, resolution=32)
+    cr = bdf_warp.crossings(vt, ft, resolution=32)
+    cr = {k: (x.cpu() if isinstance(x, torch.Tensor) else x) for k, x in cr.items()}
     h = float(grid.voxel_size.max())
     world = cr["point"].numpy() + cr["aabb"][0].numpy()
     faces_of = cr["face"].numpy()
