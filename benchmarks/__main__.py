@@ -173,6 +173,11 @@ def plots(sweeps: dict, out_dir) -> list[str]:
             xs = [r[key] for r in rows]
             ax.loglog(xs, [r["encode_s"] * 1e3 for r in rows], "o-", label=f"encode {d}")
             ax.loglog(xs, [r["decode_s"] * 1e3 for r in rows], "s--", label=f"decode {d}")
+        # ticks at the measured sizes, plain numbers: log-scale minor labels overlap
+        ticks = sorted({r[key] for r in sweeps[key]})
+        ax.set_xticks(ticks, [f"{t:,}" if key == "faces" else str(t) for t in ticks], minor=False)
+        ax.set_xticks([], minor=True)
+        ax.tick_params(axis="x", labelsize=7)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("ms (median)")
         ax.grid(True, which="both", alpha=0.3)
