@@ -85,12 +85,13 @@ def sssp_weights_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.in
 
 @wp.kernel
 def sssp_init_kernel(label: wp.array(dtype=wp.int64), pending: wp.array(dtype=wp.int32),
-                     other: wp.array(dtype=wp.int32)):
-    """Every node unreached and not pending."""
+                     other: wp.array(dtype=wp.int32), visits: wp.array(dtype=wp.int32)):
+    """Every node unreached, not pending and not yet relaxed."""
     v = wp.tid()
     label[v] = INF_LABEL
     pending[v] = 0
     other[v] = 0
+    visits[v] = 0
 
 
 @wp.kernel
@@ -132,9 +133,14 @@ def sssp_relax_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
                       label_next: wp.array(dtype=wp.int64),
                       pending_in: wp.array(dtype=wp.int32), pending_out: wp.array(dtype=wp.int32),
                       inv_delta: wp.float32, ctrl: wp.array(dtype=wp.int32),
-                      relaxations: wp.array(dtype=wp.int64)):
+                      visits: wp.array(dtype=wp.int32)):
     """Relax the out-edges of every pending node in the current bucket (reading ``label``, writing
-    ``label_next``, a copy of it); carry the others."""
+    ``label_next``, a copy of it); carry the others.
+
+    The control words are shared by every thread, so each thread touches them at most once and
+    only when that changes them (a read is cheap; a write or atomic per relaxation by 10^5 threads
+    on one address serialises: on an H100 that was most of a round's time). The relaxation count
+    is kept per node (``visits``, written by its own thread only) and summed once at the end."""
     v = wp.tid()
     if pending_in[v] == 0:
         return
@@ -144,14 +150,15 @@ def sssp_relax_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
     cur = ctrl[CTRL_BUCKET]
     if bv > cur:
         pending_out[v] = 1  # not this bucket's turn: keep it pending
-        wp.atomic_min(ctrl, CTRL_NEXT, bv)
+        if bv < ctrl[CTRL_NEXT]:
+            wp.atomic_min(ctrl, CTRL_NEXT, bv)
         return
     dv = sssp_dist(lv)
     seed = int(lv & LOW32)
-    e0 = row[v]
-    e1 = row[v + 1]
-    wp.atomic_add(relaxations, 0, wp.int64(e1 - e0))
-    for e in range(e0, e1):
+    visits[v] = visits[v] + 1
+    more = int(0)
+    nxt = int(NO_BUCKET)
+    for e in range(row[v], row[v + 1]):
         u = col[e]
         cand = sssp_pack(dv + w[e], seed)
         old = wp.atomic_min(label_next, u, cand)
@@ -159,9 +166,28 @@ def sssp_relax_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
             pending_out[u] = 1
             bu = sssp_bucket(cand, inv_delta)
             if bu <= cur:
-                ctrl[CTRL_MORE] = 1
+                more = 1
             else:
-                wp.atomic_min(ctrl, CTRL_NEXT, bu)
+                nxt = wp.min(nxt, bu)
+    if more == 1 and ctrl[CTRL_MORE] == 0:
+        ctrl[CTRL_MORE] = 1
+    if nxt < ctrl[CTRL_NEXT]:
+        wp.atomic_min(ctrl, CTRL_NEXT, nxt)
+
+
+RELAX_SUM_SPAN = wp.constant(1024)
+
+
+@wp.kernel
+def sssp_relax_count_kernel(row: wp.array(dtype=wp.int32), visits: wp.array(dtype=wp.int32), n: int,
+                            relaxations: wp.array(dtype=wp.int64)):
+    """relaxations[0] = sum over nodes of visits x out-degree, one atomic per RELAX_SUM_SPAN nodes."""
+    c = wp.tid()
+    total = wp.int64(0)
+    for v in range(c * RELAX_SUM_SPAN, wp.min(n, (c + 1) * RELAX_SUM_SPAN)):
+        total += wp.int64(visits[v]) * wp.int64(row[v + 1] - row[v])
+    if total > wp.int64(0):
+        wp.atomic_add(relaxations, 0, total)
 
 
 @wp.kernel
@@ -260,6 +286,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
     ctrl = wp.zeros(CTRL_SLOTS, dtype=wp.int32, device=dev)
     cond = wp.zeros(1, dtype=wp.int32, device=dev)
     relax = wp.zeros(1, dtype=wp.int64, device=dev)
+    visits = wp.empty(n, dtype=wp.int32, device=dev)
     dist = wp.empty(n, dtype=wp.float32, device=dev)
     owner = wp.empty(n, dtype=wp.int32, device=dev)
     if delta is None or delta <= 0 or delta != delta:
@@ -275,7 +302,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
             wp.launch(sssp_source_kernel, nq, [source_owner, label, pa], device=dev)
 
     if nq:
-        wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
+        wp.launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
         if ns:
             start_sources()
             wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
@@ -284,11 +311,11 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
                 # two half-steps so the label and pending buffers swap back inside one body;
                 # the final labels are in ``label`` whichever half-step finished
                 wp.copy(label_b, label)
-                wp.launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, relax],
+                wp.launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, visits],
                           device=dev)
                 wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
                 wp.copy(label, label_b)
-                wp.launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, relax],
+                wp.launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, visits],
                           device=dev)
                 wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
 
@@ -305,13 +332,14 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
                 except Exception as exc:   # older drivers: fall back to the host loop below
                     _warn_no_graph(exc)
                     ran_graph = False
-                    wp.launch(sssp_init_kernel, nq, [label, pa, pb], device=dev)
+                    wp.launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
                     start_sources()
                     wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
-                    relax.zero_()
             if not ran_graph:
                 wp.capture_while(cond, body)   # not capturing: a plain host loop reading ctrl[0]
         wp.launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
+        wp.launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN, [row, visits, nq, relax],
+                  device=dev)
     c = ctrl.numpy()
     return dict(label=label, dist=dist, owner=owner, iterations=int(c[CTRL_ITERS]),
                 relaxations=int(relax.numpy()[0]), capped=int(c[CTRL_CAPPED]), graph=ran_graph)
