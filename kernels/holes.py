@@ -16,7 +16,8 @@ Pipeline (count -> scan -> write, one thread per boundary edge or hole):
    edges; a walk that closes after 5-8 vertices, started at the loop's smallest edge key, whose
    edges belong to as many different faces, is a hole; it is written walking its first edge
    against the face beside it (consistent orientation);
-3. per hole, the dynamic programme over the samples of its vertices (objective: squared
+3. per (hole, triangle i < m < j), the fit of the triangle to the samples of the hole's vertices
+   (one thread each, ``holes_fit_kernel``); then per hole, the dynamic programme over those fits (objective: squared
    residuals minus FILL_MAX_MSR per sample covered, so that samples left outside every triangle
    of a fold or sliver do not pay off; degenerate triangles and chords that are already mesh
    edges are not allowed); the hole stays open when no triangulation exists, when the
@@ -26,10 +27,11 @@ Pipeline (count -> scan -> write, one thread per boundary edge or hole):
 """
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 from .faces import LOW32, _boundary, _exclusive_total, faces_copy_tris_kernel, faces_has_edge, faces_traverses
-from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_csr
+from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_csr, owner_samples
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -39,6 +41,22 @@ MAX_K = 8
 MIN_K = 5
 vec8i = wp.types.vector(length=MAX_K, dtype=wp.int32)
 mat88 = wp.types.matrix(shape=(MAX_K, MAX_K), dtype=wp.float32)
+# the C(MAX_K, 3) = 56 triangles (i < m < j) a hole's triangulations draw from, and their rank
+# by 64 i + 8 m + j
+TRIPLES = [(i, m, j) for i in range(MAX_K) for m in range(i + 1, MAX_K) for j in range(m + 1, MAX_K)]
+_TRIPLE_TABLES = {}
+
+
+def _triple_tables(dev):
+    """(triples (56,) vec3i, rank (512,) int32) on device dev, made once."""
+    key = str(dev)
+    if key not in _TRIPLE_TABLES:
+        rank = np.full(MAX_K ** 3, -1, np.int32)
+        for r, (i, m, j) in enumerate(TRIPLES):
+            rank[64 * i + 8 * m + j] = r
+        _TRIPLE_TABLES[key] = (wp.array(np.array(TRIPLES, np.int32), dtype=wp.vec3i, device=dev),
+                               wp.array(rank, dtype=wp.int32, device=dev))
+    return _TRIPLE_TABLES[key]
 
 
 @wp.func
@@ -126,11 +144,11 @@ def holes_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp
 
 @wp.func
 def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, holes: wp.array2d(dtype=wp.int32),
-                       crossing: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
-                       orow: wp.array(dtype=wp.int32), onode: wp.array(dtype=wp.int32),
-                       max_dist: float) -> wp.vec3:
+                       ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                       orow: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec3:
     """(sum of squared residuals, samples, 1) of the hole's samples that lie in triangle u v w;
-    (0, 0, 0) for a degenerate triangle (it would cover no sample at no cost)."""
+    (0, 0, 0) for a degenerate triangle (it would cover no sample at no cost). ocross, of: sample
+    positions and BDF in owner order (flips.owner_samples), read as one contiguous run per vertex."""
     e = wp.max(wp.length_sq(v - u), wp.max(wp.length_sq(w - v), wp.length_sq(u - w)))
     if wp.length_sq(wp.cross(v - u, w - u)) <= 1.0e-12 * e * e:
         return wp.vec3(0.0, 0.0, 0.0)
@@ -139,25 +157,42 @@ def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, ho
     for t in range(k):
         o = holes[hole, t]
         for j in range(orow[o], orow[o + 1]):
-            node = onode[j]
-            b = flips_bary(crossing[node], u, v, w)
+            b = flips_bary(ocross[j], u, v, w)
             if wp.min(b[0], wp.min(b[1], b[2])) < -1.0e-3 or b[3] > max_dist:
                 continue
-            r = float(f[node]) - wp.max(b[0], wp.max(b[1], b[2]))
+            r = float(of[j]) - wp.max(b[0], wp.max(b[1], b[2]))
             ssr += r * r
             cnt += 1.0
     return wp.vec3(ssr, cnt, 1.0)
 
 
 @wp.kernel
+def holes_fit_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
+                     triples: wp.array(dtype=wp.vec3i), pos: wp.array(dtype=wp.vec3),
+                     ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                     orow: wp.array(dtype=wp.int32), max_dist: float, fits: wp.array2d(dtype=wp.vec3)):
+    """fits[h, r] = holes_triangle_fit of triangle triples[r] = (i, m, j) of hole h (zero when j
+    is past the hole's size). One thread per (hole, triangle): a hole's fits are independent, and
+    one thread per hole looping over all of them was latency-bound (99 holes took 8 ms on an
+    H100 for Nefertiti at 1024^3)."""
+    h, r = wp.tid()
+    t = triples[r]
+    k = sizes[h]
+    if t[2] >= k:
+        fits[h, r] = wp.vec3(0.0, 0.0, 0.0)
+        return
+    fits[h, r] = holes_triangle_fit(pos[holes[h, t[0]]], pos[holes[h, t[1]]], pos[holes[h, t[2]]], h, k, holes,
+                                    ocross, of, orow, max_dist)
+
+
+@wp.kernel
 def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
-                             pos: wp.array(dtype=wp.vec3), crossing: wp.array(dtype=wp.vec3),
-                             f: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32),
-                             onode: wp.array(dtype=wp.int32), edges: wp.array(dtype=wp.int64), ne: int,
-                             max_dist: float, max_msr: float, voxel_area: float,
+                             pos: wp.array(dtype=wp.vec3), fits: wp.array2d(dtype=wp.vec3),
+                             triple_rank: wp.array(dtype=wp.int32), edges: wp.array(dtype=wp.int64), ne: int,
+                             max_msr: float, voxel_area: float,
                              out: wp.array3d(dtype=wp.int32), ntri: wp.array(dtype=wp.int32)):
     """out[h, 0..k-3] = the triangles of the best triangulation of hole h; ntri[h] = k - 2, or 0
-    when it stays open."""
+    when it stays open. fits[h, triple_rank[64 i + 8 m + j]]: holes_fit_kernel's triangle fits."""
     h = wp.tid()
     k = sizes[h]
     ntri[h] = 0
@@ -180,12 +215,12 @@ def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(
             for m in range(i + 1, j):
                 if cost[i, m] >= inf or cost[m, j] >= inf:
                     continue
+                fit = fits[h, triple_rank[64 * i + 8 * m + j]]
+                if fit[2] == 0.0:
+                    continue
                 u = pos[holes[h, i]]
                 v = pos[holes[h, m]]
                 w = pos[holes[h, j]]
-                fit = holes_triangle_fit(u, v, w, h, k, holes, crossing, f, orow, onode, max_dist)
-                if fit[2] == 0.0:
-                    continue
                 c = cost[i, m] + cost[m, j] + fit[0] - max_msr * fit[1]
                 if c < cost[i, j]:
                     cost[i, j] = c
@@ -267,11 +302,15 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     wp.launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
               device=dev)
     orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, nv)
+    ocross, of = owner_samples(onode, crossing, f, nq)
+    triples, triple_rank = _triple_tables(dev)
+    fits = wp.empty((nh, len(TRIPLES)), dtype=wp.vec3, device=dev)
+    wp.launch(holes_fit_kernel, (nh, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
+                                                     float(max_dist * voxel), fits], device=dev)
     new = wp.empty((nh, MAX_K - 2, 3), dtype=wp.int32, device=dev)
     ntri = wp.empty(nh, dtype=wp.int32, device=dev)
-    wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, crossing, f, orow, onode, bd["edges"], bd["ne"],
-                                             float(max_dist * voxel), float(max_msr), float(voxel * voxel), new,
-                                             ntri], device=dev)
+    wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
+                                             float(max_msr), float(voxel * voxel), new, ntri], device=dev)
     toffs = wp.empty(nh, dtype=wp.int32, device=dev)
     added = _exclusive_total(ntri, toffs, nh)
     if added == 0:
