@@ -28,7 +28,8 @@ One round (all data-parallel, deterministic):
 4. winners rewrite their two triangles in place: ``(u, v, x), (v, u, y)`` -> ``(v, x, y), (x, u, y)``
    (the reference triangle's orientation). Every edge keeps its face count, so manifoldness is unchanged.
 
-Gains are summed per edge in one thread (no atomics), so the result is bit-identical on a device.
+A quad's sums run over chunks of at most FIT_CHUNK samples, one thread each, added in order
+(``quad_fits``; no atomics), so the result is deterministic and the same on every device.
 """
 from __future__ import annotations
 
@@ -51,6 +52,8 @@ FILL_MAX_MSR = 0.015
 FILL_MIN_AREA = wp.constant(4.0)
 FILL_MIN_DENSITY = wp.constant(0.5)
 NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
+# the most samples one thread of ``quad_fits`` sums
+FIT_CHUNK = wp.constant(256)
 
 
 @wp.kernel
@@ -120,13 +123,14 @@ def flips_side(a: wp.vec3, b: wp.vec3, p: wp.vec3, n: wp.vec3) -> float:
 
 
 @wp.func
-def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3,
+def flips_quad_fit(o: wp.vec4i, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3,
                    ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                   orow: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec4:
-    """Over the samples of seeds o0..o3 that lie in quad q0 q1 q2 q3 (inside under both splits,
+                   orow: wp.array(dtype=wp.int32), max_dist: float, lo: int, hi: int) -> wp.vec4:
+    """Over the samples of seeds o[0..3] that lie in quad q0 q1 q2 q3 (inside under both splits,
     within max_dist of their planes): (sum of squared residuals split along q0-q2, the same
     along q1-q3, sum of squared differences of the two predictions, number of samples).
-    ocross, of: sample positions and BDF in owner order (``owner_samples``)."""
+    Only samples lo..hi-1 of the four seeds' runs, taken one after the other, are summed (one
+    chunk of ``quad_fits``). ocross, of: sample positions and BDF in owner order (``owner_samples``)."""
     ssr02 = float(0.0)
     ssr13 = float(0.0)
     dd = float(0.0)
@@ -134,27 +138,24 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
     # a sample that passes both tests below lies in the quad's bounding box grown by max_dist (the
     # plane distance) and 2e-3 of its extent (the barycentric tolerance): most samples of the four
     # seeds lie in their other faces, and this cheap test skips them (same result, ~3x faster)
-    lo = wp.min(wp.min(q0, q1), wp.min(q2, q3))
-    hi = wp.max(wp.max(q0, q1), wp.max(q2, q3))
-    ext = hi - lo
+    bmin = wp.min(wp.min(q0, q1), wp.min(q2, q3))
+    bmax = wp.max(wp.max(q0, q1), wp.max(q2, q3))
+    ext = bmax - bmin
     pad = max_dist + 1.0e-2 * wp.max(ext[0], wp.max(ext[1], ext[2]))
-    lo = lo - wp.vec3(pad, pad, pad)
-    hi = hi + wp.vec3(pad, pad, pad)
+    bmin = bmin - wp.vec3(pad, pad, pad)
+    bmax = bmax + wp.vec3(pad, pad, pad)
     n012 = wp.cross(q1 - q0, q2 - q0)
     n023 = wp.cross(q2 - q0, q3 - q0)
     n123 = wp.cross(q2 - q1, q3 - q1)
     n130 = wp.cross(q3 - q1, q0 - q1)
+    base = int(0)
     for k in range(4):
-        o = o0
-        if k == 1:
-            o = o1
-        elif k == 2:
-            o = o2
-        elif k == 3:
-            o = o3
-        for j in range(orow[o], orow[o + 1]):
+        r0 = orow[o[k]]
+        n = orow[o[k] + 1] - r0
+        for jj in range(wp.max(lo - base, 0), wp.min(hi - base, n)):
+            j = r0 + jj
             p = ocross[j]
-            if p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]:
+            if p[0] < bmin[0] or p[1] < bmin[1] or p[2] < bmin[2] or p[0] > bmax[0] or p[1] > bmax[1] or p[2] > bmax[2]:
                 continue
             s02 = flips_pred(p, q0, q1, q2, q3, n012, n023)
             if s02[1] < -1.0e-3 or s02[2] > max_dist:
@@ -170,7 +171,84 @@ def flips_quad_fit(o0: int, o1: int, o2: int, o3: int, q0: wp.vec3, q1: wp.vec3,
             dp = s02[0] - s13[0]
             dd += dp * dp
             cnt += 1.0
+        base += n
     return wp.vec4(ssr02, ssr13, dd, cnt)
+
+
+@wp.func
+def flips_run_total(o: wp.vec4i, orow: wp.array(dtype=wp.int32)) -> int:
+    """Samples of seeds o[0..3] together."""
+    return (orow[o[0] + 1] - orow[o[0]]) + (orow[o[1] + 1] - orow[o[1]]) + (orow[o[2] + 1] - orow[o[2]]) + (
+        orow[o[3] + 1] - orow[o[3]])
+
+
+@wp.kernel
+def flips_chunk_count_kernel(nsamp: wp.array(dtype=wp.int32), chunks: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    chunks[r] = (nsamp[r] + FIT_CHUNK - 1) / FIT_CHUNK
+
+
+@wp.kernel
+def flips_chunk_map_kernel(chunks: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                           item: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    for c in range(chunks[r]):
+        item[offsets[r] + c] = r
+
+
+@wp.kernel
+def flips_chunk_fit_kernel(item: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                           owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
+                           pos: wp.array(dtype=wp.vec3), ocross: wp.array(dtype=wp.vec3),
+                           of: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32), max_dist: float,
+                           partial: wp.array(dtype=wp.vec4)):
+    i = wp.tid()
+    r = item[i]
+    lo = (i - offsets[r]) * FIT_CHUNK
+    q = corners[r]
+    partial[i] = flips_quad_fit(owners[r], pos[q[0]], pos[q[1]], pos[q[2]], pos[q[3]], ocross, of, orow, max_dist,
+                                lo, lo + FIT_CHUNK)
+
+
+@wp.kernel
+def flips_chunk_sum_kernel(chunks: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                           partial: wp.array(dtype=wp.vec4), fits: wp.array(dtype=wp.vec4)):
+    """fits[r] = its chunks' partial sums, added in order (one chunk: exactly its sum)."""
+    r = wp.tid()
+    acc = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    for c in range(chunks[r]):
+        if c == 0:
+            acc = partial[offsets[r]]
+        else:
+            acc = acc + partial[offsets[r] + c]
+    fits[r] = acc
+
+
+def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: float) -> wp.array:
+    """``flips_quad_fit`` of n quads, (n,) vec4: quad r has owner seeds owners[r] and corner vertices
+    corners[r] (vec4i), and nsamp[r] samples in its owners' runs (0: skip it, fit zero).
+
+    Why chunks: summed in one thread per quad, the few quads with thousands of samples (large
+    faces at 1024^3: up to 7.5k on Nefertiti, against a median of 214) set the kernel's time on a
+    GPU, one slow thread each (the flip gain took 4.7 ms a round on an H100). Each thread now sums
+    at most FIT_CHUNK samples (count -> scan -> write), and the partial sums are added in order,
+    so the result is deterministic and, for a quad of one chunk, the plain sum."""
+    dev = pos.device
+    fits = wp.empty(max(n, 1), dtype=wp.vec4, device=dev)
+    if n == 0:
+        return fits
+    chunks = wp.empty(n, dtype=wp.int32, device=dev)
+    offsets = wp.empty(n, dtype=wp.int32, device=dev)
+    wp.launch(flips_chunk_count_kernel, n, [nsamp, chunks], device=dev)
+    total = _exclusive_total(chunks, offsets, n)
+    partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
+    if total:
+        item = wp.empty(total, dtype=wp.int32, device=dev)
+        wp.launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
+        wp.launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
+                                                  float(max_dist), partial], device=dev)
+    wp.launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
+    return fits
 
 
 @wp.func
@@ -201,15 +279,17 @@ def flips_ordered(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3)
 
 
 @wp.kernel
-def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
-                      vals: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64), nu: int,
-                      tris: wp.array2d(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
-                      ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                      orow: wp.array(dtype=wp.int32),
-                      max_dist: float, rel_margin: float, abs_margin: float, z: float, min_samples: int,
-                      fold_tol: float, gain: wp.array(dtype=wp.float32), stats: wp.array(dtype=wp.int32)):
+def flips_candidate_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
+                           unique: wp.array(dtype=wp.int64), nu: int, tris: wp.array2d(dtype=wp.int32), nt: int,
+                           pos: wp.array(dtype=wp.vec3), orow: wp.array(dtype=wp.int32), fold_tol: float,
+                           owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
+                           nsamp: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32)):
+    """status[r] = 1 when interior edge r = (u, v) with opposite vertices x, y is a convex quad
+    worth testing (its quad fit then gets owners (u, v, x, y), corners (v, x, u, y) and nsamp
+    samples), else 0."""
     r = wp.tid()
-    gain[r] = -1.0
+    status[r] = 0
+    nsamp[r] = 0
     s0 = run_start[r]
     if run_start[r + 1] - s0 != 2:
         return
@@ -248,10 +328,26 @@ def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=
         dy = wp.length(wp.cross(e, py - pu))
         if wp.min(dx, dy) >= fold_tol * el:
             return
-    wp.atomic_add(stats, 0, 1)
     # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u;
     # alternative: (v, x, y), (x, u, y), the same quad split along x-y
-    fit = flips_quad_fit(u, v, x, y, pv, px, pu, py, ocross, of, orow, max_dist)
+    o = wp.vec4i(u, v, x, y)
+    owners[r] = o
+    corners[r] = wp.vec4i(v, x, u, y)
+    nsamp[r] = flips_run_total(o, orow)
+    status[r] = 1
+
+
+@wp.kernel
+def flips_gain_kernel(status: wp.array(dtype=wp.int32), fits: wp.array(dtype=wp.vec4),
+                      rel_margin: float, abs_margin: float, z: float, min_samples: int,
+                      gain: wp.array(dtype=wp.float32)):
+    """gain[r] = how much better the other diagonal explains quad r's samples, when significant
+    (status[r] = 2), else -1."""
+    r = wp.tid()
+    gain[r] = -1.0
+    if status[r] == 0:
+        return
+    fit = fits[r]
     ssr_cur = fit[0]
     ssr_alt = fit[1]
     dd = fit[2]
@@ -262,7 +358,29 @@ def flips_gain_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=
     sigma2 = ssr_alt / float(cnt)
     if g > rel_margin * ssr_cur + abs_margin and g > z * 2.0 * wp.sqrt(sigma2 * dd):
         gain[r] = g
-        wp.atomic_add(stats, 1, 1)
+        status[r] = 2
+
+
+STATUS_SPAN = wp.constant(1024)
+
+
+@wp.kernel
+def flips_status_count_kernel(status: wp.array(dtype=wp.int32), n: int, stats: wp.array(dtype=wp.int32)):
+    """stats[0] += edges with status >= 1 (examined), stats[1] += status 2 (candidates); one
+    atomic per STATUS_SPAN edges, not one per edge on a single address."""
+    c = wp.tid()
+    examined = int(0)
+    cand = int(0)
+    for r in range(c * STATUS_SPAN, wp.min(n, (c + 1) * STATUS_SPAN)):
+        st = status[r]
+        if st >= 1:
+            examined += 1
+        if st == 2:
+            cand += 1
+    if examined > 0:
+        wp.atomic_add(stats, 0, examined)
+    if cand > 0:
+        wp.atomic_add(stats, 1, cand)
 
 
 @wp.func
@@ -379,12 +497,27 @@ def owner_samples(onode, crossing, f, nq: int):
 
 
 @wp.kernel
+def flips_fill_quads_kernel(tris: wp.array2d(dtype=wp.int32), first: int, orow: wp.array(dtype=wp.int32),
+                            quads: wp.array(dtype=wp.vec4i), nsamp: wp.array(dtype=wp.int32)):
+    """Filled hole h = rows (first + 2h, first + 2h + 1) = (p0, p1, p2), (p0, p2, p3): quads[h] =
+    (p0, p1, p2, p3) (owners and corners of its quad fit) and its samples, or nsamp 0 when the
+    rows are not a pair as fill_holes4 writes it."""
+    h = wp.tid()
+    r = first + 2 * h
+    nsamp[h] = 0
+    q = wp.vec4i(tris[r, 0], tris[r, 1], tris[r, 2], tris[r + 1, 2])
+    quads[h] = q
+    if tris[r + 1, 0] != q[0] or tris[r + 1, 1] != q[2]:
+        return
+    nsamp[h] = flips_run_total(q, orow)
+
+
+@wp.kernel
 def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos: wp.array(dtype=wp.vec3),
-                               ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                               orow: wp.array(dtype=wp.int32),
-                               max_dist: float, min_samples: int, max_msr: float, voxel_area: float,
+                               quads: wp.array(dtype=wp.vec4i), fits: wp.array(dtype=wp.vec4),
+                               min_samples: int, max_msr: float, voxel_area: float,
                                changed: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
-    """Filled hole h = rows (first + 2h, first + 2h + 1) = (p0, p1, p2), (p0, p2, p3): switch to
+    """Filled hole h = (p0, p1, p2), (p0, p2, p3) with its quad fit ``fits[h]``: switch to
     (p1, p2, p3), (p1, p3, p0) when that explains the quad's samples with a smaller sum of squared
     residuals (no margin: neither diagonal had a junction); keep[row] = 0 for both rows when the
     better one still leaves a mean squared residual above ``max_msr`` (not two triangles), or when
@@ -394,17 +527,18 @@ def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos
     r = first + 2 * h
     keep[r] = 1
     keep[r + 1] = 1
-    p0 = tris[r, 0]
-    p1 = tris[r, 1]
-    p2 = tris[r, 2]
-    p3 = tris[r + 1, 2]
+    q = quads[h]
+    p0 = q[0]
+    p1 = q[1]
+    p2 = q[2]
+    p3 = q[3]
     if tris[r + 1, 0] != p0 or tris[r + 1, 1] != p2:
         return      # not a pair as fill_holes4 writes it
     a = pos[p0]
     b = pos[p1]
     c = pos[p2]
     d = pos[p3]
-    fit = flips_quad_fit(p0, p1, p2, p3, a, b, c, d, ocross, of, orow, max_dist)
+    fit = fits[h]
     ssr_cur = fit[0]
     ssr_alt = fit[1]
     cnt = int(fit[3])
@@ -447,8 +581,11 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     keep = wp.ones(nt, dtype=wp.int32, device=dev)
     orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
     ocross, of = owner_samples(onode, crossing, f, nq)
-    wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, ocross, of, orow,
-                                                    float(max_dist * voxel), int(min_samples), float(max_msr),
+    quads = wp.empty(n_holes, dtype=wp.vec4i, device=dev)
+    nsamp = wp.empty(n_holes, dtype=wp.int32, device=dev)
+    wp.launch(flips_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
+    fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, max_dist * voxel)
+    wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
                                                     float(voxel * voxel), changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
     kept = _exclusive_total(keep, offsets, nt)
@@ -495,12 +632,18 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         wp.launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
         sort_pairs(keys, vals, m, key_bits=63)
         unique, run_start, nu = unique_sorted(keys, m)
+        owners = wp.empty(nu, dtype=wp.vec4i, device=dev)
+        corners = wp.empty(nu, dtype=wp.vec4i, device=dev)
+        nsamp = wp.empty(nu, dtype=wp.int32, device=dev)
+        status = wp.empty(nu, dtype=wp.int32, device=dev)
+        wp.launch(flips_candidate_kernel, nu, [run_start, vals, unique, nu, tris, nt, pos, orow,
+                                               float(fold_tol * voxel), owners, corners, nsamp, status], device=dev)
+        fits = quad_fits(owners, corners, nsamp, nu, pos, ocross, of, orow, max_dist * voxel)
         gain = wp.empty(nu, dtype=wp.float32, device=dev)
+        wp.launch(flips_gain_kernel, nu, [status, fits, float(rel_margin), float(abs_margin), float(z),
+                                          int(min_samples), gain], device=dev)
         stats = wp.zeros(2, dtype=wp.int32, device=dev)
-        wp.launch(flips_gain_kernel, nu,
-                  [keys, run_start, vals, unique, nu, tris, nt, pos, ocross, of, orow,
-                   float(max_dist * voxel), float(rel_margin), float(abs_margin), float(z), int(min_samples),
-                   float(fold_tol * voxel), gain, stats], device=dev)
+        wp.launch(flips_status_count_kernel, (nu + STATUS_SPAN - 1) // STATUS_SPAN, [status, nu, stats], device=dev)
         st = stats.numpy()
         if rnd == 0:
             examined = int(st[0])
