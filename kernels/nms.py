@@ -557,15 +557,16 @@ vec12 = wp.types.vector(length=12, dtype=wp.float32)
 
 @wp.func
 def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
-                 node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                 opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
                  nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
-                 tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
-                 node_normal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
+                 tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
+                 onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
                  s: int, t: int) -> vec12:
     """Regression of the BDF over the samples of vertex s in face t (offsets from x_s):
     (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
     variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
-    face plane, ``n . d = plane offset``."""
+    face plane, ``n . d = plane offset``. The sample arrays are in owner order (entry i is node
+    ncol[i], ``nms_owner_order_kernel``), so the loop over the nodes of s reads one contiguous run."""
     out = vec12()
     x0 = x_in[s]
     o = nms_face_others(tris, t, s)
@@ -589,19 +590,19 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
     psum = wp.vec3(0.0, 0.0, 0.0)
     cnt = int(0)
     for i in range(nrow[s], nrow[s + 1]):
-        u = ncol[i]
-        if u == seeds[s] or face_of[u] != t or f[u] < min_f:
+        if oface[i] != t or of[i] < min_f or ncol[i] == seeds[s]:
             continue
-        nu = node_normal[u]
+        nu = onormal[i]
         if wp.abs(wp.dot(nu, n)) < NORMAL_AGREE * wp.length(nu):
             continue
-        d = node_pos[u] - x0
+        d = opos[i] - x0
         if wp.length(d) > reach:
             continue
+        fu = of[i]
         z = wp.vec3(wp.dot(d, e1), wp.dot(d, e2), 1.0)
         M = M + wp.outer(z, z)
-        r = r + f[u] * z
-        ff += f[u] * f[u]
+        r = r + fu * z
+        ff += fu * fu
         if wp.dot(nu, n) < 0.0:
             nu = -nu
         nsum = nsum + nu
@@ -628,18 +629,33 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
 
 
 @wp.kernel
+def nms_owner_order_kernel(ncol: wp.array(dtype=wp.int32), node_pos: wp.array(dtype=wp.vec3),
+                           f: wp.array(dtype=wp.float32), face_of: wp.array(dtype=wp.int32),
+                           node_normal: wp.array(dtype=wp.vec3), opos: wp.array(dtype=wp.vec3),
+                           of: wp.array(dtype=wp.float32), oface: wp.array(dtype=wp.int32),
+                           onormal: wp.array(dtype=wp.vec3)):
+    """The samples' position, BDF, face and normal in owner order: entry i is node ncol[i]."""
+    i = wp.tid()
+    u = ncol[i]
+    opos[i] = node_pos[u]
+    of[i] = f[u]
+    oface[i] = face_of[u]
+    onormal[i] = node_normal[u]
+
+
+@wp.kernel
 def nms_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
-                        node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
+                        opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
                         nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
                         fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
-                        tris: wp.array2d(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
-                        node_normal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
+                        tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
+                        onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
                         reach: wp.float32, fits: wp.array(dtype=vec12)):
     """fits[j] = the face fit of (vertex, face) pair j of the faces-by-vertex CSR (sorted keys
     vertex << 32 | face). One thread per pair, not per vertex: each fit loops over all nodes of
     its vertex, and the regression reads every fit twice."""
     j = wp.tid()
-    fits[j] = nms_face_fit(x_in, seeds, node_pos, f, nrow, ncol, tris, face_of, node_normal, min_f, min_samples,
+    fits[j] = nms_face_fit(x_in, seeds, opos, of, nrow, ncol, tris, oface, onormal, min_f, min_samples,
                            reach, wp.int32(fkeys[j] >> wp.int64(32)), fcol[j])
 
 
@@ -755,9 +771,21 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
               min_samples: int, reach: float, fits) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
-    over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed."""
-    wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, face_of, normal,
-                                            float(min_f), int(min_samples), float(reach), fits], device=x.device)
+    over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed.
+
+    The samples are first copied into owner order. Why: a pair's thread loops over every node of
+    its vertex, and through ncol each step was two dependent random reads; the few vertices with
+    ~1.5k nodes (Nefertiti at 1024^3, median 35) then set the kernel's time on a GPU (2.3 ms per
+    iteration on an H100). In owner order the loop reads one contiguous run."""
+    dev = x.device
+    nq = face_of.shape[0]     # (Q,), as the nodes
+    opos = wp.empty(nq, dtype=wp.vec3, device=dev)
+    of = wp.empty(nq, dtype=wp.float32, device=dev)
+    oface = wp.empty(nq, dtype=wp.int32, device=dev)
+    onormal = wp.empty(nq, dtype=wp.vec3, device=dev)
+    wp.launch(nms_owner_order_kernel, nq, [ncol, crossing, f, face_of, normal, opos, of, oface, onormal], device=dev)
+    wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, nrow, ncol, fkeys, fcol, tris, oface, onormal,
+                                            float(min_f), int(min_samples), float(reach), fits], device=dev)
 
 
 # "regress": a face fit whose residual variance exceeds this many times the smallest of its vertex's
