@@ -34,8 +34,11 @@ where crossing or two-sided parts join into one patch (teapot 0.976 -> 0.937, Ho
 """
 from __future__ import annotations
 
+import sys
+
 import warp as wp
 
+from .device_loop import run_while
 from .flips import flips_half_edges_kernel
 from .sparse_hash import sort_pairs, unique_sorted
 
@@ -187,6 +190,7 @@ def orient_adopt_kernel(best: wp.array(dtype=wp.int64), label: wp.array(dtype=wp
     k = best[f]
     if k == NO_OFFER:
         return
+    best[f] = NO_OFFER      # cleared for the next round
     nl = wp.int32(k >> wp.int64(1))
     if nl < label[f]:
         label[f] = nl
@@ -254,8 +258,20 @@ def orient_undo_kernel(label: wp.array(dtype=wp.int32), bad_before: wp.array(dty
         wp.atomic_add(n_flipped, 0, -1)
 
 
+@wp.kernel
+def orient_loop_kernel(changed: wp.array(dtype=wp.int32), rounds: wp.array(dtype=wp.int32), max_rounds: int,
+                       cond: wp.array(dtype=wp.int32)):
+    """One thread: count the round; go on while a label moved and fewer than max_rounds ran; clear
+    the flag for the next round."""
+    rounds[0] = rounds[0] + 1
+    cond[0] = 0
+    if changed[0] != 0 and rounds[0] < max_rounds:
+        cond[0] = 1
+    changed[0] = 0
+
+
 def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: int,
-                  max_rounds: int = 256) -> int:
+                  max_rounds: int = 256, use_graph: bool = True) -> int:
     """Orient each patch (faces joined by two-face edges) one way, toggling ``parity`` in place.
 
     Roots by min-label hooking with pointer jumping (a patch's root is its smallest face id), each
@@ -263,7 +279,8 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     reversed (ties: the side opposite the root). Where a patch holds an odd cycle (crossing parts
     joined by the DC surface, a non-orientable join) no orientation fits all its edges, and the
     parities depend on the order of the hooks; such a patch keeps the majority rule's result
-    unless its inconsistent edges fall. Returns the number of faces reversed."""
+    unless its inconsistent edges fall. The rounds run as device loops (``device_loop.run_while``:
+    one CUDA graph, no host read per round). Returns the number of faces reversed."""
     dev = parity.device
     label = wp.empty(nf, dtype=wp.int32, device=dev)
     wp.launch(orient_iota_kernel, nf, [label], device=dev)
@@ -272,28 +289,40 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     rel2 = wp.empty_like(rel)
     best = wp.empty(nf, dtype=wp.int64, device=dev)
     changed = wp.zeros(1, dtype=wp.int32, device=dev)
+    rounds = wp.zeros(1, dtype=wp.int32, device=dev)
+    cond = wp.ones(1, dtype=wp.int32, device=dev)
     edge_args = [run_start, vals, tris, nt, quads, parity, label]
-    def jump():
-        nonlocal label, label2, rel, rel2
-        wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2, changed], device=dev)
-        label, label2 = label2, label
-        rel, rel2 = rel2, rel
 
-    for _ in range(max_rounds):
-        best.fill_(NO_OFFER_VALUE)
-        changed.zero_()
+    def jump_twice():
+        # label -> label2 -> label: the body leaves the labels where it found them (a graph
+        # replays the same arrays every iteration)
+        wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2, changed], device=dev)
+        wp.launch(orient_jump_kernel, nf, [label2, rel2, label, rel, changed], device=dev)
+
+    best.fill_(NO_OFFER_VALUE)
+
+    def hook_round():
         wp.launch(orient_hook_kernel, nu, edge_args + [rel, best], device=dev)
         wp.launch(orient_adopt_kernel, nf, [best, label, rel, changed], device=dev)
-        jump()
-        jump()
-        edge_args[-1] = label
-        if int(changed.numpy()[0]) == 0:
-            break
-    while True:     # finish the jumps: every face points at its root
+        jump_twice()
+        wp.launch(orient_loop_kernel, 1, [changed, rounds, int(max_rounds), cond], device=dev)
+
+    def finish_round():     # finish the jumps: every face points at its root
+        jump_twice()
+        wp.launch(orient_loop_kernel, 1, [changed, rounds, 2147483647, cond], device=dev)
+
+    def reset():
+        wp.launch(orient_iota_kernel, nf, [label], device=dev)
+        rel.zero_()
+        rounds.zero_()
         changed.zero_()
-        jump()
-        if int(changed.numpy()[0]) == 0:
-            break
+        best.fill_(NO_OFFER_VALUE)
+        cond.fill_(1)
+
+    mods = [sys.modules[__name__]]
+    run_while(cond, hook_round, dev, mods, "orientation patches", use_graph, reset)
+    cond.fill_(1)
+    run_while(cond, finish_round, dev, mods, "orientation patches", use_graph)
     edge_args[-1] = label
     opposite = wp.zeros(nf, dtype=wp.int32, device=dev)
     size = wp.zeros(nf, dtype=wp.int32, device=dev)
@@ -309,7 +338,8 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     return int(n_flipped.numpy()[0])
 
 
-def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify: bool = True) -> tuple:
+def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify: bool = True,
+                       use_graph: bool = True) -> tuple:
     """Reverse the faces most of whose two-face edges disagree with them, then orient each patch
     one way (module docstring).
 
@@ -319,6 +349,7 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
         rounds: at most this many majority rounds.
         unify: after them, orient every patch of faces joined by two-face edges one way
             (``unify_patches``).
+        use_graph: on CUDA, run the patch labelling as CUDA graphs (no host read per round).
 
     Returns:
         (faces reversed in all, two-face edges still walked the same way by both faces,
@@ -361,7 +392,7 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
         wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, counts], device=dev)
         done += 1
     if now and unify:
-        n_unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf)
+        n_unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf, use_graph=use_graph)
         counts.zero_()
         agree.zero_()
         disagree.zero_()

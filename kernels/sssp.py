@@ -27,9 +27,10 @@ The one-thread ``sssp_advance_kernel`` updates it, so a CUDA graph (wp.capture_w
 the whole loop with no host sync.
 """
 import sys
-import warnings
 
 import warp as wp
+
+from .device_loop import run_while
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -232,29 +233,6 @@ def edge_weights(row, col, f, nq: int, ne: int, alpha: float) -> wp.array:
     return w
 
 
-_CAPTURE_STREAMS = {}
-
-
-def _capture_stream(dev) -> wp.Stream:
-    """The Warp stream for the graph capture, one per CUDA device, created once. (Warp's current
-    stream is a per-device setting, not per thread: run one decode per device at a time.)"""
-    if dev.ordinal not in _CAPTURE_STREAMS:
-        _CAPTURE_STREAMS[dev.ordinal] = wp.Stream(dev)
-    return _CAPTURE_STREAMS[dev.ordinal]
-
-
-def _warn_no_graph(exc: Exception) -> None:
-    """Say once per process that the flood fill runs as a host loop (one sync per iteration)."""
-    global _WARNED_NO_GRAPH
-    if not _WARNED_NO_GRAPH:
-        _WARNED_NO_GRAPH = True
-        warnings.warn(f"bdf_warp flood fill: CUDA graph capture failed ({type(exc).__name__}: {exc}); "
-                      "running the loop with a host sync per iteration instead", RuntimeWarning, stacklevel=3)
-
-
-_WARNED_NO_GRAPH = False
-
-
 def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf"),
                max_iters: int | None = None, use_graph: bool = True, source_owner=None) -> dict:
     """Multi-source SSSP from all seeds at once.
@@ -319,24 +297,12 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
                           device=dev)
                 wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
 
-            if dev.is_cuda and use_graph and wp.is_conditional_graph_supported():
-                try:
-                    wp.load_module(module=sys.modules[__name__], device=dev)   # no module loads while capturing
-                    # capture on a stream of our own: torch's default (legacy NULL) stream, which the
-                    # caller's stream usually is, cannot be captured; it waits for ours on exit
-                    with wp.ScopedStream(_capture_stream(dev), sync_enter=True, sync_exit=True):
-                        with wp.ScopedCapture(device=dev, stream=dev.stream, force_module_load=False) as cap_ctx:
-                            wp.capture_while(cond, body)
-                        wp.capture_launch(cap_ctx.graph)
-                    ran_graph = True
-                except Exception as exc:   # older drivers: fall back to the host loop below
-                    _warn_no_graph(exc)
-                    ran_graph = False
-                    wp.launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
-                    start_sources()
-                    wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
-            if not ran_graph:
-                wp.capture_while(cond, body)   # not capturing: a plain host loop reading ctrl[0]
+            def reset():
+                wp.launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
+                start_sources()
+                wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
+
+            ran_graph = run_while(cond, body, dev, [sys.modules[__name__]], "flood fill", use_graph, reset)
         wp.launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
         wp.launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN, [row, visits, nq, relax],
                   device=dev)

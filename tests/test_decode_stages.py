@@ -896,6 +896,34 @@ def test_repair_orientation_unifies_a_reversed_cap(device, subdivisions):
     assert bad0 > 0 and not trimesh.Trimesh(sphere.vertices, got0, process=False).is_winding_consistent
 
 
+@pytest.mark.skipif("cuda" not in DEVICES, reason="needs CUDA")
+@pytest.mark.parametrize("share", [0.0, 0.3])
+def test_cuda_orientation_graph_matches_host_loop(share):
+    """The patch labelling run as CUDA graphs gives the faces of the host loop (one read per round)
+    exactly, on a sphere with a reversed cap and, with share > 0, random faces reversed too."""
+    import trimesh
+    import warp as wp
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import orient as K_orient
+    init_warp()
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    tris = np.asarray(sphere.faces, np.int32).copy()
+    cap = sphere.triangles_center[:, 2] > 0.3
+    tris[cap] = tris[cap][:, [0, 2, 1]]
+    tris, _ = _reverse_some(tris, np.random.default_rng(3), share)
+    got = {}
+    for use_graph in (True, False):
+        with on_device("cuda"):
+            t = wp.array(tris, dtype=wp.int32, device="cuda")
+            out = K_orient.repair_orientation(t, len(tris), wp.empty((1, 4), dtype=wp.int32, device="cuda"), 0,
+                                              use_graph=use_graph)
+            got[use_graph] = (t.numpy(), out)
+    from bdf_warp.kernels import device_loop
+    assert "orientation patches" not in device_loop._WARNED     # the capture did not fall back
+    np.testing.assert_array_equal(got[True][0], got[False][0])
+    assert got[True][1] == got[False][1] and got[True][1][2] > 0
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_repair_orientation_leaves_a_moebius_strip_no_worse(device):
     """A Moebius strip has no consistent orientation: whatever the hooks give, the repair never
