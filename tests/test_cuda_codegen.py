@@ -8,7 +8,7 @@ import re
 import pytest
 import warp as wp
 
-from bdf_warp.kernels import MODULES
+from bdf_warp.kernels import HELPERS, MODULES
 
 
 @pytest.mark.parametrize("name", MODULES)
@@ -32,8 +32,11 @@ def test_kernel_module_compiles_for_cuda(name, tmp_path):
 
 
 def test_module_list_covers_every_kernel_file():
-    """A new stage must not be left out of the CUDA checks or the precompiled cache."""
+    """A new stage must not be left out of the CUDA checks or the precompiled cache (helpers
+    without kernels are listed apart, and must really hold none)."""
     from pathlib import Path
     import bdf_warp.kernels as K
     files = {p.stem for p in Path(K.__file__).parent.glob("*.py") if p.stem != "__init__"}
-    assert files == set(MODULES)
+    assert files == set(MODULES) | set(HELPERS)
+    for name in HELPERS:
+        assert "@wp.kernel" not in (Path(K.__file__).parent / f"{name}.py").read_text()
