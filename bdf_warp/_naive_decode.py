@@ -10,6 +10,8 @@
   with Python dicts.
 * :func:`holes_k_naive` - the 5-8 edge holes of kernels/holes.py and the cost of their best
   triangulation (exhaustive over all triangulations, not the dynamic programme).
+* :func:`quad_fit_naive` - the sums over a quad's samples under both of its diagonals that the
+  edge flips and the 4-edge hole splits decide on (kernels/flips.py ``quad_fits``), in float64.
 * :func:`sample_faces_naive` / :func:`face_fit_naive` - the regression placement's two steps
   (kernels/nms.py ``sample_faces`` / ``face_fits``): which face of its owner holds each sample,
   and the least-squares BDF plane of one (vertex, face) pair, in float64 numpy.
@@ -377,6 +379,49 @@ def _projected_barycentrics(x, tri, s, p):
     wv = np.cross(pa - q, pb - q) @ n / nl
     wa = np.cross(pb - q, v - q) @ n / nl
     return np.stack([wv, wa, 1.0 - wv - wa], 1)
+
+
+def _bary_naive(p, a, b, c):
+    """(w_a, w_b, w_c, plane distance) of p's projection into triangle abc, float64."""
+    n = np.cross(b - a, c - a)
+    n2 = float(n @ n)
+    if n2 <= 0.0:
+        return np.array([-1.0, -1.0, -1.0]), 1e30
+    wa = float(np.cross(c - b, p - b) @ n) / n2
+    wb = float(np.cross(a - c, p - c) @ n) / n2
+    return np.array([wa, wb, 1.0 - wa - wb]), abs(float((p - a) @ n)) / np.sqrt(n2)
+
+
+def _split_pred_naive(p, a, b, c, d):
+    """Quad abcd split along a-c: (predicted BDF, smallest barycentric, plane distance) from the
+    triangle of the two that holds p best."""
+    w1, d1 = _bary_naive(p, a, b, c)
+    w2, d2 = _bary_naive(p, a, c, d)
+    if w1.min() >= w2.min():
+        return w1.max(), w1.min(), d1
+    return w2.max(), w2.min(), d2
+
+
+def quad_fit_naive(owners, corners, positions, samples, sample_owner, f, max_dist: float):
+    """Per quad r with owner vertices owners[r] (4,) and corner vertices corners[r] (4,) (ids into
+    positions (V, 3)): over the samples (N, 3) owned by its 4 owners that lie in it under both
+    splits (barycentrics >= -1e-3, within max_dist of the planes), (sum of squared residuals of f
+    split along corner 0-2, the same along 1-3, sum of squared differences of the two
+    predictions, number of samples). Returns (R, 4) float64."""
+    owners, corners = np.asarray(owners), np.asarray(corners)
+    X, P, F, O = (np.asarray(a, np.float64) for a in (positions, samples, f, sample_owner))
+    out = np.zeros((len(owners), 4))
+    for r, (o, q) in enumerate(zip(owners, corners)):
+        q0, q1, q2, q3 = X[q]
+        for own in o:
+            for j in np.nonzero(O == own)[0]:
+                p = P[j]
+                s02 = _split_pred_naive(p, q0, q1, q2, q3)
+                s13 = _split_pred_naive(p, q1, q2, q3, q0)
+                if min(s02[1], s13[1]) < -1e-3 or max(s02[2], s13[2]) > max_dist:
+                    continue
+                out[r] += [(F[j] - s02[0]) ** 2, (F[j] - s13[0]) ** 2, (s02[0] - s13[0]) ** 2, 1.0]
+    return out
 
 
 def sample_faces_naive(positions, owner, crossing, triangles, min_bary):

@@ -136,7 +136,7 @@ def flips_quad_fit(o: wp.vec4i, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.ve
     dd = float(0.0)
     cnt = float(0.0)
     # a sample that passes both tests below lies in the quad's bounding box grown by max_dist (the
-    # plane distance) and 2e-3 of its extent (the barycentric tolerance): most samples of the four
+    # plane distance) and 1e-2 of its extent (more than the barycentric tolerance): most samples of the four
     # seeds lie in their other faces, and this cheap test skips them (same result, ~3x faster)
     bmin = wp.min(wp.min(q0, q1), wp.min(q2, q3))
     bmax = wp.max(wp.max(q0, q1), wp.max(q2, q3))
@@ -184,6 +184,7 @@ def flips_run_total(o: wp.vec4i, orow: wp.array(dtype=wp.int32)) -> int:
 
 @wp.kernel
 def flips_chunk_count_kernel(nsamp: wp.array(dtype=wp.int32), chunks: wp.array(dtype=wp.int32)):
+    """chunks[r] = how many FIT_CHUNK-sample chunks quad r's samples take."""
     r = wp.tid()
     chunks[r] = (nsamp[r] + FIT_CHUNK - 1) / FIT_CHUNK
 
@@ -191,6 +192,7 @@ def flips_chunk_count_kernel(nsamp: wp.array(dtype=wp.int32), chunks: wp.array(d
 @wp.kernel
 def flips_chunk_map_kernel(chunks: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
                            item: wp.array(dtype=wp.int32)):
+    """item[offsets[r] + c] = r for each chunk c of quad r."""
     r = wp.tid()
     for c in range(chunks[r]):
         item[offsets[r] + c] = r
@@ -202,6 +204,7 @@ def flips_chunk_fit_kernel(item: wp.array(dtype=wp.int32), offsets: wp.array(dty
                            pos: wp.array(dtype=wp.vec3), ocross: wp.array(dtype=wp.vec3),
                            of: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32), max_dist: float,
                            partial: wp.array(dtype=wp.vec4)):
+    """partial[i] = the quad fit of chunk i's samples (its quad's samples c FIT_CHUNK .. (c + 1) FIT_CHUNK - 1)."""
     i = wp.tid()
     r = item[i]
     lo = (i - offsets[r]) * FIT_CHUNK
@@ -232,7 +235,9 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
     faces at 1024^3: up to 7.5k on Nefertiti, against a median of 214) set the kernel's time on a
     GPU, one slow thread each (the flip gain took 4.7 ms a round on an H100). Each thread now sums
     at most FIT_CHUNK samples (count -> scan -> write), and the partial sums are added in order,
-    so the result is deterministic and, for a quad of one chunk, the plain sum."""
+    so the result is deterministic and the same on every device. For a quad whose owners hold
+    at most FIT_CHUNK samples it is the plain sum; a larger one rounds differently from one
+    running float32 sum (relative 1e-6), which can move a decision at a near-tie."""
     dev = pos.device
     fits = wp.empty(max(n, 1), dtype=wp.vec4, device=dev)
     if n == 0:

@@ -629,18 +629,36 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
 
 
 @wp.kernel
-def nms_owner_order_kernel(ncol: wp.array(dtype=wp.int32), node_pos: wp.array(dtype=wp.vec3),
-                           f: wp.array(dtype=wp.float32), face_of: wp.array(dtype=wp.int32),
-                           node_normal: wp.array(dtype=wp.vec3), opos: wp.array(dtype=wp.vec3),
-                           of: wp.array(dtype=wp.float32), oface: wp.array(dtype=wp.int32),
-                           onormal: wp.array(dtype=wp.vec3)):
-    """The samples' position, BDF, face and normal in owner order: entry i is node ncol[i]."""
+def nms_owner_samples_kernel(ncol: wp.array(dtype=wp.int32), node_pos: wp.array(dtype=wp.vec3),
+                             f: wp.array(dtype=wp.float32), node_normal: wp.array(dtype=wp.vec3),
+                             opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                             onormal: wp.array(dtype=wp.vec3)):
+    """The samples' position, BDF and normal in owner order: entry i is node ncol[i]."""
     i = wp.tid()
     u = ncol[i]
     opos[i] = node_pos[u]
     of[i] = f[u]
-    oface[i] = face_of[u]
     onormal[i] = node_normal[u]
+
+
+@wp.kernel
+def nms_owner_faces_kernel(ncol: wp.array(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
+                           oface: wp.array(dtype=wp.int32)):
+    """The samples' face (``sample_faces``) in owner order."""
+    i = wp.tid()
+    oface[i] = face_of[ncol[i]]
+
+
+def owner_ordered_samples(ncol, crossing, f, normal, nq: int) -> tuple:
+    """(position (Q,) vec3, BDF (Q,) float32, normal (Q,) vec3) of the samples in owner order
+    (entry i is node ncol[i]), for ``face_fits``; they do not change between placement rounds."""
+    dev = crossing.device
+    opos = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
+    of = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
+    onormal = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
+    if nq:
+        wp.launch(nms_owner_samples_kernel, nq, [ncol, crossing, f, normal, opos, of, onormal], device=dev)
+    return opos, of, onormal
 
 
 @wp.kernel
@@ -769,21 +787,23 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
-              min_samples: int, reach: float, fits) -> None:
+              min_samples: int, reach: float, fits, ordered=None) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
-    over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed.
+    over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
+    ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
 
-    The samples are first copied into owner order. Why: a pair's thread loops over every node of
-    its vertex, and through ncol each step was two dependent random reads; the few vertices with
+    The samples are read in owner order. Why: a pair's thread loops over every node of its
+    vertex, and through ncol each step was two dependent random reads; the few vertices with
     ~1.5k nodes (Nefertiti at 1024^3, median 35) then set the kernel's time on a GPU (2.3 ms per
-    iteration on an H100). In owner order the loop reads one contiguous run."""
+    round on an H100). In owner order the loop reads one contiguous run."""
     dev = x.device
     nq = face_of.shape[0]     # (Q,), as the nodes
-    opos = wp.empty(nq, dtype=wp.vec3, device=dev)
-    of = wp.empty(nq, dtype=wp.float32, device=dev)
-    oface = wp.empty(nq, dtype=wp.int32, device=dev)
-    onormal = wp.empty(nq, dtype=wp.vec3, device=dev)
-    wp.launch(nms_owner_order_kernel, nq, [ncol, crossing, f, face_of, normal, opos, of, oface, onormal], device=dev)
+    if ordered is None:
+        ordered = owner_ordered_samples(ncol, crossing, f, normal, nq)
+    opos, of, onormal = ordered
+    oface = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
+    if nq:
+        wp.launch(nms_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
     wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, nrow, ncol, fkeys, fcol, tris, oface, onormal,
                                             float(min_f), int(min_samples), float(reach), fits], device=dev)
 
@@ -878,10 +898,11 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     if regress:
         face_of = wp.empty(nq, dtype=wp.int32, device=dev)
         fits = wp.empty(3 * nt, dtype=vec12, device=dev)
+        ordered = owner_ordered_samples(ncol, crossing, f, normal, nq)
         for _ in range(iterations):
             sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
-                      reach_voxels * voxel, fits)
+                      reach_voxels * voxel, fits, ordered)
             wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
                                                float(noise_radius)], device=dev)

@@ -279,8 +279,8 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     reversed (ties: the side opposite the root). Where a patch holds an odd cycle (crossing parts
     joined by the DC surface, a non-orientable join) no orientation fits all its edges, and the
     parities depend on the order of the hooks; such a patch keeps the majority rule's result
-    unless its inconsistent edges fall. The rounds run as device loops (``device_loop.run_while``:
-    one CUDA graph, no host read per round). Returns the number of faces reversed."""
+    unless its inconsistent edges fall. The hooking rounds and the final jumps run as device loops
+    (``device_loop.run_while``: a CUDA graph each, captured per call, no host read per round). Returns the number of faces reversed."""
     dev = parity.device
     label = wp.empty(nf, dtype=wp.int32, device=dev)
     wp.launch(orient_iota_kernel, nf, [label], device=dev)
@@ -290,7 +290,7 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     best = wp.empty(nf, dtype=wp.int64, device=dev)
     changed = wp.zeros(1, dtype=wp.int32, device=dev)
     rounds = wp.zeros(1, dtype=wp.int32, device=dev)
-    cond = wp.ones(1, dtype=wp.int32, device=dev)
+    cond = wp.full(1, 1 if max_rounds > 0 else 0, dtype=wp.int32, device=dev)   # no round when max_rounds <= 0
     edge_args = [run_start, vals, tris, nt, quads, parity, label]
 
     def jump_twice():
@@ -317,7 +317,7 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
         rounds.zero_()
         changed.zero_()
         best.fill_(NO_OFFER_VALUE)
-        cond.fill_(1)
+        cond.fill_(1 if max_rounds > 0 else 0)
 
     mods = [sys.modules[__name__]]
     run_while(cond, hook_round, dev, mods, "orientation patches", use_graph, reset)

@@ -182,7 +182,7 @@ RELAX_SUM_SPAN = wp.constant(1024)
 @wp.kernel
 def sssp_relax_count_kernel(row: wp.array(dtype=wp.int32), visits: wp.array(dtype=wp.int32), n: int,
                             relaxations: wp.array(dtype=wp.int64)):
-    """relaxations[0] = sum over nodes of visits x out-degree, one atomic per RELAX_SUM_SPAN nodes."""
+    """relaxations[0] += sum over nodes of visits x out-degree, one atomic per RELAX_SUM_SPAN nodes."""
     c = wp.tid()
     total = wp.int64(0)
     for v in range(c * RELAX_SUM_SPAN, wp.min(n, (c + 1) * RELAX_SUM_SPAN)):

@@ -761,6 +761,48 @@ def _quad_samples(verts, tri_true, n=24):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_quad_fits_match_naive_across_chunks(device):
+    """The chunked quad fits (at most FIT_CHUNK samples a thread) give the float64 reference's
+    sums over quads whose owners hold from a few to several chunks of samples, and a quad with
+    no samples gives zeros."""
+    import warp as wp
+    from bdf_warp._naive_decode import quad_fit_naive
+    from bdf_warp._wp import init_warp, on_device
+    from bdf_warp.kernels import flips as K_flips
+    init_warp()
+    rng = np.random.default_rng(7)
+    nv = 12
+    pos = rng.uniform(0, 20, (nv, 3)).astype(np.float32)
+    pos[:, 2] = rng.normal(0, 0.3, nv)      # nearly planar, so many samples fall inside
+    counts = rng.choice([3, 40, 300, 700], nv)
+    counts[:4] = [0, 0, 0, 300]
+    owner = np.repeat(np.arange(nv), counts).astype(np.int32)
+    samples = rng.uniform(-1, 21, (len(owner), 3)).astype(np.float32)
+    samples[:, 2] = rng.normal(0, 0.5, len(owner))
+    f = rng.uniform(0, 1, len(owner)).astype(np.float32)
+    quads = np.array([rng.permutation(nv)[:4] for _ in range(40)], np.int32)
+    corners = np.roll(quads, 1, axis=1)
+    corners[-1] = quads[-1]
+    quads[0] = corners[0] = [0, 1, 2, 4]    # owners without samples (vertex 4 may have some)
+    quads[1] = corners[1] = [0, 1, 2, 0]
+    orow = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    nsamp = counts[quads].sum(1).astype(np.int32)
+    empty = np.nonzero(nsamp == 0)[0]
+    assert len(empty) and nsamp.max() > 3 * K_flips.FIT_CHUNK
+    with on_device(device):
+        W = lambda a, t: wp.array(a, dtype=t, device=device)
+        got = K_flips.quad_fits(W(quads, wp.vec4i), W(corners, wp.vec4i), W(nsamp, wp.int32), len(quads),
+                                W(pos, wp.vec3), W(samples, wp.vec3), W(f, wp.float32), W(orow, wp.int32),
+                                2.0).numpy()
+    want = quad_fit_naive(quads, corners, pos, samples, owner, f, 2.0)
+    assert want[:, 3].sum() > 1000
+    # counts may differ where a sample sits within float32 rounding of a barycentric bound
+    assert np.abs(got[:, 3] - want[:, 3]).max() <= 1
+    np.testing.assert_allclose(got[:, :3], want[:, :3], rtol=2e-3, atol=1e-3)
+    np.testing.assert_array_equal(got[empty], 0.0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_flip_edges_restores_the_diagonal_the_samples_prefer(device):
     """A thin quad decoded along the wrong diagonal (the regions of the two opposite vertices met)
     is flipped back; one decoded along the right diagonal, or whose flip would duplicate an edge,
