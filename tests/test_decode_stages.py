@@ -544,6 +544,29 @@ def test_cuda_graph_loop_matches_host_loop():
         assert a["iterations"] == b["iterations"]
 
 
+@pytest.mark.skipif("cuda" not in DEVICES, reason="needs CUDA")
+def test_cuda_graph_failure_falls_back_to_the_host_loop(monkeypatch):
+    """When the CUDA graph cannot be launched, the flood fill warns once, restores its start state
+    and runs the host loop to the same labels, iterations and relaxations."""
+    from bdf_warp.kernels import device_loop
+    _, _, g = grid_of("fox", 64, "cuda")
+    st = _run_stages(g, dict(DEFAULTS))
+    gr = st["graph"]
+    args = (gr["row"], gr["col"], st["weights"], st["seeds"]["seeds"], st["nq"], st["ns"])
+    want = K_sssp.flood_fill(*args)
+
+    def no_graphs(*a, **k):
+        raise RuntimeError("graph launch refused")
+
+    monkeypatch.setattr(device_loop.wp, "capture_launch", no_graphs)
+    monkeypatch.setattr(device_loop, "_WARNED", set())
+    with pytest.warns(RuntimeWarning, match="flood fill"):
+        got = K_sssp.flood_fill(*args)
+    assert want["graph"] and not got["graph"]
+    assert np.array_equal(want["label"].numpy(), got["label"].numpy())
+    assert (want["iterations"], want["relaxations"]) == (got["iterations"], got["relaxations"])
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_fill_holes3_closes_three_edge_holes_only(device):
     import warp as wp
