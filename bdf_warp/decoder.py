@@ -172,9 +172,33 @@ def _views(grid):
     return t, {k: wa(v) for k, v in t.items()}
 
 
-def _sync(device) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
+class _StageClock:
+    """Per-stage times without a host sync per stage. On CUDA, events on the caller's stream (the
+    stream the stages run on), read once when the decode is done: the time between two stage
+    boundaries on the GPU's timeline. On the CPU, whose kernels run synchronously, the host clock.
+
+    Why: a sync after every stage only to time it drained the GPU ten times per decode and kept
+    the host from launching the next stage while the GPU finished the last."""
+
+    def __init__(self, device):
+        self.cuda = torch.device(device).type == "cuda"
+        self.laps = []
+
+    def now(self):
+        if self.cuda:
+            e = torch.cuda.Event(enable_timing=True)
+            e.record()
+            return e
+        return time.perf_counter()
+
+    def lap(self, name: str, start) -> None:
+        self.laps.append((name, start, self.now()))
+
+    def times(self) -> dict:
+        """{stage: seconds}; on CUDA this waits for the last stage to finish."""
+        if self.cuda and self.laps:
+            self.laps[-1][2].synchronize()
+        return {n: (a.elapsed_time(b) / 1e3 if self.cuda else b - a) for n, a, b in self.laps}
 
 
 def _empty_mesh(device, report) -> BDFMesh:
@@ -469,7 +493,8 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         switched_fill_diagonals, reopened_holes4, filled_holes_k, flipped_edges,
         reoriented_faces, inconsistent_edges, inconsistent_edges_voted, off_surface_faces,
         out_of_range (share of node BDF values outside [1/3, 1]), noisy (0/1, see
-        ``protect``)) and ``times`` (s per stage).
+        ``protect``)) and ``times`` (s per stage;
+        on CUDA the GPU-timeline time between stage boundaries, from CUDA events, without a sync per stage).
 
     Raises:
         TypeError: not a BDFGrid, or an unknown option.
@@ -584,6 +609,13 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
 
     Used by :func:`decode` and by the tests that check one stage at a time.
     """
+    clock = _StageClock(grid.device)
+    out = _run_stages_timed(grid, opt, clock)
+    out["report"]["times"].update(clock.times())
+    return out
+
+
+def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
     device = grid.device
     report = dict(voxels=len(grid), quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
                   nonmanifold_sides=0, restored_crossings=0, seeds=0, iterations=0, relaxations=0, capped=0,
@@ -603,17 +635,16 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     tensors, w = _views(grid)
     out["tensors"] = tensors      # keeps the zero-copy views' storage alive
     with on_device(device):
-        t0 = time.perf_counter()
+        t0 = clock.now()
         keys, q = _quads_and_keys(grid, w, repair=opt["repair_crossings"])
         nq = q["nq"]
         out.update(keys=keys, quads=q, nq=nq)
         report.update(quads=nq, missing_quads=q["missing"], nodes=nq, restored_crossings=q["restored"])
-        _sync(device)
-        times["quads"] = time.perf_counter() - t0
+        clock.lap("quads", t0)
         if nq == 0:
             return out
 
-        t0 = time.perf_counter()
+        t0 = clock.now()
         # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
         # noise (a model's output) puts values outside it. The share outside decides "auto".
         fq = wp.to_torch(q["quad_bdf"])[:nq]
@@ -629,10 +660,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         out["graph"] = g
         report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"],
                       nonmanifold_sides=g["nonmanifold_sides"])
-        _sync(device)
-        times["dual_graph"] = time.perf_counter() - t0
+        clock.lap("dual_graph", t0)
 
-        t0 = time.perf_counter()
+        t0 = clock.now()
         f = q["quad_bdf"]
         protect = opt["protect"]
         if protect == "auto":
@@ -657,10 +687,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         if ns == 0:
             return out
         pos = K_nms.seed_centers(s["seeds"], ns, q["center"])
-        _sync(device)
-        times["nms"] = time.perf_counter() - t0
+        clock.lap("nms", t0)
 
-        t0 = time.perf_counter()
+        t0 = clock.now()
         wts = K_sssp.edge_weights(g["row"], g["col"], f_flood, nq, g["ne"], opt["alpha"])
         sources = s.get("basin_seed") if opt["owners"] == "basins" else None
         ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(opt["delta"]),
@@ -668,10 +697,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
         out.update(weights=wts, flood=ff)
         report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"],
                       flood_graph=int(ff["graph"]))
-        _sync(device)
-        times["sssp"] = time.perf_counter() - t0
+        clock.lap("sssp", t0)
 
-        t0 = time.perf_counter()
+        t0 = clock.now()
         e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq)
         out["edges"] = e
         report["edges"] = e["ne"]
@@ -686,10 +714,9 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             fc["tris"], fc["nt"], report["filled_holes4"] = K_faces.fill_holes4(fc["tris"], fc["nt"], fc["quads"],
                                                                              fc["nquads"], ns, pos)
         out["faces"] = fc
-        _sync(device)
-        times["faces"] = time.perf_counter() - t0
+        clock.lap("faces", t0)
 
-        t0 = time.perf_counter()
+        t0 = clock.now()
         start = None
         if noisy and opt["anchor_smooth"] > 0:
             f_anchor = K_nms.smooth(f, g["row"], g["col"], nq, opt["anchor_smooth"])
@@ -710,9 +737,8 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=0, start=start)
         out["pos"] = pos
-        _sync(device)
-        times["place"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        clock.lap("place", t0)
+        t0 = clock.now()
         if report["filled_holes4"]:     # needs the placed vertices, before the flips see the new edges
             fc["tris"], fc["nt"], report["switched_fill_diagonals"], report["reopened_holes4"] = \
                 K_flips.choose_fill_diagonals(fc["tris"], fc["nt"], fill4_first, report["filled_holes4"], pos,
@@ -726,29 +752,25 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
             fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,
                 float(grid.voxel_size.max()), owner_rows=owner_rows)
-            _sync(device)
-        times["flips"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        clock.lap("flips", t0)
+        t0 = clock.now()
         if opt["repair_orientation"]:
             report["reoriented_faces"], report["inconsistent_edges"], report["inconsistent_edges_voted"] = \
                 K_orient.repair_orientation(fc["tris"], fc["nt"], fc["quads"], fc["nquads"])
-            _sync(device)
-        times["orient"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        clock.lap("orient", t0)
+        t0 = clock.now()
         drop = opt["drop_off_surface"]
         if drop is True or (drop == "auto" and not noisy):
             lo, h = _frame(grid)
             fc["tris"], fc["nt"], fc["quads"], fc["nquads"], report["off_surface_faces"] = \
                 K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, keys, len(grid),
                                               grid.resolution, lo, h)
-            _sync(device)
-        times["off_surface"] = time.perf_counter() - t0
+        clock.lap("off_surface", t0)
         for key in ("junction3", "junction4", "junction5", "open3", "k4"):
             report[key] = fc[key]
-        t0 = time.perf_counter()
+        t0 = clock.now()
         report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns))
-        _sync(device)
-        times["stats"] = time.perf_counter() - t0
+        clock.lap("stats", t0)
     report["unreached"] = int((wp.to_torch(ff["owner"])[:nq] < 0).sum())
     return out
 
