@@ -28,6 +28,9 @@ One round (all data-parallel, deterministic):
 4. winners rewrite their two triangles in place: ``(u, v, x), (v, u, y)`` -> ``(v, x, y), (x, u, y)``
    (the reference triangle's orientation). Every edge keeps its face count, so manifoldness is unchanged.
 
+A later round fits again only the quads that the last round's flips changed; every other quad
+keeps its sums (``flips_reuse_kernel``: the flips move no vertex and no sample).
+
 A quad's sums run over chunks of at most FIT_CHUNK samples, one thread each, added in order
 (``quad_fits``; no atomics), so the result is deterministic and the same on every device.
 """
@@ -366,6 +369,44 @@ def flips_gain_kernel(status: wp.array(dtype=wp.int32), fits: wp.array(dtype=wp.
         status[r] = 2
 
 
+@wp.kernel
+def flips_reuse_kernel(unique: wp.array(dtype=wp.int64), status: wp.array(dtype=wp.int32),
+                       owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
+                       nsamp: wp.array(dtype=wp.int32), prev_unique: wp.array(dtype=wp.int64), prev_nu: int,
+                       prev_status: wp.array(dtype=wp.int32), prev_owners: wp.array(dtype=wp.vec4i),
+                       prev_corners: wp.array(dtype=wp.vec4i), reuse: wp.array(dtype=wp.int32)):
+    """reuse[r] = the previous round's index of candidate edge r when that round fitted the same
+    quad (same owner seeds and corners; the flips move no vertex and no sample), else -1. A
+    reused quad is not fitted again (nsamp[r] = 0)."""
+    r = wp.tid()
+    reuse[r] = -1
+    if status[r] == 0:
+        return
+    pr = find_key(prev_unique, prev_nu, unique[r])
+    if pr < 0:
+        return
+    if prev_status[pr] == 0:
+        return
+    o = owners[r]
+    po = prev_owners[pr]
+    c = corners[r]
+    pc = prev_corners[pr]
+    for k in range(4):
+        if o[k] != po[k] or c[k] != pc[k]:
+            return
+    reuse[r] = pr
+    nsamp[r] = 0
+
+
+@wp.kernel
+def flips_reuse_fits_kernel(reuse: wp.array(dtype=wp.int32), prev_fits: wp.array(dtype=wp.vec4),
+                            fits: wp.array(dtype=wp.vec4)):
+    r = wp.tid()
+    pr = reuse[r]
+    if pr >= 0:
+        fits[r] = prev_fits[pr]
+
+
 STATUS_SPAN = wp.constant(1024)
 
 
@@ -631,6 +672,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
     examined = 0
+    prev = None     # the previous round's edges, quads and fits
     for rnd in range(rounds):
         keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
         vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
@@ -643,7 +685,16 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         status = wp.empty(nu, dtype=wp.int32, device=dev)
         wp.launch(flips_candidate_kernel, nu, [run_start, vals, unique, nu, tris, nt, pos, orow,
                                                float(fold_tol * voxel), owners, corners, nsamp, status], device=dev)
+        reuse = None
+        if prev is not None:
+            # only the quads around the last round's flips changed: the others keep their fits
+            # (same values, so the same decisions; the fits are most of the stage's time)
+            reuse = wp.empty(nu, dtype=wp.int32, device=dev)
+            wp.launch(flips_reuse_kernel, nu, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
+                                               prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
         fits = quad_fits(owners, corners, nsamp, nu, pos, ocross, of, orow, max_dist * voxel)
+        if reuse is not None:
+            wp.launch(flips_reuse_fits_kernel, nu, [reuse, prev["fits"], fits], device=dev)
         gain = wp.empty(nu, dtype=wp.float32, device=dev)
         wp.launch(flips_gain_kernel, nu, [status, fits, float(rel_margin), float(abs_margin), float(z),
                                           int(min_samples), gain], device=dev)
@@ -654,6 +705,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
             examined = int(st[0])
         if int(st[1]) == 0:
             break
+        prev = dict(unique=unique, nu=nu, status=status, owners=owners, corners=corners, fits=fits)
         new_keys = wp.empty(2 * nu, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nu, dtype=wp.int32, device=dev)
         wp.launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
