@@ -723,9 +723,11 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
             start = K_nms.anchor_nodes(g["row"], g["col"], f_anchor, ff["owner"], s["seeds"], ns,
                                        opt["anchor_hops"])
         # the nodes of each seed, sorted once for the placement, the hole fills and the flips
-        owner_rows = None
+        owner_rows = samples = None
         if opt["placement"] in ("fit", "regress") or fill >= 4 or opt["flip_edges"]:
             owner_rows = K_flips.owner_csr(ff["owner"], nq, ns)
+        if fill >= 4 or opt["flip_edges"]:      # the samples in owner order, gathered once for both
+            samples = K_flips.owner_samples(owner_rows[1], q["crossing"], f, nq)
         if opt["placement"] in ("fit", "regress"):
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
@@ -743,15 +745,15 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
             fc["tris"], fc["nt"], report["switched_fill_diagonals"], report["reopened_holes4"] = \
                 K_flips.choose_fill_diagonals(fc["tris"], fc["nt"], fill4_first, report["filled_holes4"], pos,
                                               q["crossing"], f, ff["owner"], nq, ns, float(grid.voxel_size.max()),
-                                              owner_rows=owner_rows)
+                                              owner_rows=owner_rows, samples=samples)
         if fill >= K_holes.MIN_K:
             fc["tris"], fc["nt"], report["filled_holes_k"], _ = K_holes.fill_holes_k(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns, pos, q["crossing"], f, ff["owner"], nq,
-                float(grid.voxel_size.max()), max_k=fill, owner_rows=owner_rows)
+                float(grid.voxel_size.max()), max_k=fill, owner_rows=owner_rows, samples=samples)
         if opt["flip_edges"]:
             fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
                 fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,
-                float(grid.voxel_size.max()), owner_rows=owner_rows)
+                float(grid.voxel_size.max()), owner_rows=owner_rows, samples=samples)
         clock.lap("flips", t0)
         t0 = clock.now()
         if opt["repair_orientation"]:

@@ -542,6 +542,15 @@ def owner_samples(onode, crossing, f, nq: int):
     return ocross, of
 
 
+def owner_inputs(owner_rows, samples, owner, crossing, f, nq: int, ns: int) -> tuple:
+    """(row (ns+1,), sample positions, sample BDF) in owner order for the quad and hole fits:
+    ``owner_rows`` (``owner_csr``) and ``samples`` (``owner_samples``) when the caller has them
+    (the decoder builds both once for the hole fills and the flips), else built here."""
+    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
+    ocross, of = samples if samples is not None else owner_samples(onode, crossing, f, nq)
+    return orow, ocross, of
+
+
 @wp.kernel
 def flips_fill_quads_kernel(tris: wp.array2d(dtype=wp.int32), first: int, orow: wp.array(dtype=wp.int32),
                             quads: wp.array(dtype=wp.vec4i), nsamp: wp.array(dtype=wp.int32)):
@@ -607,7 +616,7 @@ def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos
 
 def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing, f, owner, nq: int, ns: int,
                           voxel: float, max_dist: float = 2.0, min_samples: int = 3,
-                          max_msr: float = FILL_MAX_MSR, owner_rows=None) -> tuple:
+                          max_msr: float = FILL_MAX_MSR, owner_rows=None, samples=None) -> tuple:
     """Split each 4-edge hole that kernels/faces.py ``fill_holes4`` closed (rows ``first`` ..
     ``first + 2 n_holes`` of ``tris``, the last ones) along the diagonal whose triangles predict
     the BDF of the quad's samples better, and reopen it when neither predicts them (mean squared
@@ -625,8 +634,7 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
         return tris, nt, 0, 0
     changed = wp.zeros(1, dtype=wp.int32, device=dev)
     keep = wp.ones(nt, dtype=wp.int32, device=dev)
-    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
-    ocross, of = owner_samples(onode, crossing, f, nq)
+    orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, ns)
     quads = wp.empty(n_holes, dtype=wp.vec4i, device=dev)
     nsamp = wp.empty(n_holes, dtype=wp.int32, device=dev)
     wp.launch(flips_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
@@ -645,7 +653,8 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
 
 def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,
                rounds: int = 2, max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3,
-               z: float = 2.0, min_samples: int = 3, fold_tol: float = 1.0, owner_rows=None) -> tuple:
+               z: float = 2.0, min_samples: int = 3, fold_tol: float = 1.0, owner_rows=None,
+               samples=None) -> tuple:
     """Flip interior edges whose quad's samples prefer the other diagonal (see the module docstring).
 
     Args:
@@ -667,8 +676,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     dev = tris.device
     if nt < 2:
         return tris, 0, 0
-    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
-    ocross, of = owner_samples(onode, crossing, f, nq)
+    orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, ns)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
     examined = 0

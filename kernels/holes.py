@@ -31,7 +31,7 @@ import numpy as np
 import warp as wp
 
 from .faces import LOW32, _boundary, _exclusive_total, faces_copy_tris_kernel, faces_has_edge, faces_traverses
-from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_csr, owner_samples
+from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_inputs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -269,7 +269,8 @@ def holes_append_kernel(src: wp.array3d(dtype=wp.int32), ntri: wp.array(dtype=wp
 
 
 def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, owner, nq: int, voxel: float,
-                 max_dist: float = 2.0, max_msr: float = FILL_MAX_MSR, max_k: int = MAX_K, owner_rows=None):
+                 max_dist: float = 2.0, max_msr: float = FILL_MAX_MSR, max_k: int = MAX_K, owner_rows=None,
+                 samples=None):
     """Close the holes of MIN_K..MAX_K edges (module docstring) with the triangulation that best
     predicts their BDF samples.
 
@@ -279,7 +280,8 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
         crossing, f, owner: (nq,) sample positions, BDF values and owning vertex of the dual nodes.
         voxel: voxel size (world); ``max_dist`` is in voxels.
         max_k: the largest hole filled (MIN_K..MAX_K).
-        owner_rows: optional flips.owner_csr of ``owner``, when the caller already has it.
+        owner_rows: optional flips.owner_csr of ``owner``, when the caller already has it;
+            samples: optional flips.owner_samples of it, likewise.
 
     Returns:
         (tris (T + N, 3) int32, T + N, holes filled, holes found).
@@ -301,8 +303,7 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     sizes = wp.empty(nh, dtype=wp.int32, device=dev)
     wp.launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
               device=dev)
-    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, nv)
-    ocross, of = owner_samples(onode, crossing, f, nq)
+    orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, nv)
     triples, triple_rank = _triple_tables(dev)
     fits = wp.empty((nh, len(TRIPLES)), dtype=wp.vec3, device=dev)
     wp.launch(holes_fit_kernel, (nh, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
