@@ -16,6 +16,8 @@
   (kernels/nms.py ``sample_faces`` / ``face_fits``): which face of its owner holds each sample,
   and the least-squares BDF plane of one (vertex, face) pair, in float64 numpy.
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
+* :func:`coincident_share_naive` - per face, the share of its samples within a distance of
+  another connected component (``bdf_warp.metrics.coincident_share``), by brute force.
 """
 from __future__ import annotations
 
@@ -724,6 +726,39 @@ def weld(vertices, faces):
     f = inv.reshape(-1)[np.asarray(faces, np.int64)]
     keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
     return uniq, f[keep]
+
+
+def coincident_share_naive(vertices, faces, distance: float, samples_per_edge: int = 6) -> np.ndarray:
+    """``bdf_warp.metrics.coincident_share`` by brute force: float64 distances from every sample
+    to every face of the other components (``_naive.point_triangle_distance_naive``).
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int; distance: float; samples_per_edge: n.
+
+    Returns:
+        (F,) float64 share of each face's samples within ``distance`` of another component.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from ._naive import point_triangle_distance_naive
+
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
+    part = connected_components(g, directed=False)[1][f[:, 0]]
+    n = samples_per_edge
+    ij = np.array([(i, j) for i in range(n + 1) for j in range(n + 1 - i)], np.float64) / n
+    w = 0.9 * np.c_[ij, 1.0 - ij.sum(1)] + 0.1 / 3.0      # 10 % toward the centroid
+    out = np.zeros(len(f))
+    for k in range(len(f)):
+        others = v[f[part != part[k]]]
+        if len(others) == 0:
+            continue
+        pts = w @ v[f[k]]
+        out[k] = float((point_triangle_distance_naive(pts, others) <= distance).mean())
+    return out
 
 
 def face_scores(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads, voxel: float):

@@ -171,6 +171,84 @@ def component_labels(n_vertices: int, triangles: np.ndarray) -> np.ndarray:
     return connected_components(g, directed=False)[1].astype(np.int64)
 
 
+# Barycentric sample lattice of ``coincident_share``: (n+1)(n+2)/2 points per face, pulled 10 %
+# toward the centroid so that a point on an edge shared with a touching part does not count.
+COINCIDENT_PULL = 0.1
+# points per batch: bounds the temporary arrays (12 bytes a point) on meshes of millions of faces
+_COINCIDENT_BATCH = 1 << 22
+
+
+def barycentric_lattice(n: int) -> np.ndarray:
+    """(S, 3) float64 barycentric weights i/n, j/n, 1 - i/n - j/n of a triangle, S = (n+1)(n+2)/2,
+    pulled toward the centroid by ``COINCIDENT_PULL``."""
+    if n < 1:
+        raise ValueError(f"samples_per_edge must be >= 1, got {n}")
+    ij = np.array([(i, j) for i in range(n + 1) for j in range(n + 1 - i)], np.float64) / n
+    w = np.c_[ij, 1.0 - ij.sum(1)]
+    return (1.0 - COINCIDENT_PULL) * w + COINCIDENT_PULL / 3.0
+
+
+def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edge: int = 6,
+                     device: str | torch.device = "cpu") -> np.ndarray:
+    """Per face, the share of its area that lies within ``distance`` of *another* part's surface.
+
+    A part is a connected component (vertices joined by triangle edges, ``component_labels``).
+    Where two parts' surfaces are closer than about a voxel (overlapping walls, a plank lying on
+    a floor, one box sunk into another), a grid edge crossed by both holds one crossing and one
+    BDF value, so the grid cannot carry both faces there: ``benchmarks.why_missed`` counts such
+    faces apart. Each face is sampled on a barycentric lattice (``barycentric_lattice``); each
+    sample asks the mesh BVH for faces of other parts within ``distance`` (Warp kernel
+    ``proximity_other_part_kernel``, exact point-triangle distances in float32).
+
+    Args:
+        vertices: (V, 3) float (numpy or torch); faces: (F, 3) int; distance: in the units of
+            ``vertices`` (> 0); samples_per_edge: lattice size n (S = (n+1)(n+2)/2 samples a face);
+            device: where the queries run ("cpu", "cuda", a torch.device).
+
+    Returns:
+        (F,) float64 in [0, 1]: the share of each face's samples near another part (0 when the
+        mesh has one part).
+    """
+    import warp as wp
+
+    from ._wp import warp_device
+    from .kernels.proximity import proximity_other_part_kernel
+
+    v = _np(vertices, np.float32).reshape(-1, 3)
+    f = _np(faces, np.int64).reshape(-1, 3)
+    if not (np.isfinite(distance) and distance > 0):
+        raise ValueError(f"distance must be a positive finite number, got {distance}")
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        bad = int(np.nonzero((f < 0) | (f >= len(v)))[0][0])
+        raise ValueError(f"faces[{bad}] references a vertex outside 0..{len(v) - 1}")
+    out = np.zeros(len(f), np.float64)
+    if len(f) == 0:
+        return out
+    part = component_labels(len(v), f)[f[:, 0]].astype(np.int32)
+    if part.min() == part.max():
+        return out
+    device = warp_device(torch.device(device))
+    w = barycentric_lattice(samples_per_edge)
+    s = len(w)
+    verts = wp.array(v, dtype=wp.vec3, device=device)
+    tri = wp.array(f.astype(np.int32), dtype=wp.int32, device=device)
+    mesh = wp.Mesh(points=verts, indices=wp.array(f.reshape(-1).astype(np.int32), dtype=wp.int32, device=device))
+    face_part = wp.array(part, dtype=wp.int32, device=device)
+    per = max(1, _COINCIDENT_BATCH // s)
+    vd = v.astype(np.float64)
+    for lo in range(0, len(f), per):
+        hi = min(lo + per, len(f))
+        pts = np.einsum("sk,fkd->fsd", w, vd[f[lo:hi]]).reshape(-1, 3).astype(np.float32)
+        n = len(pts)
+        near = wp.empty(n, dtype=wp.int32, device=device)
+        wp.launch(proximity_other_part_kernel, n,
+                  [mesh.id, verts, tri, wp.array(pts, dtype=wp.vec3, device=device), face_part,
+                   wp.array(np.repeat(part[lo:hi], s), dtype=wp.int32, device=device), float(distance), near],
+                  device=device)
+        out[lo:hi] = near.numpy().reshape(-1, s).mean(1)
+    return out
+
+
 def topology_metrics(vertices: np.ndarray, triangles: np.ndarray) -> dict:
     """Counts of boundary edges, non-manifold edges, connected components, and inconsistent edges:
     edges of exactly two triangles that both walk them the same way (a face oriented against its

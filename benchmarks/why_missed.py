@@ -22,6 +22,13 @@ then meet along less than a voxel, about one dual node, so the grid barely separ
 ``thin`` counts those faces, ``thin missed`` the missed ones, and ``recall ≥ 2 vx`` is the recall
 over the other faces.
 
+Also independently of the cause, a reference face is *coincident* when at least half of its area
+lies within ``COINCIDENT_VOXELS`` (0.75) voxel of the surface of another connected component
+(``bdf_warp.metrics.coincident_share``): overlapping walls, a plank lying on a floor, one box
+sunk into another. A grid edge that both surfaces cross holds one crossing and one BDF value, so
+where they cross the same edges the grid carries one of the two faces. ``coincident`` and ``coincident missed`` count them, and
+``recall, neither`` is the recall over the faces that are neither thin nor coincident.
+
 The share of each cause is printed per mesh and summed over meshes.
 """
 from __future__ import annotations
@@ -38,7 +45,7 @@ import bdf_warp
 from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
 from bdf_warp._naive_decode import face_scores
 from bdf_warp.evaluate import add_bdf_noise
-from bdf_warp.metrics import component_labels, min_altitudes
+from bdf_warp.metrics import coincident_share, component_labels, min_altitudes
 
 from .common import load_mesh
 from .eval_decode import MESHES, meshes_of
@@ -49,6 +56,8 @@ SNAP_VOXELS = 1.5          # face_scores' snap
 ALONG = np.linspace(0.2, 0.8, 13)
 NEAR_VOXELS = 0.75
 THIN_VOXELS = 2.0
+COINCIDENT_VOXELS = 0.75
+COINCIDENT_SHARE = 0.5
 
 
 def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, options: dict | None = None,
@@ -62,8 +71,11 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
 
     Returns:
         dict with ``faces``, ``recall``, one count per cause in ``CAUSES``, ``thin`` and
-        ``thin_missed`` (faces of smallest altitude under ``THIN_VOXELS`` voxels, all / missed) and
-        ``recall_resolved`` (recall over the other faces; nan when there are none).
+        ``thin_missed`` (faces of smallest altitude under ``THIN_VOXELS`` voxels, all / missed),
+        ``recall_resolved`` (recall over the other faces; nan when there are none),
+        ``coincident`` and ``coincident_missed`` (faces at least ``COINCIDENT_SHARE`` of whose area
+        lies within ``COINCIDENT_VOXELS`` of another component) and ``recall_neither`` (recall
+        over the faces neither thin nor coincident).
     """
     v = torch.from_numpy(vertices)
     f = torch.from_numpy(faces)
@@ -77,7 +89,11 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     out = dict(faces=len(faces), recall=scores["recall"], **{c: 0 for c in CAUSES})
     unique_faces = np.unique(np.sort(faces, 1), axis=0)
     thin = min_altitudes(vertices, unique_faces) < THIN_VOXELS * h
-    out.update(thin=int(thin.sum()), thin_missed=int(thin.sum()), recall_resolved=0.0 if (~thin).any() else float("nan"))
+    coinc = coincident_share(vertices, unique_faces, COINCIDENT_VOXELS * h) >= COINCIDENT_SHARE
+    neither = ~thin & ~coinc
+    out.update(thin=int(thin.sum()), thin_missed=int(thin.sum()), recall_resolved=0.0 if (~thin).any() else float("nan"),
+               coincident=int(coinc.sum()), coincident_missed=int(coinc.sum()),
+               recall_neither=0.0 if neither.any() else float("nan"))
     if "flood" not in st:
         out["vertex"] = len(faces)
         return out
@@ -117,6 +133,8 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     found = np.array([tuple(fa) in out_faces for fa in unique_faces.tolist()], bool)
     out["thin_missed"] = int((thin & ~found).sum())
     out["recall_resolved"] = float(found[~thin].mean()) if (~thin).any() else float("nan")
+    out["coincident_missed"] = int((coinc & ~found).sum())
+    out["recall_neither"] = float(found[neither].mean()) if neither.any() else float("nan")
     for fa in unique_faces:
         if tuple(fa.tolist()) in out_faces:
             continue
@@ -157,25 +175,31 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="write the Markdown table here too")
     a = ap.parse_args(argv)
     names = a.meshes or meshes_of(a.category)
-    head = "| mesh | faces | recall | missed | " + " | ".join(CAUSES) + " | thin | thin missed | recall ≥ 2 vx |"
-    lines = [head, "|" + "---|" * (7 + len(CAUSES))]
+    head = ("| mesh | faces | recall | missed | " + " | ".join(CAUSES) + " | thin | thin missed | recall ≥ 2 vx "
+            "| coincident | coincident missed | recall, neither |")
+    lines = [head, "|" + "---|" * (10 + len(CAUSES))]
     total = Counter()
-    resolved = []
+    resolved, neither = [], []
     for name in names:
         v, f = load_mesh(MESHES / name)
         r = classify_missed(v, f, a.res, noise=a.noise)
         missed = sum(r[c] for c in CAUSES)
-        total.update({c: r[c] for c in CAUSES + ("thin", "thin_missed", "faces")})
+        total.update({c: r[c] for c in CAUSES + ("thin", "thin_missed", "faces", "coincident", "coincident_missed")})
         resolved.append(r["recall_resolved"])
+        neither.append(r["recall_neither"])
         lines.append(f"| {name} | {r['faces']} | {r['recall']:.3f} | {missed} | "
                      + " | ".join(f"{r[c]} ({r[c] / max(missed, 1):.0%})" for c in CAUSES)
                      + f" | {r['thin']} ({r['thin'] / max(r['faces'], 1):.0%}) | {r['thin_missed']} "
-                     f"({r['thin_missed'] / max(missed, 1):.0%}) | {r['recall_resolved']:.3f} |")
+                     f"({r['thin_missed'] / max(missed, 1):.0%}) | {r['recall_resolved']:.3f} "
+                     f"| {r['coincident']} ({r['coincident'] / max(r['faces'], 1):.0%}) | {r['coincident_missed']} "
+                     f"({r['coincident_missed'] / max(missed, 1):.0%}) | {r['recall_neither']:.3f} |")
         print(lines[-1], flush=True)
     n = max(sum(total[c] for c in CAUSES), 1)
     lines.append(f"| **all {len(names)}** | | | {n} | " + " | ".join(f"{total[c]} ({total[c] / n:.0%})" for c in CAUSES)
                  + f" | {total['thin']} ({total['thin'] / max(total['faces'], 1):.0%}) | {total['thin_missed']} "
-                 f"({total['thin_missed'] / n:.0%}) | {np.nanmean(resolved):.3f} (mean) |")
+                 f"({total['thin_missed'] / n:.0%}) | {np.nanmean(resolved):.3f} (mean) "
+                 f"| {total['coincident']} ({total['coincident'] / max(total['faces'], 1):.0%}) | {total['coincident_missed']} "
+                 f"({total['coincident_missed'] / n:.0%}) | {np.nanmean(neither):.3f} (mean) |")
     print(lines[-1])
     if a.out:
         with open(a.out, "w") as fh:

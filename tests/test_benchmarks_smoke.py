@@ -63,6 +63,9 @@ def test_why_missed_gives_every_missed_face_one_cause():
     resolved = n_unique - r["thin"]
     assert 0 <= r["thin_missed"] <= min(missed, r["thin"])
     assert missed - r["thin_missed"] == resolved - round(r["recall_resolved"] * resolved)
+    # Bob's parts touch: some faces lie on another part, and they are counted within the faces
+    assert 0 < r["coincident"] < n_unique and 0 <= r["coincident_missed"] <= min(missed, r["coincident"])
+    assert 0.0 <= r["recall_neither"] <= 1.0
 
 
 def test_min_altitudes_of_known_triangles():

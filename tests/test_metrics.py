@@ -1,5 +1,6 @@
 """Metrics against brute-force numpy computations and known values."""
 import numpy as np
+import pytest
 import torch
 
 from bdf_warp import metrics
@@ -102,3 +103,45 @@ def test_diagnose_names_thin_faces():
                             np.stack([x * 10 + 5, np.full(11, width), np.zeros(11)], 1)])
         f = np.array([[i, i + 1, 11 + i] for i in range(10)] + [[i + 1, 12 + i, 11 + i] for i in range(10)])
         assert ("narrower than 2 voxels" in diagnose(v, f, 1.0, {})) is thin
+
+
+def test_coincident_share_matches_naive(device):
+    """Two interpenetrating boxes, a plank lying on one and a box far away: the BVH kernel gives
+    the brute-force shares, face by face."""
+    import trimesh
+    from bdf_warp._naive_decode import coincident_share_naive
+    parts = [trimesh.creation.box((1.0, 1.0, 1.0)),
+             trimesh.creation.box((1.0, 0.6, 0.8), transform=trimesh.transformations.translation_matrix((0.7, 0.1, 0.05))),
+             trimesh.creation.box((0.5, 0.5, 0.05), transform=trimesh.transformations.translation_matrix((0.0, 0.1, 0.53))),
+             trimesh.creation.box((0.3, 0.3, 0.3), transform=trimesh.transformations.translation_matrix((4.0, 0.0, 0.0)))]
+    m = trimesh.util.concatenate([trimesh.Trimesh(p.vertices, p.faces).subdivide() for p in parts])
+    v, f = np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)
+    v, f = metrics.weld(v, f)
+    for dist in (0.04, 0.1):
+        got = metrics.coincident_share(v, f, dist, samples_per_edge=4, device=device)
+        ref = coincident_share_naive(v, f, dist, samples_per_edge=4)
+        # a sample within float32 rounding of the distance may fall either way
+        assert np.abs(got - ref).max() <= 1.0 / 15 + 1e-9 and np.abs(got - ref).mean() < 1e-3
+    # the plank's bottom lies 0.005 above the first box's top: all of it is coincident at 0.04;
+    # the far box is near nothing
+    far = v[f[:, 0], 0] > 3.0
+    assert got[far].max() == 0.0 and (got > 0.99).sum() >= 8 and ((got > 0) & (got < 1)).any()
+
+
+def test_coincident_share_rejects_bad_input():
+    v = np.zeros((3, 3), np.float32)
+    with pytest.raises(ValueError, match="distance"):
+        metrics.coincident_share(v, np.array([[0, 1, 2]]), 0.0)
+    with pytest.raises(ValueError, match="faces\\[0\\]"):
+        metrics.coincident_share(v, np.array([[0, 1, 5]]), 0.1)
+    assert metrics.coincident_share(v, np.zeros((0, 3), np.int64), 0.1).shape == (0,)
+
+
+def test_diagnose_names_faces_on_another_part():
+    from bdf_warp.evaluate import diagnose
+    # a 20-voxel square and a second one 0.3 voxel above it (two parts), then 5 voxels above it
+    sq = np.array([[0, 0, 0], [20, 0, 0], [20, 20, 0], [0, 20, 0]], np.float64)
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    for gap, named in ((0.3, True), (5.0, False)):
+        v = np.concatenate([sq, sq + [0, 0, gap]])
+        assert ("of faces within 0.75 voxel of another part" in diagnose(v, f, 1.0, {})) is named
