@@ -22,7 +22,7 @@ for s in $sections; do
     tests)
       timeout "${T_TESTS:-200}" python3 -m pytest -p no:cacheprovider -q -k cuda \
         tests/test_encode.py tests/test_encode_vs_naive.py tests/test_decode_*.py tests/test_data.py \
-        tests/test_preprocess.py 2>&1 | tail -40 > "$out/tests_cuda.txt"; tail -4 "$out/tests_cuda.txt" ;;
+        tests/test_preprocess.py tests/test_metrics.py 2>&1 | tail -40 > "$out/tests_cuda.txt"; tail -4 "$out/tests_cuda.txt" ;;
     encode)
       timeout "${T_ENCODE:-150}" python3 -m benchmarks.bench_encode --out "$out" --cpu-max-res 256 --no-bvh --name encode 2>&1 \
         | grep -E "R=|wrote" | tail -24 ;;
