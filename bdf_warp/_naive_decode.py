@@ -18,6 +18,8 @@
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
 * :func:`coincident_share_naive` - per face, the share of its samples within a distance of
   another connected component (``bdf_warp.metrics.coincident_share``), by brute force.
+* :func:`dominant_vertices_naive` - the vertex that dominates each point's nearest surface point
+  (``bdf_warp.metrics.dominant_vertices``), by brute force.
 """
 from __future__ import annotations
 
@@ -758,6 +760,49 @@ def coincident_share_naive(vertices, faces, distance: float, samples_per_edge: i
             continue
         pts = w @ v[f[k]]
         out[k] = float((point_triangle_distance_naive(pts, others) <= distance).mean())
+    return out
+
+
+def dominant_vertices_naive(vertices, faces, points) -> np.ndarray:
+    """``bdf_warp.metrics.dominant_vertices`` by brute force in float64: every point against every
+    face (closest point: the plane projection when inside, else the nearest edge point), then the
+    largest barycentric weight of the closest point in the nearest face.
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int; points: (P, 3) float.
+
+    Returns:
+        (P,) int64 vertex ids.
+    """
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    best = np.full(len(p), np.inf)
+    out = np.zeros(len(p), np.int64)
+    for tri in f:
+        a, b, c = v[tri]
+        n = np.cross(b - a, c - a)
+        nn = n @ n
+        ap = p - a
+        w1 = np.cross(ap, c - a) @ n / nn          # weight of b
+        w2 = np.cross(b - a, ap) @ n / nn          # weight of c
+        inside = (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
+        q = np.where(inside[:, None], a + w1[:, None] * (b - a) + w2[:, None] * (c - a), np.inf)
+        for u, w in ((a, b), (b, c), (c, a)):
+            e = w - u
+            t = np.clip(((p - u) @ e) / (e @ e), 0.0, 1.0)
+            qe = u + t[:, None] * e
+            closer = ((qe - p) ** 2).sum(1) < ((q - p) ** 2).sum(1)
+            q = np.where(closer[:, None], qe, q)
+        d2 = ((q - p) ** 2).sum(1)
+        upd = d2 < best
+        if upd.any():
+            best[upd] = d2[upd]
+            aq = q[upd] - a
+            wb = np.cross(aq, c - a) @ n / nn
+            wc = np.cross(b - a, aq) @ n / nn
+            w = np.stack([1.0 - wb - wc, wb, wc], 1)
+            out[upd] = tri[np.argmax(w, 1)]
     return out
 
 

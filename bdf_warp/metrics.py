@@ -174,8 +174,9 @@ def component_labels(n_vertices: int, triangles: np.ndarray) -> np.ndarray:
 # Barycentric sample lattice of ``coincident_share``: (n+1)(n+2)/2 points per face, pulled 10 %
 # toward the centroid so that a point on an edge shared with a touching part does not count.
 COINCIDENT_PULL = 0.1
-# points per batch: bounds the temporary arrays (12 bytes a point) on meshes of millions of faces
-_COINCIDENT_BATCH = 1 << 22
+# points per batch (coincident_share, dominant_vertices): bounds the temporary arrays (12 bytes a
+# point) on meshes of millions of faces
+_QUERY_BATCH = 1 << 22
 
 
 def barycentric_lattice(n: int) -> np.ndarray:
@@ -234,7 +235,7 @@ def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edg
     tri = wp.array(f.astype(np.int32), dtype=wp.int32, device=device)
     mesh = wp.Mesh(points=verts, indices=wp.array(f.reshape(-1).astype(np.int32), dtype=wp.int32, device=device))
     face_part = wp.array(part, dtype=wp.int32, device=device)
-    per = max(1, _COINCIDENT_BATCH // s)
+    per = max(1, _QUERY_BATCH // s)
     vd = v.astype(np.float64)
     for lo in range(0, len(f), per):
         hi = min(lo + per, len(f))
@@ -246,6 +247,49 @@ def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edg
                    wp.array(np.repeat(part[lo:hi], s), dtype=wp.int32, device=device), float(distance), near],
                   device=device)
         out[lo:hi] = near.numpy().reshape(-1, s).mean(1)
+    return out
+
+
+def dominant_vertices(vertices: Any, faces: Any, points: Any, device: str | torch.device = "cpu") -> np.ndarray:
+    """The vertex whose BDF region holds each point's nearest surface point.
+
+    For each point, the nearest point of the mesh (Warp BVH, ``proximity_dominant_vertex_kernel``)
+    and, of its face, the vertex with the largest barycentric weight there: the vertex that
+    dominates it (B = max barycentric, DESIGN.md). On the grid's crossings this is the owner
+    partition a perfect flood fill would find (``benchmarks.oracle_partition``).
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int (F >= 1); points: (P, 3) float;
+        device: where the queries run ("cpu", "cuda", a torch.device).
+
+    Returns:
+        (P,) int64 vertex ids.
+    """
+    import warp as wp
+
+    from ._wp import warp_device
+    from .kernels.proximity import proximity_dominant_vertex_kernel
+
+    v = _np(vertices, np.float32).reshape(-1, 3)
+    f = _np(faces, np.int64).reshape(-1, 3)
+    p = _np(points, np.float32).reshape(-1, 3)
+    if len(f) == 0:
+        raise ValueError("dominant_vertices needs at least one face")
+    if f.min() < 0 or f.max() >= len(v):
+        bad = int(np.nonzero((f < 0) | (f >= len(v)))[0][0])
+        raise ValueError(f"faces[{bad}] references a vertex outside 0..{len(v) - 1}")
+    out = np.zeros(len(p), np.int64)
+    if len(p) == 0:
+        return out
+    device = warp_device(torch.device(device))
+    mesh = wp.Mesh(points=wp.array(v, dtype=wp.vec3, device=device),
+                   indices=wp.array(f.reshape(-1).astype(np.int32), dtype=wp.int32, device=device))
+    tri = wp.array(f.astype(np.int32), dtype=wp.int32, device=device)
+    for lo in range(0, len(p), _QUERY_BATCH):
+        pts = wp.array(p[lo:lo + _QUERY_BATCH], dtype=wp.vec3, device=device)
+        dom = wp.empty(len(pts), dtype=wp.int32, device=device)
+        wp.launch(proximity_dominant_vertex_kernel, len(pts), [mesh.id, tri, pts, dom], device=device)
+        out[lo:lo + len(pts)] = dom.numpy()
     return out
 
 

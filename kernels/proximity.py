@@ -1,4 +1,5 @@
-"""Surface proximity between the parts of a mesh (evaluation): is a point near *another* part?
+"""Surface proximity queries for the evaluation: is a point near *another* part, and which vertex
+dominates the surface point nearest to it?
 
 Why: touching and interpenetrating parts (game assets built from overlapping boxes) put two
 surfaces within a voxel of each other, and one crossing and one BDF value per grid edge cannot
@@ -6,6 +7,10 @@ hold both. The evaluation (``bdf_warp.metrics.coincident_share``) asks, per samp
 face, whether a face of another connected component lies within a distance: one thread per
 point, candidates from the mesh BVH (``mesh_query_aabb`` on the point's box), the exact
 point-triangle distance for each candidate of another part.
+
+``proximity_dominant_vertex_kernel`` gives the exact dominance partition of the reference mesh at
+the grid's sample points (``bdf_warp.metrics.dominant_vertices``): what a perfect flood fill
+would assign, for ``benchmarks.oracle_partition``.
 """
 import warp as wp
 
@@ -68,3 +73,21 @@ def proximity_other_part_kernel(mesh: wp.uint64, verts: wp.array(dtype=wp.vec3),
             if proximity_point_triangle_dist2(p, a, b, c) <= d2:
                 hit = 1
     near[i] = hit
+
+
+@wp.kernel
+def proximity_dominant_vertex_kernel(mesh: wp.uint64, faces: wp.array2d(dtype=wp.int32),
+                                     points: wp.array(dtype=wp.vec3), dominant: wp.array(dtype=wp.int32)):
+    """dominant[i] = the vertex of the face nearest to points[i] with the largest barycentric weight
+    at the nearest surface point (the vertex whose BDF region holds it), -1 for an empty mesh."""
+    i = wp.tid()
+    q = wp.mesh_query_point_no_sign(mesh, points[i], 1.0e30)
+    dominant[i] = -1
+    if q.result:
+        w = wp.vec3(q.u, q.v, 1.0 - q.u - q.v)
+        k = int(0)
+        if w[1] > w[k]:
+            k = 1
+        if w[2] > w[k]:
+            k = 2
+        dominant[i] = faces[q.face, k]

@@ -68,6 +68,21 @@ def test_why_missed_gives_every_missed_face_one_cause():
     assert 0.0 <= r["recall_neither"] <= 1.0
 
 
+def test_oracle_partition_replaces_the_flood_owners():
+    import numpy as np
+    import bdf_warp
+    from bdf_warp import testing as T
+    from bdf_warp._naive_decode import weld
+    from benchmarks.oracle_partition import oracle_decode
+    v, f = T.load_bundled("spaceship_bob")
+    v, f = weld(bdf_warp.normalize(v), f)
+    r = oracle_decode(v.astype(np.float32), f.astype(np.int64), 128)
+    # at 128^3 Bob's parts and thin faces make the flood differ from the exact partition
+    assert 0.0 < r["relabelled"] < 0.5 and r["nodes"] > 0
+    assert all(0.0 <= r[k] <= 1.0 for k in ("recall", "precision", "oracle_recall", "oracle_precision"))
+    assert r["oracle_recall"] != r["recall"]
+
+
 def test_min_altitudes_of_known_triangles():
     import numpy as np
     from bdf_warp.metrics import min_altitudes

@@ -145,3 +145,24 @@ def test_diagnose_names_faces_on_another_part():
     for gap, named in ((0.3, True), (5.0, False)):
         v = np.concatenate([sq, sq + [0, 0, gap]])
         assert ("of faces within 0.75 voxel of another part" in diagnose(v, f, 1.0, {})) is named
+
+
+def test_dominant_vertices_match_naive(device):
+    """Points near a bundled mesh's surface: the BVH kernel names the brute-force dominant vertex."""
+    from bdf_warp._naive_decode import dominant_vertices_naive
+    v, f = load_bundled("spaceship_bob")
+    v, f = metrics.weld(v, f)
+    rng = np.random.default_rng(0)
+    t = rng.integers(0, len(f), 300)
+    w = rng.dirichlet((1.0, 1.0, 1.0), 300)
+    pts = np.einsum("pk,pkd->pd", w, v[f[t]].astype(np.float64))
+    pts += rng.normal(0, 1e-3, pts.shape) * float(np.ptp(v, 0).max())
+    got = metrics.dominant_vertices(v, f, pts, device=device)
+    ref = dominant_vertices_naive(v, f, pts)
+    # a point within float32 rounding of two faces or of a region boundary may go either way
+    assert (got == ref).mean() > 0.97
+    # points exactly at the faces' centres of their corners go to that corner
+    corner = np.einsum("k,pkd->pd", np.array([0.6, 0.2, 0.2]), v[f[:50]].astype(np.float64))
+    assert (metrics.dominant_vertices(v, f, corner, device=device) == f[:50, 0]).mean() > 0.9
+    with pytest.raises(ValueError, match="at least one face"):
+        metrics.dominant_vertices(v, np.zeros((0, 3), np.int64), pts)
