@@ -24,6 +24,18 @@ from bdf_warp.evaluate import add_bdf_noise, drop_intersected
 from .common import MESHES, load_mesh
 
 
+def add_mesh_set_args(ap, res: int = 512) -> None:
+    """The --res / --category / --meshes options of the benchmarks that run over ../shared/meshes."""
+    ap.add_argument("--res", type=int, default=res)
+    ap.add_argument("--category", nargs="+", default=["low", "mid"])
+    ap.add_argument("--meshes", nargs="*", default=None, help="INDEX.tsv file names (default: by category)")
+
+
+def mesh_set(args) -> list:
+    """The mesh names that ``add_mesh_set_args``'s options select."""
+    return args.meshes or meshes_of(args.category)
+
+
 def meshes_of(categories):
     rows = [line.rstrip("\n").split("\t") for line in open(MESHES / "INDEX.tsv")][1:]
     return [r[0] for r in rows if r[3] in categories]
@@ -52,9 +64,7 @@ def evaluate(name, res, device, noise, options, drop_flags=0.0):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--res", type=int, default=512)
-    ap.add_argument("--category", nargs="+", default=["low", "mid"])
-    ap.add_argument("--meshes", nargs="*", default=None, help="INDEX.tsv file names (default: by category)")
+    add_mesh_set_args(ap)
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--drop-flags", type=float, default=0.0,
                     help="share of intersected flags cleared at random before decoding (a model's misses)")
@@ -62,7 +72,7 @@ def main(argv=None):
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    names = a.meshes or meshes_of(a.category)
+    names = mesh_set(a)
     options = json.loads(a.options)
     rows = []
     out = open(a.out, "w") if a.out else None     # one run per file: a rerun replaces it

@@ -30,7 +30,7 @@ from bdf_warp.kernels import sssp as K_sssp
 from bdf_warp.metrics import dominant_vertices
 
 from .common import load_mesh
-from .eval_decode import MESHES, meshes_of
+from .eval_decode import MESHES, add_mesh_set_args, mesh_set
 
 
 def _scores(vertices, faces, mesh, h) -> dict:
@@ -85,12 +85,10 @@ def oracle_decode(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> d
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--res", type=int, default=512)
-    ap.add_argument("--category", nargs="+", default=["low", "mid"])
-    ap.add_argument("--meshes", nargs="*", default=None, help="names under ../shared/meshes (default: by category)")
+    add_mesh_set_args(ap)
     ap.add_argument("--out", default=None, help="write the Markdown table here too")
     a = ap.parse_args(argv)
-    names = a.meshes or meshes_of(a.category)
+    names = mesh_set(a)
     lines = ["| mesh | nodes | relabelled | recall | oracle recall | precision | oracle precision |",
              "|---|---|---|---|---|---|---|"]
     rows = []

@@ -1,6 +1,6 @@
 """An upper bound on face recall, per mesh, for decoders that place one vertex per BDF peak.
 
-    python -m benchmarks.representable [--res 512] [--category low mid] [--out FILE.md]
+    python -m benchmarks.representable [--res 512] [--category low mid] [--meshes NAME ...] [--out FILE.md]
 
 A decoded vertex is a peak of the field: a node of the dual graph, one per intersected edge.
 The encoder marks each welded vertex's nearest crossing edge with BDF 1.0 (DESIGN.md §4). When
@@ -26,7 +26,7 @@ from bdf_warp._naive import PEAK_DIST_SCALE, vertex_peaks_naive
 from bdf_warp.encoder import crossings
 
 from .common import RESULTS, load_mesh
-from .eval_decode import MESHES, meshes_of
+from .eval_decode import MESHES, add_mesh_set_args, mesh_set
 
 
 def peak_flags(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> dict:
@@ -75,8 +75,7 @@ def representable_faces(vertices: np.ndarray, faces: np.ndarray, resolution: int
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--res", type=int, default=512)
-    ap.add_argument("--category", nargs="+", default=["low", "mid"])
+    add_mesh_set_args(ap)
     ap.add_argument("--measured", default=str(RESULTS / "eval-decode-512-gt.jsonl"),
                     help="eval_decode JSONL with the decoder's recall, for the side-by-side column")
     ap.add_argument("--out", default=None, help="write the Markdown table here too")
@@ -92,7 +91,7 @@ def main(argv=None):
     lines = ["| mesh | faces | shared vertices | faces touching one | bound | lost vertices | bound without lost "
              "| decoder recall |", "|---|---|---|---|---|---|---|---|"]
     bounds, guides, recalls = [], [], []
-    for name in meshes_of(a.category):
+    for name in mesh_set(a):
         v, f = load_mesh(MESHES / name)
         r = representable_faces(v, f, a.res)
         got = measured.get(name)

@@ -48,7 +48,7 @@ from bdf_warp.evaluate import add_bdf_noise
 from bdf_warp.metrics import coincident_share, component_labels, min_altitudes
 
 from .common import load_mesh
-from .eval_decode import MESHES, meshes_of
+from .eval_decode import MESHES, add_mesh_set_args, mesh_set
 from .representable import peak_flags
 
 CAUSES = ("peak", "vertex", "edge: other part", "edge: same part", "edge: other", "face")
@@ -168,13 +168,11 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--res", type=int, default=512)
-    ap.add_argument("--category", nargs="+", default=["low", "mid"])
-    ap.add_argument("--meshes", nargs="*", default=None, help="names under ../shared/meshes (default: by category)")
+    add_mesh_set_args(ap)
     ap.add_argument("--noise", type=float, default=0.0, help="sigma of the Gaussian BDF noise (as eval_decode)")
     ap.add_argument("--out", default=None, help="write the Markdown table here too")
     a = ap.parse_args(argv)
-    names = a.meshes or meshes_of(a.category)
+    names = mesh_set(a)
     head = ("| mesh | faces | recall | missed | " + " | ".join(CAUSES) + " | thin | thin missed | recall ≥ 2 vx "
             "| coincident | coincident missed | recall, neither |")
     lines = [head, "|" + "---|" * (10 + len(CAUSES))]
