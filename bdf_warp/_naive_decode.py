@@ -730,7 +730,7 @@ def weld(vertices, faces):
     return uniq, f[keep]
 
 
-def coincident_share_naive(vertices, faces, distance: float, samples_per_edge: int = 6) -> np.ndarray:
+def coincident_share_naive(vertices, faces, distance: float, samples_per_edge: int = 4) -> np.ndarray:
     """``bdf_warp.metrics.coincident_share`` by brute force: float64 distances from every sample
     to every face of the other components (``_naive.point_triangle_distance_naive``).
 
@@ -751,8 +751,11 @@ def coincident_share_naive(vertices, faces, distance: float, samples_per_edge: i
     g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
     part = connected_components(g, directed=False)[1][f[:, 0]]
     n = samples_per_edge
-    ij = np.array([(i, j) for i in range(n + 1) for j in range(n + 1 - i)], np.float64) / n
-    w = 0.9 * np.c_[ij, 1.0 - ij.sum(1)] + 0.1 / 3.0      # 10 % toward the centroid
+    # the centroids of the n*n sub-triangles: "up" ones (i, j), (i+1, j), (i, j+1) and "down" ones
+    up = [(3 * i + 1, 3 * j + 1) for i in range(n) for j in range(n - i)]
+    down = [(3 * i + 2, 3 * j + 2) for i in range(n - 1) for j in range(n - 1 - i)]
+    ij = np.array(up + down, np.float64) / (3 * n)
+    w = np.c_[ij, 1.0 - ij.sum(1)]
     out = np.zeros(len(f))
     for k in range(len(f)):
         others = v[f[part != part[k]]]

@@ -142,10 +142,10 @@ def diagnose(vertices: np.ndarray, faces: np.ndarray, voxel: float, report: dict
     if thin > 0.01:
         why.append(f"{thin:.0%} of faces narrower than 2 voxels")
     # faces lying on another part: where both surfaces cross the same grid edges the grid holds
-    # one of them (23 meshes at 512: 8 % of the faces, 11 % of them recovered; House1 43 %).
-    # 10 samples a face keep this to seconds on the CPU for meshes of a million faces.
+    # one of them (benchmarks/why_missed.py, the same test); 16 samples a face, ~10 s on the CPU
+    # for a million faces
     from .metrics import coincident_share
-    on_part = float((coincident_share(vertices, faces, 0.75 * voxel, samples_per_edge=3, device=device) >= 0.5).mean())
+    on_part = float((coincident_share(vertices, faces, 0.75 * voxel, device=device) >= 0.5).mean())
     if on_part > 0.01:
         why.append(f"{on_part:.0%} of faces within 0.75 voxel of another part")
     if report.get("lost_vertices"):

@@ -171,25 +171,24 @@ def component_labels(n_vertices: int, triangles: np.ndarray) -> np.ndarray:
     return connected_components(g, directed=False)[1].astype(np.int64)
 
 
-# Barycentric sample lattice of ``coincident_share``: (n+1)(n+2)/2 points per face, pulled 10 %
-# toward the centroid so that a point on an edge shared with a touching part does not count.
-COINCIDENT_PULL = 0.1
 # points per batch (coincident_share, dominant_vertices): bounds the temporary arrays (12 bytes a
 # point) on meshes of millions of faces
 _QUERY_BATCH = 1 << 22
 
 
-def barycentric_lattice(n: int) -> np.ndarray:
-    """(S, 3) float64 barycentric weights i/n, j/n, 1 - i/n - j/n of a triangle, S = (n+1)(n+2)/2,
-    pulled toward the centroid by ``COINCIDENT_PULL``."""
+def subtriangle_centroids(n: int) -> np.ndarray:
+    """(n*n, 3) float64 barycentric weights of the centroids of the n*n equal sub-triangles of a
+    triangle split n times along each edge: equal-area samples, all inside the face (an edge shared
+    with a touching part gets none), so a share of them is a share of the face's area."""
     if n < 1:
         raise ValueError(f"samples_per_edge must be >= 1, got {n}")
-    ij = np.array([(i, j) for i in range(n + 1) for j in range(n + 1 - i)], np.float64) / n
-    w = np.c_[ij, 1.0 - ij.sum(1)]
-    return (1.0 - COINCIDENT_PULL) * w + COINCIDENT_PULL / 3.0
+    up = [(i + 1.0 / 3.0, j + 1.0 / 3.0) for i in range(n) for j in range(n - i)]
+    down = [(i + 2.0 / 3.0, j + 2.0 / 3.0) for i in range(n - 1) for j in range(n - 1 - i)]
+    ij = np.array(up + down, np.float64) / n
+    return np.c_[ij, 1.0 - ij.sum(1)]
 
 
-def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edge: int = 6,
+def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edge: int = 4,
                      device: str | torch.device = "cpu") -> np.ndarray:
     """Per face, the share of its area that lies within ``distance`` of *another* part's surface.
 
@@ -197,18 +196,19 @@ def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edg
     Where two parts' surfaces are closer than about a voxel (overlapping walls, a plank lying on
     a floor, one box sunk into another), a grid edge crossed by both holds one crossing and one
     BDF value, so the grid cannot carry both faces there: ``benchmarks.why_missed`` counts such
-    faces apart. Each face is sampled on a barycentric lattice (``barycentric_lattice``); each
+    faces apart. Each face is sampled at the centroids of its n*n equal sub-triangles
+    (``subtriangle_centroids``, equal areas, none on an edge); each
     sample asks the mesh BVH for faces of other parts within ``distance`` (Warp kernel
     ``proximity_other_part_kernel``, exact point-triangle distances in float32).
 
     Args:
         vertices: (V, 3) float (numpy or torch); faces: (F, 3) int; distance: in the units of
-            ``vertices`` (> 0); samples_per_edge: lattice size n (S = (n+1)(n+2)/2 samples a face);
+            ``vertices`` (> 0); samples_per_edge: n (n*n samples a face);
             device: where the queries run ("cpu", "cuda", a torch.device).
 
     Returns:
-        (F,) float64 in [0, 1]: the share of each face's samples near another part (0 when the
-        mesh has one part).
+        (F,) float64 in [0, 1]: the share of each face's samples near another part, about the
+        share of its area (0 when the mesh has one part).
     """
     import warp as wp
 
@@ -229,7 +229,7 @@ def coincident_share(vertices: Any, faces: Any, distance: float, samples_per_edg
     if part.min() == part.max():
         return out
     device = warp_device(torch.device(device))
-    w = barycentric_lattice(samples_per_edge)
+    w = subtriangle_centroids(samples_per_edge)
     s = len(w)
     verts = wp.array(v, dtype=wp.vec3, device=device)
     tri = wp.array(f.astype(np.int32), dtype=wp.int32, device=device)

@@ -6,9 +6,10 @@ The flood fill (kernels/sssp.py, from the seeds' steepest-ascent basins) estimat
 dominates each dual node (B = max barycentric: the node lies in that vertex's region). On a
 ground-truth grid the answer is known from the reference mesh: the vertex with the largest
 barycentric weight at the surface point nearest to the node's crossing
-(``bdf_warp.metrics.dominant_vertices``). This benchmark decodes each mesh twice: as is, and with
-the flood's owners replaced by that exact partition (each node goes to the seed of its dominant
-vertex; nodes of a vertex without a seed keep the flood's owner). Everything else (seeds, face
+(``bdf_warp.metrics.dominant_vertices``; the crossing as the decoder estimates it from the grid).
+This benchmark decodes each mesh twice: as is, and with the flood's owners replaced by that exact
+partition (a seed stands for the vertex that dominates its own node; each node goes to the seed
+of its dominant vertex, and the nodes of a vertex without a seed keep the flood's owner). Everything else (seeds, face
 extraction, placement, hole fills, flips) is the decoder's own, so the difference is what the
 flood fill's partition costs, and the oracle's recall is what the rest of the decoder and the
 grid's sampling (one node per intersected edge) leave at a perfect partition.
@@ -21,7 +22,6 @@ from unittest import mock
 import numpy as np
 import torch
 import warp as wp
-from scipy.spatial import cKDTree
 
 import bdf_warp
 from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
@@ -60,17 +60,17 @@ def oracle_decode(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> d
     nq = st["nq"]
     crossing = wp.to_torch(st["quads"]["crossing"])[:nq].numpy()
     dominant = dominant_vertices(vertices, faces, crossing)
-    ref_tree = cKDTree(vertices)
     flood_fill = K_sssp.flood_fill
 
     def exact_owners(row, col, wts, seeds, n, ns, **kw):
         ff = flood_fill(row, col, wts, seeds, n, ns, **kw)
-        _, seed_ref = ref_tree.query(crossing[wp.to_torch(seeds)[:ns].numpy()])
+        # a seed stands for the vertex that dominates its own node, so that node stays its own
+        seed_ref = dominant[wp.to_torch(seeds)[:ns].numpy()]
         ref_seed = np.full(len(vertices), -1, np.int64)
         ref_seed[seed_ref[::-1]] = np.arange(ns)[::-1]        # two seeds on one vertex: the smaller
         owner = wp.to_torch(ff["owner"])
         flood = owner[:n].numpy()
-        exact = ref_seed[dominant]
+        exact = np.where(dominant >= 0, ref_seed[np.maximum(dominant, 0)], -1)
         new = np.where(exact >= 0, exact, flood).astype(np.int32)
         out["relabelled"] = float((new != flood).mean())
         owner[:n] = torch.from_numpy(new)
@@ -101,7 +101,8 @@ def main(argv=None):
         print(lines[-1], flush=True)
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("relabelled", "recall", "oracle_recall", "precision",
                                                                 "oracle_precision")}
-    lines.append(f"| **mean ({len(rows)})** | | {mean['relabelled']:.1%} | **{mean['recall']:.3f}** | "
+    pooled = sum(r["relabelled"] * r["nodes"] for r in rows) / max(sum(r["nodes"] for r in rows), 1)
+    lines.append(f"| **mean ({len(rows)})** | (pooled: {pooled:.1%}) | {mean['relabelled']:.1%} | **{mean['recall']:.3f}** | "
                  f"**{mean['oracle_recall']:.3f}** | **{mean['precision']:.3f}** | **{mean['oracle_precision']:.3f}** |")
     print(lines[-1])
     if a.out:

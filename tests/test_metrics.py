@@ -117,15 +117,15 @@ def test_coincident_share_matches_naive(device):
     m = trimesh.util.concatenate([trimesh.Trimesh(p.vertices, p.faces).subdivide() for p in parts])
     v, f = np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)
     v, f = metrics.weld(v, f)
+    far = v[f[:, 0], 0] > 3.0
     for dist in (0.04, 0.1):
         got = metrics.coincident_share(v, f, dist, samples_per_edge=4, device=device)
         ref = coincident_share_naive(v, f, dist, samples_per_edge=4)
         # a sample within float32 rounding of the distance may fall either way
-        assert np.abs(got - ref).max() <= 1.0 / 15 + 1e-9 and np.abs(got - ref).mean() < 1e-3
-    # the plank's bottom lies 0.005 above the first box's top: all of it is coincident at 0.04;
-    # the far box is near nothing
-    far = v[f[:, 0], 0] > 3.0
-    assert got[far].max() == 0.0 and (got > 0.99).sum() >= 8 and ((got > 0) & (got < 1)).any()
+        assert np.abs(got - ref).max() <= 1.0 / 16 + 1e-9 and np.abs(got - ref).mean() < 1e-3
+        # the plank's bottom (8 faces) lies 0.005 above the first box's top: coincident at either
+        # distance; the far box is near nothing; the boxes' crossing faces are partly near
+        assert got[far].max() == 0.0 and (got > 0.99).sum() >= 8 and ((got > 0) & (got < 1)).any()
 
 
 def test_coincident_share_rejects_bad_input():
