@@ -87,6 +87,7 @@ DEFAULTS = dict(
     fit_iterations=3,
     fit_radius=1.0,
     fit_reach="auto",
+    refit_min_samples="auto",
     fit_noise_radius=8.0,
     anchor_smooth=2,
     anchor_hops=8,
@@ -116,6 +117,19 @@ DEFAULTS = dict(
 # 0.8592 / 0.9026, 64 0.8593 / 0.9037; noisy, all 0.7522 / 0.7864, 32 0.7481 / 0.7839, 64 0.7506 /
 # 0.7882: far samples average the noise down, and under noise the float32 drift is negligible).
 FIT_REACH_EXACT = 64.0
+
+
+# refit_min_samples="auto": on exact fields the output positions are fitted once more, on the final
+# faces, from faces with at least this many corner samples (the stages before keep
+# place_vertices' 6). REFIT_NOISY is the same on noisy fields (0: no refit).
+REFIT_MIN_SAMPLES = 4
+REFIT_NOISY = 0
+
+
+def _refit_min_samples(value, noisy: bool) -> int:
+    if value == "auto":
+        return REFIT_NOISY if noisy else REFIT_MIN_SAMPLES
+    return int(value)
 
 
 def _fit_reach(reach, noisy: bool) -> float:
@@ -427,6 +441,19 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   with the reach: 0.006 voxel). On noisy fields the far samples average the noise
                   down (23 meshes at 512, noise 0.05, recall: all 0.752, 64 voxels 0.751, 32
                   0.748); exact, all 0.8587, 32 0.8592, 64 0.8593, F@0.5 0.898 -> 0.904.
+              refit_min_samples ("auto" | int >= 0, "auto"): "regress" only. After the flips, the
+                  vertices whose fit failed (left at their seed's crossing) are fitted once more on
+                  the final faces, where a face counts with this many corner samples (0: no refit;
+                  the placement that the hole fills and flips read keeps 6, and so do the
+                  vertices it fitted). Why: a vertex of small or thin faces has few samples
+                  in each face's corner, and on camelhead at 512³ 54 % of the vertices failed 6
+                  and stayed at their seed's crossing (median 0.38 voxel off; fitted ones 0.003).
+                  Fitting from fewer samples before the flips changed their decisions (min 3:
+                  recall 0.7902 -> 0.7874 on 7 meshes); after them the faces are final and
+                  better. "auto" = REFIT_MIN_SAMPLES (4) on exact fields, REFIT_NOISY on noisy
+                  ones. Measured, 23 meshes at 512, exact, F@0.5 / F@1: no refit 0.9076 /
+                  0.9896, 4: 0.9190 / 0.9896, 3: 0.9220 / 0.9891 (recall and precision
+                  unchanged to 1e-4).
               anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
                   fit is rejected falls back to the crossing of the node reached by climbing (at
                   most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
@@ -524,6 +551,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     fre = opt["fit_reach"]
     if fre != "auto" and (not isinstance(fre, (int, float)) or isinstance(fre, bool) or math.isnan(fre) or fre <= 0):
         raise ValueError(f"fit_reach must be 'auto' or a number > 0 (voxels; math.inf: every sample), got {fre!r}")
+    rms = opt["refit_min_samples"]
+    if rms != "auto" and (not isinstance(rms, int) or isinstance(rms, bool) or rms < 0):
+        raise ValueError(f"refit_min_samples must be 'auto' or an int >= 0 (0: no refit), got {rms!r}")
     fnr = opt["fit_noise_radius"]
     if not isinstance(fnr, (int, float)) or isinstance(fnr, bool) or not math.isfinite(fnr) or fnr < 0:
         raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
@@ -728,13 +758,18 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
             owner_rows = K_flips.owner_csr(ff["owner"], nq, ns)
         if fill >= 4 or opt["flip_edges"]:      # the samples in owner order, gathered once for both
             samples = K_flips.owner_samples(owner_rows[1], q["crossing"], f, nq)
+
+        def fit_positions(min_samples: int = 6):
+            """The "fit" / "regress" placement over the current faces."""
+            return K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
+                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
+                                        radius_voxels=opt["fit_radius"], mode=opt["placement"], normal=q["normal"],
+                                        noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start,
+                                        owner_rows=owner_rows, reach_voxels=_fit_reach(opt["fit_reach"], noisy),
+                                        min_samples=min_samples)
+
         if opt["placement"] in ("fit", "regress"):
-            pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
-                                       float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
-                                       radius_voxels=opt["fit_radius"], mode=opt["placement"],
-                                       normal=q["normal"],
-                                       noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start,
-                                       owner_rows=owner_rows, reach_voxels=_fit_reach(opt["fit_reach"], noisy))
+            pos = fit_positions()
         elif opt["placement"] == "crossing":
             pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                        float(grid.voxel_size.max()), iterations=0, start=start)
@@ -768,6 +803,17 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
                 K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, keys, len(grid),
                                               grid.resolution, lo, h)
         clock.lap("off_surface", t0)
+        t0 = clock.now()
+        refit = _refit_min_samples(opt["refit_min_samples"], noisy)
+        if refit > 0 and opt["placement"] == "regress" and fc["nt"] > 0:
+            # the vertices the placement left at their anchor (its fit failed) take a fit from the
+            # final faces and fewer samples a face; the fitted ones keep theirs (see the option)
+            refitted = fit_positions(refit)
+            first = wp.to_torch(pos)[:ns]
+            anchor = wp.to_torch(q["crossing"])[wp.to_torch(s["seeds"] if start is None else start)[:ns].long()]
+            at_anchor = (first == anchor).all(1, keepdim=True)
+            first.copy_(torch.where(at_anchor, wp.to_torch(refitted)[:ns], first))
+        clock.lap("refit", t0)
         for key in ("junction3", "junction4", "junction5", "open3", "k4"):
             report[key] = fc[key]
         t0 = clock.now()

@@ -36,18 +36,19 @@ def mesh_arrays(name: str):
     return load_mesh(MESHES / name)
 
 
-def bench_one(name, res, device, repeats):
+def bench_one(name, res, device, repeats, options=None):
+    options = options or {}
     v, f = mesh_arrays(name)
     g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res)
     t0 = time.perf_counter()
-    m = decode(g)
+    m = decode(g, **options)
     sync(device)
     first = time.perf_counter() - t0
-    total = time_call(lambda: decode(g), device, repeats)
-    m = decode(g)
+    total = time_call(lambda: decode(g, **options), device, repeats)
+    m = decode(g, **options)
     h = float(g.voxel_size.max())
     fs = face_scores(v, f, m.vertices.cpu().numpy(), m.triangles.cpu().numpy(), m.quads.cpu().numpy(), h)
-    row = dict(mesh=name, faces=int(len(f)), resolution=res, device=str(device), nodes=m.report["nodes"],
+    row = dict(mesh=name, faces=int(len(f)), resolution=res, device=str(device), options=options, nodes=m.report["nodes"],
                seeds=m.report["seeds"], first_call_s=first, decode=total, stages=m.report["times"],
                iterations=m.report["iterations"], relaxations_per_node=m.report["relaxations"] / max(m.report["nodes"], 1),
                recall=fs["recall"], precision=fs["precision"],
@@ -134,15 +135,18 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--cpu-max-res", type=int, default=None, help="skip Warp-CPU runs above this resolution")
+    ap.add_argument("--options", default="{}", help="decode options as JSON, e.g. '{\"refit_min_samples\": 0}'")
+    ap.add_argument("--tag", default=None, help="results files decode_<tag>.json/.md (default: cpu or cuda)")
     a = ap.parse_args(argv)
+    options = json.loads(a.options)
     rows = []
-    tag = "cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu"
+    tag = a.tag or ("cuda" if any(d.startswith("cuda") for d in a.devices) else "cpu")
     for name in a.meshes:
         for res in a.res:
             for dev in a.devices:
                 if dev == "cpu" and a.cpu_max_res is not None and res > a.cpu_max_res:
                     continue
-                r = bench_one(name, res, torch.device(dev), a.repeats)
+                r = bench_one(name, res, torch.device(dev), a.repeats, options)
                 rows.append(r)
                 print(f"{name:24s} R={res:5d} {dev:5s} nodes={r['nodes']:8d} decode={r['decode']['median_s']*1e3:9.2f} ms "
                       f"sssp(inf)={r['sssp']['inf']['time']['median_s']*1e3:8.2f} ms scipy={r['scipy_dijkstra_s']*1e3:8.1f} ms "

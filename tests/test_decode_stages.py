@@ -392,8 +392,9 @@ def test_regression_steps_match_naive(noise, device):
         if want[9] != got[j][9]:        # another sample count: a bound went the other way
             continue
         same += 1
-        np.testing.assert_allclose(got[j][[0, 1, 2, 5, 6, 7, 9, 11]], want[[0, 1, 2, 5, 6, 7, 9, 11]],
-                                   rtol=1e-3, atol=1e-3)
+        np.testing.assert_allclose(got[j][[0, 1, 2, 5, 6, 7, 9]], want[[0, 1, 2, 5, 6, 7, 9]], rtol=1e-3, atol=1e-3)
+        # the slope |g| of a fit over a few nearly collinear samples: float32 solve, ~1e-3 relative
+        np.testing.assert_allclose(got[j][11], want[11], rtol=3e-3)
         np.testing.assert_allclose(got[j][[3, 8]], want[[3, 8]], atol=1e-2 * h)     # offsets (world)
         # weight and variance: the kernel's variance is a float32 difference of sums, good to ~2e-4
         # absolute, so on an exact field (median variance 7e-6) only that bound is testable and the
@@ -416,6 +417,21 @@ def test_fit_placement_beats_quad_centres(device):
         scores[placement] = vertex_fscore(v, m.vertices.cpu().numpy(), 0.5 * h)
     assert scores["fit"] > scores["center"] + 0.03, scores
     assert scores["regress"] > scores["center"] + 0.03, scores
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_refit_after_the_flips_moves_vertices_only_and_closer(device):
+    """The output refit (option refit_min_samples) changes no face, and where faces are a few
+    voxels wide (few corner samples: fox at 128^3) it brings more vertices within half a voxel."""
+    v, f, g = grid_of("fox", 128, device)
+    h = float(g.voxel_size.max())
+    before, after = decode(g, refit_min_samples=0), decode(g)
+    assert torch.equal(before.triangles, after.triangles) and torch.equal(before.quads, after.quads)
+    f_before = vertex_fscore(v, before.vertices.cpu().numpy(), 0.5 * h)
+    f_after = vertex_fscore(v, after.vertices.cpu().numpy(), 0.5 * h)
+    assert f_after > f_before + 0.01, (f_before, f_after)
+    with pytest.raises(ValueError, match="refit_min_samples"):
+        decode(g, refit_min_samples=-1)
 
 
 @pytest.mark.parametrize("device", DEVICES)
