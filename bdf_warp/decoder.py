@@ -450,10 +450,13 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   and stayed at their seed's crossing (median 0.38 voxel off; fitted ones 0.003).
                   Fitting from fewer samples before the flips changed their decisions (min 3:
                   recall 0.7902 -> 0.7874 on 7 meshes); after them the faces are final and
-                  better. "auto" = REFIT_MIN_SAMPLES (4) on exact fields, REFIT_NOISY on noisy
-                  ones. Measured, 23 meshes at 512, exact, F@0.5 / F@1: no refit 0.9076 /
-                  0.9896, 4: 0.9190 / 0.9896, 3: 0.9220 / 0.9891 (recall and precision
-                  unchanged to 1e-4).
+                  better. "auto" = REFIT_MIN_SAMPLES (4) on exact fields, REFIT_NOISY (off) on
+                  noisy ones. Measured, 23 meshes at 512, exact, F@0.5 / F@1: no refit 0.9076 /
+                  0.9896, these vertices refitted at 4: 0.9202 / 0.9894 (F@0.5 up on 20 meshes,
+                  down on none; recall and precision unchanged); every vertex refitted at 4:
+                  0.9190 / 0.9896, at 3: 0.9220 / 0.9891, but kenney_plat_block-coin 1.000 ->
+                  0.985. At noise 0.05 a refit of every vertex at 4 lowered recall 0.7561 -> 0.7550
+                  and F@0.5 0.8001 -> 0.7978.
               anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
                   fit is rejected falls back to the crossing of the node reached by climbing (at
                   most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
