@@ -17,22 +17,8 @@ import torch
 
 import bdf_warp
 
-from .common import RESULTS, machine_info, sync
+from .common import machine_info, sync, time_once
 from .bench_decode import mesh_arrays
-
-
-def _time(fn, device) -> float:
-    if device.type == "cuda":
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        fn()
-        end.record()
-        end.synchronize()
-        return start.elapsed_time(end) / 1e3
-    import time
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def ab(mesh: str, res: int, device: torch.device, a: dict, b: dict, repeats: int) -> dict:
@@ -44,8 +30,8 @@ def ab(mesh: str, res: int, device: torch.device, a: dict, b: dict, repeats: int
     sync(device)
     ta, tb = [], []
     for _ in range(repeats):
-        ta.append(_time(lambda: bdf_warp.decode(g, **a), device))
-        tb.append(_time(lambda: bdf_warp.decode(g, **b), device))
+        ta.append(time_once(lambda: bdf_warp.decode(g, **a), device))
+        tb.append(time_once(lambda: bdf_warp.decode(g, **b), device))
     ratio = np.array(ta) / np.array(tb)
     return dict(mesh=mesh, resolution=res, device=str(device), a=a, b=b, repeats=repeats,
                 a_median_s=float(np.median(ta)), b_median_s=float(np.median(tb)),

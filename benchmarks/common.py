@@ -26,27 +26,26 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_call(fn, device: torch.device, repeats: int, warmup: int = 1) -> dict:
-    """Median/min seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs.
+def time_once(fn, device: torch.device) -> float:
+    """Seconds of one ``fn()``: CUDA events around the call (plus a sync) on CUDA, else the host clock."""
+    if device.type == "cuda":
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        return start.elapsed_time(end) / 1000.0
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
-    CUDA is timed with CUDA events around the call (plus a final sync), not bare host clocks.
-    """
+
+def time_call(fn, device: torch.device, repeats: int, warmup: int = 1) -> dict:
+    """Median/min seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs (``time_once``)."""
     for _ in range(warmup):
         fn()
     sync(device)
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            fn()
-            end.record()
-            end.synchronize()
-            times.append(start.elapsed_time(end) / 1000.0)
-        else:
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
+    times = [time_once(fn, device) for _ in range(repeats)]
     return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
 
 
