@@ -83,6 +83,17 @@ def test_oracle_partition_replaces_the_flood_owners():
     assert r["oracle_recall"] != r["recall"]
 
 
+def test_ab_decode_times_both_option_sets(tmp_path):
+    import json
+    from benchmarks.ab_decode import main
+    out = tmp_path / "ab.json"
+    main(["--mesh", "fox", "--res", "32", "--repeats", "2", "--device", "cpu", "--b", '{"refit_min_samples": 0}',
+          "--out", str(out)])
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["b"] == {"refit_min_samples": 0} and row["a_median_s"] > 0 and row["b_median_s"] > 0
+    assert row["ratio_median"] > 0
+
+
 def test_min_altitudes_of_known_triangles():
     import numpy as np
     from bdf_warp.metrics import min_altitudes
