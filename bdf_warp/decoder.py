@@ -441,9 +441,10 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   with the reach: 0.006 voxel). On noisy fields the far samples average the noise
                   down (23 meshes at 512, noise 0.05, recall: all 0.752, 64 voxels 0.751, 32
                   0.748); exact, all 0.8587, 32 0.8592, 64 0.8593, F@0.5 0.898 -> 0.904.
-              refit_min_samples ("auto" | int >= 0, "auto"): "regress" only. After the flips, the
-                  vertices whose fit failed (left at their seed's crossing) are fitted once more on
-                  the final faces, where a face counts with this many corner samples (0: no refit;
+              refit_min_samples ("auto" | 0 | int >= 3, "auto"): "regress" only (ignored by the other
+                  placements). After the flips and the orientation repair, the vertices whose fit
+                  failed (left at their anchor or seed's crossing) are fitted once more on the final
+                  faces, where a face counts with this many corner samples (0: no refit;
                   the placement that the hole fills and flips read keeps 6, and so do the
                   vertices it fitted). Why: a vertex of small or thin faces has few samples
                   in each face's corner, and on camelhead at 512³ 54 % of the vertices failed 6
@@ -452,7 +453,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   recall 0.7902 -> 0.7874 on 7 meshes); after them the faces are final and
                   better. "auto" = REFIT_MIN_SAMPLES (4) on exact fields, REFIT_NOISY (off) on
                   noisy ones. Measured, 23 meshes at 512, exact, F@0.5 / F@1: no refit 0.9076 /
-                  0.9896, these vertices refitted at 4: 0.9202 / 0.9894 (F@0.5 up on 20 meshes,
+                  0.9896, these vertices refitted at 4: 0.9198 / 0.9894 (F@0.5 up on 20 meshes,
                   down on none; recall and precision unchanged); every vertex refitted at 4:
                   0.9190 / 0.9896, at 3: 0.9220 / 0.9891, but kenney_plat_block-coin 1.000 ->
                   0.985. At noise 0.05 a refit of every vertex at 4 lowered recall 0.7561 -> 0.7550
@@ -555,8 +556,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     if fre != "auto" and (not isinstance(fre, (int, float)) or isinstance(fre, bool) or math.isnan(fre) or fre <= 0):
         raise ValueError(f"fit_reach must be 'auto' or a number > 0 (voxels; math.inf: every sample), got {fre!r}")
     rms = opt["refit_min_samples"]
-    if rms != "auto" and (not isinstance(rms, int) or isinstance(rms, bool) or rms < 0):
-        raise ValueError(f"refit_min_samples must be 'auto' or an int >= 0 (0: no refit), got {rms!r}")
+    if rms != "auto" and (not isinstance(rms, int) or isinstance(rms, bool) or rms < 0 or rms in (1, 2)):
+        raise ValueError(f"refit_min_samples must be 'auto', 0 (no refit) or an int >= 3 (a face fit has "
+                         f"3 unknowns), got {rms!r}")
     fnr = opt["fit_noise_radius"]
     if not isinstance(fnr, (int, float)) or isinstance(fnr, bool) or not math.isfinite(fnr) or fnr < 0:
         raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
@@ -799,6 +801,21 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
                 K_orient.repair_orientation(fc["tris"], fc["nt"], fc["quads"], fc["nquads"])
         clock.lap("orient", t0)
         t0 = clock.now()
+        refit = _refit_min_samples(opt["refit_min_samples"], noisy)
+        if refit > 0 and opt["placement"] == "regress" and fc["nt"] > 0:
+            # the vertices whose fit failed take a fit from the final faces and fewer samples a face;
+            # the fitted ones keep theirs (see the option). A failed fit leaves a vertex at its
+            # anchor (reset) or, with under two usable faces, at its seed's crossing (on exact
+            # fields the two are the same). Before the off-surface test, which reads the positions.
+            refitted = fit_positions(refit)
+            first = wp.to_torch(pos)[:ns]
+            cross_t = wp.to_torch(q["crossing"])
+            failed = (first == cross_t[wp.to_torch(s["seeds"])[:ns].long()]).all(1, keepdim=True)
+            if start is not None:
+                failed |= (first == cross_t[wp.to_torch(start)[:ns].long()]).all(1, keepdim=True)
+            first.copy_(torch.where(failed, wp.to_torch(refitted)[:ns], first))
+        clock.lap("refit", t0)
+        t0 = clock.now()
         drop = opt["drop_off_surface"]
         if drop is True or (drop == "auto" and not noisy):
             lo, h = _frame(grid)
@@ -806,17 +823,6 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
                 K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, keys, len(grid),
                                               grid.resolution, lo, h)
         clock.lap("off_surface", t0)
-        t0 = clock.now()
-        refit = _refit_min_samples(opt["refit_min_samples"], noisy)
-        if refit > 0 and opt["placement"] == "regress" and fc["nt"] > 0:
-            # the vertices the placement left at their anchor (its fit failed) take a fit from the
-            # final faces and fewer samples a face; the fitted ones keep theirs (see the option)
-            refitted = fit_positions(refit)
-            first = wp.to_torch(pos)[:ns]
-            anchor = wp.to_torch(q["crossing"])[wp.to_torch(s["seeds"] if start is None else start)[:ns].long()]
-            at_anchor = (first == anchor).all(1, keepdim=True)
-            first.copy_(torch.where(at_anchor, wp.to_torch(refitted)[:ns], first))
-        clock.lap("refit", t0)
         for key in ("junction3", "junction4", "junction5", "open3", "k4"):
             report[key] = fc[key]
         t0 = clock.now()

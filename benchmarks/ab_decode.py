@@ -4,8 +4,8 @@
 
 Why interleaved: on a shared GPU host the same decode drifts by 10-30 % between calls a minute
 apart (host CPU speed), so two option sets timed one after the other can swap order. Here each
-repeat times A then B back to back, and the medians and the median of the per-repeat ratios
-are reported (CUDA timed with events around each call).
+repeat times A and B back to back, in alternating order, and the medians and the median of the
+per-repeat ratios are reported (CUDA timed with events around each call).
 """
 from __future__ import annotations
 
@@ -22,16 +22,17 @@ from .bench_decode import mesh_arrays
 
 
 def ab(mesh: str, res: int, device: torch.device, a: dict, b: dict, repeats: int) -> dict:
-    """Median seconds of decode(grid, **a) and decode(grid, **b), timed alternately ``repeats`` times."""
+    """Median seconds of decode(grid, **a) and decode(grid, **b), timed in pairs ``repeats`` times."""
     v, f = mesh_arrays(mesh)
     g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=res)
     for opts in (a, b):        # warm-up: compile and caches
         bdf_warp.decode(g, **opts)
     sync(device)
     ta, tb = [], []
-    for _ in range(repeats):
-        ta.append(time_once(lambda: bdf_warp.decode(g, **a), device))
-        tb.append(time_once(lambda: bdf_warp.decode(g, **b), device))
+    for i in range(repeats):      # A B, B A, A B, ...: neither set always runs second
+        first, second = ((a, ta), (b, tb)) if i % 2 == 0 else ((b, tb), (a, ta))
+        for opts, times in (first, second):
+            times.append(time_once(lambda: bdf_warp.decode(g, **opts), device))
     ratio = np.array(ta) / np.array(tb)
     return dict(mesh=mesh, resolution=res, device=str(device), a=a, b=b, repeats=repeats,
                 a_median_s=float(np.median(ta)), b_median_s=float(np.median(tb)),

@@ -422,16 +422,26 @@ def test_fit_placement_beats_quad_centres(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_refit_after_the_flips_moves_vertices_only_and_closer(device):
     """The output refit (option refit_min_samples) changes no face, and where faces are a few
-    voxels wide (few corner samples: fox at 128^3) it brings more vertices within half a voxel."""
-    v, f, g = grid_of("fox", 128, device)
+    voxels wide (few corner samples: fox at 256^3) it brings more vertices within half a voxel."""
+    v, f, g = grid_of("fox", 256, device)
     h = float(g.voxel_size.max())
     before, after = decode(g, refit_min_samples=0), decode(g)
     assert torch.equal(before.triangles, after.triangles) and torch.equal(before.quads, after.quads)
     f_before = vertex_fscore(v, before.vertices.cpu().numpy(), 0.5 * h)
     f_after = vertex_fscore(v, after.vertices.cpu().numpy(), 0.5 * h)
     assert f_after > f_before + 0.01, (f_before, f_after)
-    with pytest.raises(ValueError, match="refit_min_samples"):
-        decode(g, refit_min_samples=-1)
+    # only the vertices whose fit failed (still at their seed's crossing) move; the others keep
+    # their positions bit for bit
+    st = _run_stages(g, {**DEFAULTS, "refit_min_samples": 0})
+    ns = st["ns"]
+    pos = st["pos"].numpy()[:ns]
+    failed = (pos == st["quads"]["crossing"].numpy()[st["seeds"]["seeds"].numpy()[:ns]]).all(1)
+    refit = _run_stages(g, dict(DEFAULTS))["pos"].numpy()[:ns]
+    moved = (refit != pos).any(1)
+    assert 0.05 < failed.mean() < 0.95 and moved.any() and not (moved & ~failed).any()
+    for bad in (-1, 1, 2, True, 3.0):
+        with pytest.raises(ValueError, match="refit_min_samples"):
+            decode(g, refit_min_samples=bad)
 
 
 @pytest.mark.parametrize("device", DEVICES)
