@@ -453,7 +453,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   recall 0.7902 -> 0.7874 on 7 meshes); after them the faces are final and
                   better. "auto" = REFIT_MIN_SAMPLES (4) on exact fields, REFIT_NOISY (off) on
                   noisy ones. Measured, 23 meshes at 512, exact, F@0.5 / F@1: no refit 0.9076 /
-                  0.9896, these vertices refitted at 4: 0.9198 / 0.9894 (F@0.5 up on 20 meshes,
+                  0.9896, these vertices refitted at 4, the others fixed: 0.9184 / 0.9894 (F@0.5 up on 19 meshes,
                   down on none; recall and precision unchanged); every vertex refitted at 4:
                   0.9190 / 0.9896, at 3: 0.9220 / 0.9891, but kenney_plat_block-coin 1.000 ->
                   0.985. At noise 0.05 a refit of every vertex at 4 lowered recall 0.7561 -> 0.7550
@@ -764,14 +764,14 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
         if fill >= 4 or opt["flip_edges"]:      # the samples in owner order, gathered once for both
             samples = K_flips.owner_samples(owner_rows[1], q["crossing"], f, nq)
 
-        def fit_positions(min_samples: int = 6):
+        def fit_positions(min_samples: int = 6, fixed=None):
             """The "fit" / "regress" placement over the current faces."""
             return K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
                                         float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
                                         radius_voxels=opt["fit_radius"], mode=opt["placement"], normal=q["normal"],
                                         noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start,
                                         owner_rows=owner_rows, reach_voxels=_fit_reach(opt["fit_reach"], noisy),
-                                        min_samples=min_samples)
+                                        min_samples=min_samples, fixed=fixed)
 
         if opt["placement"] in ("fit", "regress"):
             pos = fit_positions()
@@ -804,16 +804,10 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
         refit = _refit_min_samples(opt["refit_min_samples"], noisy)
         if refit > 0 and opt["placement"] == "regress" and fc["nt"] > 0:
             # the vertices whose fit failed take a fit from the final faces and fewer samples a face;
-            # the fitted ones keep theirs (see the option). A failed fit leaves a vertex at its
-            # anchor (reset) or, with under two usable faces, at its seed's crossing (on exact
-            # fields the two are the same). Before the off-surface test, which reads the positions.
-            refitted = fit_positions(refit)
-            first = wp.to_torch(pos)[:ns]
-            cross_t = wp.to_torch(q["crossing"])
-            failed = (first == cross_t[wp.to_torch(s["seeds"])[:ns].long()]).all(1, keepdim=True)
-            if start is not None:
-                failed |= (first == cross_t[wp.to_torch(start)[:ns].long()]).all(1, keepdim=True)
-            first.copy_(torch.where(failed, wp.to_torch(refitted)[:ns], first))
+            # the fitted ones stay fixed (see the option). Before the off-surface test, which reads
+            # the positions.
+            fitted = K_nms.fitted_vertices(pos, s["seeds"], ns, q["crossing"], start)
+            pos = out["pos"] = fit_positions(refit, fixed=(pos, fitted))
         clock.lap("refit", t0)
         t0 = clock.now()
         drop = opt["drop_off_surface"]

@@ -383,6 +383,36 @@ def nms_init_pos_kernel(seeds: wp.array(dtype=wp.int32), crossing: wp.array(dtyp
     out[s] = crossing[seeds[s]]
 
 
+@wp.kernel
+def nms_fix_kernel(mask: wp.array(dtype=wp.int32), fixed_pos: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
+    """x[s] = fixed_pos[s] for the fixed vertices (mask[s] != 0)."""
+    s = wp.tid()
+    if mask[s] != 0:
+        x[s] = fixed_pos[s]
+
+
+@wp.kernel
+def nms_fitted_kernel(x: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32), anchors: wp.array(dtype=wp.int32),
+                      crossing: wp.array(dtype=wp.vec3), fitted: wp.array(dtype=wp.int32)):
+    """fitted[s] = 1 unless vertex s sits exactly at its seed's crossing or at its anchor's."""
+    s = wp.tid()
+    p = x[s]
+    a = crossing[seeds[s]]
+    b = crossing[anchors[s]]
+    at_seed = p[0] == a[0] and p[1] == a[1] and p[2] == a[2]
+    at_anchor = p[0] == b[0] and p[1] == b[1] and p[2] == b[2]
+    fitted[s] = wp.where(at_seed or at_anchor, 0, 1)
+
+
+def fitted_vertices(x, seeds, ns: int, crossing, start=None) -> wp.array:
+    """(S,) int32: 1 for the vertices ``place_vertices`` fitted, 0 for those its fit left where it
+    starts or falls back (the seed's crossing, or ``start``'s: a reset, or fewer than two usable faces)."""
+    out = wp.empty(max(ns, 1), dtype=wp.int32, device=x.device)
+    if ns:
+        wp.launch(nms_fitted_kernel, ns, [x, seeds, seeds if start is None else start, crossing, out], device=x.device)
+    return out
+
+
 vec5 = wp.types.vector(length=5, dtype=wp.float32)
 
 
@@ -668,13 +698,17 @@ def nms_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.
                         fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
                         tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
                         onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
-                        reach: wp.float32, fits: wp.array(dtype=vec12)):
+                        reach: wp.float32, fixed: wp.array(dtype=wp.int32), fits: wp.array(dtype=vec12)):
     """fits[j] = the face fit of (vertex, face) pair j of the faces-by-vertex CSR (sorted keys
-    vertex << 32 | face). One thread per pair, not per vertex: each fit loops over all nodes of
-    its vertex, and the regression reads every fit twice."""
+    vertex << 32 | face); no fit (zeros) for a fixed vertex. One thread per pair, not per vertex:
+    each fit loops over all nodes of its vertex, and the regression reads every fit twice."""
     j = wp.tid()
+    s = wp.int32(fkeys[j] >> wp.int64(32))
+    if fixed[s] != 0:
+        fits[j] = vec12()
+        return
     fits[j] = nms_face_fit(x_in, seeds, opos, of, nrow, ncol, tris, oface, onormal, min_f, min_samples,
-                           reach, wp.int32(fkeys[j] >> wp.int64(32)), fcol[j])
+                           reach, s, fcol[j])
 
 
 @wp.kernel
@@ -682,11 +716,15 @@ def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.v
                        anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                        node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
                        fits: wp.array(dtype=vec12), plane_sigma: wp.float32, outlier: wp.float32,
-                       reg: wp.float32, radius: wp.float32, noise_radius: wp.float32):
+                       reg: wp.float32, radius: wp.float32, noise_radius: wp.float32,
+                       fixed: wp.array(dtype=wp.int32)):
     """One round of the regression placement of vertex s (see place_vertices, mode "regress"),
-    from the face fits of nms_pair_fit_kernel."""
+    from the face fits of nms_pair_fit_kernel; a fixed vertex keeps its position."""
     s = wp.tid()
     x0 = x_in[s]
+    if fixed[s] != 0:
+        x_out[s] = x0
+        return
     # pass 1: the smallest residual variance over the faces of s ~ the field's noise
     vmin = float(1.0e30)
     for j in range(frow[s], frow[s + 1]):
@@ -787,7 +825,7 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
-              min_samples: int, reach: float, fits, ordered=None) -> None:
+              min_samples: int, reach: float, fits, ordered=None, fixed=None) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
     over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
@@ -795,8 +833,11 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     The samples are read in owner order. Why: a pair's thread loops over every node of its
     vertex, and through ncol each step was two dependent random reads; the few vertices with
     ~1.5k nodes (Nefertiti at 1024^3, median 35) then set the kernel's time on a GPU (2.3 ms per
-    round on an H100). In owner order the loop reads one contiguous run."""
+    round on an H100). In owner order the loop reads one contiguous run. fixed: optional (S,) int32,
+    nonzero for vertices whose fits are not needed (``place_vertices``' ``fixed``)."""
     dev = x.device
+    if fixed is None:
+        fixed = wp.zeros(max(x.shape[0], 1), dtype=wp.int32, device=dev)
     nq = face_of.shape[0]     # (Q,), as the nodes
     if ordered is None:
         ordered = owner_ordered_samples(ncol, crossing, f, normal, nq)
@@ -805,7 +846,7 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     if nq:
         wp.launch(nms_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
     wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, nrow, ncol, fkeys, fcol, tris, oface, onormal,
-                                            float(min_f), int(min_samples), float(reach), fits], device=dev)
+                                            float(min_f), int(min_samples), float(reach), fixed, fits], device=dev)
 
 
 # "regress": a face fit whose residual variance exceeds this many times the smallest of its vertex's
@@ -823,7 +864,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
                    radius_voxels: float = 1.0, reg: float = 1e-2, mode: str = "fit",
                    min_samples: int = 6, normal=None, outlier: float = FIT_OUTLIER,
                    noise_radius: float = 0.0, start=None, owner_rows=None,
-                   reach_voxels: float = None) -> wp.array:
+                   reach_voxels: float = None, fixed=None) -> wp.array:
     """Sub-voxel vertex positions from the BDF samples of each vertex's region and its faces.
 
     Inside a face (s, a, b) the BDF of a point p that s dominates is
@@ -862,6 +903,9 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         reach_voxels: "regress" only: samples farther than this from the vertex are left out of
             its face fits (None: all). The corner of a face hundreds of voxels wide owns 10^5-10^6
             samples, and the float32 normal equations summed over them drift by up to a voxel.
+        fixed: "regress" only: optional (positions (S,) vec3, mask (S,) int32). Vertices with a
+            nonzero mask keep those positions (bit for bit) and get no face fits; the others are
+            placed as usual, their faces' frames reading the fixed neighbours' positions.
 
     Returns:
         (S,) vec3 positions.
@@ -896,16 +940,21 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     frow, fcol, fkeys = faces_by_vertex(tris, nt, ns)
     y = wp.empty_like(x)
     if regress:
+        if fixed is None:
+            mask = wp.zeros(ns, dtype=wp.int32, device=dev)
+        else:
+            fixed_pos, mask = fixed
+            wp.launch(nms_fix_kernel, ns, [mask, fixed_pos, x], device=dev)
         face_of = wp.empty(nq, dtype=wp.int32, device=dev)
         fits = wp.empty(3 * nt, dtype=vec12, device=dev)
         ordered = owner_ordered_samples(ncol, crossing, f, normal, nq)
         for _ in range(iterations):
             sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
-                      reach_voxels * voxel, fits, ordered)
+                      reach_voxels * voxel, fits, ordered, fixed=mask)
             wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
-                                               float(noise_radius)], device=dev)
+                                               float(noise_radius), mask], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):

@@ -359,7 +359,8 @@ def test_regression_steps_match_naive(noise, device):
     from bdf_warp.kernels import nms as K_nms
     _, _, g = grid_of("fox", 128, device)
     g = add_bdf_noise(g, noise, clamp=False)
-    st = _run_stages(g, dict(DEFAULTS))
+    # the placement's own positions (the output refit, a second placement pass, moves some)
+    st = _run_stages(g, {**DEFAULTS, "refit_min_samples": 0})
     nq, ns, nt = st["nq"], st["ns"], st["faces"]["nt"]
     h = float(g.voxel_size.max())
     x, owner, tris = st["pos"], st["flood"]["owner"], st["faces"]["tris"]
@@ -392,9 +393,8 @@ def test_regression_steps_match_naive(noise, device):
         if want[9] != got[j][9]:        # another sample count: a bound went the other way
             continue
         same += 1
-        np.testing.assert_allclose(got[j][[0, 1, 2, 5, 6, 7, 9]], want[[0, 1, 2, 5, 6, 7, 9]], rtol=1e-3, atol=1e-3)
-        # the slope |g| of a fit over a few nearly collinear samples: float32 solve, ~1e-3 relative
-        np.testing.assert_allclose(got[j][11], want[11], rtol=3e-3)
+        np.testing.assert_allclose(got[j][[0, 1, 2, 5, 6, 7, 9, 11]], want[[0, 1, 2, 5, 6, 7, 9, 11]],
+                                   rtol=1e-3, atol=1e-3)
         np.testing.assert_allclose(got[j][[3, 8]], want[[3, 8]], atol=1e-2 * h)     # offsets (world)
         # weight and variance: the kernel's variance is a float32 difference of sums, good to ~2e-4
         # absolute, so on an exact field (median variance 7e-6) only that bound is testable and the
