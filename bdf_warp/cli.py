@@ -208,7 +208,9 @@ def cmd_bench(bench_args: list[str]) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extensions=()) -> argparse.ArgumentParser:
+    """The parser; ``extensions`` are ``add(subparsers)`` callables that register more commands
+    (``bdf_warp.models.cli`` adds the model commands this way, so the codec never imports them)."""
     p = argparse.ArgumentParser(prog="bdf-warp", description="Barycentric Dominance Field mesh codec (NVIDIA Warp).")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="encode and decode a bundled real mesh, print metrics, write a mesh and a picture")
@@ -257,12 +259,42 @@ def build_parser() -> argparse.ArgumentParser:
     # listed for --help; main() forwards "bench ..." to the suite's own parser before parsing
     sub.add_parser("bench", help="the benchmark suite (source checkout): bdf-warp bench [--quick] [--out DIR] ...")
     from . import preprocess; preprocess.add_cli(sub)
+    pk = sub.add_parser("pack", help="meshes (files, folders or a corpus INDEX.tsv split) -> one mesh-pack .npz")
+    pk.add_argument("sources", nargs="+", help="mesh files, folders, or an INDEX.tsv")
+    pk.add_argument("-o", "--output", required=True, help="output .npz")
+    pk.add_argument("--split", help="with an INDEX.tsv: keep this split (train, val)")
+    pk.add_argument("--max-faces", type=int, help="with an INDEX.tsv: keep meshes with at most this many faces")
+    pk.set_defaults(func=cmd_pack)
+    for add in extensions:
+        add(sub)
     return p
 
 
-def main(argv=None) -> int:
+def cmd_pack(args) -> int:
+    from .meshpack import pack_meshes, read_corpus_index
+    from .preprocess import discover
+    paths, names = [], []
+    for s in args.sources:
+        if s.lower().endswith(".tsv"):
+            rows = read_corpus_index(s, args.split, args.max_faces)
+            paths += [r["path"] for r in rows]
+            names += [r["file"] for r in rows]
+        else:
+            for a in discover(s):
+                paths.append(a.path)
+                names.append(a.key)
+    if not paths:
+        raise UsageError("no meshes selected")
+    rep = pack_meshes(paths, args.output, names=names, progress=True)
+    print(f"wrote {args.output}: {rep['meshes']} meshes, {rep['faces']} faces, {rep['bytes'] / 2**20:.1f} MiB")
+    for path, why in rep["failed"]:
+        print(f"  not packed: {path}: {why}", file=sys.stderr)
+    return 1 if rep["failed"] and not rep["meshes"] else 0
+
+
+def main(argv=None, extensions=()) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser()
+    parser = build_parser(extensions)
     try:
         if argv[:1] == ["bench"]:
             return cmd_bench(argv[1:])

@@ -538,7 +538,8 @@ class MeshDataset(Dataset):
     worker count or order; call :meth:`set_epoch` each epoch for new augmentations.
 
     Args:
-        paths: a path or list of paths: mesh files or folders (searched recursively, sorted).
+        paths: a path or list of paths (mesh files or folders, searched recursively, sorted),
+            or a :class:`bdf_warp.meshpack.MeshPack` (meshes already welded and normalised).
         resolution: int R of the grids.
         augment: True (``Augment()``), False/None (no augmentation), an :class:`Augment`, or a
             callable ``(vertices (V,3) float32, faces (F,3) int64, rng) -> (vertices, faces)``
@@ -571,14 +572,18 @@ class MeshDataset(Dataset):
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
-        assets = discover(paths)
+        from .meshpack import MeshPack
+        self._pack = paths if isinstance(paths, MeshPack) else None
+        assets = list(range(len(self._pack))) if self._pack is not None else discover(paths)
         if sizes is not None:
             sizes = [int(s) for s in sizes]
             if len(sizes) != len(assets):
                 raise ValueError(f"sizes has {len(sizes)} entries but there are {len(assets)} meshes")
         idx, self.sharded = _shard_indices(len(assets), shard, rank, world_size)
         self.assets = [assets[i] for i in idx]
-        self.paths = [a.path for a in self.assets]
+        # a pack's meshes are named by their pack names (there are no files)
+        self.paths = [self._pack.names[a] for a in self.assets] if self._pack is not None else \
+            [a.path for a in self.assets]
         self.sizes = None if sizes is None else [sizes[i] for i in idx]
         self.cache = bool(cache)
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -598,6 +603,9 @@ class MeshDataset(Dataset):
         from .encoder import normalize
         if i in self._cache:
             return self._cache[i]
+        if self._pack is not None:
+            v, f = self._pack.mesh(self.assets[i])        # in memory already
+            return normalize(v), f
         v, f = load_mesh(self.paths[i])
         out = (normalize(v), f)
         if self.cache:
@@ -749,3 +757,84 @@ class BucketBatchSampler(Sampler):
 
     def __len__(self) -> int:
         return len(self._batches())
+
+
+# -- voxel-budget batches from on-the-fly encoding -------------------------------------------------
+class VoxelBudgetBatches:
+    """Endless batches of grids from a dataset that encodes on the fly, packed to a voxel budget.
+
+    Each epoch visits the items in a seeded random order (``numpy.random.default_rng([seed,
+    epoch])``) and calls ``dataset.set_epoch(epoch)`` (fresh augmentations). Grids join the
+    current batch until it holds ``batch_size`` of them or the next one would take it past
+    ``max_voxels``; that grid then opens the next batch (a grid larger than the budget gets a
+    batch of its own and is counted in ``oversize``). Nothing is skipped.
+
+    The position is ``state_dict()`` = ``{"epoch", "cursor"}``: the item the next batch starts
+    with. Restoring it (``load_state_dict``) gives the same batches again, bit for bit, because
+    an item's augmentation depends only on (seed, epoch, index) and encoding is deterministic.
+
+    Args:
+        dataset: a :class:`MeshDataset` (or any dataset of BDFGrid with ``set_epoch``).
+        batch_size: max grids per batch.
+        max_voxels: max voxels per batch (None: no budget).
+        seed: int, the order's seed (the same on every rank when the dataset is sharded).
+        shuffle: random order (False: index order every epoch).
+
+    Yields:
+        ``(grids: list[BDFGrid], indices: list[int])``.
+    """
+
+    def __init__(self, dataset, batch_size: int, max_voxels: int | None = None, *, seed: int = 0,
+                 shuffle: bool = True):
+        if len(dataset) == 0:
+            raise ValueError("the dataset is empty")
+        for name, v in (("batch_size", batch_size), ("max_voxels", max_voxels)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        self.dataset, self.batch_size, self.max_voxels = dataset, int(batch_size), max_voxels
+        self.seed, self.shuffle = int(seed), bool(shuffle)
+        self.epoch, self.cursor = 0, 0
+        self.oversize = 0
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "cursor": self.cursor}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.epoch, self.cursor = int(state["epoch"]), int(state["cursor"])
+
+    def _order(self, epoch: int) -> np.ndarray:
+        n = len(self.dataset)
+        return np.random.default_rng([self.seed, epoch]).permutation(n) if self.shuffle else np.arange(n)
+
+    def __iter__(self):
+        cached = None                       # (epoch, cursor, grid): the grid that did not fit last time
+        orders: dict = {}
+        while True:
+            grids, indices, total = [], [], 0
+            epoch, cursor = self.epoch, self.cursor
+            while len(grids) < self.batch_size:
+                if epoch not in orders:
+                    orders = {epoch: self._order(epoch)}
+                order = orders[epoch]
+                if cursor >= len(order):
+                    epoch, cursor = epoch + 1, 0
+                    continue
+                i = int(order[cursor])
+                if cached is not None and cached[:2] == (epoch, cursor):
+                    g = cached[2]
+                else:
+                    if hasattr(self.dataset, "set_epoch"):
+                        self.dataset.set_epoch(epoch)
+                    g = self.dataset[i]
+                cached = None
+                if grids and self.max_voxels is not None and total + len(g) > self.max_voxels:
+                    cached = (epoch, cursor, g)     # it opens the next batch
+                    break
+                grids.append(g)
+                indices.append(i)
+                total += len(g)
+                cursor += 1
+            if self.max_voxels is not None and len(grids) == 1 and total > self.max_voxels:
+                self.oversize += 1
+            self.epoch, self.cursor = epoch, cursor
+            yield grids, indices

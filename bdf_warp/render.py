@@ -141,3 +141,48 @@ def render_comparison(ref_vertices, ref_faces, mesh, dec_vertices, dec_faces, pa
     p.subplot(0, 2)
     _add_wire(p, dec_vertices, [dec_faces], "#e6b8a8", "#5c2a1b", f"dense DC decimated: {len(dec_faces)} tris")
     return _finish(p, path, title)
+
+
+def _add_field(p, grid, label: str) -> None:
+    """The grid's BDF on its DC quads (turbo, 1/3 .. 1) in the current panel."""
+    pv = _pyvista()
+    pts, quads, bdf = dc_quads_with_bdf(grid)
+    p.add_text(label, font_size=10)
+    if len(quads):
+        dc = pv.PolyData(pts.astype(np.float64), _pv_faces(quads))
+        dc.cell_data["BDF"] = bdf
+        p.add_mesh(dc, scalars="BDF", cmap="turbo", clim=(1 / 3, 1.0), show_scalar_bar=False)
+
+
+def _add_mesh(p, mesh, label: str, color="#9cc3e6", edge="#1b3a5c") -> None:
+    tris, quads = mesh.triangles.cpu().numpy(), mesh.quads.cpu().numpy()
+    _add_wire(p, mesh.vertices.cpu().numpy(), [tris, quads], color, edge,
+              f"{label}: {len(tris)} tris + {len(quads)} quads")
+
+
+def render_vae_roundtrip(vertices, faces, grid, vae_grid, mesh, path: str, title: str = "",
+                         window=(2200, 620)) -> str:
+    """Four panels: the original wireframe, its exact BDF field, the VAE's reconstructed field
+    (same DC quads), and the mesh decoded from the VAE field. Writes a PNG."""
+    pv = _pyvista()
+    p = pv.Plotter(shape=(1, 4), off_screen=True, window_size=window, border=False)
+    p.subplot(0, 0)
+    _add_wire(p, vertices, [faces], "#d8d8d8", "#303030", f"original: {len(faces)} faces")
+    p.subplot(0, 1)
+    _add_field(p, grid, "exact BDF field")
+    p.subplot(0, 2)
+    _add_field(p, vae_grid, "VAE reconstruction")
+    p.subplot(0, 3)
+    _add_mesh(p, mesh, "decoded")
+    return _finish(p, path, title)
+
+
+def render_remesh(in_vertices, in_faces, mesh, path: str, title: str = "", window=(1400, 620)) -> str:
+    """Two wireframes side by side: the input mesh and the remeshed output. Writes a PNG."""
+    pv = _pyvista()
+    p = pv.Plotter(shape=(1, 2), off_screen=True, window_size=window, border=False)
+    p.subplot(0, 0)
+    _add_wire(p, in_vertices, [in_faces], "#e6d3a8", "#5c4a1b", f"input: {len(in_faces)} faces")
+    p.subplot(0, 1)
+    _add_mesh(p, mesh, "remeshed")
+    return _finish(p, path, title)

@@ -1,0 +1,222 @@
+"""``remesh``: any dense mesh in, an artist-style native mesh out.
+
+    import bdf_warp.models as bm
+    mesh = bm.remesh(vertices, faces, resolution=512, steps=25, seed=0)     # -> bdf_warp.BDFMesh
+    mesh.report["times"]                                                   # seconds per stage
+
+Stages: normalise into TRELLIS.2's cube -> ``bdf_warp.encode`` (the input's shape: its voxels, dual
+vertices and intersection flags; its own BDF is ignored) -> the flow's shape encoder -> sample a
+BDF latent (rectified flow, Euler/Heun, seeded) -> the VAE decoder on the input's voxels ->
+``bdf_warp.decode`` -> back to the input's frame.
+
+Checkpoints default to the shipped ``checkpoints/vae_512.safetensors`` and
+``checkpoints/flow_512.safetensors`` (``BDF_WARP_CHECKPOINTS`` names another folder).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint
+from .flow import BDFFlow, FlowConfig, sample
+from .sparse import SparseTensor
+from .vae import SHAPE_COLUMNS, BDFVAE, VAEConfig, estimate_vae_bytes
+
+HOW_TO_GET = ("the shipped checkpoints live in the repository's checkpoints/ folder (a clone of the "
+              "repository has them; a wheel does not): set BDF_WARP_CHECKPOINTS to that folder, or train "
+              "your own with `bdf-warp train-vae` / `bdf-warp train-flow` and pass its release.safetensors")
+
+
+def checkpoint_dir() -> str:
+    """Where the shipped checkpoints are looked for: ``$BDF_WARP_CHECKPOINTS``, else the
+    repository's ``checkpoints/`` beside ``models/``."""
+    env = os.environ.get("BDF_WARP_CHECKPOINTS")
+    if env:
+        return env
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints")
+
+
+def default_checkpoint(kind: str) -> str:
+    """Path of the shipped ``vae_512`` / ``flow_512`` checkpoint."""
+    return os.path.join(checkpoint_dir(), f"{kind}_512.safetensors")
+
+
+def _device(device: Any) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def load_vae(path: str | None = None, device: Any = None, use_ema: bool = True) -> BDFVAE:
+    """The VAE of a checkpoint (EMA weights by default), in eval mode on ``device``."""
+    path = path or default_checkpoint("vae")
+    ck = load_checkpoint(path, "vae", hint=HOW_TO_GET)
+    vae = BDFVAE(VAEConfig.from_dict(ck.config.get("model", {})))
+    ck.load_model(vae, use_ema=use_ema)
+    vae.checkpoint_path, vae.checkpoint_step = path, ck.step
+    return vae.to(_device(device)).eval()
+
+
+def load_flow(path: str | None = None, device: Any = None, use_ema: bool = True):
+    """``(flow model, latent_mean (C,), latent_std (C,), config dict)`` of a flow checkpoint."""
+    from .checkpoint import CheckpointError
+    path = path or default_checkpoint("flow")
+    ck = load_checkpoint(path, "flow", hint=HOW_TO_GET)
+    flow = BDFFlow(FlowConfig.from_dict(ck.config.get("model", {})))
+    ck.load_model(flow, use_ema=use_ema)
+    if "latent_mean" not in ck.extra or "latent_std" not in ck.extra:
+        raise CheckpointError(f"{path}: a flow checkpoint without latent statistics (latent_mean/latent_std)")
+    dev = _device(device)
+    flow.checkpoint_path, flow.checkpoint_step = path, ck.step
+    return (flow.to(dev).eval(), ck.extra["latent_mean"].float().to(dev), ck.extra["latent_std"].float().to(dev),
+            ck.config)
+
+
+class RemeshPipeline:
+    """A VAE and a flow model with the flow's latent statistics, on one device.
+
+    Args:
+        vae: BDFVAE. flow: BDFFlow. latent_mean, latent_std: Tensor (C,) (the flow's normalisation).
+    """
+
+    def __init__(self, vae: BDFVAE, flow: BDFFlow, latent_mean: torch.Tensor, latent_std: torch.Tensor):
+        if vae.config.latent_channels != flow.config.latent_channels:
+            raise ValueError(f"the VAE's latent has {vae.config.latent_channels} channels but the flow's "
+                             f"{flow.config.latent_channels}")
+        if vae.config.levels != flow.config.levels:
+            raise ValueError(f"the VAE has {vae.config.levels} stride-2 levels but the flow's shape encoder "
+                             f"{flow.config.levels}")
+        self.vae, self.flow = vae.eval(), flow.eval()
+        self.latent_mean, self.latent_std = latent_mean, latent_std
+
+    @classmethod
+    def from_checkpoints(cls, vae: str | None = None, flow: str | None = None, device: Any = None):
+        dev = _device(device)
+        f, mu, sd, _ = load_flow(flow, dev)
+        return cls(load_vae(vae, dev), f, mu, sd)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.vae.parameters()).device
+
+    def _autocast(self):
+        if self.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    @torch.no_grad()
+    def generate(self, grid, *, steps: int = 25, sampler: str = "euler", seed: int = 0,
+                 faces_target: float | None = None, guidance: float = 1.0, times: dict | None = None):
+        """A generated BDF on a shape's grid: the grid with its BDF replaced (bdf (N, 3) float32).
+
+        Args:
+            grid: BDFGrid on the pipeline's device (its ``bdf`` is not read).
+            faces_target: desired face count (the density condition), or None.
+            times: optional dict that receives the stage times in seconds.
+        """
+        from ..data import collate
+        from ..grid import BDFGrid
+        times = {} if times is None else times
+        sync = (lambda: torch.cuda.synchronize(self.device)) if self.device.type == "cuda" else (lambda: None)
+        t0 = time.perf_counter()
+        batch = collate([grid])
+        x = SparseTensor.from_batch(batch)
+        shape = x.feats[:, SHAPE_COLUMNS]
+        with self._autocast():
+            cond = self.flow.encode_shape(shape, x.structure)
+        sync()
+        times["shape_encoder"] = time.perf_counter() - t0
+        density = None
+        if faces_target is not None:
+            if not np.isfinite(faces_target) or faces_target < 1:
+                raise ValueError(f"faces_target must be a number >= 1, got {faces_target!r}")
+            density = torch.tensor([float(np.log(faces_target))], device=self.device)
+        t0 = time.perf_counter()
+        with self._autocast():
+            z = sample(self.flow, cond.structure, cond, steps=steps, sampler=sampler, guidance=guidance,
+                       density=density, seed=seed)
+        z = z * self.latent_std + self.latent_mean
+        sync()
+        times["sample"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with self._autocast():
+            logits = self.vae.decode(z, shape, x.structure)
+        prob = torch.sigmoid(logits.float())
+        bdf = torch.where(grid.intersected, prob, torch.zeros((), device=prob.device)).contiguous()
+        sync()
+        times["vae_decoder"] = time.perf_counter() - t0
+        return BDFGrid(grid.coords, grid.dual, grid.intersected, bdf, grid.split, grid.resolution,
+                       grid.aabb.clone(), dict(grid.report)), len(cond.structure)
+
+
+def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25, seed: int = 0,
+           faces_target: float | None = None, sampler: str = "euler", guidance: float = 1.0, device: Any = None,
+           vae_checkpoint: str | None = None, flow_checkpoint: str | None = None,
+           pipeline: RemeshPipeline | None = None, decode_options: dict | None = None):
+    """Remesh any mesh into an artist-style native mesh.
+
+    Args:
+        vertices: Tensor or ndarray (V, 3) float; faces: (F, 3) int.
+        resolution: grid resolution R (512: the models' training resolution).
+        steps: flow integration steps. seed: the latent noise's seed (same seed, same mesh).
+        faces_target: ask for about this many faces (the density condition), or None.
+        sampler: "euler" or "heun". guidance: CFG scale on the density (1: none).
+        device: torch device (default: CUDA when present).
+        vae_checkpoint, flow_checkpoint: checkpoint files (default: the shipped ones).
+        pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
+        decode_options: options for ``bdf_warp.decode``.
+
+    Returns:
+        bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s) and
+        counts (voxels, latent tokens, input and output faces).
+
+    Raises:
+        ValueError / TypeError: bad mesh (empty, NaN, out-of-range faces), bad options.
+        bdf_warp.InsufficientMemoryError: the estimate exceeds the free memory (nothing runs).
+        FileNotFoundError / CheckpointError: a missing or unusable checkpoint (names the file).
+    """
+    import bdf_warp
+    from ..encoder import InsufficientMemoryError, free_bytes_for
+    from ..validate import as_tensor, check_faces, check_vertices
+    dev = _device(device)
+    times: dict = {}
+    v = as_tensor(vertices, "vertices", dev).float()
+    f = as_tensor(faces, "faces", dev)
+    check_vertices(v)
+    if f.dim() != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        raise ValueError(f"faces must be a non-empty (F, 3) integer array, got shape {tuple(f.shape)}")
+    check_faces(f, v.shape[0])
+    pipeline = pipeline or RemeshPipeline.from_checkpoints(vae_checkpoint, flow_checkpoint, dev)
+    lo, hi = v.min(0).values, v.max(0).values
+    centre, extent = (lo + hi) / 2, float((hi - lo).max())
+    if not extent > 0:
+        raise ValueError("the mesh has a zero-size bounding box")
+    vn = bdf_warp.normalize(v)
+    t0 = time.perf_counter()
+    grid = bdf_warp.encode(vn, f, resolution=resolution, aabb=[[-0.5] * 3, [0.5] * 3], device=dev)
+    times["encode"] = time.perf_counter() - t0
+    need = estimate_vae_bytes(pipeline.vae.config, len(grid), dtype_bytes=2 if dev.type == "cuda" else 4)
+    have = free_bytes_for(dev, need)
+    if need > have:
+        raise InsufficientMemoryError(f"remeshing {len(grid)} voxels at resolution {resolution} needs about "
+                                      f"{need / 2**30:.2f} GiB on {dev} but {have / 2**30:.2f} GiB is free; "
+                                      f"lower the resolution")
+    gen, tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed, faces_target=faces_target,
+                                    guidance=guidance, times=times)
+    t0 = time.perf_counter()
+    mesh = bdf_warp.decode(gen, **(decode_options or {}))
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+    times["decode"] = time.perf_counter() - t0
+    scale = 0.99999 / extent
+    mesh.vertices = mesh.vertices / scale + centre.to(mesh.vertices.device)
+    mesh.report["remesh"] = {"times": times, "total_s": sum(times.values()), "voxels": len(grid),
+                             "latent_tokens": tokens, "faces_in": int(f.shape[0]),
+                             "faces_out": int(mesh.triangles.shape[0] + mesh.quads.shape[0]),
+                             "steps": steps, "sampler": sampler, "seed": seed, "faces_target": faces_target}
+    return mesh

@@ -1,0 +1,182 @@
+"""Sparse convolutions as gather -> GEMM (autograd through torch; maps from Warp kernels).
+
+Weights use TRELLIS.2's layout ``(Co, K, K, K, Ci)``. For the K^3 submanifold convolution each
+output voxel gathers its K^3 neighbours' features into one row of ``K^3 Ci`` values (zeros for
+missing neighbours) and one GEMM with the weight as ``(Co, K^3 Ci)`` gives every output; the
+gather's backward is an index-add. ``impl="scatter"`` is the other classic formulation (per
+offset: gather the voxels that have that neighbour, matmul, scatter-add into the outputs), kept
+for the benchmark that chose between them (``benchmarks/bench_sparse_conv.py``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .tensor import SparseStructure, SparseTensor
+
+
+def _autocast_input(x: torch.Tensor) -> torch.Tensor:
+    """Cast to the autocast dtype before gathering: the gathered copy is the big tensor."""
+    dev = x.device.type
+    if torch.is_autocast_enabled(dev):
+        dt = torch.get_autocast_dtype(dev)
+        if x.dtype != dt and x.is_floating_point():
+            return x.to(dt)
+    return x
+
+
+def _padded_rows(table: torch.Tensor, pad_row: int) -> torch.Tensor:
+    """int32 index of the same shape: -1 replaced by ``pad_row`` (a zero row appended to the input)."""
+    return torch.where(table >= 0, table, torch.full_like(table, pad_row))
+
+
+def gather_rows(feats: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """(M, K, C) rows ``feats[table]``, zeros where ``table`` is -1 (table: (M, K) int32)."""
+    x = _autocast_input(feats)
+    padded = torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
+    index = _padded_rows(table, x.shape[0]).reshape(-1)
+    return padded.index_select(0, index).view(table.shape[0], table.shape[1], x.shape[1])
+
+
+def _check_weight(weight: torch.Tensor, taps: int, ci: int) -> None:
+    if weight.dim() != 5 or weight.shape[1] * weight.shape[2] * weight.shape[3] != taps or weight.shape[4] != ci:
+        raise ValueError(f"weight must be (Co, K, K, K, {ci}) with K^3 = {taps}, got {tuple(weight.shape)}")
+
+
+def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
+                  impl: str = "gather") -> torch.Tensor:
+    """Submanifold sparse convolution over a neighbour table.
+
+    Args:
+        feats: Tensor (N, Ci) float.
+        table: Tensor (N, K^3) int32 from ``bdf_warp.sparse.neighbor_map`` (-1: no neighbour).
+        weight: Tensor (Co, K, K, K, Ci).
+        bias: optional Tensor (Co,).
+        impl: "gather" (one gather of K^3 Ci per voxel, one GEMM) or "scatter" (per offset).
+
+    Returns:
+        Tensor (N, Co): ``out[t] = sum_o weight[:, o] @ feats[table[t, o]] + bias``.
+    """
+    n, ci = feats.shape
+    taps = table.shape[1]
+    _check_weight(weight, taps, ci)
+    co = weight.shape[0]
+    w = weight.reshape(co, taps, ci)
+    if impl == "gather":
+        g = gather_rows(feats, table)
+        out = g.reshape(n, taps * ci) @ w.reshape(co, taps * ci).t().to(g.dtype)
+    elif impl == "scatter":
+        x = _autocast_input(feats)
+        out = None
+        for o in range(taps):
+            rows = table[:, o]
+            valid = torch.nonzero(rows >= 0).squeeze(1)
+            contrib = x.index_select(0, rows.index_select(0, valid).long()) @ w[:, o].t().to(x.dtype)
+            if out is None:
+                out = torch.zeros((n, co), dtype=contrib.dtype, device=feats.device)
+            out = out.index_add(0, valid, contrib)
+    else:
+        raise ValueError(f"impl must be 'gather' or 'scatter', got {impl!r}")
+    if bias is not None:
+        out = out + bias.to(out.dtype)
+    return out
+
+
+def _init_weight(weight: torch.Tensor, fan_in: int) -> None:
+    # nn.Conv3d's default (kaiming uniform with a = sqrt(5))
+    bound = 1.0 / math.sqrt(fan_in)
+    nn.init.uniform_(weight, -bound, bound)
+
+
+class SparseConv3d(nn.Module):
+    """K^3 submanifold convolution (outputs on the input's voxels).
+
+    Args:
+        in_channels, out_channels: int.
+        kernel_size: odd int (3).
+        bias: add a learned bias.
+        impl: "gather" or "scatter" (see :func:`sparse_conv3d`).
+
+    Shapes: SparseTensor (N, Ci) -> SparseTensor (N, Co) on the same structure.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = True,
+                 impl: str = "gather"):
+        super().__init__()
+        self.kernel_size = kernel_size
+        self.impl = impl
+        self.weight = nn.Parameter(torch.empty(out_channels, kernel_size, kernel_size, kernel_size, in_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        _init_weight(self.weight, in_channels * kernel_size ** 3)
+        if self.bias is not None:
+            _init_weight(self.bias, in_channels * kernel_size ** 3)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        table = x.structure.neighbors(self.kernel_size)
+        return x.replace(sparse_conv3d(x.feats, table, self.weight, self.bias, self.impl))
+
+
+class SparseDownsample(nn.Module):
+    """Learned stride-2 convolution with a 2^3 kernel onto the parents ``[b, i>>1, j>>1, k>>1]``.
+
+    Weight ``(Co, 2, 2, 2, Ci)``: entry ``[:, di, dj, dk]`` reads the child at octant
+    ``(di, dj, dk)``, as a dense ``conv3d(kernel_size=2, stride=2)``.
+
+    Shapes: SparseTensor (N, Ci) -> SparseTensor (P, Co) on ``x.structure.down()[1]``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, 2, 2, 2, in_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        _init_weight(self.weight, 8 * in_channels)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        m, parent = x.structure.down()
+        g = gather_rows(x.feats, m.children)                          # (P, 8, Ci)
+        co = self.weight.shape[0]
+        out = g.reshape(g.shape[0], -1) @ self.weight.reshape(co, -1).t().to(g.dtype)
+        if self.bias is not None:
+            out = out + self.bias.to(out.dtype)
+        return SparseTensor(out, parent)
+
+
+class SparseUpsample(nn.Module):
+    """Learned transposed stride-2 convolution onto a *given* finer structure.
+
+    Each fine voxel reads its parent's features through the weight of its octant:
+    ``out[t] = weight[:, octant(t)] @ x[parent(t)]`` (a dense ``conv_transpose3d(kernel_size=2,
+    stride=2)`` sampled at the fine voxels). Weight ``(Co, 2, 2, 2, Ci)``.
+
+    Shapes: SparseTensor (P, Ci) on ``fine.down()[1]``, fine structure (N voxels) -> (N, Co).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, 2, 2, 2, in_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        _init_weight(self.weight, in_channels)
+
+    def forward(self, x: SparseTensor, fine: SparseStructure) -> SparseTensor:
+        m, coarse = fine.down()
+        if coarse is not x.structure and len(coarse) != len(x.structure):
+            raise ValueError(f"x lives on {x.structure} but the fine structure's parents are {coarse}")
+        co, ci = self.weight.shape[0], self.weight.shape[4]
+        h = _autocast_input(x.feats).index_select(0, m.parent)          # (N, Ci)
+        # all 8 octant outputs in one GEMM, then keep the fine voxel's own (no host sync)
+        w = self.weight.reshape(co * 8, ci).to(h.dtype)                  # rows (co, octant)
+        y = (h @ w.t()).view(-1, co, 8)
+        out = torch.gather(y, 2, fine.octant().view(-1, 1, 1).expand(-1, co, 1)).squeeze(2)
+        if self.bias is not None:
+            out = out + self.bias.to(out.dtype)
+        return SparseTensor(out, fine)
+
+
+def mean_pool(feats: torch.Tensor, structure: SparseStructure) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sum-pool children into parents: ``(sums (P, C), counts (P, 1))`` on ``structure.down()[1]``."""
+    m, _ = structure.down()
+    g = gather_rows(feats, m.children)
+    counts = (m.children >= 0).sum(1, keepdim=True).to(g.dtype)
+    return g.sum(1), counts

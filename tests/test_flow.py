@@ -1,0 +1,200 @@
+"""The flow model, its sampler and remesh: tiny configs on the CPU (CUDA too when present)."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from bdf_warp import BDFMesh, encode, normalize
+from bdf_warp.data import collate
+from bdf_warp.models import train_flow, train_vae
+from bdf_warp.models.checkpoint import load_checkpoint
+from bdf_warp.models.flow import (BDFFlow, FlowConfig, apply_rope, flow_loss, rope_tables, sample,
+                                  varlen_attention)
+from bdf_warp.models.remesh import RemeshPipeline, load_flow, load_vae, remesh
+from bdf_warp.models.sparse import SparseTensor
+from bdf_warp.testing import load_bundled
+
+TINY = FlowConfig(latent_channels=4, shape_channels_per_level=(4, 8, 8), shape_blocks=(0, 1, 1), width=24, depth=2,
+                  heads=2, mlp_ratio=2)
+
+
+def batch(device, res=32):
+    grids = []
+    for name in ("fox", "block_coin"):
+        v, f = load_bundled(name)
+        grids.append(encode(torch.from_numpy(normalize(v)).to(device), torch.from_numpy(f).to(device),
+                            resolution=res, aabb=[[-0.5] * 3, [0.5] * 3]))
+    return collate(grids)
+
+
+def test_rope_is_a_rotation_that_sees_only_relative_positions():
+    torch.manual_seed(0)
+    q, k = torch.randn(1, 2, 24), torch.randn(1, 2, 24)
+    p = torch.tensor([[3.0, 5.0, 7.0]])
+    d = torch.tensor([[2.0, -1.0, 4.0]])
+    rq = apply_rope(q, *rope_tables(p, 24, 100.0))
+    assert torch.allclose(rq.norm(dim=-1), q.norm(dim=-1), atol=1e-5)
+    a = (apply_rope(q, *rope_tables(p, 24, 100.0)) * apply_rope(k, *rope_tables(p + d, 24, 100.0))).sum(-1)
+    b = (apply_rope(q, *rope_tables(p + 10, 24, 100.0)) * apply_rope(k, *rope_tables(p + 10 + d, 24, 100.0))).sum(-1)
+    assert torch.allclose(a, b, atol=1e-4)
+
+
+def test_varlen_attention_matches_a_block_diagonal_mask():
+    torch.manual_seed(0)
+    counts = (5, 0, 7, 3)
+    M = sum(counts)
+    q, k, v = (torch.randn(M, 2, 8, dtype=torch.float64) for _ in range(3))
+    got = varlen_attention(q, k, v, counts)
+    seg = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts))
+    mask = seg[:, None] == seg[None, :]
+    ref = F.scaled_dot_product_attention(q.transpose(0, 1)[None], k.transpose(0, 1)[None], v.transpose(0, 1)[None],
+                                         attn_mask=mask)[0].transpose(0, 1)
+    torch.testing.assert_close(got, ref)
+
+
+def test_flow_forward_conditions_and_shapes(device):
+    torch.manual_seed(0)
+    b = batch(device)
+    x = SparseTensor.from_batch(b)
+    model = BDFFlow(FlowConfig(**{**TINY.to_dict(), "context_dim": 8})).to(device)
+    for p in model.parameters():                    # zero-initialised heads would hide the conditions
+        torch.nn.init.normal_(p, std=0.2)
+    cond = model.encode_shape(x.feats[:, :6], x.structure)
+    lat = cond.structure
+    assert lat.resolution == 8 and lat.batch_size == 2
+    xt = SparseTensor(torch.randn(len(lat), 4, device=device), lat)
+    t = torch.tensor([0.3, 0.8], device=device)
+    dens = torch.tensor([7.0, 5.0], device=device)
+    v = model(xt, t, cond, dens)
+    assert v.shape == (len(lat), 4) and v.dtype == torch.float32
+    v_null = model(xt, t, cond, None)
+    v_drop = model(xt, t, cond, dens, torch.tensor([True, True], device=device))
+    torch.testing.assert_close(v_null, v_drop)
+    assert not torch.allclose(v, v_null)
+    ctx = torch.randn(6, 8, device=device)
+    v_ctx = model(xt, t, cond, dens, None, ctx, (2, 4))
+    assert v_ctx.shape == v.shape and not torch.allclose(v_ctx, v)
+    # a sample's tokens never see another sample: changing sample 1 leaves sample 0 alone
+    counts = lat.counts()
+    xt2 = xt.feats.clone()
+    xt2[counts[0]:] += 1.0
+    v2 = model(SparseTensor(xt2, lat), t, cond, dens)
+    torch.testing.assert_close(v2[:counts[0]], v[:counts[0]])
+
+
+def test_a_flow_training_step_lowers_the_loss(device):
+    torch.manual_seed(0)
+    b = batch(device)
+    x = SparseTensor.from_batch(b)
+    model = BDFFlow(TINY).to(device)
+    lat = model.encode_shape(x.feats[:, :6], x.structure).structure
+    x0 = SparseTensor(torch.randn(len(lat), 4, device=device), lat)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    dens = torch.tensor([7.0, 5.0], device=device)
+
+    def loss():
+        g = torch.Generator(device=device).manual_seed(0)       # the same noise every time
+        return flow_loss(model, x0, None, dens, 0.0, generator=g, shape=(x.feats[:, :6], x.structure))["loss"]
+    first = float(loss().detach())
+    for _ in range(30):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    assert float(loss().detach()) < first - 0.1
+
+
+def test_sampler_is_deterministic_and_checks_its_arguments(device):
+    torch.manual_seed(0)
+    b = batch(device)
+    x = SparseTensor.from_batch(b)
+    model = BDFFlow(TINY).to(device)
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    cond = model.encode_shape(x.feats[:, :6], x.structure)
+    a = sample(model, cond.structure, cond, steps=4, seed=3)
+    assert torch.equal(a, sample(model, cond.structure, cond, steps=4, seed=3))
+    assert not torch.equal(a, sample(model, cond.structure, cond, steps=4, seed=4))
+    h = sample(model, cond.structure, cond, steps=4, seed=3, sampler="heun")
+    assert not torch.equal(a, h)
+    d = torch.tensor([7.0, 5.0], device=device)
+    g = sample(model, cond.structure, cond, steps=2, seed=3, density=d, guidance=3.0)
+    assert torch.isfinite(g).all()
+    with pytest.raises(ValueError, match="sampler"):
+        sample(model, cond.structure, cond, sampler="rk4")
+    with pytest.raises(ValueError, match="steps"):
+        sample(model, cond.structure, cond, steps=0)
+    with pytest.raises(ValueError, match="guidance needs"):
+        sample(model, cond.structure, cond, guidance=2.0)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoints(tmp_path_factory):
+    """A tiny VAE and a tiny flow model trained for a few CPU steps through the real scripts."""
+    root = tmp_path_factory.mktemp("models")
+    assets = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bdf_warp", "assets")
+    data = ["--set", "data.train=" + json.dumps({"paths": [os.path.join(assets, "fox.ply"),
+                                                             os.path.join(assets, "block_coin.ply")]}),
+            "--set", "data.val=" + json.dumps({"paths": [os.path.join(assets, "flag.ply")]})]
+    assert train_vae.main(["--config", "vae_tiny", "--out", str(root / "vae"), "--device", "cpu", "--no-progress"]
+                          + data) == 0
+    vae = str(root / "vae" / "release.safetensors")
+    assert train_flow.main(["--config", "flow_tiny", "--out", str(root / "flow"), "--vae", vae, "--device", "cpu",
+                            "--no-progress", "--steps", "4"] + data) == 0
+    return vae, str(root / "flow" / "release.safetensors"), root, data
+
+
+def test_flow_checkpoint_holds_latent_statistics_and_resumes(tiny_checkpoints):
+    vae, flow, root, data = tiny_checkpoints
+    ck = load_checkpoint(flow, "flow")
+    assert ck.step == 4 and ck.extra["latent_std"].shape == (4,) and bool((ck.extra["latent_std"] > 0).all())
+    model, mu, sd, cfg = load_flow(flow, "cpu")
+    assert cfg["vae"]["checkpoint"] == vae
+    log = [json.loads(l) for l in open(root / "flow" / "log.jsonl")]
+    assert any(r["kind"] == "val" and "val_flow_loss" in r for r in log)
+    # 4 steps, then a resume to 6, gives the weights of 6 straight steps, bit for bit
+    common = ["--config", "flow_tiny", "--vae", vae, "--device", "cpu", "--no-progress"] + data
+    assert train_flow.main(common + ["--out", str(root / "flow"), "--steps", "6",
+                                     "--resume", str(root / "flow" / "state.safetensors")]) == 0
+    assert train_flow.main(common + ["--out", str(root / "straight"), "--steps", "6"]) == 0
+    a = load_checkpoint(root / "flow" / "state.safetensors", "flow")
+    b = load_checkpoint(root / "straight" / "state.safetensors", "flow")
+    assert a.step == b.step == 6
+    for k in b.model:
+        assert torch.equal(a.model[k], b.model[k]), k
+
+
+def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
+    vae, flow = tiny_checkpoints[:2]
+    v, f = load_bundled("fox")
+    pipe = RemeshPipeline(load_vae(vae, "cpu"), *load_flow(flow, "cpu")[:3])
+    mesh = remesh(v * 3.0 + 1.0, f, resolution=32, steps=3, seed=1, pipeline=pipe, device="cpu")
+    assert isinstance(mesh, BDFMesh)
+    rep = mesh.report["remesh"]
+    assert set(rep["times"]) >= {"encode", "shape_encoder", "sample", "vae_decoder", "decode"}
+    assert rep["faces_in"] == len(f) and rep["latent_tokens"] > 0
+    if len(mesh.vertices):                          # back in the input's frame
+        lo, hi = (v * 3.0 + 1.0).min(0), (v * 3.0 + 1.0).max(0)
+        assert bool((mesh.vertices.numpy() >= lo - 0.2).all() and (mesh.vertices.numpy() <= hi + 0.2).all())
+    again = remesh(v * 3.0 + 1.0, f, resolution=32, steps=3, seed=1, pipeline=pipe, device="cpu")
+    assert torch.equal(again.vertices, mesh.vertices) and torch.equal(again.triangles, mesh.triangles)
+
+
+def test_remesh_refuses_bad_input(tiny_checkpoints):
+    vae, flow = tiny_checkpoints[:2]
+    pipe = RemeshPipeline(load_vae(vae, "cpu"), *load_flow(flow, "cpu")[:3])
+    v, f = load_bundled("fox")
+    with pytest.raises(ValueError, match="empty"):
+        remesh(v, f[:0], resolution=32, pipeline=pipe, device="cpu")
+    bad = v.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(ValueError, match=r"vertices\[5\]"):
+        remesh(bad, f, resolution=32, pipeline=pipe, device="cpu")
+    with pytest.raises(ValueError, match="references vertex"):
+        remesh(v, f + len(v), resolution=32, pipeline=pipe, device="cpu")
+    with pytest.raises(FileNotFoundError, match="missing.safetensors"):
+        remesh(v, f, resolution=32, vae_checkpoint="missing.safetensors", flow_checkpoint=flow, device="cpu")
+    with pytest.raises(ValueError, match="faces_target"):
+        remesh(v, f, resolution=32, pipeline=pipe, device="cpu", faces_target=-3)

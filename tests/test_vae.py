@@ -1,0 +1,226 @@
+"""The BDF VAE and the shared training loop: tiny configs on the CPU (CUDA too when present)."""
+import copy
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from bdf_warp import encode
+from bdf_warp.data import MeshDataset, VoxelBudgetBatches, collate
+from bdf_warp.meshpack import MeshPack, pack_meshes
+from bdf_warp.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from bdf_warp.models.data_sources import CollatedBatches, build_batches, training_source
+from bdf_warp.models.losses import LossConfig, field_loss, kl_divergence, vae_loss
+from bdf_warp.models.sparse import SparseTensor
+from bdf_warp.models.train_vae import vae_loss_fn
+from bdf_warp.models.training import Trainer, TrainingDiverged, load_config
+from bdf_warp.models.vae import BDFVAE, VAEConfig, reconstruct
+from bdf_warp.testing import load_bundled
+
+ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bdf_warp", "assets")
+TINY = VAEConfig(enc_channels=(8, 16, 16), enc_blocks=(1, 1, 1), dec_channels=(8, 16, 16), dec_blocks=(1, 1, 1),
+                 latent_channels=4, mlp_ratio=2)
+
+
+def tiny_config(tmp_path=None, **train):
+    cfg = load_config("vae_tiny")
+    cfg["data"]["train"] = {"paths": [os.path.join(ASSETS, "fox.ply"), os.path.join(ASSETS, "block_coin.ply")]}
+    cfg["data"]["val"] = {"paths": [os.path.join(ASSETS, "flag.ply")]}
+    cfg["train"].update(train)
+    return cfg
+
+
+def grids(device, res=32):
+    out = []
+    for name in ("fox", "block_coin"):
+        v, f = load_bundled(name)
+        from bdf_warp import normalize
+        out.append(encode(torch.from_numpy(normalize(v)).to(device), torch.from_numpy(f).to(device),
+                          resolution=res, aabb=[[-0.5] * 3, [0.5] * 3]))
+    return out
+
+
+def test_vae_shapes_and_latent_resolution(device):
+    gs = grids(device)
+    vae = BDFVAE(TINY).to(device)
+    x = SparseTensor.from_batch(collate(gs))
+    out = vae(x)
+    assert out.logits.shape == (x.feats.shape[0], 3) and out.logits.dtype == torch.float32
+    assert out.latent.structure.resolution == 8                 # 32 / 2^2
+    assert out.mean.shape == (len(out.latent.structure), 4)
+    assert out.latent.structure.batch_size == 2
+
+
+def test_field_loss_reference():
+    torch.manual_seed(0)
+    logits = torch.randn(50, 3)
+    target = torch.rand(50, 3) * (2 / 3) + 1 / 3
+    target[0, 0] = 1.0
+    inter = torch.rand(50, 3) > 0.3
+    inter[0, 0] = True
+    got = field_loss(logits, target, inter, "bce", 7.0)
+    p = torch.sigmoid(logits.double())
+    t = target.double()
+    bce = -(t * torch.log(p) + (1 - t) * torch.log(1 - p))
+    w = torch.where(t > 0.999, 7.0, 1.0) * inter.double()
+    assert torch.allclose(got.double(), (bce * w).sum() / w.sum(), atol=1e-6)
+    mse = field_loss(logits, target, inter, "mse", 7.0)
+    assert torch.allclose(mse.double(), (((p - t) ** 2) * w).sum() / w.sum(), atol=1e-6)
+    # edges that are not intersected do not count, whatever their logits
+    logits2 = logits.clone()
+    logits2[~inter] = 100.0
+    assert torch.equal(field_loss(logits2, target, inter), field_loss(logits, target, inter))
+    assert float(kl_divergence(torch.zeros(4, 2), torch.zeros(4, 2))) == 0.0
+    with pytest.raises(ValueError):
+        LossConfig(kind="l1")
+
+
+def test_a_training_step_lowers_the_loss(device):
+    torch.manual_seed(0)
+    gs = grids(device)
+    batch = collate(gs)
+    vae = BDFVAE(TINY).to(device)
+    opt = torch.optim.AdamW(vae.parameters(), lr=3e-3)
+    cfg = LossConfig()
+    x = SparseTensor.from_batch(batch)
+    f = batch.features
+
+    def loss():
+        out = vae(x, sample=False)
+        return vae_loss(out.logits, out.mean, out.logvar, f[:, 6:9], f[:, 3:6] > 0, cfg)["loss"]
+    first = float(loss().detach())
+    for _ in range(40):
+        opt.zero_grad()
+        l = loss()
+        l.backward()
+        opt.step()
+    last = float(loss().detach())
+    assert last < first - 0.02, (first, last)
+
+
+def _trainer(cfg, out_dir, device="cpu"):
+    torch.manual_seed(0)
+    model = BDFVAE(VAEConfig.from_dict(cfg["model"])).to(device)
+    batches = build_batches(cfg, torch.device(device), 0, 1)
+    return Trainer("vae", cfg, model, batches, vae_loss_fn(LossConfig.from_dict(cfg["loss"])), str(out_dir),
+                   torch.device(device), progress=False)
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    cfg = tiny_config(steps=6, ckpt_every=0, val_every=0, log_every=1)
+    straight = _trainer(cfg, tmp_path / "a")
+    straight.run()
+    half = _trainer(cfg, tmp_path / "b")
+    half.run(steps=3)
+    resumed = _trainer(cfg, tmp_path / "c")
+    assert resumed.resume(str(tmp_path / "b" / "state.safetensors")) == "exact"
+    assert resumed.step == 3
+    resumed.run()
+    for (k, a), (_, b) in zip(straight.model.state_dict().items(), resumed.model.state_dict().items()):
+        assert torch.equal(a, b), k
+    for k in straight.ema.shadow:
+        assert torch.equal(straight.ema.shadow[k], resumed.ema.shadow[k]), k
+    la = [json.loads(l) for l in open(tmp_path / "a" / "log.jsonl")]
+    lc = [json.loads(l) for l in open(tmp_path / "c" / "log.jsonl")]
+    assert [r["loss"] for r in la if r["kind"] == "train"][3:] == [r["loss"] for r in lc if r["kind"] == "train"]
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    cfg = tiny_config(steps=2, ckpt_every=0, val_every=0)
+    t = _trainer(cfg, tmp_path)
+    t.run()
+    full = load_checkpoint(tmp_path / "state.safetensors", "vae")
+    rel = load_checkpoint(tmp_path / "release.safetensors", "vae")
+    assert full.is_training_state and not rel.is_training_state and rel.step == full.step == 2
+    for k, v in t.model.state_dict().items():
+        assert torch.equal(full.model[k], v)
+        if v.is_floating_point():
+            assert rel.model[k].dtype == torch.bfloat16
+            assert torch.equal(rel.model[k], v.to(torch.bfloat16))
+    m = BDFVAE(VAEConfig.from_dict(cfg["model"]))
+    rel.load_model(m, use_ema=True)
+    # a release resumes warm: weights and EMA kept, a fresh optimiser
+    w = _trainer(cfg, tmp_path / "warm")
+    assert w.resume(str(tmp_path / "release.safetensors")) == "warm" and w.step == 2
+    with pytest.raises(FileNotFoundError, match="nope.safetensors"):
+        load_checkpoint(tmp_path / "nope.safetensors")
+    bad = tmp_path / "corrupt.safetensors"
+    bad.write_bytes((tmp_path / "release.safetensors").read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="corrupt.safetensors"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="'vae' checkpoint, but a 'flow'"):
+        load_checkpoint(tmp_path / "release.safetensors", "flow")
+    other = copy.deepcopy(cfg)
+    other["model"]["latent_channels"] = 8
+    with pytest.raises(CheckpointError, match="latent_channels"):
+        _trainer(other, tmp_path / "other").resume(str(tmp_path / "state.safetensors"))
+
+
+def test_nan_stops_training_without_overwriting_the_checkpoint(tmp_path):
+    cfg = tiny_config(steps=2, ckpt_every=0, val_every=0)
+    t = _trainer(cfg, tmp_path)
+    t.run()
+    before = (tmp_path / "state.safetensors").read_bytes()
+    with torch.no_grad():
+        next(iter(t.model.parameters())).fill_(float("nan"))
+    with pytest.raises(TrainingDiverged, match=r"step 2: .*fox.ply"):
+        t.run(steps=4)
+    assert (tmp_path / "state.safetensors").read_bytes() == before
+
+
+def test_reconstruct_keeps_structure_and_ranges(device):
+    gs = grids(device)
+    vae = BDFVAE(TINY).to(device)
+    out = reconstruct(vae, gs)
+    for g, r in zip(gs, out):
+        assert torch.equal(r.coords, g.coords) and torch.equal(r.intersected, g.intersected)
+        assert bool(((r.bdf > 0) == g.intersected).all())
+        assert float(r.bdf.max()) <= 1.0
+
+
+def test_training_never_reads_the_validation_split(tmp_path):
+    idx = tmp_path / "INDEX.tsv"
+    idx.write_text("file\tfaces\tsplit\nfox.ply\t10\ttrain\nflag.ply\t10\tval\n")
+    with pytest.raises(ValueError, match="never trained on"):
+        training_source({"index": str(idx), "split": "val"}, None)
+    with pytest.raises(ValueError, match="both data.train and data.val"):
+        training_source({"paths": [os.path.join(ASSETS, "fox.ply")]}, {"paths": [os.path.join(ASSETS, "fox.ply")]})
+
+
+def test_voxel_budget_batches_are_deterministic_and_resumable(tmp_path):
+    pack = tmp_path / "p.npz"
+    rep = pack_meshes([os.path.join(ASSETS, n) for n in ("fox.ply", "block_coin.ply", "flag.ply")], pack)
+    assert rep["meshes"] == 3 and not rep["failed"]
+    ds = MeshDataset(MeshPack(pack), 24, augment=True, device="cpu", seed=3)
+    b = VoxelBudgetBatches(ds, batch_size=2, max_voxels=4000, seed=1)
+    it = iter(b)
+    seq = []
+    states = []
+    for _ in range(5):
+        states.append(b.state_dict())
+        grids_, idx = next(it)
+        seq.append((idx, [len(g) for g in grids_]))
+        assert len(grids_) == 1 or sum(len(g) for g in grids_) <= 4000
+    b2 = VoxelBudgetBatches(ds, batch_size=2, max_voxels=4000, seed=1)
+    b2.load_state_dict(states[2])
+    it2 = iter(b2)
+    for k in range(2, 5):
+        grids_, idx = next(it2)
+        assert (idx, [len(g) for g in grids_]) == seq[k]
+    seen = [i for idx, _ in seq for i in idx]
+    assert sorted(seen[:3]) == [0, 1, 2]                # an epoch visits every mesh once
+
+
+def test_config_loading_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="shipped configs"):
+        load_config("no_such_config")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_config(str(bad))
+    with pytest.raises(ValueError, match="unknown VAE model options"):
+        VAEConfig.from_dict({"channels": 3})
+    with pytest.raises(ValueError, match="levels"):
+        VAEConfig(enc_channels=(8, 16), enc_blocks=(1,))
