@@ -139,6 +139,9 @@ def main(argv=None) -> int:
         how = trainer.resume(args.resume)
         if rank == 0:
             print(f"resumed from {args.resume} at step {trainer.step} ({how})", file=sys.stderr)
+    trainer.log.write({"kind": "start", "step": trainer.step, "world": world, "meshes_per_rank": len(batches.names),
+                       "device": str(device), "parameters": sum(p.numel() for p in model.parameters()),
+                       "config": {k: v for k, v in cfg.items() if not k.startswith("_")}})
     t0 = time.perf_counter()
     rec = trainer.run(args.steps, args.time_limit)
     if rank == 0:

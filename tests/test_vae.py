@@ -224,3 +224,27 @@ def test_config_loading_errors(tmp_path):
         VAEConfig.from_dict({"channels": 3})
     with pytest.raises(ValueError, match="levels"):
         VAEConfig(enc_channels=(8, 16), enc_blocks=(1,))
+
+
+@pytest.mark.slow
+def test_ddp_training_with_gloo_and_two_processes(tmp_path):
+    """torchrun, 2 CPU processes (gloo): each rank trains on its own shard, rank 0 alone writes."""
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+           "-m", "bdf_warp.models.train_vae", "--config", "vae_tiny", "--out", str(tmp_path / "run"),
+           "--device", "cpu", "--no-progress", "--steps", "3", "--set", "train.val_every=0",
+           "--set", "data.train=" + json.dumps({"paths": [os.path.join(ASSETS, "fox.ply"),
+                                                         os.path.join(ASSETS, "block_coin.ply")]})]
+    p = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    log = [json.loads(l) for l in open(tmp_path / "run" / "log.jsonl")]
+    train = [r for r in log if r["kind"] == "train"]
+    assert [r["step"] for r in train] == [2, 3]          # one writer: no duplicated lines
+    start = [r for r in log if r["kind"] == "start"]
+    assert len(start) == 1 and start[0]["world"] == 2
+    assert start[0]["meshes_per_rank"] == 1              # 2 meshes, 2 ranks: a shard of one each
+    ck = load_checkpoint(tmp_path / "run" / "state.safetensors", "vae")
+    assert ck.step == 3
