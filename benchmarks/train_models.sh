@@ -5,7 +5,7 @@
 #   bash benchmarks/train_models.sh eval    # remesh outputs, conv/model speed, the models' CUDA tests
 # Inputs: mesh packs in $DATA (train.npz, val.npz, val16.npz, meshes_lowmid.npz; `bdf-warp pack`).
 # Run folders go to $RUNS; what to keep (checkpoints, logs, bundles, JSON) is copied to $OUT.
-# Time limits per phase: VAE_SECONDS, FLOW_SECONDS. Resume: VAE_RESUME / FLOW_RESUME = a checkpoint.
+# Time limits per phase: VAE_SECONDS, FLOW_SECONDS; batch voxel budget MAX_VOXELS; warm-up WARMUP. Resume: VAE_RESUME / FLOW_RESUME = a checkpoint.
 # VAE_CONFIG / FLOW_CONFIG / RES choose other configs (a dry run: vae_tiny, flow_tiny, RES=32).
 set -u
 DATA=${DATA:-.device_data}; RUNS=${RUNS:-runs}; OUT=${OUT:-out/models}
@@ -35,11 +35,13 @@ case "${1:-}" in
 vae)
   card | tee "$OUT/card.txt"
   T=${VAE_SECONDS:-420}
-  for spec in "bce_lr1e-4:optim.lr=1e-4" "bce_lr5e-4:optim.lr=5e-4" "mse_lr5e-4:optim.lr=5e-4 loss.kind=\"mse\""; do
-    name=${spec%%:*}; args=(); for s in ${spec#*:}; do args+=(--set "$s"); done
+  # side by side on one card (each process fills the other's launch gaps); VAE_RUNS picks others
+  for spec in ${VAE_RUNS:-bce_lr5e-4:optim.lr=5e-4 mse_lr5e-4:optim.lr=5e-4,loss.kind=\"mse\"}; do
+    name=${spec%%:*}; args=(); IFS=, read -ra sets <<< "${spec#*:}"; for s in "${sets[@]}"; do args+=(--set "$s"); done
     resume=(); [ -n "${VAE_RESUME:-}" ] && [ "$name" = "bce_lr5e-4" ] && resume=(--resume "$VAE_RESUME")
     python3 -m bdf_warp.models.train_vae --config "$VAE_CONFIG" --out "$RUNS/vae_$name" --train-pack "$DATA/train.npz" \
-      --val-pack "$DATA/val16.npz" --time-limit "$T" --no-progress --set data.max_voxels=2000000 "${args[@]}" \
+      --val-pack "$DATA/val16.npz" --time-limit "$T" --no-progress --set data.max_voxels=${MAX_VOXELS:-1500000} \
+      --set optim.warmup_steps=${WARMUP:-50} "${args[@]}" \
       "${resume[@]}" > "$RUNS/vae_$name.txt" 2>&1 &
   done
   wait

@@ -254,6 +254,7 @@ class Trainer:
         self.progress = progress and rank == 0
         self.step = 0
         self.warm_from = 0
+        self.oom_skipped, self._oom_streak, self.max_oom_streak = 0, 0, 4
         self.ema = EMA(model, self.optim_cfg.ema_decay)
         self.ddp = None
         if world > 1:
@@ -341,22 +342,43 @@ class Trainer:
         return res
 
     def train_step(self, batch) -> dict:
-        """One optimiser step; raises :class:`TrainingDiverged` before touching the weights."""
+        """One optimiser step; raises :class:`TrainingDiverged` before touching the weights.
+
+        Returns the step's scalars, or None when the batch ran out of CUDA memory and was skipped
+        (counted in ``oom_skipped``; more than ``max_oom_streak`` in a row, or any under DDP, raise)."""
         model = self.ddp or self.model
         model.train()
         lr = self.optim_cfg.lr_at(self.step, self.run_cfg.steps, self.warm_from)
         for g in self.optimizer.param_groups:
             g["lr"] = lr
-        with self._autocast():
-            out = self.loss_fn(model, batch)
-        loss = out["loss"]
         names, voxels = self.describe_batch(batch)
+        try:
+            with self._autocast():
+                out = self.loss_fn(model, batch)
+            loss = out["loss"]
+            if bool(torch.isfinite(loss)):
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+        except torch.OutOfMemoryError:
+            # A batch too large for the card's free memory (other processes, fragmentation) is
+            # survivable on one process: drop its gradients, count it, log it, go on. Under DDP the
+            # other ranks would wait forever for this one's gradients, so there it stays an error.
+            out = loss = None
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.device.type == "cuda":
+                torch.cuda.empty_cache()
+            self.oom_skipped += 1
+            self._oom_streak += 1
+            self.log.write({"kind": "oom", "step": self.step, "voxels": voxels, "meshes": names,
+                            "oom_skipped": self.oom_skipped})
+            if self.ddp is not None or self._oom_streak > self.max_oom_streak:
+                raise
+            return None
+        self._oom_streak = 0
         if not bool(torch.isfinite(loss)):
             raise TrainingDiverged(f"step {self.step}: the loss is {float(loss.detach())} on the batch of "
                                    f"{names[:8]}{'...' if len(names) > 8 else ''}; no checkpoint was "
                                    f"written for this step (the last one is {self.state_path})")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
         params = [p for p in self.model.parameters() if p.grad is not None]
         if self.optim_cfg.grad_clip > 0:
             gn = torch.nn.utils.clip_grad_norm_(params, self.optim_cfg.grad_clip)
@@ -387,6 +409,8 @@ class Trainer:
             batch = next(it)
             t_data = time.perf_counter() - t0
             rec = self.train_step(batch)
+            if rec is None:                 # skipped for memory (logged as an "oom" line)
+                continue
             window["voxels"] += rec["voxels"]
             window["meshes"] += rec["meshes"]
             window["data_s"] += t_data
@@ -418,4 +442,5 @@ class Trainer:
         self.save()
         self.save(precision="bf16")
         rec["stopped"] = stopped
+        rec["oom_skipped"] = self.oom_skipped
         return rec

@@ -170,6 +170,28 @@ def test_nan_stops_training_without_overwriting_the_checkpoint(tmp_path):
     assert (tmp_path / "state.safetensors").read_bytes() == before
 
 
+def test_out_of_memory_batch_is_skipped_counted_and_logged(tmp_path):
+    cfg = tiny_config(steps=3, ckpt_every=0, val_every=0, log_every=1)
+    t = _trainer(cfg, tmp_path)
+    real, calls = t.loss_fn, []
+
+    def flaky(model, batch):                # the second batch does not fit the card
+        calls.append(1)
+        if len(calls) == 2:
+            raise torch.OutOfMemoryError("CUDA out of memory (test)")
+        return real(model, batch)
+
+    t.loss_fn = flaky
+    rec = t.run()
+    assert t.step == 3 and len(calls) == 4 and rec["oom_skipped"] == 1 == t.oom_skipped
+    lines = [json.loads(l) for l in open(tmp_path / "log.jsonl")]
+    oom = [r for r in lines if r["kind"] == "oom"]
+    assert len(oom) == 1 and oom[0]["step"] == 1 and oom[0]["meshes"]
+    t.loss_fn = lambda model, batch: (_ for _ in ()).throw(torch.OutOfMemoryError("always"))
+    with pytest.raises(torch.OutOfMemoryError):    # a card that never fits stops the run
+        t.run(steps=10)
+
+
 def test_reconstruct_keeps_structure_and_ranges(device):
     gs = grids(device)
     vae = BDFVAE(TINY).to(device)
