@@ -58,7 +58,8 @@ def cmd_vae(args) -> int:
     vaes = []
     for spec in args.checkpoint:
         label, _, path = spec.partition("=")
-        vaes.append((label, load_vae(path, dev)))
+        raw = path.endswith(":raw")            # label=path:raw decodes with the raw (non-EMA) weights
+        vaes.append((label, load_vae(path[:-4] if raw else path, dev, use_ema=not raw)))
     w = MeshBundleWriter()
     for set_name, pack in _packs(args.pack):
         for i in range(len(pack)):
@@ -234,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("vae", help="exact and VAE round trips of every mesh (GPU)")
-    a.add_argument("--checkpoint", action="append", required=True, help="label=path (repeatable)")
+    a.add_argument("--checkpoint", action="append", required=True, help="label=path or label=path:raw (raw weights, not the EMA); repeatable")
     b = sub.add_parser("remesh", help="remesh the dense DC mesh of every mesh (GPU)")
     b.add_argument("--vae", required=True)
     b.add_argument("--flow", required=True)

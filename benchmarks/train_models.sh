@@ -2,6 +2,7 @@
 # Train and evaluate the learned models on one GPU, in three phases that each fit a 10-minute job:
 #   bash benchmarks/train_models.sh vae     # BCE at two learning rates and the MSE ablation, side by side
 #   bash benchmarks/train_models.sh flow    # the flow model on the best BCE VAE; VAE reconstructions
+#   bash benchmarks/train_models.sh vae-eval  # the VAE table's generations and the conv throughput
 #   bash benchmarks/train_models.sh eval    # remesh outputs, conv/model speed, the models' CUDA tests
 # Inputs: mesh packs in $DATA (train.npz, val.npz, val16.npz, meshes_lowmid.npz; `bdf-warp pack`).
 # Run folders go to $RUNS; what to keep (checkpoints, logs, bundles, JSON) is copied to $OUT.
@@ -62,6 +63,14 @@ flow)
   cp "$RUNS/flow/release.safetensors" "$OUT/flow.safetensors"
   tar -czf "$OUT/flow_logs.tgz" "$RUNS/flow.txt" "$RUNS/flow/log.jsonl" "$RUNS/vae_eval.txt"
   tail -n 3 "$RUNS/flow.txt" "$RUNS/vae_eval.txt" ;;
+vae-eval)  # the VAE table's generations (VAE_EVAL: label=checkpoint ...) and the conv throughput
+  ck=(); for c in ${VAE_EVAL:-bce=$RUNS/vae_bce_lr5e-4/release.safetensors}; do ck+=(--checkpoint "$c"); done
+  card > "$OUT/card.txt"
+  timeout 240 python3 -m benchmarks.model_eval vae "${ck[@]}" --pack "val=$DATA/val.npz" \
+    --pack "meshes=$DATA/meshes_lowmid.npz" --res "$RES" --out "$OUT/vae_eval.npz" > "$RUNS/vae_eval.txt" 2>&1
+  tail -n 1 "$RUNS/vae_eval.txt"
+  timeout 90 python3 -m benchmarks.bench_sparse_conv --pack "$DATA/val.npz" --res "$RES" --out "$OUT/sparse_conv.json" \
+    > "$RUNS/sparse_conv.txt" 2>&1; tail -n 12 "$RUNS/sparse_conv.txt" ;;
 eval)
   best=$(cat "$OUT/best_vae.txt" 2>/dev/null | awk '{print $3}'); best=${best:-$(best_vae)}
   V="$RUNS/$best/release.safetensors"; F="$RUNS/flow/release.safetensors"
@@ -74,5 +83,5 @@ eval)
   timeout 280 python3 -m benchmarks.model_eval remesh --vae "$V" --flow "$F" --pack "val=$DATA/val.npz" \
     --pack "meshes=$DATA/meshes_lowmid.npz" --res "$RES" --out "$OUT/remesh_eval.npz" > "$RUNS/remesh_eval.txt" 2>&1
   tail -n 2 "$RUNS/remesh_eval.txt" ;;
-*) echo "usage: $0 vae|flow|eval"; exit 2 ;;
+*) echo "usage: $0 vae|flow|vae-eval|eval"; exit 2 ;;
 esac

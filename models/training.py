@@ -135,18 +135,31 @@ class RunConfig:
 
 
 class EMA:
-    """Exponential moving average of a model's floating-point weights (fp32 shadow copies)."""
+    """Exponential moving average of a model's floating-point weights (fp32 shadow copies).
+
+    The decay warms up as ``min(decay, (1 + n) / (10 + n))`` over the ``n`` updates so far. A plain
+    0.999 average keeps 0.999^n of the initial weights: after 550 steps that is 58 %, and such an
+    EMA model decodes no mesh at all while the raw weights already give a field correlation of
+    0.7 (measured on a 512^3 run). With the warm-up the average covers about the last n/10 steps
+    early on and the last 1/(1 - decay) steps later.
+    """
 
     def __init__(self, model: nn.Module, decay: float):
         self.decay = float(decay)
+        self.updates = 0
         self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items()
                        if v.is_floating_point()}
 
+    def current_decay(self) -> float:
+        return min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
+
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        d = self.current_decay()
         for k, v in model.state_dict().items():
             if k in self.shadow:
-                self.shadow[k].mul_(self.decay).add_(v.detach().float(), alpha=1.0 - self.decay)
+                self.shadow[k].mul_(d).add_(v.detach().float(), alpha=1.0 - d)
+        self.updates += 1
 
     def copy_to(self, model: nn.Module) -> None:
         own = model.state_dict()
@@ -292,7 +305,8 @@ class Trainer:
             extra.update({f"rng_{k}": v for k, v in _rng_tensors(self.device).items()})
         return save_checkpoint(path, kind=self.kind, config=self._public_config(), model=self.model,
                                ema=self.ema.shadow, optimizer=self.optimizer if precision == "fp32" else None,
-                               step=self.step, state={"data": self.batches.state_dict(), "warm_from": self.warm_from},
+                               step=self.step, state={"data": self.batches.state_dict(), "warm_from": self.warm_from,
+                                      "ema_updates": self.ema.updates},
                                extra_tensors=extra, precision=precision)
 
     def resume(self, path: str) -> str:
@@ -306,6 +320,8 @@ class Trainer:
             if k in self.ema.shadow:
                 self.ema.shadow[k].copy_(v.float())
         self.step = ck.step
+        # a checkpoint from before the EMA warm-up has no count: its EMA restarts from the weights
+        self.ema.updates = int(ck.state.get("ema_updates", 0))
         if "data" in ck.state:
             self.batches.load_state_dict(ck.state["data"])
         if ck.is_training_state:

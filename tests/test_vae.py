@@ -170,6 +170,22 @@ def test_nan_stops_training_without_overwriting_the_checkpoint(tmp_path):
     assert (tmp_path / "state.safetensors").read_bytes() == before
 
 
+def test_ema_warms_up_instead_of_keeping_the_initial_weights():
+    from bdf_warp.models.training import EMA
+    m = torch.nn.Linear(4, 4)
+    ema = EMA(m, 0.999)
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    for _ in range(100):
+        ema.update(m)
+    # a plain 0.999 average would still hold 0.999^100 = 90 % of the initial weights
+    assert torch.allclose(ema.shadow["weight"], m.weight, atol=1e-6)
+    assert ema.updates == 100 and ema.current_decay() == pytest.approx(101 / 110)
+    for _ in range(20000):
+        ema.update(m)
+    assert ema.current_decay() == 0.999
+
+
 def test_out_of_memory_batch_is_skipped_counted_and_logged(tmp_path):
     cfg = tiny_config(steps=3, ckpt_every=0, val_every=0, log_every=1)
     t = _trainer(cfg, tmp_path)
