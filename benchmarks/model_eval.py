@@ -203,17 +203,20 @@ def summary_markdown(rows, res, title="") -> str:
     cols = [("cd", "CD", 1e3), ("hd", "HD", 1), ("nc", "\\|NC\\|", 1), ("f@0.5v", "F@0.5V", 1), ("f@1v", "F@1V", 1),
             ("f@2v", "F@2V", 1), ("f@3v", "F@3V", 1), ("face_recall", "recall", 1), ("face_precision", "precision", 1),
             ("face_count_ratio", "faces/orig", 1), ("boundary_share", "boundary", 1), ("components", "components", 1)]
-    out = [f"# {title or 'Learned-model evaluation'} at {res}^3", "",
+    out = [f"# {title or f'Learned-model evaluation at {res}^3'}", "",
            "Means over the meshes of each set (CD x 1e-3; boundary = boundary edges / all edges). "
+           "n: meshes generated; empty: of those, outputs with no face (their F-scores, recall and "
+           "|NC| count as 0; CD and HD are infinite there and are averaged over the others). "
            "Generated on the GPU, scored on the CPU by `python -m benchmarks.model_eval score`.", ""]
     for s in sets:
         rs = [r for r in rows if r["set"] == s]
-        out += [f"## {s} ({len(rs)} meshes)", "", "| variant | n | " + " | ".join(c[1] for c in cols) + " | time/mesh |",
-                "|" + "---|" * (len(cols) + 3)]
+        out += [f"## {s} ({len(rs)} meshes)", "", "| variant | n | empty | " + " | ".join(c[1] for c in cols) + " | time/mesh |",
+                "|" + "---|" * (len(cols) + 4)]
         for var in variants:
-            n = _mean(rs, f"{var}:hd")[1]
+            n = sum(1 for r in rs if f"{var}:faces_out" in r)
             if not n:
                 continue
+            empty = sum(1 for r in rs if r.get(f"{var}:faces_out") == 0)
             cells = []
             for key, _, scale in cols:
                 m, k = _mean(rs, f"{var}:{key}")
@@ -222,8 +225,8 @@ def summary_markdown(rows, res, title="") -> str:
             if not np.isfinite(t):
                 t = _mean(rs, f"{var}:vae_s")[0] + _mean(rs, f"{var}:decode_s")[0] if var != "exact" \
                     else _mean(rs, f"{var}:decode_s")[0]
-            out.append(f"| {var} | {n} | " + " | ".join(cells) + f" | {t * 1e3:.0f} ms |" if np.isfinite(t)
-                       else f"| {var} | {n} | " + " | ".join(cells) + " | |")
+            head = f"| {var} | {n} | {empty} | "
+            out.append(head + " | ".join(cells) + (f" | {t * 1e3:.0f} ms |" if np.isfinite(t) else " | |"))
         errors = [r for r in rs if "error" in r]
         if errors:
             out += ["", f"{len(errors)} meshes failed: " + "; ".join(f"{r['mesh']}: {r['error']}" for r in errors[:5])]

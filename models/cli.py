@@ -1,4 +1,4 @@
-"""The model commands of ``bdf-warp``: train-vae, train-flow, vae-roundtrip, remesh.
+"""The model commands of ``bdf-warp``: train-vae, train-flow, vae-roundtrip, remesh, plot-log.
 
 ``bdf-warp`` is this module's :func:`main`: the codec's command line (``bdf_warp.cli``) with these
 commands added, so that the codec itself never imports the models.
@@ -114,6 +114,20 @@ def cmd_remesh(args) -> int:
     return 0
 
 
+def cmd_plot_log(args) -> int:
+    from .plots import plot_training_log
+    logs = {}
+    for spec in args.log:
+        label, _, path = spec.rpartition("=")
+        label = label or os.path.basename(os.path.dirname(os.path.abspath(path))) or path
+        _check_input(path, (".jsonl", ".json"))
+        logs.setdefault(label, []).append(path)
+    _check_output(args.output, (".png",))
+    plot_training_log(logs, args.output, train_keys=args.train, val_keys=args.val, title=args.title)
+    print(f"wrote {args.output}")
+    return 0
+
+
 def add_model_commands(sub) -> None:
     """Register the model commands on a ``bdf-warp`` subparser set."""
     import argparse
@@ -130,6 +144,13 @@ def add_model_commands(sub) -> None:
     r.add_argument("--png", help="side-by-side picture: original, field, VAE field, decoded")
     r.add_argument("--device", default="auto")
     r.set_defaults(func=cmd_vae_roundtrip)
+    p = sub.add_parser("plot-log", help="training curves (PNG) from log.jsonl files")
+    p.add_argument("log", nargs="+", help="[label=]path/to/log.jsonl; a label given twice joins its logs")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--train", nargs="*", default=["loss", "excess"], help="train keys, one panel each")
+    p.add_argument("--val", nargs="*", default=[], help="validation keys, one panel each")
+    p.add_argument("--title", default="")
+    p.set_defaults(func=cmd_plot_log)
     m = sub.add_parser("remesh", help="any mesh -> an artist-style native mesh (flow model + VAE + codec)")
     m.add_argument("mesh")
     m.add_argument("-o", "--output", required=True)

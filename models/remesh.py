@@ -38,7 +38,7 @@ def checkpoint_dir() -> str:
     env = os.environ.get("BDF_WARP_CHECKPOINTS")
     if env:
         return env
-    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints")
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.realpath(__file__))), "checkpoints")
 
 
 def default_checkpoint(kind: str) -> str:

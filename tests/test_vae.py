@@ -286,3 +286,19 @@ def test_ddp_training_with_gloo_and_two_processes(tmp_path):
     assert start[0]["meshes_per_rank"] == 1              # 2 meshes, 2 ranks: a shard of one each
     ck = load_checkpoint(tmp_path / "run" / "state.safetensors", "vae")
     assert ck.step == 3
+
+
+def test_training_curves_png_from_logs(tmp_path):
+    pytest.importorskip("matplotlib")
+    from bdf_warp.models.plots import plot_training_log, read_log
+    cfg = tiny_config(steps=3, ckpt_every=0, val_every=0, log_every=1)
+    _trainer(cfg, tmp_path).run()
+    log = tmp_path / "log.jsonl"
+    with open(log, "a") as f:
+        f.write('{"kind": "train", "step": 4, "loss"\n')       # a line cut off mid-write
+    recs = read_log(log)
+    assert [r["step"] for r in recs["train"]] == [1, 2, 3] and len(recs["bad"]) == 1
+    out = plot_training_log({"tiny": str(log)}, str(tmp_path / "curves.png"), train_keys=("loss", "kl"))
+    assert open(out, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="none of the keys"):
+        plot_training_log({"tiny": str(log)}, str(tmp_path / "x.png"), train_keys=("nope",))

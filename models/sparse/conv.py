@@ -4,8 +4,11 @@ Weights use TRELLIS.2's layout ``(Co, K, K, K, Ci)``. For the K^3 submanifold co
 output voxel gathers its K^3 neighbours' features into one row of ``K^3 Ci`` values (zeros for
 missing neighbours) and one GEMM with the weight as ``(Co, K^3 Ci)`` gives every output; the
 gather's backward is an index-add. ``impl="scatter"`` is the other classic formulation (per
-offset: gather the voxels that have that neighbour, matmul, scatter-add into the outputs), kept
-for the benchmark that chose between them (``benchmarks/bench_sparse_conv.py``).
+offset: gather the voxels that have that neighbour, matmul, scatter-add into the outputs). It
+only touches the neighbours that exist (about 11 of 27 on a surface grid), and it is the default:
+on a 2.86M-voxel 512^3 grid on an H100 (bf16) a forward + backward takes 63 / 79 / 111 ms at
+16 / 32 / 64 channels against 219 / 228 / 379 ms for the gather, and it is also faster on the
+CPU (``benchmarks/bench_sparse_conv.py``; ``benchmarks/results/models/sparse_conv_h100.json``).
 """
 from __future__ import annotations
 
@@ -46,7 +49,7 @@ def _check_weight(weight: torch.Tensor, taps: int, ci: int) -> None:
 
 
 def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
-                  impl: str = "gather") -> torch.Tensor:
+                  impl: str = "scatter") -> torch.Tensor:
     """Submanifold sparse convolution over a neighbour table.
 
     Args:
@@ -103,7 +106,7 @@ class SparseConv3d(nn.Module):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = True,
-                 impl: str = "gather"):
+                 impl: str = "scatter"):
         super().__init__()
         self.kernel_size = kernel_size
         self.impl = impl
