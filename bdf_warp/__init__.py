@@ -6,8 +6,9 @@
 from .decoder import BDFMesh, decode, decode_dc, estimate_decode_bytes
 from .encoder import InsufficientMemoryError, crossings, encode, estimate_encode_bytes, normalize
 from .grid import BDFGrid
+from .materials import encode_materials, material_at
 
 __version__ = "0.1.0"
 
-__all__ = ["BDFGrid", "BDFMesh", "InsufficientMemoryError", "crossings", "decode", "decode_dc", "encode",
-           "estimate_decode_bytes", "estimate_encode_bytes", "normalize"]
+__all__ = ["BDFGrid", "BDFMesh", "InsufficientMemoryError", "crossings", "decode", "decode_dc", "encode", "encode_materials",
+           "estimate_decode_bytes", "estimate_encode_bytes", "material_at", "normalize"]

@@ -135,8 +135,59 @@ def cmd_decode(args) -> int:
     return 0
 
 
+def roundtrip_materials(args) -> int:
+    """``roundtrip --materials``: textured mesh -> grid with PBR attributes -> textured native mesh."""
+    import time
+
+    import torch
+
+    import bdf_warp
+    from bdf_warp import materials
+    if args.output:
+        _check_output(args.output, (".glb", ".gltf") if not args.no_atlas else OUT_MESH_SUFFIXES)
+    if args.png:
+        _check_output(args.png, (".png",))
+    device = _device(args.device)
+    v, f = load_mesh(args.mesh)
+    src = materials.material_source(args.mesh)
+    t0 = time.perf_counter()
+    grid = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res,
+                           materials=src)
+    t1 = time.perf_counter()
+    mesh = bdf_warp.decode(grid)
+    t2 = time.perf_counter()
+    baked = None if args.no_atlas else materials.bake_textures(mesh, grid, size=args.texture)
+    t3 = time.perf_counter()
+    print(f"{args.mesh}: {len(f)} faces, {len(src.materials)} material(s) -> {len(grid)} voxels at {args.res}^3 "
+          f"-> {len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles + {len(mesh.quads)} quads")
+    print(f"  encode + materials {1e3 * (t1 - t0):.0f} ms, decode {1e3 * (t2 - t1):.0f} ms"
+          + ("" if baked is None else f", bake {1e3 * (t3 - t2):.0f} ms ({args.texture}^2, "
+                                      f"{100 * baked.coverage:.0f}% of texels in charts)"))
+    counts = {k: v for k, v in grid.report.items() if k.startswith("material_")}
+    print("  " + ", ".join(f"{k[9:]}={v}" for k, v in counts.items()))
+    if args.output:
+        tm = materials.textured_trimesh(mesh, grid, atlas=not args.no_atlas, size=args.texture) if baked is None \
+            else _baked_trimesh(baked)
+        tm.export(args.output)
+        print(f"wrote {args.output}")
+    if args.png:
+        from bdf_warp import render
+        if baked is None:
+            raise UsageError("--png with --materials shows the baked textures: leave out --no-atlas")
+        render.render_materials(src, baked, args.png, title=f"{os.path.basename(args.mesh)} at {args.res}^3")
+        print(f"wrote {args.png}")
+    return 0
+
+
+def _baked_trimesh(baked):
+    from bdf_warp.materials import baked_trimesh
+    return baked_trimesh(baked)
+
+
 def cmd_roundtrip(args) -> int:
     _check_input(args.mesh)
+    if args.materials:
+        return roundtrip_materials(args)
     if args.output:
         _check_output(args.output, OUT_MESH_SUFFIXES)
     v, f = load_mesh(args.mesh)
@@ -237,6 +288,10 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", default=None, help="write the decoded mesh here")
     r.add_argument("--png", default=None, help="write a picture here")
     r.add_argument("--device", default="auto")
+    r.add_argument("--materials", action="store_true",
+                   help="carry the PBR materials through the grid (write a textured .glb)")
+    r.add_argument("--no-atlas", action="store_true", help="with --materials: vertex colours, no UV atlas")
+    r.add_argument("--texture", type=int, default=1024, help="with --materials: baked texture size")
     r.set_defaults(func=cmd_roundtrip)
     ev = sub.add_parser("eval", help="evaluate meshes/folders: one row per mesh x resolution x noise, plus a summary")
     ev.add_argument("sources", nargs="+", help="mesh files or folders (searched recursively)")

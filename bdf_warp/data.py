@@ -43,7 +43,7 @@ from .grid import BDFGrid
 from .preprocess import MANIFEST, TRELLIS_AABB, discover, load_mesh, read_manifest
 
 #: Channel count and transform of each grid field in the features.
-FEATURE_WIDTHS = {"dual": 3, "intersected": 3, "bdf": 3, "split": 1}
+FEATURE_WIDTHS = {"dual": 3, "intersected": 3, "bdf": 3, "split": 1, "material": 6}
 _CENTRED = ("dual", "intersected")        # these get "- 0.5", as TRELLIS.2's shape VAE input
 #: TRELLIS.2's shape-VAE input (6 channels).
 SHAPE_VAE_FEATURES = ("dual", "intersected")
@@ -307,6 +307,11 @@ def collate(grids: Sequence[BDFGrid], features: Sequence[str] = DEFAULT_FEATURES
         if g.resolution != res:
             raise ValueError(f"grids[{i}] has resolution {g.resolution} but grids[0] has {res}; "
                              f"batch grids of one resolution")
+    if "material" in features:
+        lacking = [i for i, g in enumerate(grids) if g.material is None]
+        if lacking:
+            raise ValueError(f"collate: features include 'material' but grids {lacking[:8]} have none "
+                             f"(encode with materials=)")
     counts = tuple(len(g) for g in grids)
     n = sum(counts)
     width = sum(FEATURE_WIDTHS[f] for f in features)

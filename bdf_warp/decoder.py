@@ -45,12 +45,15 @@ class BDFMesh:
         triangles: Tensor (T, 3) int64.
         quads: Tensor (Q, 4) int64, faces whose diagonal was not recovered (may be empty).
         report: dict of per-stage counts and timings.
+        vertex_material: optional Tensor (V, 6) float32, the grid's material at each vertex
+            (base colour RGB, metallic, roughness, alpha), when the grid has one.
     """
 
     vertices: torch.Tensor
     triangles: torch.Tensor
     quads: torch.Tensor
     report: dict = field(default_factory=dict)
+    vertex_material: torch.Tensor | None = None
 
     @property
     def device(self) -> torch.device:
@@ -601,6 +604,9 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         st = _run_stages(grid, opt)
         mesh = mesh_from_stages(st, grid.device, opt["keep_isolated"])
         del st
+    if grid.material is not None:
+        from .materials import material_at
+        mesh.vertex_material = material_at(grid, mesh.vertices)
     return mesh
 
 

@@ -165,7 +165,8 @@ def _scan_total(counts: wp.array, offsets: wp.array) -> int:
 
 def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, device: Any = None, *,
            face_weight: float = 1.0, boundary_weight: float = 0.2, regularization_weight: float = 1e-2,
-           split_rounds: int = 8, method: str = "scan", timings: dict | None = None) -> BDFGrid:
+           split_rounds: int = 8, method: str = "scan", timings: dict | None = None,
+           materials: Any = None) -> BDFGrid:
     """Encode a triangle mesh as a sparse BDF voxel grid (TRELLIS.2 O-Voxel layout + BDF).
 
     Args:
@@ -184,6 +185,9 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
             ``"bvh"`` (one thread per lattice line, candidates from a ``wp.Mesh`` BVH). Both
             apply the same exact test and give identical grids.
         timings: optional dict that receives per-stage seconds (with device syncs).
+        materials: optional textured mesh in the same coordinates (a path, trimesh object or
+            ``bdf_warp.materials.MaterialSource``): ``grid.material`` gets its (N, 6) PBR
+            attributes (``bdf_warp.encode_materials``).
 
     Returns:
         BDFGrid on the chosen device: coords (N, 3) int32 sorted lexicographically, dual (N, 3)
@@ -207,8 +211,12 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
             f"{device} but only {have / 2**30:.2f} GiB is free; lower the resolution or split the mesh")
     timer = _Timer(timings, device)
     with on_device(device):
-        return _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
+        grid = _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
                                  regularization_weight, split_rounds, method)
+    if materials is not None:
+        from .materials import encode_materials
+        grid.material = encode_materials(materials, grid)
+    return grid
 
 
 def _prepare(vertices, faces, resolution, aabb, device):

@@ -48,6 +48,9 @@ class BDFGrid:
         resolution: int. Voxels per axis ``R``.
         aabb: Tensor (2, 3) float32 (CPU). The cube ``[lo, hi]`` that is split into ``R^3`` voxels.
         report: dict. Counts from the encoder (see ``bdf_warp.encode``).
+        material: optional Tensor (N, 6) float32 in [0, 1]: TRELLIS.2's material channels (base
+            colour RGB, metallic, roughness, alpha; ``bdf_warp.encode_materials``). Saved,
+            loaded and moved with the grid; ``decode`` gives the mesh vertex attributes from it.
     """
 
     coords: torch.Tensor
@@ -58,6 +61,7 @@ class BDFGrid:
     resolution: int
     aabb: torch.Tensor
     report: dict = field(default_factory=dict)
+    material: torch.Tensor | None = None
 
     # -- basic protocol -----------------------------------------------------------------
     def __len__(self) -> int:
@@ -80,7 +84,8 @@ class BDFGrid:
         """Return a copy with every per-voxel tensor on ``device`` (aabb stays on the CPU)."""
         device = torch.device(device)
         return BDFGrid(*(getattr(self, f).to(device) for f in GRID_FIELDS),
-                       resolution=self.resolution, aabb=self.aabb.clone(), report=dict(self.report))
+                       resolution=self.resolution, aabb=self.aabb.clone(), report=dict(self.report),
+                       material=None if self.material is None else self.material.to(device))
 
     def dual_world(self) -> torch.Tensor:
         """Tensor (N, 3) float32: dual vertices in world coordinates (aabb applied)."""
@@ -101,6 +106,13 @@ class BDFGrid:
                                  f"got {tuple(t.shape)} {t.dtype}")
             if t.device != self.device:
                 raise ValueError(f"BDFGrid.{name} is on {t.device} but coords are on {self.device}")
+        if self.material is not None:
+            m = self.material
+            if not isinstance(m, torch.Tensor) or m.dtype != torch.float32 or tuple(m.shape) != (n, 6):
+                raise ValueError(f"BDFGrid.material must be ({n}, 6) torch.float32, got "
+                                 f"{tuple(getattr(m, 'shape', ()))} {getattr(m, 'dtype', type(m).__name__)}")
+            if m.device != self.device:
+                raise ValueError(f"BDFGrid.material is on {m.device} but coords are on {self.device}")
         if not isinstance(self.resolution, int) or self.resolution < 1:
             raise ValueError(f"BDFGrid.resolution must be a positive int, got {self.resolution!r}")
         if tuple(self.aabb.shape) != (2, 3):
@@ -124,6 +136,8 @@ class BDFGrid:
             raise ValueError(f"compress_level must be an int in [0, 9], got {compress_level!r}")
         path = os.fspath(path)
         arrays = {f: getattr(self, f).detach().cpu().numpy() for f in GRID_FIELDS}
+        if self.material is not None:
+            arrays["material"] = self.material.detach().cpu().numpy()
         arrays["resolution"] = np.int64(self.resolution)
         arrays["aabb"] = self.aabb.detach().cpu().numpy().astype(np.float32)
         arrays["format_version"] = np.int64(GRID_FORMAT_VERSION)
@@ -156,8 +170,9 @@ class BDFGrid:
             if "report_keys" in z:
                 report = {str(k): (int(v) if float(v).is_integer() else float(v))
                           for k, v in zip(z["report_keys"], z["report_values"])}
+            material = torch.from_numpy(np.ascontiguousarray(z["material"])).to(device) if "material" in z else None
             grid = cls(*tensors, resolution=int(z["resolution"]),
-                       aabb=torch.from_numpy(z["aabb"].astype(np.float32)), report=report)
+                       aabb=torch.from_numpy(z["aabb"].astype(np.float32)), report=report, material=material)
         grid.validate()
         return grid
 

@@ -186,3 +186,37 @@ def render_remesh(in_vertices, in_faces, mesh, path: str, title: str = "", windo
     p.subplot(0, 1)
     _add_mesh(p, mesh, "remeshed")
     return _finish(p, path, title)
+
+
+def _add_textured(p, vertices, faces, uvs, image, color=None, label=""):
+    """A mesh with a texture (uint8 (H, W, 3|4), row 0 at v = 1) or a flat colour."""
+    pv = _pyvista()
+    mesh = pv.PolyData(np.asarray(vertices, np.float64), _pv_faces(np.asarray(faces, np.int64)))
+    if image is not None:
+        mesh.active_texture_coordinates = np.asarray(uvs, np.float32)
+        p.add_mesh(mesh, texture=pv.Texture(np.ascontiguousarray(np.asarray(image)[:, :, :3])), smooth_shading=False)
+    else:
+        p.add_mesh(mesh, color=color)
+    if label:
+        p.add_text(label, font_size=10)
+
+
+def render_materials(source, baked, path: str, title: str = "", window=(1400, 620)) -> str:
+    """The textured original (one textured mesh per material) beside the decoded mesh with its
+    baked textures (``bdf_warp.materials.BakedMaterial``). Writes a PNG."""
+    pv = _pyvista()
+    p = pv.Plotter(shape=(1, 2), off_screen=True, window_size=window, border=False)
+    p.subplot(0, 0)
+    for m_id, mat in enumerate(source.materials):
+        sel = source.face_material == m_id
+        if not sel.any():
+            continue
+        img = None
+        if mat.base_texture is not None:
+            img = (np.clip(mat.base_texture * mat.base_color, 0, 1) * 255 + 0.5).astype(np.uint8)
+        _add_textured(p, source.vertices, source.faces[sel], source.uvs, img, color=tuple(mat.base_color[:3]))
+    p.add_text(f"original: {len(source.faces)} faces, {len(source.materials)} material(s)", font_size=10)
+    p.subplot(0, 1)
+    _add_textured(p, baked.vertices, baked.faces, baked.uvs, baked.base_color,
+                  label=f"round trip: {len(baked.faces)} faces, baked {baked.base_color.shape[0]}^2")
+    return _finish(p, path, title)
