@@ -15,7 +15,7 @@
 * :func:`sample_faces_naive` / :func:`face_fit_naive` - the regression placement's two steps
   (kernels/nms.py ``sample_faces`` / ``face_fits``): which face of its owner holds each sample,
   and the least-squares BDF plane of one (vertex, face) pair, in float64 numpy.
-* :func:`face_scores` / :func:`vertex_fscore` - the quality measures of DESIGN.md.
+* :func:`face_scores` / :func:`vertex_fscore` - the quality measures of docs/design.md.
 * :func:`coincident_share_naive` - per face, the share of its samples within a distance of
   another connected component (``bdf_warp.metrics.coincident_share``), by brute force.
 * :func:`dominant_vertices_naive` - the vertex that dominates each point's nearest surface point
@@ -810,7 +810,7 @@ def dominant_vertices_naive(vertices, faces, points) -> np.ndarray:
 
 
 def face_scores(ref_vertices, ref_faces, out_vertices, out_triangles, out_quads, voxel: float):
-    """Face recall and precision of DESIGN.md.
+    """Face recall and precision of docs/design.md.
 
     Each output vertex snaps to its nearest reference vertex within 1.5 voxels; a triangle is
     recovered when its snapped ids form a reference triangle; a quad when one of its diagonals

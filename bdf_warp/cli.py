@@ -15,8 +15,7 @@ from bdf_warp.io import MESH_SUFFIXES
 OUT_MESH_SUFFIXES = (".obj", ".ply", ".glb", ".stl", ".off")
 
 
-class UsageError(Exception):
-    """Bad paths or formats: exit code 2."""
+from .errors import UsageError  # noqa: E402  (re-exported: bdf_warp.cli.UsageError)
 
 
 def _device(name: str | None):
@@ -245,18 +244,17 @@ def cmd_render(args) -> int:
 
 
 def cmd_bench(bench_args: list[str]) -> int:
-    """Forward to the benchmark suite (``python -m benchmarks``), which lives in a source checkout."""
+    """Run the benchmark suite (``python -m benchmarks``, in a source checkout) as a subprocess,
+    so the library never imports the benchmarks."""
+    import subprocess
     root = Path(__file__).resolve().parents[1]
     for base in (Path.cwd(), root):
         if (base / "benchmarks" / "__main__.py").exists():
-            sys.path.insert(0, str(base))
             break
     else:
         raise UsageError("the benchmark suite lives in the repository's benchmarks/ folder: run "
                          "`bdf-warp bench` from a source checkout (or `python -m benchmarks` there)")
-    from benchmarks.__main__ import main as bench_main
-    bench_main(bench_args)
-    return 0
+    return subprocess.call([sys.executable, "-m", "benchmarks", *bench_args], cwd=str(base))
 
 
 def build_parser(extensions=()) -> argparse.ArgumentParser:

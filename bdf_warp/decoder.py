@@ -493,7 +493,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
                   exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse. A flip needs a
                   gain of 2 noise standard deviations (3 gave 0.837 instead of 0.839 later).
                   Pairs whose orientation disagrees (a sliver's vote went wrong) and pairs folded
-                  over their edge by less than a voxel are candidates too (session 12: recall
+                  over their edge by less than a voxel are candidates too (measured: recall
                   0.856 -> 0.859 exact, 0.750 -> 0.752 at noise 0.05, no mesh worse).
               repair_orientation (bool, True): reverse the faces most of whose neighbours walk
                   their shared edges the same way, then orient each patch of faces joined by

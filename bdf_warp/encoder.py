@@ -25,6 +25,7 @@ from .kernels import hermite as K_hermite
 from .kernels import intersect as K_intersect
 from .kernels import intersect_bvh as K_bvh
 from .kernels import peaks as K_peaks
+from .kernels.primitives import scan_with_total
 from .kernels import qef as K_qef
 from .kernels import sparse_hash as K_hash
 from .kernels import split as K_split
@@ -152,15 +153,6 @@ class _Timer:
             torch.cuda.synchronize(self.device)
         else:
             wp.synchronize_device("cpu")
-
-
-def _scan_total(counts: wp.array, offsets: wp.array) -> int:
-    """Exclusive scan of ``counts`` into ``offsets[:n]`` with the total in ``offsets[n]``."""
-    n = counts.shape[0]
-    if n == 0:
-        return 0
-    wp.utils.array_scan(counts, offsets[1:], inclusive=True)
-    return int(offsets[n:n + 1].numpy()[0])
 
 
 def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, device: Any = None, *,
@@ -342,7 +334,7 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
             wp.launch(K_qef.qef_boundary_count_kernel, n_seg, [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h,
                                                               wa(seg_counts)])
             seg_offsets = torch.zeros(n_seg + 1, dtype=torch.int32, device=device)
-            n_rec = _scan_total(wa(seg_counts), wa(seg_offsets))
+            n_rec = scan_with_total(wa(seg_counts), wa(seg_offsets))
             rec_voxel = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             rec_seg = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             if n_rec:
@@ -394,7 +386,7 @@ def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -
     wp.launch(K_intersect.intersect_count_rows_kernel, n_faces,
               [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
     row_offsets = torch.zeros(3 * n_faces + 1, dtype=torch.int32, device=device)
-    n_rows = _scan_total(wa(row_counts), wa(row_offsets))
+    n_rows = scan_with_total(wa(row_counts), wa(row_offsets))
     row_pair = torch.empty(n_rows, dtype=torch.int32, device=device)
     row_y = torch.empty_like(row_pair)
     row_col0 = torch.empty_like(row_pair)
@@ -403,13 +395,13 @@ def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -
         wp.launch(K_intersect.intersect_write_rows_kernel, 3 * n_faces,
                   [points, faces_w, h, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0), wa(row_ncols)])
     col_offsets = torch.zeros(n_rows + 1, dtype=torch.int32, device=device)
-    n_cand = _scan_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
+    n_cand = scan_with_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
     hits = torch.empty(n_cand, dtype=torch.int32, device=device)
     row_args = [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0)]
     if n_cand:
         wp.launch(K_intersect.intersect_test_kernel, n_cand, row_args + [wa(hits)])
     hit_offsets = torch.zeros(n_cand + 1, dtype=torch.int32, device=device)
-    n_cross = _scan_total(wa(hits), wa(hit_offsets)) if n_cand else 0
+    n_cross = scan_with_total(wa(hits), wa(hit_offsets)) if n_cand else 0
     out = _crossing_buffers(n_cross, degenerate, device)
     out.update(rows=n_rows, candidates=n_cand)
     if n_cross:
@@ -445,7 +437,7 @@ def _crossings_bvh(q, points, faces_w, h, R: int, n_faces: int, device: torch.de
     if n_lines:
         wp.launch(K_bvh.intersect_bvh_count_kernel, n_lines, geom + [wa(counts)])
     offsets = torch.zeros(n_lines + 1, dtype=torch.int32, device=device)
-    n_cross = _scan_total(wa(counts), wa(offsets)) if n_lines else 0
+    n_cross = scan_with_total(wa(counts), wa(offsets)) if n_lines else 0
     out = _crossing_buffers(n_cross, degenerate, device)
     if n_cross:
         wp.launch(K_bvh.intersect_bvh_write_kernel, n_lines,

@@ -37,7 +37,8 @@ def find_meshes(sources) -> list[Path]:
 
 
 def load_normalized(path) -> tuple[np.ndarray, np.ndarray]:
-    """Welded mesh in the unit cube centred at 0: (vertices (V,3) float32, faces (F,3) int64)."""
+    """Welded mesh, normalised by :func:`bdf_warp.normalize` (as preprocessing normalises):
+    (vertices (V,3) float32, faces (F,3) int64)."""
     from .io import load_mesh
     return load_mesh(path, weld=True, normalize=True)
 

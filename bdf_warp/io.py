@@ -92,7 +92,8 @@ def load_mesh(path, weld: bool = True, normalize: bool = False) -> tuple[np.ndar
     Args:
         path: OBJ/PLY/STL/OFF/GLB/GLTF file (scenes are merged into one mesh).
         weld: merge vertices at identical float32 positions (UV/normal seams become one vertex).
-        normalize: centre the bounding box at 0 and scale its largest side to 1.
+        normalize: :func:`bdf_warp.normalize` (TRELLIS.2's: bounding box centred at 0, largest
+            side scaled to 0.99999), the library's one mesh normalisation.
 
     Returns:
         (vertices (V, 3) float32, faces (F, 3) int64).
@@ -105,7 +106,9 @@ def load_mesh(path, weld: bool = True, normalize: bool = False) -> tuple[np.ndar
         m = _trimesh_load(str(path))
         v, f = np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)
     if normalize:
-        v64 = v.astype(np.float64)
-        lo, hi = v64.min(0), v64.max(0)
-        v = ((v64 - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-30)).astype(np.float32)
+        from .encoder import normalize as trellis_normalize
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        if float((hi - lo).max()) == 0.0:
+            raise LoadError("degenerate", f"{path}: the bounding box has zero extent")
+        v = trellis_normalize(v)
     return v, f

@@ -1,4 +1,4 @@
-"""Quality metrics of a decoded mesh against the original (DESIGN.md "Measuring").
+"""Quality metrics of a decoded mesh against the original (docs/design.md "Measuring").
 
 Surface: Chamfer distance (sum of the mean squared nearest distances both ways), Hausdorff
 distance and |normal consistency| over 30 000 area-sampled points per mesh. Vertices: F-score
@@ -112,7 +112,7 @@ def vertex_fscores(ref_v, out_v, voxel: float, taus=F_SCORE_VOXELS) -> dict:
 
 
 def face_metrics(ref_v, ref_f, out_v, out_tris, out_quads, voxel: float, snap_voxels: float = 1.5) -> dict:
-    """Face recall and precision (DESIGN.md): snap output vertices to original ones within
+    """Face recall and precision (docs/design.md): snap output vertices to original ones within
     ``snap_voxels``; a quad counts when one of its diagonals gives two original triangles."""
     from scipy.spatial import cKDTree
     gt = {tuple(t) for t in np.sort(ref_f, axis=1)}
@@ -255,7 +255,7 @@ def dominant_vertices(vertices: Any, faces: Any, points: Any, device: str | torc
 
     For each point, the nearest point of the mesh (Warp BVH, ``proximity_dominant_vertex_kernel``)
     and, of its face, the vertex with the largest barycentric weight there: the vertex that
-    dominates it (B = max barycentric, DESIGN.md). On the grid's crossings this is the owner
+    dominates it (B = max barycentric, docs/design.md). On the grid's crossings this is the owner
     partition a perfect flood fill would find (``benchmarks.oracle_partition``).
 
     Args:

@@ -204,7 +204,7 @@ def load_normalized(path: str) -> LoadedMesh:
     if extent == 0.0:
         raise LoadError("degenerate", f"{path}: the bounding box has zero extent")
     centre = ((lo + hi) / np.float32(2)).astype(np.float32)
-    vn = normalize(v)
+    vn = normalize(v)       # the same as load_mesh(path, normalize=True); centre/scale kept for the manifest
     return LoadedMesh(vn, f, centre, 0.99999 / extent, time.perf_counter() - t0)
 
 
@@ -741,7 +741,7 @@ def format_summary(summary: dict) -> str:
 def cmd_preprocess(args) -> int:
     """``bdf-warp preprocess``: exit 0 when the run completed (failed meshes are recorded; 1 with
     ``--strict`` if any failed), 2 on usage errors."""
-    from .cli import UsageError
+    from .errors import UsageError
     try:
         summary = preprocess(args.sources, args.out_dir, args.res,
                              device=None if args.device == "auto" else args.device, workers=args.workers,

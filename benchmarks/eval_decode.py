@@ -6,7 +6,7 @@
 Ground-truth grids come from ``bdf_warp.encode`` (default aabb) of each welded, unit-cube mesh;
 ``--noise`` adds Gaussian noise of that sigma to the BDF of intersected edges (seed 0);
 ``--drop-flags`` clears that share of the intersected flags (seed 0), as a model's misses.
-Metrics follow DESIGN.md (``bdf_warp._naive_decode.face_scores`` / ``vertex_fscore``).
+Metrics follow docs/design.md (``bdf_warp._naive_decode.face_scores`` / ``vertex_fscore``).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Fill a Warp kernel cache with CUDA builds of every bdf_warp kernel module, without a GPU.
 
-A short GPU session should spend its minutes measuring, not in NVRTC. Warp compiles CUDA
+A short GPU run should spend its minutes measuring, not in NVRTC. Warp compiles CUDA
 through NVRTC, which needs no driver, so the cache can be built here and shipped:
 
     WARP_CACHE_PATH=/tmp/wc python -m benchmarks.precompile_cuda --arch 90

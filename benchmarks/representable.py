@@ -3,7 +3,7 @@
     python -m benchmarks.representable [--res 512] [--category low mid] [--meshes NAME ...] [--out FILE.md]
 
 A decoded vertex is a peak of the field: a node of the dual graph, one per intersected edge.
-The encoder marks each welded vertex's nearest crossing edge with BDF 1.0 (DESIGN.md §4). When
+The encoder marks each welded vertex's nearest crossing edge with BDF 1.0 (docs/design.md §4). When
 two vertices mark the same edge (*shared*), they have one peak between them, so a decoder that
 places one vertex per marked peak (the paper's and ours) recovers at most one of them, and the
 faces of the other are lost however good its flood fill is. The fraction of faces touching no

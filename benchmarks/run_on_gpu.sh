@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One GPU session: the CUDA half of the tests, then the benchmarks; results under $OUT.
+# One GPU run: the CUDA half of the tests, then the benchmarks; results under $OUT.
 # On the device machine (repo copy as cwd, warp on PYTHONPATH, ../shared copied to .devshared):
 #   BDF_WARP_SHARED=$PWD/.devshared bash benchmarks/run_on_gpu.sh [SECTION ...]
 # Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess;
-# encode-cuda and decode-cuda are shorter CUDA-only variants for short sessions.
+# encode-cuda and decode-cuda are shorter CUDA-only variants for short runs.
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
 # results elsewhere and re-packs them into one archive after every section (a call cut off keeps them).
@@ -30,10 +30,10 @@ for s in $sections; do
       timeout "${T_DECODE:-200}" python3 -m benchmarks.bench_decode --out "$out" \
         --meshes quat_spaceship_Bob.glb bunny10k_textured/bunny10k_textured.obj c3d_nefertiti.obj \
         --res 256 512 1024 --devices cpu cuda --cpu-max-res 256 2>&1 | tail -12 ;;
-    encode-cuda)   # short sessions: CUDA rows only
+    encode-cuda)   # short runs: CUDA rows only
       timeout "${T_ENCODE:-80}" python3 -m benchmarks.bench_encode --out "$out" --devices cuda --no-bvh --name encode 2>&1 \
         | grep -E "R=|wrote" | tail -24 ;;
-    decode-cuda)   # short sessions: the 1k/10k/100k tiers on CUDA only
+    decode-cuda)   # short runs: the 1k/10k/100k tiers on CUDA only
       timeout "${T_DECODE:-110}" python3 -m benchmarks.bench_decode --out "$out" --devices cuda \
         --meshes fox bunny10k_textured/bunny10k_textured.obj c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
     sssp)

@@ -3,7 +3,7 @@
     python -m benchmarks.why_missed [--res 512] [--category low mid] [--meshes NAME ...] [--out FILE.md]
 
 On a ground-truth grid, each reference face that ``decode`` did not recover (face_scores of
-DESIGN.md) gets the first cause that applies:
+docs/design.md) gets the first cause that applies:
 
 - ``peak``: a vertex of it shares its peak edge with another vertex or is lost
   (benchmarks/representable.py): the grid holds no peak of its own for it;

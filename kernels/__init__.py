@@ -1,7 +1,7 @@
 """Warp kernels, one module per codec stage. Imports warp and numpy only, never torch."""
 
 #: Every kernel module (one per codec stage), for tools that compile them all ahead of time.
-MODULES = ["sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
+MODULES = ["primitives", "sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
            "repair", "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips", "holes", "orient", "offsurface",
            "proximity", "kernel_maps", "materials"]
 #: Modules of host helpers that define no kernels (nothing to compile).

@@ -16,6 +16,7 @@ a heuristic elsewhere (open or self-intersecting surfaces, edges crossed twice).
 """
 import warp as wp
 
+from .primitives import scanned_total
 from .sparse_hash import find_voxel_near, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -239,14 +240,6 @@ def dc_quads_keys_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtyp
             wp.atomic_add(bad, 0, 1)
 
 
-def _total(flags: wp.array, offsets: wp.array) -> int:
-    """Host total of an exclusive scan (the one sync of count -> scan -> write)."""
-    n = flags.shape[0]
-    if n == 0:
-        return 0
-    return int(offsets[n - 1:n].numpy()[0]) + int(flags[n - 1:n].numpy()[0])
-
-
 def voxel_keys(coords: wp.array) -> tuple:
     """Sorted 64-bit voxel keys of ``coords`` (N, 3) int32.
 
@@ -294,7 +287,7 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h) ->
     if m:
         wp.launch(dc_quads_count_kernel, m, [coords, keys, n, resolution, intersected, flags, missing], device=dev)
         wp.utils.array_scan(flags[:m], offsets[:m], inclusive=False)
-        nq = _total(flags[:m], offsets[:m])
+        nq = scanned_total(flags[:m], offsets[:m])
     quad_vox = wp.empty((max(nq, 1), 4), dtype=wp.int32, device=dev)
     quad_edge = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     quad_bdf = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)

@@ -18,6 +18,7 @@ The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sor
 """
 import warp as wp
 
+from .primitives import LOW32, csr_row_kernel
 from .sparse_hash import find_voxel_near, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -29,7 +30,6 @@ STAT_BOUNDARY = 0       # sides used by exactly one quad
 STAT_NONMANIFOLD = 1    # sides used by 3 or 4 quads
 STAT_SLOTS = 2
 
-LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 # pairs[side] holds the connected slot pairs in bits 0-5 and the side's quad count above
 PAIR_BITS = wp.constant(63)
 SIDE_COUNT_SHIFT = wp.constant(8)
@@ -238,22 +238,6 @@ def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
 
 
 @wp.kernel
-def dual_graph_csr_kernel(edge_keys: wp.array(dtype=wp.int64), ne: int, row: wp.array(dtype=wp.int32)):
-    """CSR row starts from sorted keys: row[u] = first key of node u (binary search)."""
-    u = wp.tid()
-    target = wp.int64(u) << wp.int64(32)
-    lo = int(0)
-    hi = ne
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if edge_keys[mid] < target:
-            lo = mid + 1
-        else:
-            hi = mid
-    row[u] = wp.int32(lo)
-
-
-@wp.kernel
 def dual_graph_col_kernel(edge_keys: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int32)):
     """col[e] = low 32 bits of the sorted key e."""
     e = wp.tid()
@@ -317,7 +301,7 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         sort_pairs(edge_keys, perm, ne, key_bits=63)
     row = wp.empty(nq + 1, dtype=wp.int32, device=dev)
     col = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
-    wp.launch(dual_graph_csr_kernel, nq + 1, [edge_keys, ne, row], device=dev)
+    wp.launch(csr_row_kernel, nq + 1, [edge_keys, ne, row], device=dev)
     if ne:
         wp.launch(dual_graph_col_kernel, ne, [edge_keys, col], device=dev)
     st = stats.numpy()

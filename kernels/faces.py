@@ -19,13 +19,13 @@ Ids. Triangle keys pack three sorted seed ids in 21 bits each (seeds < 2^21); qu
 """
 import warp as wp
 
+from .primitives import LOW32, csr_row_kernel, exclusive_total
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
-LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 ID_BITS = 21
 ID_MASK = wp.constant(wp.int64((1 << ID_BITS) - 1))
 MAX_OWNERS = 8
@@ -384,14 +384,6 @@ def faces_edge_use_stats_kernel(run_start: wp.array(dtype=wp.int32), stats: wp.a
         wp.atomic_add(stats, 1, 1)
 
 
-def _exclusive_total(counts: wp.array, offsets: wp.array, n: int) -> int:
-    """Exclusive scan of counts[0:n] into offsets; returns the total (one host sync)."""
-    if n == 0:
-        return 0
-    wp.utils.array_scan(counts[:n], offsets[:n], inclusive=False)
-    return int(offsets[n - 1:n].numpy()[0]) + int(counts[n - 1:n].numpy()[0])
-
-
 def _unique(keys: wp.array, count: int):
     """Sort keys[0:count] (buffer of 2*count) and find runs: (perm, unique, run_start, n_unique)."""
     dev = keys.device
@@ -422,7 +414,7 @@ def mesh_edges(row, col, owner, nq: int) -> dict:
     total = 0
     if nq:
         wp.launch(faces_edge_count_kernel, nq, [row, col, owner, counts], device=dev)
-        total = _exclusive_total(counts, offsets, nq)
+        total = exclusive_total(counts, offsets, nq)
     keys = wp.empty(max(2 * total, 1), dtype=wp.int64, device=dev)
     if total:
         wp.launch(faces_edge_write_kernel, nq, [row, col, owner, offsets, keys], device=dev)
@@ -460,8 +452,8 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
     if nq:
         wp.launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, ne, tri_counts, quad_counts,
                                                      stats], device=dev)
-        ntc = _exclusive_total(tri_counts, tri_offsets, nq)
-        nqc = _exclusive_total(quad_counts, quad_offsets, nq)
+        ntc = exclusive_total(tri_counts, tri_offsets, nq)
+        nqc = exclusive_total(quad_counts, quad_offsets, nq)
     tri_keys = wp.empty(max(2 * ntc, 1), dtype=wp.int64, device=dev)
     tri_votes = wp.empty(max(ntc, 1), dtype=wp.int32, device=dev)
     quad_hi = wp.empty(max(2 * nqc, 1), dtype=wp.int64, device=dev)
@@ -494,7 +486,7 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
         flags = wp.empty(nqc, dtype=wp.int32, device=dev)
         offs = wp.empty(nqc, dtype=wp.int32, device=dev)
         wp.launch(faces_pair_run_kernel, nqc, [hi_sorted, lo_sorted, flags], device=dev)
-        nquads = _exclusive_total(flags, offs, nqc)
+        nquads = exclusive_total(flags, offs, nqc)
         rs = wp.full(nquads + 1, nqc, dtype=wp.int32, device=dev)
         wp.launch(faces_pair_compact_kernel, nqc, [flags, offs, rs], device=dev)
         quads = wp.empty((nquads, 4), dtype=wp.int32, device=dev)
@@ -773,7 +765,7 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     flags = wp.empty(nu, dtype=wp.int32, device=dev)
     offs = wp.empty(nu, dtype=wp.int32, device=dev)
     wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
-    nb = _exclusive_total(flags, offs, nu)
+    nb = exclusive_total(flags, offs, nu)
     if nb < 3:
         return None
     bkeys = wp.empty(nb, dtype=wp.int64, device=dev)
@@ -785,7 +777,7 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
     vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
     vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)
-    wp.launch(faces_csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
+    wp.launch(csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
     wp.launch(faces_csr_col_kernel, 2 * nb, [vkeys, vcol], device=dev)
     return dict(bkeys=bkeys, bface=bface, nb=nb, vrow=vrow, vcol=vcol, edges=edges, ne=nu)
 
@@ -802,7 +794,7 @@ def _append_kept(tris, nt: int, keep, nh: int, per_hole: int, emit):
     at rows nt + per_hole * koffs[h] of ``out``; returns (tris, T', kept)."""
     dev = tris.device
     koffs = wp.empty(nh, dtype=wp.int32, device=dev)
-    nk = _exclusive_total(keep, koffs, nh)
+    nk = exclusive_total(keep, koffs, nh)
     if nk == 0:
         return tris, nt, 0
     out = wp.empty((nt + per_hole * nk, 3), dtype=wp.int32, device=dev)
@@ -834,7 +826,7 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
     hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(faces_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
-    nh = _exclusive_total(counts, hoffs, nb)
+    nh = exclusive_total(counts, hoffs, nb)
     if nh == 0:
         return tris, nt, 0
     holes = wp.empty((nh, 3), dtype=wp.int32, device=dev)
@@ -1016,7 +1008,7 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
     hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(faces_hole4_count_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, counts], device=dev)
-    nh = _exclusive_total(counts, hoffs, nb)
+    nh = exclusive_total(counts, hoffs, nb)
     if nh == 0:
         return tris, nt, 0
     holes = wp.empty((nh, 4), dtype=wp.int32, device=dev)
@@ -1037,22 +1029,6 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
         wp.launch(faces_hole4_emit_kernel, nh, [holes, keep, koffs, nt, pos, out], device=dev)
 
     return _append_kept(tris, nt, keep, nh, 2, emit)
-
-
-@wp.kernel
-def faces_csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=wp.int32)):
-    """row[u] = first sorted key whose high 32 bits are >= u (binary search)."""
-    u = wp.tid()
-    target = wp.int64(u) << wp.int64(32)
-    lo = int(0)
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if keys[mid] < target:
-            lo = mid + 1
-        else:
-            hi = mid
-    row[u] = wp.int32(lo)
 
 
 @wp.kernel

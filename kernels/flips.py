@@ -38,14 +38,14 @@ from __future__ import annotations
 
 import warp as wp
 
-from .faces import _exclusive_total, faces_compact_rows_kernel, faces_pair_key
+from .faces import faces_compact_rows_kernel, faces_pair_key
+from .primitives import csr_row_kernel, exclusive_total
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
-LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 # a filled 4-edge hole whose better split still leaves a mean squared BDF residual above this (rms
 # 0.12) is reopened: 6 meshes at 512, 10 of 279 right holes and 69 of 242 wrong ones lie above it
 FILL_MAX_MSR = 0.015
@@ -69,22 +69,6 @@ def flips_owner_keys_kernel(owner: wp.array(dtype=wp.int32), ns: int, keys: wp.a
         o = ns
     keys[i] = (wp.int64(o) << wp.int64(32)) | wp.int64(i)
     vals[i] = i
-
-
-@wp.kernel
-def flips_csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=wp.int32)):
-    """row[u] = first sorted key whose high 32 bits are >= u."""
-    u = wp.tid()
-    target = wp.int64(u) << wp.int64(32)
-    lo = int(0)
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if keys[mid] < target:
-            lo = mid + 1
-        else:
-            hi = mid
-    row[u] = wp.int32(lo)
 
 
 @wp.func
@@ -248,7 +232,7 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
     chunks = wp.empty(n, dtype=wp.int32, device=dev)
     offsets = wp.empty(n, dtype=wp.int32, device=dev)
     wp.launch(flips_chunk_count_kernel, n, [nsamp, chunks], device=dev)
-    total = _exclusive_total(chunks, offsets, n)
+    total = exclusive_total(chunks, offsets, n)
     partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
     if total:
         item = wp.empty(total, dtype=wp.int32, device=dev)
@@ -516,7 +500,7 @@ def owner_csr(owner, nq: int, ns: int):
     wp.launch(flips_owner_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
     sort_pairs(okeys, onode, nq, key_bits=63)
     orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
-    wp.launch(flips_csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
+    wp.launch(csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
     return orow, onode
 
 
@@ -642,7 +626,7 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
                                                     float(voxel * voxel), changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
-    kept = _exclusive_total(keep, offsets, nt)
+    kept = exclusive_total(keep, offsets, nt)
     switched = int(changed.numpy()[0])
     if kept == nt:
         return tris, nt, switched, 0
@@ -662,11 +646,11 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         quads, nquads: the 4-cycle faces (their edges count for duplicates; they are not flipped).
         pos: (ns,) vec3 vertex positions; crossing, f, owner: per dual node sample position, BDF, owner seed.
         voxel: voxel size (world); ``max_dist`` is in voxels.
-        z: significance of the gain in noise standard deviations. 2 rather than 3 (session 7,
-            23 meshes at 512): recall 0.837 -> 0.839 on exact fields, 0.565 -> 0.566 at noise 0.05,
+        z: significance of the gain in noise standard deviations. 2 rather than 3 (23 meshes
+            at 512): recall 0.837 -> 0.839 on exact fields, 0.565 -> 0.566 at noise 0.05,
             precision up as well; rel_margin 0.1, more rounds or max_dist 3 gained nothing.
         fold_tol: a pair folded over its edge (x, y on one side of u-v) is still a candidate when x or
-            y lies within this many voxels of the line u-v (session 12, 6 game/scan meshes at 512,
+            y lies within this many voxels of the line u-v (6 game/scan meshes at 512,
             recall: 0 / 0.5 / 1 / 2 / unlimited -> 0.7730 / 0.7761 / 0.7772 / 0.7774 / 0.7778, but
             unlimited flipped c3d_suzanne's sharp ridges: 0.966 -> 0.941; 1 keeps it).
 

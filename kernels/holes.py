@@ -30,7 +30,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .faces import LOW32, _boundary, _exclusive_total, faces_copy_tris_kernel, faces_has_edge, faces_traverses
+from .faces import _boundary, faces_copy_tris_kernel, faces_has_edge, faces_traverses
+from .primitives import LOW32, exclusive_total
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_inputs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -296,7 +297,7 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
     hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(holes_count_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), counts], device=dev)
-    nh = _exclusive_total(counts, hoffs, nb)
+    nh = exclusive_total(counts, hoffs, nb)
     if nh == 0:
         return tris, nt, 0, 0
     holes = wp.empty((nh, MAX_K), dtype=wp.int32, device=dev)
@@ -313,7 +314,7 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
                                              float(max_msr), float(voxel * voxel), new, ntri], device=dev)
     toffs = wp.empty(nh, dtype=wp.int32, device=dev)
-    added = _exclusive_total(ntri, toffs, nh)
+    added = exclusive_total(ntri, toffs, nh)
     if added == 0:
         return tris, nt, 0, nh
     out = wp.empty((nt + added, 3), dtype=wp.int32, device=dev)

@@ -1,7 +1,7 @@
 """Edge intersection: which lattice lines cross which triangle, and where (docs/encoding.md §2).
 
 Triangle-parallel scan, split into rows so that one large triangle does not serialise a whole
-thread (DESIGN.md "load balance"):
+thread (docs/design.md "load balance"):
 
     faces x 3 axes --count rows--> scan --write rows (column ranges)--> scan
         --test candidates (flags)--> scan --write crossings

@@ -13,7 +13,8 @@ import math
 
 import warp as wp
 
-from .dual_graph import dual_graph_col_kernel, dual_graph_csr_kernel
+from .dual_graph import dual_graph_col_kernel
+from .primitives import LOW32, csr_row_kernel
 from .sparse_hash import sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -32,7 +33,6 @@ NORMAL_AGREE = wp.constant(0.95)
 # 3 / 5 / 8 / 12 / 20 -> 0.631 / 0.638 / 0.644 / 0.643 / 0.643 (0.624 without this rule).
 SEED_NOISE_SIGMAS = wp.constant(8.0)
 
-LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 
 
 @wp.func
@@ -786,7 +786,7 @@ def _csr(keys, vals, count: int, n_groups: int):
     sort_pairs(keys, vals, count, key_bits=63)
     row = wp.empty(n_groups + 1, dtype=wp.int32, device=dev)
     col = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
-    wp.launch(dual_graph_csr_kernel, n_groups + 1, [keys, count, row], device=dev)
+    wp.launch(csr_row_kernel, n_groups + 1, [keys, count, row], device=dev)
     if count:
         wp.launch(dual_graph_col_kernel, count, [keys, col], device=dev)
     return row, col
@@ -851,7 +851,7 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
 
 # "regress": a face fit whose residual variance exceeds this many times the smallest of its vertex's
 # faces is left out (samples of another sheet, a wrong face). 23 low/mid meshes at 512, recall /
-# precision / F@0.5: 3 (until session 15) exact 0.8593 / 0.8692 / 0.9037, noise 0.05 0.7522 /
+# precision / F@0.5: 3 (the earlier default) exact 0.8593 / 0.8692 / 0.9037, noise 0.05 0.7522 /
 # 0.7741 / 0.7864; 8: 0.8598 / 0.8698 / 0.9076 and 0.7561 / 0.7781 / 0.8001; 15: 0.8591 / 0.8691 /
 # 0.9104 and 0.7560 / 0.7778 / 0.8013. On exact fields the float32 variance is mostly rounding
 # (tests/test_decode_stages.py::test_regression_steps_match_naive), so a tight factor there drops

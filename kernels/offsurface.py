@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .faces import _exclusive_total, faces_compact_rows_kernel
+from .faces import faces_compact_rows_kernel
+from .primitives import exclusive_total
 from .sparse_hash import find_segment, find_voxel
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -162,7 +163,7 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
     rows = wp.empty(ntri, dtype=wp.int32, device=dev)
     row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
     wp.launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo, h, rows], device=dev)
-    total = _exclusive_total(rows, row_offsets, ntri)
+    total = exclusive_total(rows, row_offsets, ntri)
     wp.launch(offsurface_test_kernel, total,
               [tris, nt, quads, ntri, row_offsets, pos, lo, h, keys, nkeys, resolution, off], device=dev)
     return off
@@ -182,7 +183,7 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     keep = wp.empty(nf, dtype=wp.int32, device=dev)
     offsets = wp.empty(nf, dtype=wp.int32, device=dev)
     wp.launch(offsurface_keep_kernel, nf, [off, keep], device=dev)
-    total = _exclusive_total(keep, offsets, nf)
+    total = exclusive_total(keep, offsets, nf)
     if total == nf:
         return tris, nt, quads, nquads, 0
     nt2 = int(offsets[nt:nt + 1].numpy()[0]) if nquads else total

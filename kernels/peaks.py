@@ -5,6 +5,8 @@ atomic min over (quantised distance << 32 | edge index), which is deterministic 
 """
 import warp as wp
 
+from .primitives import LOW32
+
 # float64 predicates must round the same way on CPU and CUDA: no FMA contraction
 # forward-only kernels: no adjoints to generate, which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
@@ -14,7 +16,6 @@ DIST_CLAMP = 2047.0        # so that the quantised distance fits in 31 bits
 NO_PEAK = 9223372036854775807                  # host side (torch.full)
 # Kernels need it typed: Warp >= 1.20 reads a bare Python int constant as int32 (-1 here).
 NO_PEAK_KEY = wp.constant(wp.int64(NO_PEAK))
-LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 
 
 @wp.kernel

@@ -18,7 +18,7 @@ its first face), so the writes need no atomics and the result is deterministic.
 """
 import warp as wp
 
-from .faces import _exclusive_total
+from .primitives import exclusive_total
 from .sparse_hash import find_key, find_voxel, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -209,7 +209,7 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
     odd = wp.empty(n_faces, dtype=wp.int32, device=device)
     wp.launch(repair_odd_flags_kernel, n_faces, [run_start, odd], device=device)
     offsets = wp.empty(n_faces, dtype=wp.int32, device=device)
-    n_odd = _exclusive_total(odd, offsets, n_faces)
+    n_odd = exclusive_total(odd, offsets, n_faces)
     if n_odd == 0:
         return intersected, bdf, 0
     odd_faces = wp.empty(n_odd, dtype=wp.int64, device=device)

@@ -31,13 +31,13 @@ import sys
 import warp as wp
 
 from .device_loop import run_while
+from .primitives import LOW32
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 INF_LABEL = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
-LOW32 = wp.constant(wp.int64(0xFFFFFFFF))
 NO_BUCKET = wp.constant(2147483647)
 BUCKET_CAP = wp.constant(2.0e9)
 # alpha * (f(v) - f(u)) is clamped to [-EXP_CLAMP, EXP_CLAMP] so that large alphas cannot

@@ -9,7 +9,7 @@ import os
 import sys
 import time
 
-from ..cli import UsageError, _check_input, _check_output, _device, _print_table, load_mesh, main as codec_main
+from ..cli import _check_input, _check_output, _device, _print_table, load_mesh, main as codec_main
 from ..cli import OUT_MESH_SUFFIXES, save_mesh
 
 

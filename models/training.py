@@ -16,8 +16,8 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Callable, Iterable
+from dataclasses import dataclass, fields
+from typing import Callable
 
 import torch
 from torch import nn

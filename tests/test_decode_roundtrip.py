@@ -1,4 +1,4 @@
-"""Decoder round trips: decode(encode(mesh)) recovers the mesh's faces (DESIGN.md's face recall)."""
+"""Decoder round trips: decode(encode(mesh)) recovers the mesh's faces (docs/design.md's face recall)."""
 import numpy as np
 import pytest
 import torch
@@ -200,7 +200,7 @@ def test_noisy_roundtrip_fox(device):
 
     Measured (CPU): defaults recall 0.931 / precision 0.942 / F@1 0.972 (noisy fields: no
     protection, regression placement, smoothed fallback anchors, basin owners); the noisy-field
-    settings of an earlier session (protect=1.0, placement="fit", anchor_smooth=0) 0.761 / 0.670 /
+    settings of an earlier decoder (protect=1.0, placement="fit", anchor_smooth=0) 0.761 / 0.670 /
     0.819 (before basin owners: 0.821 / 0.858 / 0.949 against 0.670 / 0.589 / 0.796). Bars a
     little under the measurement.
     """

@@ -3,15 +3,14 @@ import copy
 import json
 import os
 
-import numpy as np
 import pytest
 import torch
 
 from bdf_warp import encode
 from bdf_warp.data import MeshDataset, VoxelBudgetBatches, collate
 from bdf_warp.meshpack import MeshPack, pack_meshes
-from bdf_warp.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from bdf_warp.models.data_sources import CollatedBatches, build_batches, training_source
+from bdf_warp.models.checkpoint import CheckpointError, load_checkpoint
+from bdf_warp.models.data_sources import build_batches, training_source
 from bdf_warp.models.losses import LossConfig, field_loss, kl_divergence, vae_loss
 from bdf_warp.models.sparse import SparseTensor
 from bdf_warp.models.train_vae import vae_loss_fn

@@ -1,0 +1,87 @@
+"""Decoded-mesh identity hashes: a refactor must leave every decoded mesh bit-identical.
+
+    python -m benchmarks.decode_identity --write benchmarks/results/decode_identity_cpu.json
+    python -m benchmarks.decode_identity --check benchmarks/results/decode_identity_cpu.json
+
+Meshes: the bundled assets and 6 meshes of ``../shared/meshes`` (when present) at 512^3, CPU,
+with the exact field and with Gaussian BDF noise (sigma 0.05, seed 0). The hash is SHA-256 over
+the decoded vertices (float32), triangles and quads (int64) bytes. ``--check`` exits 1 and
+names every mesh whose hash changed.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "meshes")
+# six that the bundled assets do not already cover (those are the Fox, Bob, coin block and flag)
+SHARED_SIX = ["c3d_cow.obj", "c3d_fandisk.obj", "khronos_Duck.glb", "quat_King.glb", "pyvista_ant.ply",
+              "igl_camelhead.off"]
+NOISE = 0.05
+
+
+def mesh_hash(mesh) -> str:
+    h = hashlib.sha256()
+    h.update(mesh.vertices.detach().cpu().numpy().astype(np.float32).tobytes())
+    h.update(mesh.triangles.detach().cpu().numpy().astype(np.int64).tobytes())
+    h.update(mesh.quads.detach().cpu().numpy().astype(np.int64).tobytes())
+    return h.hexdigest()
+
+
+def sources(res: int) -> list[tuple[str, str]]:
+    from bdf_warp import assets
+    out = [(f"assets/{n}", assets.path(n)) for n in ("fox", "spaceship_bob", "block_coin", "flag")]
+    out += [(f"shared/{n}", os.path.join(SHARED, n)) for n in SHARED_SIX if os.path.exists(os.path.join(SHARED, n))]
+    return out
+
+
+def compute(res: int) -> dict:
+    import bdf_warp
+    from bdf_warp.evaluate import add_bdf_noise
+    from bdf_warp.io import load_mesh
+    result = {}
+    for name, path in sources(res):
+        v, f = load_mesh(path)
+        grid = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=res, device="cpu")
+        for label, g in (("exact", grid), (f"noise{NOISE}", add_bdf_noise(grid, NOISE, seed=0))):
+            m = bdf_warp.decode(g)
+            result[f"{name}@{res}/{label}"] = {"hash": mesh_hash(m), "vertices": int(len(m.vertices)),
+                                               "triangles": int(len(m.triangles)), "quads": int(len(m.quads))}
+            print(f"{name}@{res}/{label}: {result[f'{name}@{res}/{label}']['hash'][:16]}", file=sys.stderr, flush=True)
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--res", type=int, default=512)
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--write")
+    g.add_argument("--check")
+    a = ap.parse_args(argv)
+    got = compute(a.res)
+    if a.write:
+        import warp
+        with open(a.write, "w") as fh:
+            json.dump({"device": "cpu", "warp": warp.__version__, "torch": torch.__version__, "meshes": got}, fh,
+                      indent=1)
+        print(f"wrote {len(got)} hashes to {a.write}")
+        return 0
+    want = json.load(open(a.check))["meshes"]
+    changed = [k for k in want if k in got and got[k]["hash"] != want[k]["hash"]]
+    missing = [k for k in want if k not in got]
+    for k in changed:
+        print(f"CHANGED {k}: {want[k]} -> {got[k]}")
+    for k in missing:
+        print(f"not run (mesh absent here): {k}")
+    print(f"{len(want) - len(changed) - len(missing)} identical, {len(changed)} changed, {len(missing)} not run")
+    return 1 if changed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
