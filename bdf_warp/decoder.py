@@ -23,6 +23,7 @@ import torch
 import warp as wp
 
 from ._wp import init_warp, on_device, wa
+from .decode_options import DEFAULTS, PLACEMENTS, DecodeOptions  # noqa: F401  (re-exported)
 from .grid import BDFGrid
 from .kernels import dc_quads as K_quads
 from .kernels import dual_graph as K_graph
@@ -80,39 +81,6 @@ class BDFMesh:
 
 # Defaults; see decode()'s docstring for what each trades and README/benchmarks for how
 # they were measured.
-DEFAULTS = dict(
-    repair_crossings=True,
-    nms_hops=1,
-    threshold=0.6,
-    alpha=100.0,
-    delta=math.inf,
-    placement="regress",
-    fit_iterations=3,
-    fit_radius=1.0,
-    fit_reach="auto",
-    refit_min_samples="auto",
-    fit_noise_radius=8.0,
-    anchor_smooth=2,
-    anchor_hops=8,
-    nonmanifold="match",
-    nonmanifold_bend="auto",
-    rescue_isolated=True,
-    nms_smooth=0,
-    persistence_smooth=4,
-    persistence_sigmas=5.0,
-    persistence=0.25,
-    protect="auto",
-    nms_climb=2,
-    flood_smooth=0,
-    keep_isolated=False,
-    fill_holes=True,
-    flip_edges=True,
-    repair_orientation=True,
-    drop_off_surface="auto",
-    owners="basins",
-    use_graph=True,
-    max_iterations=None,
-)
 
 
 # fit_reach="auto" (voxels): exact fields fit each vertex from the samples within this distance;
@@ -322,199 +290,14 @@ def _smoothed_persistence_test(f, f_nms, row, col, nq: int, passes: int, sigmas:
     return K_nms.smooth(f_nms, row, col, nq, passes), sigmas * sigma / math.sqrt(1.0 + 4.0 * passes), sigma
 
 
-def decode(grid: BDFGrid, **options) -> BDFMesh:
+def decode(grid: BDFGrid, options: "DecodeOptions | dict | None" = None, **overrides) -> BDFMesh:
     """Decode a BDF grid into a native mesh.
 
     Args:
         grid: BDFGrid on CPU or CUDA (validated first). Outputs live on its device.
-        **options: (defaults in ``DEFAULTS``, chosen on ground-truth grids of ../shared/meshes at
-            512^3; see the README / benchmarks for the numbers)
-
-            Grid
-              repair_crossings (bool, True): restore an intersected flag that is missing where
-                  all four lattice faces around its edge have an odd number of intersected
-                  edges and its four voxels are in the grid (a flag a model dropped), with the
-                  mean BDF of the intersected edges on those faces (``report["restored_crossings"]``).
-                  Ground-truth grids have almost none (47 in 13M edges, 23 meshes at 512, means
-                  unchanged). Flags cleared at random, 23 meshes at 512, recall without / with:
-                  1 %, 0.847 / 0.853; 5 %, 0.792 / 0.822 (0.860 intact).
-            Seeds (vertices)
-              persistence (float, 0.25): a local BDF maximum is merged into a higher one it can
-                  reach without descending more than this (0 = plain k-hop NMS). True vertices are
-                  ~0.5 deep (the edge saddle is 1/2); sampling creases and noise make shallow ones.
-                  Larger merges more noise but also vertices a couple of voxels apart.
-              persistence_smooth (int, 4), persistence_sigmas (float, 5.0): on a noisy field only,
-                  a basin merges only if its peak also descends less than ``persistence_sigmas``
-                  noise sigmas of the smoothed field to the saddle on the field box-smoothed
-                  ``persistence_smooth`` times (sigma estimated from the field itself,
-                  ``report["noise_sigma"]``). A noise bump is one or two nodes wide and flattens
-                  out; a real vertex that rises only 0.1-0.2 above a long edge passing beside it
-                  (T-junctions, vertices near the end of a long edge) has a region of many nodes and
-                  keeps its rise. Exact fields have ``protect`` for that. 0 = off. Measured, 23
-                  meshes at sigma 0.05, recall / precision: off 0.686 / 0.700; 2 passes, 4 / 5 / 6
-                  sigmas 0.702 / 0.696, 0.700 / 0.701, 0.698 / 0.703; 4 passes, 3 / 4 / 5 sigmas
-                  0.699 / 0.689, 0.700 / 0.697, 0.700 / 0.702; 8 passes, 4 sigmas 0.695 / 0.693.
-              protect ("auto" | float, "auto"): nodes with BDF >= protect are seeds that never
-                  merge, even beside another such node (the encoder writes exactly 1.0 on every
-                  matched vertex, so vertices a couple of voxels apart survive; a tie-break between
-                  two adjacent marks used to drop one: Bob at 512, recall 0.710 -> 0.748).
-                  "auto" = 1.0 on a clean field and math.inf (no protection) on a noisy one
-                  (``report["noisy"]``: more than NOISY_SHARE of the node values lie outside
-                  [1/3, 1], which a ground-truth field never does): with noise, every node near a
-                  vertex whose value lands above 1 would be protected and become a seed (measured:
-                  3221 seeds for 146 vertices on as_sphereWithHole at sigma 0.05). The price on
-                  noisy fields is that vertices closer than ~2 voxels may merge.
-              threshold (float, 0.6): minimum BDF of a seed. Higher drops weak (noisy) peaks, lower
-                  keeps vertices whose peak value is degraded.
-              nms_hops (int, 1): with persistence == 0, a seed must beat every node within k hops.
-                  Larger k suppresses more spurious peaks but merges vertices closer than ~k voxels.
-              nms_smooth (int, 0): box-smoothing passes before the seed search (for noisy fields);
-                  nms_climb (int, 2): hops each smoothed k-hop seed then climbs on the raw BDF.
-            Flood fill
-              owners ("basins" | "seeds", "basins"): where the flood starts. "basins": every node
-                  of a seed's basin (the nodes whose steepest ascent, after the persistence
-                  merges, ends at that seed) starts owned by it, and the flood only labels the
-                  nodes of basins below the threshold. On an exact field the basins are the
-                  vertices' dominance regions (max barycentric rises toward the dominant vertex),
-                  while weighted shortest paths can run downhill across a valley into a
-                  neighbour's region (thin triangles, touching parts). Measured at 512 on Bob /
-                  ant / cow / fandisk: recall 0.627 / 0.486 / 0.951 / 0.994 -> 0.710 / 0.688 /
-                  0.968 / 1.000, at noise 0.05 0.156 / 0.192 / 0.874 / 0.990 -> 0.207 / 0.401 /
-                  0.912 / 0.996. "seeds": the paper's flood from the seed nodes alone. With
-                  ``persistence`` 0 (k-hop NMS, no basins) the flood always starts at the seeds.
-              alpha (float >= 0, 100.0): w(u, v) = exp(alpha (f(v) - f(u))), exponent clamped to
-                  [-40, 40]. Large alpha makes descending steps nearly free and ascending ones
-                  costly, so fronts settle on the BDF valleys (the true edges) even on long thin
-                  triangles; small alpha tends to hop-distance Voronoi cells. Noisy fields prefer less.
-              delta (float, inf): delta-stepping bucket width; inf = frontier Bellman-Ford (fewest
-                  rounds, the shortest trees here are tens of hops). Small buckets do less redundant
-                  work but many more rounds. The result is the same up to float ties.
-              flood_smooth (int, 0): box-smoothing passes of the field the flood runs on.
-              max_iterations (int | None): flood-fill round cap (default 4 * nodes + 64); hitting it
-                  is reported (``report["capped"]``), never a hang.
-              use_graph (bool, True): on CUDA, run the flood-fill loop as one CUDA graph with a
-                  conditional while node (no host sync per round); falls back to a host loop.
-            Graph and faces
-              nonmanifold ("match" | "all", "match"): at a quad side shared by 3-4 quads (touching or
-                  crossing surfaces, thin parts) connect only the pairs most likely on one sheet
-                  (a perfect matching; see nonmanifold_bend) instead of all pairs: fewer fronts
-                  leak across sheets (precision) at a small recall cost on thin parts.
-              nonmanifold_bend ("auto" | (w3, w4), "auto"): how much the matching also trusts
-                  geometry: a pair's cost is its BDF jump plus w times the bend between the two
-                  quads' planes (1 - |cos|), w3 at sides of 3 quads, w4 at sides of 4. Where two
-                  surfaces cross, the quads of one sheet are nearly coplanar while the BDF of both
-                  can be alike; noise in the BDF makes the jump alone a coin toss. "auto" =
-                  NONMANIFOLD_BEND (exact fields) or NONMANIFOLD_BEND_NOISY (``report["noisy"]``).
-                  Measured, 23 meshes at 512 (recall / precision): exact 0.847 / 0.860 ->
-                  0.856 / 0.866, noise 0.05 0.706 / 0.701 -> 0.750 / 0.772; (0, 0) is the BDF alone.
-              rescue_isolated (bool, True): with "match", a quad the matching leaves with no
-                  edge at all (every side of it open or non-manifold) joins its cheapest
-                  partner at each of its non-manifold sides. Such quads are rare (0.08 % of
-                  quat_King's nodes) but often carry a vertex's peak, whose seed then had no
-                  neighbours and no faces. Measured, 23 meshes at 512: recall 0.819 -> 0.823 exact,
-                  0.562 -> 0.565 at noise 0.05, no mesh worse (ant 0.688 -> 0.741).
-            Placement
-              placement ("regress" | "fit" | "crossing" | "center", "regress"): "center" = the seed
-                  quad's centre; "crossing" = the estimated crossing point of the seed's edge;
-                  "fit" = least squares on m . x_s = m . p_a + m . (p - p_a) / f over the BDF samples
-                  of the vertex's region and its decoded faces (kernels/nms.py); "regress" =
-                  per face, ordinary least squares of f on the in-plane position of the samples in
-                  the vertex's corner region (f = w_s there, linear), the vertex = where the level
-                  lines f = 1 of its faces meet, on the faces' planes (from the DC normals). Both are
-                  exact on clean fields; "regress" does not divide by a noisy f, needs no
-                  neighbour positions, and drops faces whose samples fit much worse than the
-                  others (wrong faces), so it stays sub-voxel under noise (as_sphereWithHole at
-                  sigma 0.05: median 0.08 voxel against 2.3 for "fit"). ``fit_iterations`` (3)
-                  rounds; a vertex is reset to its seed's crossing when the solution moves more
-                  than ``fit_radius`` (1.0) voxels from it, or, on a noisy field, more than
-                  ``fit_noise_radius`` (8.0) times noise / slope (the seed's own expected error,
-                  noise and slope from the fit) when that is larger; a move along a gently
-                  sloped face (long edges) is also kept while the BDF it predicts at the seed
-                  changes by at most 8 noise sigmas (kernels/nms.py SEED_NOISE_SIGMAS) and it
-                  stays within ``fit_noise_radius`` x noise / the gentlest slope. Larger radii let wrong fits
-                  through; smaller ones keep noisy seeds where they are: the seed of a large face
-                  sits up to ~5 voxels off at sigma 0.05 (c3d_suzanne). Measured at sigma 0.05,
-                  6 clean meshes / 8 harder ones, mean recall: radius 3: 0.941 / 0.476, 8: 0.951 /
-                  0.501, 16: 0.947 / 0.501.
-              fit_reach ("auto" | voxels > 0, "auto"): "regress" fits a vertex from the samples
-                  of its faces within this distance of it; "auto" = 64 on exact fields, every
-                  sample (math.inf) on noisy ones. Why: the corner of a face hundreds of voxels
-                  wide owns 10^5-10^6 samples, and the float32 sums over them drift (a cube's
-                  corners at 512³: up to 0.71 voxel off, at 2048³ all eight reset to their seeds;
-                  with the reach: 0.006 voxel). On noisy fields the far samples average the noise
-                  down (23 meshes at 512, noise 0.05, recall: all 0.752, 64 voxels 0.751, 32
-                  0.748); exact, all 0.8587, 32 0.8592, 64 0.8593, F@0.5 0.898 -> 0.904.
-              refit_min_samples ("auto" | 0 | int >= 3, "auto"): "regress" only (ignored by the other
-                  placements). After the flips and the orientation repair, the vertices whose fit
-                  failed (left at their anchor or seed's crossing) are fitted once more on the final
-                  faces, where a face counts with this many corner samples (0: no refit;
-                  the placement that the hole fills and flips read keeps 6, and so do the
-                  vertices it fitted). Why: a vertex of small or thin faces has few samples
-                  in each face's corner, and on camelhead at 512³ 54 % of the vertices failed 6
-                  and stayed at their seed's crossing (median 0.38 voxel off; fitted ones 0.003).
-                  Fitting from fewer samples before the flips changed their decisions (min 3:
-                  recall 0.7902 -> 0.7874 on 7 meshes); after them the faces are final and
-                  better. "auto" = REFIT_MIN_SAMPLES (4) on exact fields, REFIT_NOISY (off) on
-                  noisy ones. Measured, 23 meshes at 512, exact, F@0.5 / F@1: no refit 0.9076 /
-                  0.9896, these vertices refitted at 4, the others fixed: 0.9184 / 0.9894 (F@0.5 up on 19 meshes,
-                  down on none; recall and precision unchanged); every vertex refitted at 4:
-                  0.9190 / 0.9896, at 3: 0.9220 / 0.9891, but kenney_plat_block-coin 1.000 ->
-                  0.985. At noise 0.05 a refit of every vertex at 4 lowered recall 0.7561 -> 0.7550
-                  and F@0.5 0.8001 -> 0.7978.
-              anchor_smooth (int, 2), anchor_hops (int, 8): on a noisy field only, a vertex whose
-                  fit is rejected falls back to the crossing of the node reached by climbing (at
-                  most ``anchor_hops`` hops, inside the seed's own region) on the BDF box-smoothed
-                  ``anchor_smooth`` times, instead of its raw seed's; 0 = the seed itself. The raw
-                  maximum sits wherever the noise peaks among the nodes within ~2 sigma of 1
-                  (noise / slope voxels off); the smoothed maximum is nearer the cone's apex but
-                  biased on lopsided (small, uneven) faces, so the fit still starts at the seed.
-                  Measured, 6 meshes at sigma 0.05: mean recall 0.655 -> 0.675, F@0.5 unchanged
-                  (starting the fit there too: 0.681 but F@0.5 0.744 -> 0.715).
-              keep_isolated (bool, False): keep seeds that end up in no face as isolated vertices.
-              fill_holes (bool | int, True = 8): the largest hole closed (3..8 edges; False: none).
-                  Close every hole bounded by exactly 3 boundary edges that
-                  belong to 3 different faces with a triangle (``report["filled_holes"]``): the
-                  three regions of a small or thin triangle can miss a common junction node
-                  although all its edges were found (clean fields: 60 of 70 such holes on c3d_cow
-                  and 109 of 114 on c3d_cheburashka were original faces); then every hole of
-                  exactly 4 boundary edges of 4 faces, neither diagonal an edge yet, with two
-                  triangles split along the diagonal its BDF samples prefer, reopened when
-                  neither split explains them (``filled_holes4``, ``switched_fill_diagonals``,
-                  ``reopened_holes4``; 23 meshes at 512, exact fields: recall 0.838 -> 0.845,
-                  precision 0.861 -> 0.860); then, after placement, the holes of 5-8 edges with
-                  the triangulation that best predicts their samples (kernels/holes.py,
-                  ``filled_holes_k``; recall 0.845 -> 0.847). False keeps only junction-supported
-                  faces (a real triangular or square hole stays open; on clean fields the
-                  off-surface test also reopens a filled hole wider than about two voxels).
-              flip_edges (bool, True): re-triangulate a quad of two output triangles when the
-                  quad's BDF samples are clearly better explained by the other diagonal
-                  (``report["flipped_edges"]``): the fronts of a thin quad's two opposite vertices
-                  can meet the short way. Measured, 23 meshes at 512: recall 0.725 -> 0.753 on
-                  exact fields, 0.460 -> 0.502 at noise 0.05; no mesh got worse. A flip needs a
-                  gain of 2 noise standard deviations (3 gave 0.837 instead of 0.839 later).
-                  Pairs whose orientation disagrees (a sliver's vote went wrong) and pairs folded
-                  over their edge by less than a voxel are candidates too (measured: recall
-                  0.856 -> 0.859 exact, 0.750 -> 0.752 at noise 0.05, no mesh worse).
-              repair_orientation (bool, True): reverse the faces most of whose neighbours walk
-                  their shared edges the same way, then orient each patch of faces joined by
-                  two-face edges one way (kernels/orient.py; ``report["reoriented_faces"]``,
-                  ``report["inconsistent_edges"]`` left after, ``inconsistent_edges_voted``
-                  before). Face recall does not see orientation; renderers and normals do
-                  (23 meshes at 512, exact: 31.1k such edges -> 344, 16 meshes fully consistent;
-                  1-254 ms on the CPU).
-              drop_off_surface ("auto" | bool, "auto"): remove faces that leave the surface voxels
-                  (a sample of the face with no grid voxel within one voxel;
-                  ``report["off_surface_faces"]``, kernels/offsurface.py). Where separate parts
-                  cross or touch, vertex regions leak from one part into the other and faces span
-                  the empty space between them. The removed faces leave holes, so precision rises
-                  and the Chamfer distance can grow. "auto" = on for clean fields, off for noisy
-                  ones (``report["noisy"]``). Measured at 512: exact fields, 23 meshes, precision
-                  0.771 -> 0.809, recall unchanged, median CD over 40 meshes 3.64e-5 -> 3.72e-5;
-                  at noise 0.05 vertices sat a few voxels off, so it also dropped roughly right
-                  faces (Bob 1120 -> 515 faces, CD x3; 40-mesh median CD 4.8e-5 -> 5.9e-5).
-                  Re-measured with today's noisy placement (sigma 0.05, 40 meshes): recall
-                  unchanged, precision 0.702 -> 0.736, median CD 3.47e-5 -> 4.04e-5: pass True
-                  on noisy fields to trade a closed surface for fewer wrong faces.
+        options: a :class:`DecodeOptions`, or a mapping of option names (partial; the rest
+            default). **overrides: options by keyword (``decode(grid, persistence=0.3)``).
+            Every option, its default and the measurements behind it: :class:`DecodeOptions`.
 
     Returns:
         BDFMesh with ``vertices`` (V, 3) float32 world, ``triangles`` (T, 3) int64,
@@ -536,66 +319,7 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
         InsufficientMemoryError (a ValueError): ``estimate_decode_bytes(grid)`` exceeds the
             device's free memory (checked before anything is allocated).
     """
-    unknown = set(options) - set(DEFAULTS)
-    if unknown:
-        raise TypeError(f"unknown decode option(s) {sorted(unknown)}; valid: {sorted(DEFAULTS)}")
-    opt = {**DEFAULTS, **options}
-    k = opt["nms_hops"]
-    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-        raise ValueError(f"nms_hops must be an int >= 1, got {k!r}")
-    pr = opt["protect"]
-    if pr != "auto" and (not isinstance(pr, (int, float)) or isinstance(pr, bool) or pr != pr):
-        raise ValueError(f"protect must be 'auto' or a number (math.inf: no protection), got {pr!r}")
-    for name in ("threshold", "alpha", "persistence"):
-        if not isinstance(opt[name], (int, float)) or not math.isfinite(opt[name]):
-            raise ValueError(f"{name} must be a finite number, got {opt[name]!r}")
-    if opt["alpha"] < 0:
-        # a negative alpha makes climbing cheap: the fronts would race up the peaks, not settle in valleys
-        raise ValueError(f"alpha must be >= 0 (0: hop-count Voronoi cells), got {opt['alpha']!r}")
-    fr = opt["fit_radius"]
-    if not isinstance(fr, (int, float)) or not math.isfinite(fr) or fr <= 0:
-        raise ValueError(f"fit_radius must be a finite number > 0 (voxels), got {fr!r}")
-    fre = opt["fit_reach"]
-    if fre != "auto" and (not isinstance(fre, (int, float)) or isinstance(fre, bool) or math.isnan(fre) or fre <= 0):
-        raise ValueError(f"fit_reach must be 'auto' or a number > 0 (voxels; math.inf: every sample), got {fre!r}")
-    rms = opt["refit_min_samples"]
-    if rms != "auto" and (not isinstance(rms, int) or isinstance(rms, bool) or rms < 0 or rms in (1, 2)):
-        raise ValueError(f"refit_min_samples must be 'auto', 0 (no refit) or an int >= 3 (a face fit has "
-                         f"3 unknowns), got {rms!r}")
-    fnr = opt["fit_noise_radius"]
-    if not isinstance(fnr, (int, float)) or isinstance(fnr, bool) or not math.isfinite(fnr) or fnr < 0:
-        raise ValueError(f"fit_noise_radius must be a finite number >= 0, got {fnr!r}")
-    if opt["persistence"] < 0:
-        raise ValueError(f"persistence must be >= 0, got {opt['persistence']!r}")
-    ps = opt["persistence_sigmas"]
-    if not isinstance(ps, (int, float)) or isinstance(ps, bool) or not math.isfinite(ps) or ps < 0:
-        raise ValueError(f"persistence_sigmas must be a finite number >= 0, got {ps!r}")
-    for name in ("fit_iterations", "nms_smooth", "flood_smooth", "nms_climb", "anchor_smooth", "anchor_hops",
-                 "persistence_smooth"):
-        if not isinstance(opt[name], int) or isinstance(opt[name], bool) or opt[name] < 0:
-            raise ValueError(f"{name} must be an int >= 0, got {opt[name]!r}")
-    if opt["drop_off_surface"] not in ("auto", True, False):
-        raise ValueError(f"drop_off_surface must be 'auto', True or False, got {opt['drop_off_surface']!r}")
-    for name in ("repair_crossings", "flip_edges", "repair_orientation", "rescue_isolated"):
-        if not isinstance(opt[name], bool):
-            raise ValueError(f"{name} must be a bool, got {opt[name]!r}")
-    fh = opt["fill_holes"]
-    if not (isinstance(fh, bool) or (isinstance(fh, int) and 3 <= fh <= K_holes.MAX_K)):
-        raise ValueError(f"fill_holes must be a bool or an int 3..{K_holes.MAX_K} (the largest hole filled), "
-                         f"got {fh!r}")
-    if opt["owners"] not in ("basins", "seeds"):
-        raise ValueError(f"owners must be 'basins' or 'seeds', got {opt['owners']!r}")
-    if opt["nonmanifold"] not in ("match", "all"):
-        raise ValueError(f"nonmanifold must be 'match' or 'all', got {opt['nonmanifold']!r}")
-    _check_bend(opt["nonmanifold_bend"])
-    mi = opt["max_iterations"]
-    if mi is not None and (not isinstance(mi, int) or isinstance(mi, bool) or mi < 1):
-        raise ValueError(f"max_iterations must be None or an int >= 1, got {mi!r}")
-    delta = opt["delta"]
-    if not isinstance(delta, (int, float)) or not (delta > 0):
-        raise ValueError(f"delta must be > 0 (math.inf for Bellman-Ford), got {delta!r}")
-    if opt["placement"] not in PLACEMENTS:
-        raise ValueError(f"placement must be one of {sorted(PLACEMENTS)}, got {opt['placement']!r}")
+    opt = DecodeOptions.from_mapping(options, **overrides).as_dict()
     _check_grid(grid)
     _check_memory(grid)
     # the intermediates are freed inside on_device, so on CUDA their memory goes back on the
@@ -610,21 +334,143 @@ def decode(grid: BDFGrid, **options) -> BDFMesh:
     return mesh
 
 
-def _check_bend(bend):
-    """``nonmanifold_bend`` is "auto" or two finite weights >= 0."""
-    if isinstance(bend, str) and bend == "auto":
-        return
-    ok = isinstance(bend, (tuple, list)) and len(bend) == 2 and all(
-        isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w >= 0 for w in bend)
-    if not ok:
-        raise ValueError(f"nonmanifold_bend must be 'auto' or two finite weights >= 0 (w3, w4), got {bend!r}")
+# -- the public stage API ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class QuadStage:
+    """DC quads, one dual-graph node each (``Q`` quads). Tensors are views on the decoder's arrays.
 
-
-def mesh_from_stages(st: dict, device, keep_isolated: bool = False) -> BDFMesh:
-    """The BDFMesh of a ``_run_stages`` result: seeds used by a face become the vertices, renumbered.
-
-    (Benchmarks that need the intermediates and the mesh call ``_run_stages`` once and this.)
+    Attributes: count (int Q); center, normal, crossing (Q, 3) float32 (world; area normal;
+    estimated crossing point on the quad's edge); bdf (Q,) float32 (the edge's BDF); sign (Q,)
+    int32 (parity orientation).
     """
+
+    count: int
+    center: torch.Tensor
+    normal: torch.Tensor
+    crossing: torch.Tensor
+    bdf: torch.Tensor
+    sign: torch.Tensor
+
+
+@dataclass(frozen=True)
+class GraphStage:
+    """The dual graph in CSR form: row (Q + 1,) int32, col (E,) int32 (each edge both ways)."""
+
+    row: torch.Tensor
+    col: torch.Tensor
+    edges: int
+
+
+@dataclass(frozen=True)
+class SeedStage:
+    """Vertex seeds: count (int S) and nodes (S,) int32, the dual-graph node of each seed."""
+
+    count: int
+    nodes: torch.Tensor
+
+
+@dataclass(frozen=True)
+class RegionStage:
+    """Vertex regions: owner (Q,) int32 (the seed owning each node, -1 unreached) and the flood's
+    rounds and relaxations."""
+
+    owner: torch.Tensor
+    iterations: int
+    relaxations: int
+
+
+@dataclass(frozen=True)
+class FaceStage:
+    """The final faces over seed ids: triangles (T, 3) int32, quads (U, 4) int32."""
+
+    triangles: torch.Tensor
+    quads: torch.Tensor
+
+
+@dataclass(frozen=True)
+class DecodeStages:
+    """Every stage's result of one decode (:func:`decode_stages`).
+
+    Attributes:
+        options: the validated :class:`DecodeOptions`.
+        report: the report dict (as ``BDFMesh.report``).
+        quads, graph, seeds, regions, faces: the typed stage results (None after an early stop:
+            an empty grid, no quads, or no seeds).
+        positions: (S, 3) float32 seed positions after placement (None when not reached).
+        raw: every intermediate by name (Warp arrays and host counts); its keys follow the
+            implementation and may change, the typed fields are the stable interface.
+    """
+
+    options: DecodeOptions
+    report: dict
+    quads: QuadStage | None
+    graph: GraphStage | None
+    seeds: SeedStage | None
+    regions: RegionStage | None
+    faces: FaceStage | None
+    positions: torch.Tensor | None
+    raw: dict = field(repr=False)
+    device: torch.device | None = None
+
+    def __getitem__(self, key: str):
+        return self.raw[key]
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.raw
+
+    def get(self, key: str, default=None):
+        return self.raw.get(key, default)
+
+    def mesh(self) -> BDFMesh:
+        """The BDFMesh these stages give (the same as :func:`decode`)."""
+        return mesh_from_stages(self, self.device, self.options.keep_isolated)
+
+
+def _typed_stages(raw: dict, options: DecodeOptions, device) -> DecodeStages:
+    t = wp.to_torch
+    nq = raw.get("nq", 0)
+    quads = graph = seeds = regions = faces = positions = None
+    if "quads" in raw and nq:
+        q = raw["quads"]
+        quads = QuadStage(nq, t(q["center"])[:nq], t(q["normal"])[:nq], t(q["crossing"])[:nq],
+                          t(q["quad_bdf"])[:nq], t(q["sign"])[:nq])
+    if "graph" in raw:
+        g = raw["graph"]
+        graph = GraphStage(t(g["row"])[:nq + 1], t(g["col"])[:g["ne"]], g["ne"] // 2)
+    if "seeds" in raw:
+        ns = raw["ns"]
+        seeds = SeedStage(ns, t(raw["seeds"]["seeds"])[:ns])
+    if "flood" in raw:
+        ff = raw["flood"]
+        regions = RegionStage(t(ff["owner"])[:nq], int(ff["iterations"]), int(ff["relaxations"]))
+    if "faces" in raw:
+        fc = raw["faces"]
+        faces = FaceStage(t(fc["tris"])[:fc["nt"]], t(fc["quads"])[:fc["nquads"]])
+    if "pos" in raw:
+        positions = t(raw["pos"])[:raw["ns"]]
+    return DecodeStages(options, raw["report"], quads, graph, seeds, regions, faces, positions, raw, device)
+
+
+def decode_stages(grid: BDFGrid, options: "DecodeOptions | dict | None" = None, **overrides) -> DecodeStages:
+    """Run the decoder and keep every stage's result (for tests, benchmarks and inspection).
+
+    ``decode_stages(grid, opts).mesh()`` equals ``decode(grid, opts)`` (without the vertex
+    materials). Options as :func:`decode`; the arrays live on the grid's device.
+    """
+    opts = DecodeOptions.from_mapping(options, **overrides)
+    _check_grid(grid)
+    _check_memory(grid)
+    with on_device(grid.device):
+        raw = _run_stages(grid, opts.as_dict())
+    return _typed_stages(raw, opts, grid.device)
+
+
+def mesh_from_stages(st, device, keep_isolated: bool = False) -> BDFMesh:
+    """The BDFMesh of the stage results (a :class:`DecodeStages` or its ``raw`` dict): seeds
+    used by a face become the vertices, renumbered."""
+    if isinstance(st, DecodeStages):
+        device = device or st.device
+        st = st.raw
     report = st["report"]
     if "faces" not in st:
         return _empty_mesh(device, report)
@@ -708,8 +554,7 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
         protect = opt["protect"]
         if protect == "auto":
             protect = math.inf if noisy else 1.0
-        f_nms = K_nms.smooth(f, g["row"], g["col"], nq, opt["nms_smooth"])
-        f_flood = K_nms.smooth(f, g["row"], g["col"], nq, opt["flood_smooth"])
+        f_nms = f_flood = f
         out.update(f_nms=f_nms, f_flood=f_flood)
         if opt["persistence"] > 0:
             f_test = pers_test = None
@@ -721,7 +566,7 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
             report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
         else:
             s = K_nms.find_seeds(f_nms, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f,
-                                 climb=opt["nms_climb"] if opt["nms_smooth"] > 0 else 0)
+                                 climb=0)
         ns = s["ns"]
         out.update(seeds=s, ns=ns)
         report["seeds"] = ns
@@ -832,4 +677,3 @@ def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
     return out
 
 
-PLACEMENTS = {"center", "crossing", "fit", "regress"}

@@ -22,7 +22,7 @@ import warp as wp
 
 import bdf_warp
 from bdf_warp._naive_decode import face_scores, flood_fill_naive, vertex_fscore
-from bdf_warp.decoder import DEFAULTS, _run_stages, decode
+from bdf_warp.decoder import DEFAULTS, decode, decode_stages
 from bdf_warp.kernels import nms as K_nms
 from bdf_warp.kernels import sssp as K_sssp
 
@@ -54,7 +54,7 @@ def bench_one(name, res, device, repeats, options=None):
                recall=fs["recall"], precision=fs["precision"],
                f1=vertex_fscore(v, m.vertices.cpu().numpy(), h), f05=vertex_fscore(v, m.vertices.cpu().numpy(), h / 2))
     # SSSP alone, per delta, on the same graph; scipy on the CPU as the baseline
-    st = _run_stages(g, dict(DEFAULTS))
+    st = decode_stages(g, dict(DEFAULTS))
     gr, nq, ns = st["graph"], st["nq"], st["ns"]
     deltas = {}
     for delta in (math.inf, 1.0, 0.1, 0.01):

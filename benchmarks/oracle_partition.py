@@ -24,7 +24,7 @@ import torch
 import warp as wp
 
 import bdf_warp
-from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
+from bdf_warp.decoder import DEFAULTS, decode_stages, mesh_from_stages
 from bdf_warp._naive_decode import face_scores
 from bdf_warp.kernels import sssp as K_sssp
 from bdf_warp.metrics import dominant_vertices
@@ -52,7 +52,7 @@ def oracle_decode(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> d
     grid = bdf_warp.encode(torch.from_numpy(vertices), torch.from_numpy(faces), resolution=resolution, device="cpu")
     h = float(grid.voxel_size.max())
     opt = dict(DEFAULTS)
-    st = _run_stages(grid, opt)
+    st = decode_stages(grid, opt)
     out = dict(nodes=st.get("nq", 0), **_scores(vertices, faces, mesh_from_stages(st, grid.device), h))
     out.update(oracle_recall=out["recall"], oracle_precision=out["precision"], relabelled=0.0)
     if "flood" not in st:
@@ -77,7 +77,7 @@ def oracle_decode(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> d
         return ff
 
     with mock.patch.object(K_sssp, "flood_fill", exact_owners):
-        st = _run_stages(grid, opt)     # the same nodes in the same order (deterministic)
+        st = decode_stages(grid, opt)     # the same nodes in the same order (deterministic)
     o = _scores(vertices, faces, mesh_from_stages(st, grid.device), h)
     out.update(oracle_recall=o["recall"], oracle_precision=o["precision"])
     return out

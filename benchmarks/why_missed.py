@@ -42,7 +42,7 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 import bdf_warp
-from bdf_warp.decoder import DEFAULTS, _run_stages, mesh_from_stages
+from bdf_warp.decoder import DEFAULTS, decode_stages, mesh_from_stages
 from bdf_warp._naive_decode import face_scores
 from bdf_warp.evaluate import add_bdf_noise
 from bdf_warp.metrics import coincident_share, component_labels, min_altitudes
@@ -82,7 +82,7 @@ def classify_missed(vertices: np.ndarray, faces: np.ndarray, resolution: int, op
     grid = bdf_warp.encode(v, f, resolution=resolution, device="cpu")
     grid = add_bdf_noise(grid, noise, clamp=False)      # as eval_decode --noise
     opt = {**DEFAULTS, **(options or {})}
-    st = _run_stages(grid, opt)
+    st = decode_stages(grid, opt)
     mesh = mesh_from_stages(st, grid.device, opt["keep_isolated"])
     h = float(grid.voxel_size.max())
     scores = face_scores(vertices, faces, mesh.vertices.numpy(), mesh.triangles.numpy(), mesh.quads.numpy(), h)

@@ -11,7 +11,7 @@ from scipy.sparse.csgraph import dijkstra
 import bdf_warp
 from bdf_warp import _wp
 from bdf_warp._naive_decode import EXP_CLAMP, flood_fill_naive
-from bdf_warp.decoder import DEFAULTS, _run_stages
+from bdf_warp.decoder import DEFAULTS, decode_stages
 from bdf_warp.kernels import sssp as K_sssp
 from bdf_warp.testing import devices, load_bundled
 
@@ -143,7 +143,7 @@ def test_sssp_matches_scipy_on_real_dual_graph(device):
     for alpha, delta, owners, thr in ((8.0, math.inf, "seeds", 0.6), (100.0, math.inf, "seeds", 0.6),
                                       (100.0, 0.05, "seeds", 0.6), (100.0, math.inf, "basins", 0.999),
                                       (100.0, 0.05, "basins", 0.999)):
-        st = _run_stages(grid, {**DEFAULTS, "alpha": alpha, "delta": delta, "owners": owners, "threshold": thr,
+        st = decode_stages(grid, {**DEFAULTS, "alpha": alpha, "delta": delta, "owners": owners, "threshold": thr,
                                 "persistence": 0.25 if owners == "seeds" else 0.01})
         nq = st["nq"]
         g = st["graph"]

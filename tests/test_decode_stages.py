@@ -9,7 +9,7 @@ import bdf_warp
 from bdf_warp.testing import devices
 from bdf_warp import testing as T
 from bdf_warp._naive_decode import dc_quads_naive, dual_graph_matched_naive, dual_graph_naive, vertex_fscore
-from bdf_warp.decoder import DEFAULTS, _run_stages, decode
+from bdf_warp.decoder import DEFAULTS, decode, decode_stages
 from bdf_warp.kernels import sssp as K_sssp
 
 
@@ -146,7 +146,7 @@ def test_find_key_near_matches_searchsorted(device):
 @pytest.mark.parametrize("name", ["fox", "flag"])
 def test_quads_and_dual_graph_match_naive(name, device):
     _, _, g = grid_of(name, 40, device)
-    st = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
+    st = decode_stages(g, {**DEFAULTS, "nonmanifold": "all"})
     nq = st["nq"]
     qv, qe = dc_quads_naive(g.coords, g.intersected)
     assert nq == len(qe)
@@ -170,8 +170,8 @@ def test_quads_and_dual_graph_match_naive(name, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_nonmanifold_matching_keeps_a_subgraph(device):
     _, _, g = grid_of("spaceship_bob", 48, device)
-    a = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
-    b = _run_stages(g, {**DEFAULTS, "nonmanifold": "match"})
+    a = decode_stages(g, {**DEFAULTS, "nonmanifold": "all"})
+    b = decode_stages(g, {**DEFAULTS, "nonmanifold": "match"})
     assert a["report"]["nonmanifold_sides"] == b["report"]["nonmanifold_sides"] > 0
     ea = {tuple(x) for x in csr_edges(a)[2]}
     eb = {tuple(x) for x in csr_edges(b)[2]}
@@ -185,7 +185,7 @@ def test_nonmanifold_matching_keeps_a_subgraph(device):
 @pytest.mark.parametrize("name,res", [("spaceship_bob", 48), ("flag", 40)])
 def test_nonmanifold_matching_matches_naive(name, res, bend, device):
     _, _, g = grid_of(name, res, device)
-    st = _run_stages(g, {**DEFAULTS, "nonmanifold_bend": bend})
+    st = decode_stages(g, {**DEFAULTS, "nonmanifold_bend": bend})
     q, nq = st["quads"], st["nq"]
     ref, gaps = dual_graph_matched_naive(g.coords, q["quad_edge"].numpy()[:nq], q["quad_bdf"].numpy()[:nq],
                                          q["normal"].numpy()[:nq], bend)
@@ -200,11 +200,11 @@ def test_nonmanifold_matching_matches_naive(name, res, bend, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_matching_rescues_quads_it_would_isolate(device):
     _, _, g = grid_of("spaceship_bob", 128, device)
-    a = _run_stages(g, {**DEFAULTS, "nonmanifold": "all"})
+    a = decode_stages(g, {**DEFAULTS, "nonmanifold": "all"})
     # the BDF-only matching (bend 0) isolates some of this mesh's quads; the default bend none
     bdf_only = {**DEFAULTS, "nonmanifold_bend": (0.0, 0.0)}
-    b = _run_stages(g, {**bdf_only, "rescue_isolated": False})
-    c = _run_stages(g, bdf_only)
+    b = decode_stages(g, {**bdf_only, "rescue_isolated": False})
+    c = decode_stages(g, bdf_only)
     nq = a["nq"]
     ea, eb, ec = ({tuple(x) for x in csr_edges(st)[2]} for st in (a, b, c))
     deg_b = np.diff(csr_edges(b)[0])
@@ -222,7 +222,7 @@ def test_matching_rescues_quads_it_would_isolate(device):
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_khop_nms_seeds_are_khop_maxima(k, device):
     _, _, g = grid_of("fox", 40, device)
-    st = _run_stages(g, {**DEFAULTS, "persistence": 0.0, "nms_hops": k, "threshold": 0.5})
+    st = decode_stages(g, {**DEFAULTS, "persistence": 0.0, "nms_hops": k, "threshold": 0.5})
     nq = st["nq"]
     f = st["f_nms"].numpy()[:nq]
     row, col, _ = csr_edges(st)
@@ -243,7 +243,7 @@ def test_khop_nms_seeds_are_khop_maxima(k, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_persistence_seeds(device):
     v, f, g = grid_of("fox", 96, device)
-    st = _run_stages(g, dict(DEFAULTS))
+    st = decode_stages(g, dict(DEFAULTS))
     nq, ns = st["nq"], st["ns"]
     fq = st["f_nms"].numpy()[:nq]
     row, col, _ = csr_edges(st)
@@ -260,7 +260,7 @@ def test_persistence_seeds(device):
     assert len(marks) > 0 and np.isin(marks, seeds).all()
     assert len(beside) > 0, "fox at 96^3 should have adjacent vertex marks"
     # a larger persistence never keeps more seeds
-    st2 = _run_stages(g, {**DEFAULTS, "persistence": 0.45})
+    st2 = decode_stages(g, {**DEFAULTS, "persistence": 0.45})
     assert st2["ns"] <= ns
 
 
@@ -320,7 +320,7 @@ def test_noisy_persistence_keeps_a_broad_shallow_peak(device, clamp):
 @pytest.mark.parametrize("device", DEVICES)
 def test_basins_follow_steepest_ascent(device):
     v, f, g = grid_of("fox", 96, device)
-    st = _run_stages(g, dict(DEFAULTS))
+    st = decode_stages(g, dict(DEFAULTS))
     nq, ns = st["nq"], st["ns"]
     fq = st["f_nms"].numpy()[:nq].astype(np.float64)
     row, col, _ = csr_edges(st)
@@ -360,7 +360,7 @@ def test_regression_steps_match_naive(noise, device):
     _, _, g = grid_of("fox", 128, device)
     g = add_bdf_noise(g, noise, clamp=False)
     # the placement's own positions (the output refit, a second placement pass, moves some)
-    st = _run_stages(g, {**DEFAULTS, "refit_min_samples": 0})
+    st = decode_stages(g, {**DEFAULTS, "refit_min_samples": 0})
     nq, ns, nt = st["nq"], st["ns"], st["faces"]["nt"]
     h = float(g.voxel_size.max())
     x, owner, tris = st["pos"], st["flood"]["owner"], st["faces"]["tris"]
@@ -432,11 +432,11 @@ def test_refit_after_the_flips_moves_vertices_only_and_closer(device):
     assert f_after > f_before + 0.01, (f_before, f_after)
     # only the vertices whose fit failed (still at their seed's crossing) move; the others keep
     # their positions bit for bit
-    st = _run_stages(g, {**DEFAULTS, "refit_min_samples": 0})
+    st = decode_stages(g, {**DEFAULTS, "refit_min_samples": 0})
     ns = st["ns"]
     pos = st["pos"].numpy()[:ns]
     failed = (pos == st["quads"]["crossing"].numpy()[st["seeds"]["seeds"].numpy()[:ns]]).all(1)
-    refit = _run_stages(g, dict(DEFAULTS))["pos"].numpy()[:ns]
+    refit = decode_stages(g, dict(DEFAULTS))["pos"].numpy()[:ns]
     moved = (refit != pos).any(1)
     assert 0.05 < failed.mean() < 0.95 and moved.any() and not (moved & ~failed).any()
     for bad in (-1, 1, 2, True, 3.0):
@@ -511,7 +511,7 @@ def test_faces_are_cycles_of_recovered_edges(device):
     _, _, g = grid_of("fox", 96, device)
     # flips add diagonals by design; the 5-8 edge holes (tested alone) would add chords after the
     # pairs; the orientation repair (tested alone) would reorder the pairs' rows
-    st = _run_stages(g, dict(DEFAULTS, flip_edges=False, fill_holes=4, repair_orientation=False))
+    st = decode_stages(g, dict(DEFAULTS, flip_edges=False, fill_holes=4, repair_orientation=False))
     e = st["edges"]
     keys = set(e["keys"].numpy()[:e["ne"]].tolist())
     fc = st["faces"]
@@ -553,7 +553,7 @@ def test_faces_are_cycles_of_recovered_edges(device):
 @pytest.mark.skipif("cuda" not in DEVICES, reason="needs CUDA")
 def test_cuda_graph_loop_matches_host_loop():
     _, _, g = grid_of("fox", 64, "cuda")
-    st = _run_stages(g, dict(DEFAULTS))
+    st = decode_stages(g, dict(DEFAULTS))
     # the decoder's own flood ran as a graph although torch's current stream is the legacy default
     assert st["flood"]["graph"] and st["report"]["flood_graph"] == 1
     gr = st["graph"]
@@ -576,7 +576,7 @@ def test_cuda_graph_failure_falls_back_to_the_host_loop(monkeypatch):
     and runs the host loop to the same labels, iterations and relaxations."""
     from bdf_warp.kernels import device_loop
     _, _, g = grid_of("fox", 64, "cuda")
-    st = _run_stages(g, dict(DEFAULTS))
+    st = decode_stages(g, dict(DEFAULTS))
     gr = st["graph"]
     args = (gr["row"], gr["col"], st["weights"], st["seeds"]["seeds"], st["nq"], st["ns"])
     want = K_sssp.flood_fill(*args)
@@ -695,7 +695,7 @@ def test_fill_holes4_matches_naive_on_decoded_faces(device, name, res, noise):
         gen = torch.Generator().manual_seed(0)
         g.bdf = torch.where(g.intersected, g.bdf + (torch.randn(g.bdf.shape, generator=gen) * noise).to(g.bdf.device),
                             g.bdf)
-    st = _run_stages(g, dict(DEFAULTS, fill_holes=False))
+    st = decode_stages(g, dict(DEFAULTS, fill_holes=False))
     fc = st["faces"]
     t3, n3, _ = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["ns"])
     t4, n4, h4 = K_faces.fill_holes4(t3, n3, fc["quads"], fc["nquads"], st["ns"], st["pos"])
@@ -761,7 +761,7 @@ def test_fill_holes_k_matches_exhaustive_naive(device, name, res, noise):
         gen = torch.Generator().manual_seed(0)
         g.bdf = torch.where(g.intersected, g.bdf + (torch.randn(g.bdf.shape, generator=gen) * noise).to(g.bdf.device),
                             g.bdf)
-    st = _run_stages(g, dict(DEFAULTS, fill_holes=4, flip_edges=False, drop_off_surface=False))
+    st = decode_stages(g, dict(DEFAULTS, fill_holes=4, flip_edges=False, drop_off_surface=False))
     fc, q, nq, h = st["faces"], st["quads"], st["nq"], float(g.voxel_size.max())
     out, nt2, filled, found = K_holes.fill_holes_k(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["ns"],
                                                    st["pos"], q["crossing"], q["quad_bdf"], st["flood"]["owner"], nq, h)
@@ -1074,7 +1074,7 @@ def test_off_surface_flags_match_naive(device):
     from bdf_warp.kernels import offsurface as K_off
     # a self-intersecting game asset: its parts cross, so some decoded faces span empty space
     _, _, g = grid_of("spaceship_bob", 128, device)
-    st = _run_stages(g, dict(DEFAULTS, drop_off_surface=False))
+    st = decode_stages(g, dict(DEFAULTS, drop_off_surface=False))
     tris, quads, pos = _decoded_faces(st)
     fc = st["faces"]
     lo, h = _frame(g)
@@ -1122,3 +1122,34 @@ def test_drop_off_surface_removes_only_faces_across_empty_space(device):
     assert decode(g, drop_off_surface=True).report["off_surface_faces"] > 0
     with pytest.raises(ValueError, match="drop_off_surface"):
         decode(g, drop_off_surface="yes")
+
+
+@pytest.mark.parametrize("device", devices())
+def test_public_stage_api_is_typed_and_matches_decode(device):
+    v, f = T.load_bundled("flag")
+    g = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=48, device=device)
+    st = bdf_warp.decode_stages(g, {"persistence": 0.3})
+    assert st.options == bdf_warp.DecodeOptions(persistence=0.3)
+    q, gr, s, r, fc = st.quads, st.graph, st.seeds, st.regions, st.faces
+    assert q.center.shape == q.normal.shape == q.crossing.shape == (q.count, 3) and q.bdf.shape == (q.count,)
+    assert gr.row.shape == (q.count + 1,) and gr.col.shape == (2 * gr.edges,) and int(gr.row[-1]) == 2 * gr.edges
+    assert s.nodes.shape == (s.count,) and st.positions.shape == (s.count, 3)
+    assert r.owner.shape == (q.count,) and int(r.owner.max()) < s.count
+    assert fc.triangles.shape[1] == 3 and fc.quads.shape[1] == 4 and int(fc.triangles.max()) < s.count
+    a, b = st.mesh(), decode(g, persistence=0.3)
+    assert torch.equal(a.vertices, b.vertices) and torch.equal(a.triangles, b.triangles)
+    assert st.report["seeds"] == s.count
+
+
+def test_decode_options_validate_in_one_place():
+    with pytest.raises(TypeError, match="unknown decode option"):
+        bdf_warp.DecodeOptions.from_mapping({"persistance": 0.3})
+    with pytest.raises(ValueError, match="alpha must be >= 0"):
+        bdf_warp.DecodeOptions(alpha=-1.0)
+    with pytest.raises(ValueError, match="placement must be one of"):
+        bdf_warp.DecodeOptions.from_mapping(None, placement="nowhere")
+    with pytest.raises(TypeError, match="DecodeOptions or a mapping"):
+        bdf_warp.DecodeOptions.from_mapping(3)
+    assert DEFAULTS == bdf_warp.DecodeOptions().as_dict()
+    assert bdf_warp.DecodeOptions.from_mapping(bdf_warp.DecodeOptions(threshold=0.5), alpha=10.0) == \
+        bdf_warp.DecodeOptions(threshold=0.5, alpha=10.0)
