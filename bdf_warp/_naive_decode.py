@@ -6,14 +6,14 @@
   tracking (Algorithm 1 of the paper's appendix).
 * :func:`off_surface_naive` - which output faces leave the band of surface voxels
   (kernels/offsurface.py), with Python sets and loops.
-* :func:`fill_holes4_naive` - the 4-edge holes that kernels/faces.py ``fill_holes4`` closes,
+* :func:`fill_holes4_naive` - the 4-edge holes that kernels/holes.py ``fill_holes4`` closes,
   with Python dicts.
 * :func:`holes_k_naive` - the 5-8 edge holes of kernels/holes.py and the cost of their best
   triangulation (exhaustive over all triangulations, not the dynamic programme).
 * :func:`quad_fit_naive` - the sums over a quad's samples under both of its diagonals that the
   edge flips and the 4-edge hole splits decide on (kernels/flips.py ``quad_fits``), in float64.
 * :func:`sample_faces_naive` / :func:`face_fit_naive` - the regression placement's two steps
-  (kernels/nms.py ``sample_faces`` / ``face_fits``): which face of its owner holds each sample,
+  (kernels/placement.py ``sample_faces`` / ``face_fits``): which face of its owner holds each sample,
   and the least-squares BDF plane of one (vertex, face) pair, in float64 numpy.
 * :func:`face_scores` / :func:`vertex_fscore` - the quality measures of docs/design.md.
 * :func:`coincident_share_naive` - per face, the share of its samples within a distance of
@@ -291,7 +291,7 @@ def off_surface_naive(coords, lo, h, vertices, triangles, quads, max_steps: int 
 
 
 def fill_holes4_naive(triangles, quads, positions):
-    """The triangles ``kernels/faces.py`` ``fill_holes4`` adds, as a set of rotation-normalised
+    """The triangles ``kernels/holes.py`` ``fill_holes4`` adds, as a set of rotation-normalised
     (a, b, c) tuples.
 
     A 4-cycle a-b-c-d of boundary edges (used by one face) is a hole when its four edges belong
@@ -473,7 +473,7 @@ def sample_faces_naive(positions, owner, crossing, triangles, min_bary):
 
 def face_fit_naive(positions, s, t, triangles, seeds, crossing, f, owner, face_of, normal, min_f, min_samples,
                    reach, normal_agree=0.95):
-    """The 12 numbers of kernels/nms.py ``nms_face_fit`` for vertex s in face t, in float64: ordinary
+    """The 12 numbers of kernels/placement.py ``place_face_fit`` for vertex s in face t, in float64: ordinary
     least squares f ~ g1 (d . e1) + g2 (d . e2) + g0 over the samples of s in face t (d = sample - x_s,
     e1, e2 in the face plane) with f >= min_f, a DC normal within ``normal_agree`` of the face's and
     |d| <= reach; then (unit gradient m (3), level offset (1 - g0) / |g|, level weight, mean sample

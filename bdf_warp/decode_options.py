@@ -104,7 +104,7 @@ class DecodeOptions:
       placement ("regress" | "fit" | "crossing" | "center", "regress"): "center" = the seed
           quad's centre; "crossing" = the estimated crossing point of the seed's edge;
           "fit" = least squares on m . x_s = m . p_a + m . (p - p_a) / f over the BDF samples
-          of the vertex's region and its decoded faces (kernels/nms.py); "regress" =
+          of the vertex's region and its decoded faces (kernels/placement.py); "regress" =
           per face, ordinary least squares of f on the in-plane position of the samples in
           the vertex's corner region (f = w_s there, linear), the vertex = where the level
           lines f = 1 of its faces meet, on the faces' planes (from the DC normals). Both are
@@ -117,7 +117,7 @@ class DecodeOptions:
           ``fit_noise_radius`` (8.0) times noise / slope (the seed's own expected error,
           noise and slope from the fit) when that is larger; a move along a gently
           sloped face (long edges) is also kept while the BDF it predicts at the seed
-          changes by at most 8 noise sigmas (kernels/nms.py SEED_NOISE_SIGMAS) and it
+          changes by at most 8 noise sigmas (kernels/placement.py SEED_NOISE_SIGMAS) and it
           stays within ``fit_noise_radius`` x noise / the gentlest slope. Larger radii let wrong fits
           through; smaller ones keep noisy seeds where they are: the seed of a large face
           sits up to ~5 voxels off at sigma 0.05 (c3d_suzanne). Measured at sigma 0.05,

@@ -30,9 +30,11 @@ from .kernels import dual_graph as K_graph
 from .kernels import faces as K_faces
 from .kernels import flips as K_flips
 from .kernels import holes as K_holes
-from .kernels import nms as K_nms
+from .kernels import placement as K_place
+from .kernels import seeds as K_seeds
 from .kernels import offsurface as K_offsurface
 from .kernels import orient as K_orient
+from .kernels import owners as K_owners
 from .kernels import repair as K_repair
 from .kernels import sssp as K_sssp
 
@@ -284,10 +286,10 @@ def _smoothed_persistence_test(f, f_nms, row, col, nq: int, passes: int, sigmas:
     i.i.d. noise is ~sigma / sqrt(1 + 4p), and a merge must descend less than ``sigmas`` of that.
     """
     fq = wp.to_torch(f)[:nq]
-    sigma = _noise_sigma(fq, K_nms.smooth(f, row, col, nq, 1), nq)
+    sigma = _noise_sigma(fq, K_seeds.smooth(f, row, col, nq, 1), nq)
     if sigma < MIN_NOISE_SIGMA:
         return None, None, sigma
-    return K_nms.smooth(f_nms, row, col, nq, passes), sigmas * sigma / math.sqrt(1.0 + 4.0 * passes), sigma
+    return K_seeds.smooth(f_nms, row, col, nq, passes), sigmas * sigma / math.sqrt(1.0 + 4.0 * passes), sigma
 
 
 def decode(grid: BDFGrid, options: "DecodeOptions | dict | None" = None, **overrides) -> BDFMesh:
@@ -502,178 +504,241 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     return out
 
 
+class _Decode:
+    """What the stages hand on: the grid and options, the report, every intermediate (``out``,
+    returned as :attr:`DecodeStages.raw`), and the few decisions later stages read."""
+
+    def __init__(self, grid: BDFGrid, opt: dict, report: dict, out: dict):
+        self.grid, self.opt, self.report, self.out = grid, opt, report, out
+        self.noisy = False
+        self.fill = 0                 # the largest hole filled (0: none)
+        self.fill4_first = 0          # where the 4-edge holes' triangles start
+        self.start = None             # noisy fields: smoothed starting nodes of the placement
+        self.owner_rows = None        # nodes per seed (owners.owner_csr), for placement/holes/flips
+        self.samples = None           # their BDF samples in that order (owners.owner_samples)
+
+    @property
+    def voxel(self) -> float:
+        return float(self.grid.voxel_size.max())
+
+    def fit_positions(self, min_samples: int = 6, fixed=None):
+        """The "fit" / "regress" placement over the current faces."""
+        o, q, s, ff, fc = self.opt, self.out["quads"], self.out["seeds"], self.out["flood"], self.out["faces"]
+        return K_place.place_vertices(s["seeds"], self.out["ns"], q["crossing"], q["quad_bdf"], ff["owner"],
+                                      self.out["nq"], fc["tris"], fc["nt"], self.voxel, iterations=o["fit_iterations"],
+                                      radius_voxels=o["fit_radius"], mode=o["placement"], normal=q["normal"],
+                                      noise_radius=o["fit_noise_radius"] if self.noisy else 0.0, start=self.start,
+                                      owner_rows=self.owner_rows, reach_voxels=_fit_reach(o["fit_reach"], self.noisy),
+                                      min_samples=min_samples, fixed=fixed)
+
+
+def _stage_quads(d: _Decode) -> bool:
+    """DC quads over the intersected edges (missing crossings restored first); False: no quads."""
+    tensors, w = _views(d.grid)
+    d.out["tensors"] = tensors      # keeps the zero-copy views' storage alive
+    d.out["views"] = w
+    keys, q = _quads_and_keys(d.grid, w, repair=d.opt["repair_crossings"])
+    nq = q["nq"]
+    d.out.update(keys=keys, quads=q, nq=nq)
+    d.report.update(quads=nq, missing_quads=q["missing"], nodes=nq, restored_crossings=q["restored"])
+    return nq > 0
+
+
+def _stage_dual_graph(d: _Decode) -> bool:
+    """The dual graph; also decides whether the field is noisy (it changes later defaults)."""
+    q, nq, opt = d.out["quads"], d.out["nq"], d.opt
+    # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
+    # noise (a model's output) puts values outside it. The share outside decides "auto".
+    fq = wp.to_torch(q["quad_bdf"])[:nq]
+    out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
+    d.noisy = out_of_range > NOISY_SHARE
+    d.report.update(out_of_range=out_of_range, noisy=int(d.noisy))
+    bend = opt["nonmanifold_bend"]
+    if bend == "auto":
+        bend = NONMANIFOLD_BEND_NOISY if d.noisy else NONMANIFOLD_BEND
+    g = K_graph.build_dual_graph(d.out["views"]["coords"], d.out["keys"], q["quad_of_edge"], d.grid.resolution, nq,
+                                 f=q["quad_bdf"], match=opt["nonmanifold"] == "match", rescue=opt["rescue_isolated"],
+                                 normal=q["normal"], bend=bend)
+    d.out["graph"] = g
+    d.report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"], nonmanifold_sides=g["nonmanifold_sides"])
+    return True
+
+
+def _stage_seeds(d: _Decode) -> bool:
+    """Vertex seeds: persistence-merged BDF peaks (or k-hop NMS); False: no seeds."""
+    q, g, nq, opt = d.out["quads"], d.out["graph"], d.out["nq"], d.opt
+    f = q["quad_bdf"]
+    protect = opt["protect"]
+    if protect == "auto":
+        protect = math.inf if d.noisy else 1.0
+    d.out.update(f_nms=f, f_flood=f)
+    if opt["persistence"] > 0:
+        f_test = pers_test = None
+        if d.noisy and opt["persistence_smooth"] > 0:
+            f_test, pers_test, d.report["noise_sigma"] = _smoothed_persistence_test(
+                f, f, g["row"], g["col"], nq, opt["persistence_smooth"], opt["persistence_sigmas"])
+        s = K_seeds.persistent_seeds(f, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
+                                     protect=protect, f_test=f_test, persistence_test=pers_test)
+        d.report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
+    else:
+        s = K_seeds.find_seeds(f, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f, climb=0)
+    d.out.update(seeds=s, ns=s["ns"])
+    d.report["seeds"] = s["ns"]
+    if s["ns"] == 0:
+        return False
+    d.out["pos"] = K_seeds.seed_centers(s["seeds"], s["ns"], q["center"])
+    return True
+
+
+def _stage_regions(d: _Decode) -> bool:
+    """Vertex regions: seed basins, then the BDF-weighted multi-source shortest-path flood."""
+    g, nq, ns, opt, s = d.out["graph"], d.out["nq"], d.out["ns"], d.opt, d.out["seeds"]
+    wts = K_sssp.edge_weights(g["row"], g["col"], d.out["f_flood"], nq, g["ne"], opt["alpha"])
+    sources = s.get("basin_seed") if opt["owners"] == "basins" else None
+    ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(opt["delta"]),
+                           max_iters=opt["max_iterations"], use_graph=opt["use_graph"], source_owner=sources)
+    d.out.update(weights=wts, flood=ff)
+    d.report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"],
+                    flood_graph=int(ff["graph"]))
+    return True
+
+
+def _stage_faces(d: _Decode) -> bool:
+    """Mesh edges where regions meet, faces from their 3- and 4-cycles, 3-/4-edge holes filled."""
+    g, q, nq, ns, ff = d.out["graph"], d.out["quads"], d.out["nq"], d.out["ns"], d.out["flood"]
+    e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq)
+    d.out["edges"] = e
+    d.report["edges"] = e["ne"]
+    fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
+                               d.out["pos"], nq)
+    d.fill = K_holes.MAX_K if d.opt["fill_holes"] is True else int(d.opt["fill_holes"])   # largest hole filled
+    if d.fill >= 3:
+        fc["tris"], fc["nt"], d.report["filled_holes"] = K_holes.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
+                                                                              fc["nquads"], ns)
+    if d.fill >= 4:
+        d.fill4_first = fc["nt"]      # the 4-edge holes' triangles follow, two per hole
+        fc["tris"], fc["nt"], d.report["filled_holes4"] = K_holes.fill_holes4(fc["tris"], fc["nt"], fc["quads"],
+                                                                               fc["nquads"], ns, d.out["pos"])
+    d.out["faces"] = fc
+    return True
+
+
+def _stage_placement(d: _Decode) -> bool:
+    """Vertex positions at sub-voxel accuracy from each region's BDF samples and faces."""
+    q, g, nq, ns, opt = d.out["quads"], d.out["graph"], d.out["nq"], d.out["ns"], d.opt
+    ff, s, fc, f = d.out["flood"], d.out["seeds"], d.out["faces"], q["quad_bdf"]
+    if d.noisy and opt["anchor_smooth"] > 0:
+        f_anchor = K_seeds.smooth(f, g["row"], g["col"], nq, opt["anchor_smooth"])
+        d.start = K_place.anchor_nodes(g["row"], g["col"], f_anchor, ff["owner"], s["seeds"], ns, opt["anchor_hops"])
+    # the nodes of each seed, sorted once for the placement, the hole fills and the flips
+    if opt["placement"] in ("fit", "regress") or d.fill >= 4 or opt["flip_edges"]:
+        d.owner_rows = K_owners.owner_csr(ff["owner"], nq, ns)
+    if d.fill >= 4 or opt["flip_edges"]:      # the samples in owner order, gathered once for both
+        d.samples = K_owners.owner_samples(d.owner_rows[1], q["crossing"], f, nq)
+    if opt["placement"] in ("fit", "regress"):
+        d.out["pos"] = d.fit_positions()
+    elif opt["placement"] == "crossing":
+        d.out["pos"] = K_place.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
+                                              d.voxel, iterations=0, start=d.start)
+    return True
+
+
+def _stage_holes_and_flips(d: _Decode) -> bool:
+    """The 4-edge holes' diagonals and the 5-8-edge holes (need the placed vertices), then the
+    edge flips the BDF samples prefer."""
+    q, nq, ns, opt, ff, fc = d.out["quads"], d.out["nq"], d.out["ns"], d.opt, d.out["flood"], d.out["faces"]
+    pos, f, rep = d.out["pos"], q["quad_bdf"], d.report
+    if rep["filled_holes4"]:     # needs the placed vertices, before the flips see the new edges
+        fc["tris"], fc["nt"], rep["switched_fill_diagonals"], rep["reopened_holes4"] = \
+            K_holes.choose_fill_diagonals(fc["tris"], fc["nt"], d.fill4_first, rep["filled_holes4"], pos,
+                                          q["crossing"], f, ff["owner"], nq, ns, d.voxel,
+                                          owner_rows=d.owner_rows, samples=d.samples)
+    if d.fill >= K_holes.MIN_K:
+        fc["tris"], fc["nt"], rep["filled_holes_k"], _ = K_holes.fill_holes_k(
+            fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns, pos, q["crossing"], f, ff["owner"], nq,
+            d.voxel, max_k=d.fill, owner_rows=d.owner_rows, samples=d.samples)
+    if opt["flip_edges"]:
+        fc["tris"], rep["flipped_edges"], _ = K_flips.flip_edges(
+            fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,
+            d.voxel, owner_rows=d.owner_rows, samples=d.samples)
+    return True
+
+
+def _stage_orientation(d: _Decode) -> bool:
+    """Faces reversed where most neighbours disagree, then each patch oriented one way."""
+    fc = d.out["faces"]
+    if d.opt["repair_orientation"]:
+        d.report["reoriented_faces"], d.report["inconsistent_edges"], d.report["inconsistent_edges_voted"] = \
+            K_orient.repair_orientation(fc["tris"], fc["nt"], fc["quads"], fc["nquads"])
+    return True
+
+
+def _stage_refit(d: _Decode) -> bool:
+    """Clean fields: the vertices whose fit failed fitted again on the final faces from fewer
+    samples, the fitted ones kept fixed (before the off-surface test, which reads positions)."""
+    refit = _refit_min_samples(d.opt["refit_min_samples"], d.noisy)
+    fc = d.out["faces"]
+    if refit > 0 and d.opt["placement"] == "regress" and fc["nt"] > 0:
+        q, pos = d.out["quads"], d.out["pos"]
+        fitted = K_place.fitted_vertices(pos, d.out["seeds"]["seeds"], d.out["ns"], q["crossing"], d.start)
+        d.out["pos"] = d.fit_positions(refit, fixed=(pos, fitted))
+    return True
+
+
+def _stage_cleanup(d: _Decode) -> bool:
+    """Clean fields: faces that leave the band of surface voxels dropped."""
+    drop, fc = d.opt["drop_off_surface"], d.out["faces"]
+    if drop is True or (drop == "auto" and not d.noisy):
+        lo, h = _frame(d.grid)
+        fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.report["off_surface_faces"] = \
+            K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["pos"],
+                                          d.out["keys"], len(d.grid), d.grid.resolution, lo, h)
+    return True
+
+
+def _stage_stats(d: _Decode) -> bool:
+    """The report's face and edge counts."""
+    fc = d.out["faces"]
+    for key in ("junction3", "junction4", "junction5", "open3", "k4"):
+        d.report[key] = fc[key]
+    d.report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["ns"]))
+    return True
+
+
+#: The decoder, stage by stage: (name in ``report["times"]``, function). A stage returning False
+#: ends the decode early (no quads, no seeds): the mesh is then empty.
+STAGES = (("quads", _stage_quads), ("dual_graph", _stage_dual_graph), ("nms", _stage_seeds),
+          ("sssp", _stage_regions), ("faces", _stage_faces), ("place", _stage_placement),
+          ("flips", _stage_holes_and_flips), ("orient", _stage_orientation), ("refit", _stage_refit),
+          ("off_surface", _stage_cleanup), ("stats", _stage_stats))
+
+
+def _new_report(n_voxels: int) -> dict:
+    return dict(voxels=n_voxels, quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
+                nonmanifold_sides=0, restored_crossings=0, seeds=0, iterations=0, relaxations=0, capped=0,
+                flood_graph=0, unreached=0, edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
+                junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
+                nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
+                filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, filled_holes_k=0,
+                flipped_edges=0, reoriented_faces=0, inconsistent_edges=0, inconsistent_edges_voted=0,
+                off_surface_faces=0, times={})
+
+
 def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
-    device = grid.device
-    report = dict(voxels=len(grid), quads=0, missing_quads=0, nodes=0, graph_edges=0, boundary_sides=0,
-                  nonmanifold_sides=0, restored_crossings=0, seeds=0, iterations=0, relaxations=0, capped=0,
-                  flood_graph=0,
-                  unreached=0,
-                  edges=0, faces=0, triangles=0, quads_out=0, vertices=0, isolated_seeds=0,
-                  junction3=0, junction4=0, junction5=0, open3=0, k4=0, boundary_edges=0,
-                  nonmanifold_edges=0, holes=0, local_maxima=0, merge_rounds=0, out_of_range=0.0, noisy=0,
-                  filled_holes=0, filled_holes4=0, switched_fill_diagonals=0, reopened_holes4=0, filled_holes_k=0,
-                  flipped_edges=0, reoriented_faces=0, inconsistent_edges=0, inconsistent_edges_voted=0,
-                  off_surface_faces=0)
-    times = {}
-    report["times"] = times
+    report = _new_report(len(grid))
     out = dict(report=report)
     if len(grid) == 0:
         return out
-    tensors, w = _views(grid)
-    out["tensors"] = tensors      # keeps the zero-copy views' storage alive
-    with on_device(device):
-        t0 = clock.now()
-        keys, q = _quads_and_keys(grid, w, repair=opt["repair_crossings"])
-        nq = q["nq"]
-        out.update(keys=keys, quads=q, nq=nq)
-        report.update(quads=nq, missing_quads=q["missing"], nodes=nq, restored_crossings=q["restored"])
-        clock.lap("quads", t0)
-        if nq == 0:
-            return out
-
-        t0 = clock.now()
-        # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
-        # noise (a model's output) puts values outside it. The share outside decides "auto".
-        fq = wp.to_torch(q["quad_bdf"])[:nq]
-        out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
-        noisy = out_of_range > NOISY_SHARE
-        report.update(out_of_range=out_of_range, noisy=int(noisy))
-        bend = opt["nonmanifold_bend"]
-        if bend == "auto":
-            bend = NONMANIFOLD_BEND_NOISY if noisy else NONMANIFOLD_BEND
-        g = K_graph.build_dual_graph(w["coords"], keys, q["quad_of_edge"], grid.resolution, nq, f=q["quad_bdf"],
-                                     match=opt["nonmanifold"] == "match", rescue=opt["rescue_isolated"],
-                                     normal=q["normal"], bend=bend)
-        out["graph"] = g
-        report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"],
-                      nonmanifold_sides=g["nonmanifold_sides"])
-        clock.lap("dual_graph", t0)
-
-        t0 = clock.now()
-        f = q["quad_bdf"]
-        protect = opt["protect"]
-        if protect == "auto":
-            protect = math.inf if noisy else 1.0
-        f_nms = f_flood = f
-        out.update(f_nms=f_nms, f_flood=f_flood)
-        if opt["persistence"] > 0:
-            f_test = pers_test = None
-            if noisy and opt["persistence_smooth"] > 0:
-                f_test, pers_test, report["noise_sigma"] = _smoothed_persistence_test(
-                    f, f_nms, g["row"], g["col"], nq, opt["persistence_smooth"], opt["persistence_sigmas"])
-            s = K_nms.persistent_seeds(f_nms, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
-                                       protect=protect, f_test=f_test, persistence_test=pers_test)
-            report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
-        else:
-            s = K_nms.find_seeds(f_nms, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f,
-                                 climb=0)
-        ns = s["ns"]
-        out.update(seeds=s, ns=ns)
-        report["seeds"] = ns
-        if ns == 0:
-            return out
-        pos = K_nms.seed_centers(s["seeds"], ns, q["center"])
-        clock.lap("nms", t0)
-
-        t0 = clock.now()
-        wts = K_sssp.edge_weights(g["row"], g["col"], f_flood, nq, g["ne"], opt["alpha"])
-        sources = s.get("basin_seed") if opt["owners"] == "basins" else None
-        ff = K_sssp.flood_fill(g["row"], g["col"], wts, s["seeds"], nq, ns, delta=float(opt["delta"]),
-                               max_iters=opt["max_iterations"], use_graph=opt["use_graph"], source_owner=sources)
-        out.update(weights=wts, flood=ff)
-        report.update(iterations=ff["iterations"], relaxations=ff["relaxations"], capped=ff["capped"],
-                      flood_graph=int(ff["graph"]))
-        clock.lap("sssp", t0)
-
-        t0 = clock.now()
-        e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq)
-        out["edges"] = e
-        report["edges"] = e["ne"]
-        fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
-                                   pos, nq)
-        fill = K_holes.MAX_K if opt["fill_holes"] is True else int(opt["fill_holes"])   # largest hole filled
-        if fill >= 3:
-            fc["tris"], fc["nt"], report["filled_holes"] = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
-                                                                                fc["nquads"], ns)
-        if fill >= 4:
-            fill4_first = fc["nt"]      # the 4-edge holes' triangles follow, two per hole
-            fc["tris"], fc["nt"], report["filled_holes4"] = K_faces.fill_holes4(fc["tris"], fc["nt"], fc["quads"],
-                                                                             fc["nquads"], ns, pos)
-        out["faces"] = fc
-        clock.lap("faces", t0)
-
-        t0 = clock.now()
-        start = None
-        if noisy and opt["anchor_smooth"] > 0:
-            f_anchor = K_nms.smooth(f, g["row"], g["col"], nq, opt["anchor_smooth"])
-            start = K_nms.anchor_nodes(g["row"], g["col"], f_anchor, ff["owner"], s["seeds"], ns,
-                                       opt["anchor_hops"])
-        # the nodes of each seed, sorted once for the placement, the hole fills and the flips
-        owner_rows = samples = None
-        if opt["placement"] in ("fit", "regress") or fill >= 4 or opt["flip_edges"]:
-            owner_rows = K_flips.owner_csr(ff["owner"], nq, ns)
-        if fill >= 4 or opt["flip_edges"]:      # the samples in owner order, gathered once for both
-            samples = K_flips.owner_samples(owner_rows[1], q["crossing"], f, nq)
-
-        def fit_positions(min_samples: int = 6, fixed=None):
-            """The "fit" / "regress" placement over the current faces."""
-            return K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
-                                        float(grid.voxel_size.max()), iterations=opt["fit_iterations"],
-                                        radius_voxels=opt["fit_radius"], mode=opt["placement"], normal=q["normal"],
-                                        noise_radius=opt["fit_noise_radius"] if noisy else 0.0, start=start,
-                                        owner_rows=owner_rows, reach_voxels=_fit_reach(opt["fit_reach"], noisy),
-                                        min_samples=min_samples, fixed=fixed)
-
-        if opt["placement"] in ("fit", "regress"):
-            pos = fit_positions()
-        elif opt["placement"] == "crossing":
-            pos = K_nms.place_vertices(s["seeds"], ns, q["crossing"], f, ff["owner"], nq, fc["tris"], fc["nt"],
-                                       float(grid.voxel_size.max()), iterations=0, start=start)
-        out["pos"] = pos
-        clock.lap("place", t0)
-        t0 = clock.now()
-        if report["filled_holes4"]:     # needs the placed vertices, before the flips see the new edges
-            fc["tris"], fc["nt"], report["switched_fill_diagonals"], report["reopened_holes4"] = \
-                K_flips.choose_fill_diagonals(fc["tris"], fc["nt"], fill4_first, report["filled_holes4"], pos,
-                                              q["crossing"], f, ff["owner"], nq, ns, float(grid.voxel_size.max()),
-                                              owner_rows=owner_rows, samples=samples)
-        if fill >= K_holes.MIN_K:
-            fc["tris"], fc["nt"], report["filled_holes_k"], _ = K_holes.fill_holes_k(
-                fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns, pos, q["crossing"], f, ff["owner"], nq,
-                float(grid.voxel_size.max()), max_k=fill, owner_rows=owner_rows, samples=samples)
-        if opt["flip_edges"]:
-            fc["tris"], report["flipped_edges"], _ = K_flips.flip_edges(
-                fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, q["crossing"], f, ff["owner"], nq, ns,
-                float(grid.voxel_size.max()), owner_rows=owner_rows, samples=samples)
-        clock.lap("flips", t0)
-        t0 = clock.now()
-        if opt["repair_orientation"]:
-            report["reoriented_faces"], report["inconsistent_edges"], report["inconsistent_edges_voted"] = \
-                K_orient.repair_orientation(fc["tris"], fc["nt"], fc["quads"], fc["nquads"])
-        clock.lap("orient", t0)
-        t0 = clock.now()
-        refit = _refit_min_samples(opt["refit_min_samples"], noisy)
-        if refit > 0 and opt["placement"] == "regress" and fc["nt"] > 0:
-            # the vertices whose fit failed take a fit from the final faces and fewer samples a face;
-            # the fitted ones stay fixed (see the option). Before the off-surface test, which reads
-            # the positions.
-            fitted = K_nms.fitted_vertices(pos, s["seeds"], ns, q["crossing"], start)
-            pos = out["pos"] = fit_positions(refit, fixed=(pos, fitted))
-        clock.lap("refit", t0)
-        t0 = clock.now()
-        drop = opt["drop_off_surface"]
-        if drop is True or (drop == "auto" and not noisy):
-            lo, h = _frame(grid)
-            fc["tris"], fc["nt"], fc["quads"], fc["nquads"], report["off_surface_faces"] = \
-                K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], pos, keys, len(grid),
-                                              grid.resolution, lo, h)
-        clock.lap("off_surface", t0)
-        for key in ("junction3", "junction4", "junction5", "open3", "k4"):
-            report[key] = fc[key]
-        t0 = clock.now()
-        report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns))
-        clock.lap("stats", t0)
-    report["unreached"] = int((wp.to_torch(ff["owner"])[:nq] < 0).sum())
+    d = _Decode(grid, opt, report, out)
+    with on_device(grid.device):
+        for name, stage in STAGES:
+            t0 = clock.now()
+            go_on = stage(d)
+            clock.lap(name, t0)
+            if not go_on:
+                return out
+    out.pop("views", None)
+    report["unreached"] = int((wp.to_torch(out["flood"]["owner"])[:out["nq"]] < 0).sum())
     return out
 
 

@@ -23,7 +23,7 @@ import warp as wp
 import bdf_warp
 from bdf_warp._naive_decode import face_scores, flood_fill_naive, vertex_fscore
 from bdf_warp.decoder import DEFAULTS, decode, decode_stages
-from bdf_warp.kernels import nms as K_nms
+from bdf_warp.kernels import seeds as K_seeds
 from bdf_warp.kernels import sssp as K_sssp
 
 from .common import MESHES, RESULTS, load_mesh, machine_info, sync, time_call
@@ -101,9 +101,9 @@ def nms_baseline(st: dict, device: torch.device, repeats: int) -> dict:
     f = wp.to_torch(st["f_nms"])[:nq]
     src = torch.repeat_interleave(torch.arange(nq, device=f.device), row_ptr[1:] - row_ptr[:-1])
     t_torch = time_call(lambda: nms_torch_scatter(src, col, f, thr), device, repeats)
-    t_warp = time_call(lambda: K_nms.find_seeds(st["f_nms"], gr["row"], gr["col"], nq, 1, thr), device, repeats)
+    t_warp = time_call(lambda: K_seeds.find_seeds(st["f_nms"], gr["row"], gr["col"], nq, 1, thr), device, repeats)
     ref = nms_torch_scatter(src, col, f, thr).cpu().numpy()
-    s = K_nms.find_seeds(st["f_nms"], gr["row"], gr["col"], nq, 1, thr)
+    s = K_seeds.find_seeds(st["f_nms"], gr["row"], gr["col"], nq, 1, thr)
     got = np.sort(s["seeds"].numpy()[:s["ns"]])
     return dict(nms_torch_scatter_s=t_torch["median_s"], nms_warp_1hop_s=t_warp["median_s"],
                 nms_speedup_vs_torch=t_torch["median_s"] / t_warp["median_s"],

@@ -2,7 +2,7 @@
 
 #: Every kernel module (one per codec stage), for tools that compile them all ahead of time.
 MODULES = ["primitives", "sparse_hash", "intersect", "intersect_bvh", "hermite", "peaks", "qef", "split",
-           "repair", "dc_quads", "dual_graph", "nms", "sssp", "faces", "flips", "holes", "orient", "offsurface",
+           "repair", "dc_quads", "dual_graph", "seeds", "placement", "sssp", "faces", "owners", "flips", "holes", "orient", "offsurface",
            "proximity", "kernel_maps", "materials"]
 #: Modules of host helpers that define no kernels (nothing to compile).
 HELPERS = ["device_loop"]

@@ -38,8 +38,9 @@ from __future__ import annotations
 
 import warp as wp
 
-from .faces import faces_compact_rows_kernel, faces_pair_key
-from .primitives import csr_row_kernel, exclusive_total
+from .faces import faces_pair_key
+from .owners import owner_inputs
+from .primitives import exclusive_total
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -57,18 +58,6 @@ FILL_MIN_DENSITY = wp.constant(0.5)
 NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 # the most samples one thread of ``quad_fits`` sums
 FIT_CHUNK = wp.constant(256)
-
-
-@wp.kernel
-def flips_owner_keys_kernel(owner: wp.array(dtype=wp.int32), ns: int, keys: wp.array(dtype=wp.int64),
-                            vals: wp.array(dtype=wp.int32)):
-    """keys[i] = owner << 32 | i (unowned nodes sort last)."""
-    i = wp.tid()
-    o = owner[i]
-    if o < 0:
-        o = ns
-    keys[i] = (wp.int64(o) << wp.int64(32)) | wp.int64(i)
-    vals[i] = i
 
 
 @wp.func
@@ -488,151 +477,6 @@ def flips_apply_kernel(sorted_new: wp.array(dtype=wp.int64), sorted_edge: wp.arr
     tris[t2, 1] = u
     tris[t2, 2] = y
     wp.atomic_add(flipped, 0, 1)
-
-
-def owner_csr(owner, nq: int, ns: int):
-    """The nodes of each seed: (row (ns+1,), nodes (2 nq,)) int32, node ids sorted by owner.
-    The decoder builds it once after the flood and passes it (``owner_rows``) to the placement,
-    the hole fills and the flips, which otherwise each sort the nodes again."""
-    dev = owner.device
-    okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
-    onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-    wp.launch(flips_owner_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
-    sort_pairs(okeys, onode, nq, key_bits=63)
-    orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
-    wp.launch(csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
-    return orow, onode
-
-
-@wp.kernel
-def flips_gather_samples_kernel(onode: wp.array(dtype=wp.int32), crossing: wp.array(dtype=wp.vec3),
-                                f: wp.array(dtype=wp.float32), ocross: wp.array(dtype=wp.vec3),
-                                of: wp.array(dtype=wp.float32)):
-    j = wp.tid()
-    ocross[j] = crossing[onode[j]]
-    of[j] = f[onode[j]]
-
-
-def owner_samples(onode, crossing, f, nq: int):
-    """Sample positions and BDF in owner order, (nq,) vec3 and (nq,) float32: the quad fits read
-    each seed's samples as one contiguous run instead of gathering them from all over the node
-    arrays (same values; with the hoisted normals of ``flips_quad_fit`` and its early reject, the
-    gain kernel on bunny10k at 512^3, CPU: 1.13 -> 0.90 s)."""
-    dev = crossing.device
-    ocross = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
-    of = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
-    if nq:
-        wp.launch(flips_gather_samples_kernel, nq, [onode, crossing, f, ocross, of], device=dev)
-    return ocross, of
-
-
-def owner_inputs(owner_rows, samples, owner, crossing, f, nq: int, ns: int) -> tuple:
-    """(row (ns+1,), sample positions, sample BDF) in owner order for the quad and hole fits:
-    ``owner_rows`` (``owner_csr``) and ``samples`` (``owner_samples``) when the caller has them
-    (the decoder builds both once for the hole fills and the flips), else built here."""
-    orow, onode = owner_rows if owner_rows is not None else owner_csr(owner, nq, ns)
-    ocross, of = samples if samples is not None else owner_samples(onode, crossing, f, nq)
-    return orow, ocross, of
-
-
-@wp.kernel
-def flips_fill_quads_kernel(tris: wp.array2d(dtype=wp.int32), first: int, orow: wp.array(dtype=wp.int32),
-                            quads: wp.array(dtype=wp.vec4i), nsamp: wp.array(dtype=wp.int32)):
-    """Filled hole h = rows (first + 2h, first + 2h + 1) = (p0, p1, p2), (p0, p2, p3): quads[h] =
-    (p0, p1, p2, p3) (owners and corners of its quad fit) and its samples, or nsamp 0 when the
-    rows are not a pair as fill_holes4 writes it."""
-    h = wp.tid()
-    r = first + 2 * h
-    nsamp[h] = 0
-    q = wp.vec4i(tris[r, 0], tris[r, 1], tris[r, 2], tris[r + 1, 2])
-    quads[h] = q
-    if tris[r + 1, 0] != q[0] or tris[r + 1, 1] != q[2]:
-        return
-    nsamp[h] = flips_run_total(q, orow)
-
-
-@wp.kernel
-def flips_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos: wp.array(dtype=wp.vec3),
-                               quads: wp.array(dtype=wp.vec4i), fits: wp.array(dtype=wp.vec4),
-                               min_samples: int, max_msr: float, voxel_area: float,
-                               changed: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
-    """Filled hole h = (p0, p1, p2), (p0, p2, p3) with its quad fit ``fits[h]``: switch to
-    (p1, p2, p3), (p1, p3, p0) when that explains the quad's samples with a smaller sum of squared
-    residuals (no margin: neither diagonal had a junction); keep[row] = 0 for both rows when the
-    better one still leaves a mean squared residual above ``max_msr`` (not two triangles), or when
-    a quad of at least FILL_MIN_AREA voxels^2 holds fewer than FILL_MIN_DENSITY samples per
-    voxel^2 (no surface there: a real hole)."""
-    h = wp.tid()
-    r = first + 2 * h
-    keep[r] = 1
-    keep[r + 1] = 1
-    q = quads[h]
-    p0 = q[0]
-    p1 = q[1]
-    p2 = q[2]
-    p3 = q[3]
-    if tris[r + 1, 0] != p0 or tris[r + 1, 1] != p2:
-        return      # not a pair as fill_holes4 writes it
-    a = pos[p0]
-    b = pos[p1]
-    c = pos[p2]
-    d = pos[p3]
-    fit = fits[h]
-    ssr_cur = fit[0]
-    ssr_alt = fit[1]
-    cnt = int(fit[3])
-    area = 0.5 * (wp.length(wp.cross(b - a, c - a)) + wp.length(wp.cross(c - a, d - a))) / voxel_area
-    if area >= FILL_MIN_AREA and float(cnt) < FILL_MIN_DENSITY * area:
-        keep[r] = 0
-        keep[r + 1] = 0
-    elif cnt >= min_samples and wp.min(ssr_cur, ssr_alt) > max_msr * float(cnt):
-        keep[r] = 0
-        keep[r + 1] = 0
-    elif cnt >= min_samples and ssr_alt < ssr_cur:
-        tris[r, 0] = p1
-        tris[r, 1] = p2
-        tris[r, 2] = p3
-        tris[r + 1, 0] = p1
-        tris[r + 1, 1] = p3
-        tris[r + 1, 2] = p0
-        wp.atomic_add(changed, 0, 1)
-
-
-def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing, f, owner, nq: int, ns: int,
-                          voxel: float, max_dist: float = 2.0, min_samples: int = 3,
-                          max_msr: float = FILL_MAX_MSR, owner_rows=None, samples=None) -> tuple:
-    """Split each 4-edge hole that kernels/faces.py ``fill_holes4`` closed (rows ``first`` ..
-    ``first + 2 n_holes`` of ``tris``, the last ones) along the diagonal whose triangles predict
-    the BDF of the quad's samples better, and reopen it when neither predicts them (mean squared
-    residual above ``max_msr``: the hole is not two triangles but several faces, or holds the
-    samples of another sheet), or when it covers no surface (too few samples for its area: a real
-    hole, which on a noisy field no off-surface test reopens).
-    Same samples and prediction as the flips, without their significance test: no junction
-    favours either diagonal.
-
-    Returns:
-        (tris, T', holes switched to the other diagonal, holes reopened).
-    """
-    dev = tris.device
-    if n_holes == 0 or nq == 0:
-        return tris, nt, 0, 0
-    changed = wp.zeros(1, dtype=wp.int32, device=dev)
-    keep = wp.ones(nt, dtype=wp.int32, device=dev)
-    orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, ns)
-    quads = wp.empty(n_holes, dtype=wp.vec4i, device=dev)
-    nsamp = wp.empty(n_holes, dtype=wp.int32, device=dev)
-    wp.launch(flips_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
-    fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, max_dist * voxel)
-    wp.launch(flips_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
-                                                    float(voxel * voxel), changed, keep], device=dev)
-    offsets = wp.empty(nt, dtype=wp.int32, device=dev)
-    kept = exclusive_total(keep, offsets, nt)
-    switched = int(changed.numpy()[0])
-    if kept == nt:
-        return tris, nt, switched, 0
-    out = wp.empty((max(kept, 1), 3), dtype=wp.int32, device=dev)
-    wp.launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out], device=dev)
-    return out, kept, switched, (nt - kept) // 2
 
 
 def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: int, ns: int, voxel: float,

@@ -1,9 +1,15 @@
-"""Holes of 5 to 8 edges, closed after vertex placement by the triangulation the BDF samples prefer.
+"""Decoder stage "holes": every hole filling of the decoder, in one module.
 
-Why: where several thin triangles meet without junction nodes, the faces stage leaves a hole
+* ``fill_holes3`` / ``fill_holes4`` (before the placement): a hole of 3 edges is one missing
+  triangle; a hole of 4 edges gets two triangles, its diagonal chosen later by
+  ``choose_fill_diagonals`` (after the placement, from the BDF samples).
+* ``fill_holes_k`` (after the placement): holes of 5 to 8 edges, closed by the triangulation the
+  BDF samples prefer (below).
+
+Why the k-gons: where several thin triangles meet without junction nodes, the faces stage leaves a hole
 whose boundary edges were all recovered (igl_camelhead at 512: 23 holes of 5 edges, 27 of 6, 8
 of 7-8, most of them original faces). A hole of 3 or 4 edges has at most two triangulations
-(kernels/faces.py fill_holes3 / fill_holes4); a k-gon has many (14 for a hexagon), so they are
+(``fill_holes3`` / ``fill_holes4`` here); a k-gon has many (14 for a hexagon), so they are
 chosen with the samples: under a triangulation the predicted BDF of a sample is the largest
 barycentric of its projection into the triangle holding it, and a sample lies in one triangle
 of any triangulation, so the sum of squared residuals splits over the triangles and the best
@@ -30,9 +36,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .faces import _boundary, faces_copy_tris_kernel, faces_has_edge, faces_traverses
+from .faces import (_boundary, faces_compact_rows_kernel, faces_copy_tris_kernel, faces_has_edge, faces_pair_key,
+                    faces_traverses)
+from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, flips_run_total, quad_fits
+from .owners import owner_inputs
 from .primitives import LOW32, exclusive_total
-from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, owner_inputs
+from .sparse_hash import find_key, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -149,7 +158,7 @@ def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, ho
                        orow: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec3:
     """(sum of squared residuals, samples, 1) of the hole's samples that lie in triangle u v w;
     (0, 0, 0) for a degenerate triangle (it would cover no sample at no cost). ocross, of: sample
-    positions and BDF in owner order (flips.owner_samples), read as one contiguous run per vertex."""
+    positions and BDF in owner order (owners.owner_samples), read as one contiguous run per vertex."""
     e = wp.max(wp.length_sq(v - u), wp.max(wp.length_sq(w - v), wp.length_sq(u - w)))
     if wp.length_sq(wp.cross(v - u, w - u)) <= 1.0e-12 * e * e:
         return wp.vec3(0.0, 0.0, 0.0)
@@ -281,8 +290,8 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
         crossing, f, owner: (nq,) sample positions, BDF values and owning vertex of the dual nodes.
         voxel: voxel size (world); ``max_dist`` is in voxels.
         max_k: the largest hole filled (MIN_K..MAX_K).
-        owner_rows: optional flips.owner_csr of ``owner``, when the caller already has it;
-            samples: optional flips.owner_samples of it, likewise.
+        owner_rows: optional owners.owner_csr of ``owner``, when the caller already has it;
+            samples: optional owners.owner_samples of it, likewise.
 
     Returns:
         (tris (T + N, 3) int32, T + N, holes filled, holes found).
@@ -323,3 +332,439 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     wp.launch(holes_append_kernel, nh, [new, ntri, toffs, nt, out], device=dev)
     filled = int((ntri.numpy() > 0).sum())
     return out, nt + added, filled, nh
+
+
+# -- 3- and 4-edge holes (filled before the placement) --------------------------------------------
+@wp.func
+def holes_hole3(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32), i: int, j: int) -> int:
+    """For boundary edge i = (a, b) and boundary edge j at a: the third vertex c when (a, c) = j
+    and (b, c) are boundary edges closing a 3-edge hole owned by three different faces and i is
+    the smallest of the three keys (one emitter per hole); else -1."""
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    kj = bkeys[j]
+    c = int(kj >> wp.int64(32))
+    if c == a:
+        c = int(kj & LOW32)
+    if c == b or j == i:
+        return -1
+    kbc = faces_pair_key(b, c)
+    m = find_key(bkeys, nb, kbc)
+    if m < 0 or kj < k or kbc < k:
+        return -1
+    if bface[i] == bface[j] or bface[i] == bface[m] or bface[j] == bface[m]:
+        return -1
+    return c
+
+
+@wp.kernel
+def holes_hole3_count_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32),
+                             counts: wp.array(dtype=wp.int32)):
+    """counts[i] = 3-edge holes emitted by boundary edge i."""
+    i = wp.tid()
+    a = int(bkeys[i] >> wp.int64(32))
+    n = int(0)
+    for t in range(vrow[a], vrow[a + 1]):
+        if holes_hole3(bkeys, bface, nb, vrow, vcol, i, vcol[t]) >= 0:
+            n += 1
+    counts[i] = n
+
+
+@wp.kernel
+def holes_hole3_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             vrow: wp.array(dtype=wp.int32), vcol: wp.array(dtype=wp.int32),
+                             tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
+                             offsets: wp.array(dtype=wp.int32), holes: wp.array2d(dtype=wp.int32),
+                             hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32)):
+    """Write each 3-edge hole as a triangle that walks edge (a, b) against the face beside it, its
+    three boundary edges, and count per boundary edge the holes that would close it."""
+    i = wp.tid()
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    o = offsets[i]
+    for t in range(vrow[a], vrow[a + 1]):
+        j = vcol[t]
+        c = holes_hole3(bkeys, bface, nb, vrow, vcol, i, j)
+        if c >= 0:
+            if faces_traverses(tris, nt, quads, bface[i], a, b) == 1:
+                holes[o, 0] = b
+                holes[o, 1] = a
+            else:
+                holes[o, 0] = a
+                holes[o, 1] = b
+            holes[o, 2] = c
+            m = find_key(bkeys, nb, faces_pair_key(b, c))
+            hole_edges[o, 0] = i
+            hole_edges[o, 1] = j
+            hole_edges[o, 2] = m
+            wp.atomic_add(edge_use, i, 1)
+            wp.atomic_add(edge_use, j, 1)
+            wp.atomic_add(edge_use, m, 1)
+            o += 1
+
+
+@wp.kernel
+def holes_hole_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32),
+                           keep: wp.array(dtype=wp.int32)):
+    """keep[h] = 1 when none of hole h's edges closes another hole too (filling both would give
+    that edge three faces)."""
+    h = wp.tid()
+    k = int(1)
+    for c in range(hole_edges.shape[1]):
+        if edge_use[hole_edges[h, c]] != 1:
+            k = 0
+    keep[h] = k
+
+
+def _hole_keep(hole_edges, edge_use, nh: int):
+    """(nh,) int32 keep flags: 1 when none of the hole's boundary edges closes another hole too."""
+    keep = wp.empty(nh, dtype=wp.int32, device=hole_edges.device)
+    wp.launch(holes_hole_keep_kernel, nh, [hole_edges, edge_use, keep], device=hole_edges.device)
+    return keep
+
+
+def _append_kept(tris, nt: int, keep, nh: int, per_hole: int, emit):
+    """tris followed by ``per_hole`` triangles for each kept hole, which ``emit(koffs, out)`` writes
+    at rows nt + per_hole * koffs[h] of ``out``; returns (tris, T', kept)."""
+    dev = tris.device
+    koffs = wp.empty(nh, dtype=wp.int32, device=dev)
+    nk = exclusive_total(keep, koffs, nh)
+    if nk == 0:
+        return tris, nt, 0
+    out = wp.empty((nt + per_hole * nk, 3), dtype=wp.int32, device=dev)
+    if nt:
+        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
+    emit(koffs, out)
+    return out, nt + per_hole * nk, nk
+
+
+def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
+    """Close every hole bounded by exactly 3 boundary edges with a triangle.
+
+    Why: the three vertex regions of a small or thin triangle can miss a common junction node
+    (the fronts meet in two nearby points instead of one) although all three of its edges were
+    recovered; the hole left behind has exactly those three edges. A boundary 3-cycle whose
+    edges belong to three different faces is such a face (measured on clean fields: 60 of 70
+    on c3d_cow, 109 of 114 on c3d_cheburashka were original triangles). The new triangle walks
+    each edge against the face beside it (consistent orientation). Two candidate holes that share
+    a boundary edge are both left open: filling both would make that edge non-manifold.
+
+    Returns:
+        (tris (T + H, 3) int32, T + H, H).
+    """
+    dev = tris.device
+    bd = _boundary(tris, nt, quads, nquads, nv)
+    if bd is None:
+        return tris, nt, 0
+    bkeys, bface, nb, vrow, vcol = bd["bkeys"], bd["bface"], bd["nb"], bd["vrow"], bd["vcol"]
+    counts = wp.empty(nb, dtype=wp.int32, device=dev)
+    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
+    nh = exclusive_total(counts, hoffs, nb)
+    if nh == 0:
+        return tris, nt, 0
+    holes = wp.empty((nh, 3), dtype=wp.int32, device=dev)
+    hole_edges = wp.empty((nh, 3), dtype=wp.int32, device=dev)
+    edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_hole3_write_kernel, nb,
+              [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
+    keep = _hole_keep(hole_edges, edge_use, nh)
+
+    def emit(koffs, out):
+        wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
+
+    return _append_kept(tris, nt, keep, nh, 1, emit)
+
+
+@wp.func
+def holes_hole4(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                edges: wp.array(dtype=wp.int64), ne: int, i: int, j: int, l: int) -> wp.vec3i:
+    """For boundary edge i = (a, b), boundary edge j at a and boundary edge l at b: (c, d, m)
+    when j = (a, d), l = (b, c) and m = (c, d) close a 4-edge hole a-b-c-d owned by four
+    different faces, neither diagonal a-c nor b-d is already an edge, and i is the smallest of
+    the four keys (one emitter per hole); else (-1, -1, -1)."""
+    none = wp.vec3i(-1, -1, -1)
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    kj = bkeys[j]
+    kl = bkeys[l]
+    if j == i or l == i or j == l or kj < k or kl < k:
+        return none
+    d = int(kj >> wp.int64(32))
+    if d == a:
+        d = int(kj & LOW32)
+    c = int(kl >> wp.int64(32))
+    if c == b:
+        c = int(kl & LOW32)
+    if d == b or c == a or c == d:
+        return none
+    kcd = faces_pair_key(c, d)
+    m = find_key(bkeys, nb, kcd)
+    if m < 0 or kcd < k:
+        return none
+    fi = bface[i]
+    fj = bface[j]
+    fl = bface[l]
+    fm = bface[m]
+    if fi == fj or fi == fl or fi == fm or fj == fl or fj == fm or fl == fm:
+        return none
+    if faces_has_edge(edges, ne, a, c) == 1 or faces_has_edge(edges, ne, b, d) == 1:
+        return none
+    return wp.vec3i(c, d, m)
+
+
+@wp.kernel
+def holes_hole4_count_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             edges: wp.array(dtype=wp.int64), ne: int, vrow: wp.array(dtype=wp.int32),
+                             vcol: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """counts[i] = 4-edge holes emitted by boundary edge i."""
+    i = wp.tid()
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    n = int(0)
+    for t in range(vrow[a], vrow[a + 1]):
+        for u in range(vrow[b], vrow[b + 1]):
+            if holes_hole4(bkeys, bface, nb, edges, ne, i, vcol[t], vcol[u])[0] >= 0:
+                n += 1
+    counts[i] = n
+
+
+@wp.kernel
+def holes_hole4_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32), nb: int,
+                             edges: wp.array(dtype=wp.int64), ne: int, vrow: wp.array(dtype=wp.int32),
+                             vcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32), nt: int,
+                             quads: wp.array2d(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                             holes: wp.array2d(dtype=wp.int32), hole_edges: wp.array2d(dtype=wp.int32),
+                             edge_use: wp.array(dtype=wp.int32)):
+    """Write each 4-edge hole as a polygon that walks edge (a, b) against the face beside it, its
+    four boundary edges, and count per boundary edge the holes that would close it."""
+    i = wp.tid()
+    k = bkeys[i]
+    a = int(k >> wp.int64(32))
+    b = int(k & LOW32)
+    o = offsets[i]
+    for t in range(vrow[a], vrow[a + 1]):
+        for u in range(vrow[b], vrow[b + 1]):
+            j = vcol[t]
+            l = vcol[u]
+            r = holes_hole4(bkeys, bface, nb, edges, ne, i, j, l)
+            if r[0] >= 0:
+                if faces_traverses(tris, nt, quads, bface[i], a, b) == 1:
+                    holes[o, 0] = b
+                    holes[o, 1] = a
+                    holes[o, 2] = r[1]
+                    holes[o, 3] = r[0]
+                else:
+                    holes[o, 0] = a
+                    holes[o, 1] = b
+                    holes[o, 2] = r[0]
+                    holes[o, 3] = r[1]
+                hole_edges[o, 0] = i
+                hole_edges[o, 1] = j
+                hole_edges[o, 2] = l
+                hole_edges[o, 3] = r[2]
+                wp.atomic_add(edge_use, i, 1)
+                wp.atomic_add(edge_use, j, 1)
+                wp.atomic_add(edge_use, l, 1)
+                wp.atomic_add(edge_use, r[2], 1)
+                o += 1
+
+
+@wp.kernel
+def holes_hole4_diagonal_keys_kernel(holes: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+                                     vals: wp.array(dtype=wp.int32)):
+    """Both diagonal keys of every candidate hole."""
+    h = wp.tid()
+    keys[2 * h] = faces_pair_key(holes[h, 0], holes[h, 2])
+    keys[2 * h + 1] = faces_pair_key(holes[h, 1], holes[h, 3])
+    vals[2 * h] = h
+    vals[2 * h + 1] = h
+
+
+@wp.kernel
+def holes_hole4_shared_diagonal_kernel(keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32), n: int,
+                                       keep: wp.array(dtype=wp.int32)):
+    """keep[h] = 0 when a diagonal of hole h is a diagonal of another candidate too (two holes on
+    the same opposite corners: filling both would put that diagonal on more than two faces)."""
+    i = wp.tid()
+    k = keys[i]
+    if (i > 0 and keys[i - 1] == k) or (i + 1 < n and keys[i + 1] == k):
+        keep[vals[i]] = 0
+
+
+@wp.kernel
+def holes_hole4_emit_kernel(holes: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+                            offsets: wp.array(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
+                            out: wp.array2d(dtype=wp.int32)):
+    """Two triangles per kept 4-edge hole (p0, p1, p2, p3), split along the shorter diagonal
+    (kernels/flips.py re-decides it later from the BDF samples)."""
+    h = wp.tid()
+    if keep[h] == 0:
+        return
+    r = nt + 2 * offsets[h]
+    s = int(0)
+    if wp.length(pos[holes[h, 1]] - pos[holes[h, 3]]) < wp.length(pos[holes[h, 0]] - pos[holes[h, 2]]):
+        s = 1
+    p0 = holes[h, s]
+    p1 = holes[h, s + 1]
+    p2 = holes[h, s + 2]
+    p3 = holes[h, (s + 3) % 4]
+    out[r, 0] = p0
+    out[r, 1] = p1
+    out[r, 2] = p2
+    out[r + 1, 0] = p0
+    out[r + 1, 1] = p2
+    out[r + 1, 2] = p3
+
+
+def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
+    """Close every hole bounded by exactly 4 boundary edges with two triangles.
+
+    Why: like a 3-edge hole (fill_holes3), the four regions of two thin triangles that share an
+    edge can meet without a junction node of either triangle although the quad's four sides were
+    recovered (c3d_cow at 512: 12 such holes, every one two original triangles). A boundary
+    4-cycle a-b-c-d whose edges belong to four different faces and whose diagonals are not mesh
+    edges is filled, split along the shorter diagonal (``pos`` (V,) vec3, the current vertex
+    positions); the edge flips re-decide the diagonal from the BDF. Candidates that share a
+    boundary edge or a diagonal (the same two opposite corners) stay open.
+
+    Returns:
+        (tris (T + 2H, 3) int32, T + 2H, H).
+    """
+    dev = tris.device
+    bd = _boundary(tris, nt, quads, nquads, nv)
+    if bd is None or bd["nb"] < 4:
+        return tris, nt, 0
+    bkeys, bface, nb, vrow, vcol, edges, ne = (bd[k] for k in ("bkeys", "bface", "nb", "vrow", "vcol", "edges",
+                                                               "ne"))
+    counts = wp.empty(nb, dtype=wp.int32, device=dev)
+    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_hole4_count_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, counts], device=dev)
+    nh = exclusive_total(counts, hoffs, nb)
+    if nh == 0:
+        return tris, nt, 0
+    holes = wp.empty((nh, 4), dtype=wp.int32, device=dev)
+    hole_edges = wp.empty((nh, 4), dtype=wp.int32, device=dev)
+    edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs, holes,
+                                             hole_edges, edge_use], device=dev)
+
+    keep = _hole_keep(hole_edges, edge_use, nh)
+    # and none of its diagonals is another candidate's (both would add that diagonal)
+    dkeys = wp.empty(4 * nh, dtype=wp.int64, device=dev)
+    dvals = wp.empty(4 * nh, dtype=wp.int32, device=dev)
+    wp.launch(holes_hole4_diagonal_keys_kernel, nh, [holes, dkeys, dvals], device=dev)
+    sort_pairs(dkeys, dvals, 2 * nh, key_bits=63)
+    wp.launch(holes_hole4_shared_diagonal_kernel, 2 * nh, [dkeys, dvals, 2 * nh, keep], device=dev)
+
+    def emit(koffs, out):
+        wp.launch(holes_hole4_emit_kernel, nh, [holes, keep, koffs, nt, pos, out], device=dev)
+
+    return _append_kept(tris, nt, keep, nh, 2, emit)
+
+
+# -- the 4-edge holes' diagonals (chosen after the placement) ---------------------------------------
+@wp.kernel
+def holes_fill_quads_kernel(tris: wp.array2d(dtype=wp.int32), first: int, orow: wp.array(dtype=wp.int32),
+                            quads: wp.array(dtype=wp.vec4i), nsamp: wp.array(dtype=wp.int32)):
+    """Filled hole h = rows (first + 2h, first + 2h + 1) = (p0, p1, p2), (p0, p2, p3): quads[h] =
+    (p0, p1, p2, p3) (owners and corners of its quad fit) and its samples, or nsamp 0 when the
+    rows are not a pair as fill_holes4 writes it."""
+    h = wp.tid()
+    r = first + 2 * h
+    nsamp[h] = 0
+    q = wp.vec4i(tris[r, 0], tris[r, 1], tris[r, 2], tris[r + 1, 2])
+    quads[h] = q
+    if tris[r + 1, 0] != q[0] or tris[r + 1, 1] != q[2]:
+        return
+    nsamp[h] = flips_run_total(q, orow)
+
+
+@wp.kernel
+def holes_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos: wp.array(dtype=wp.vec3),
+                               quads: wp.array(dtype=wp.vec4i), fits: wp.array(dtype=wp.vec4),
+                               min_samples: int, max_msr: float, voxel_area: float,
+                               changed: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    """Filled hole h = (p0, p1, p2), (p0, p2, p3) with its quad fit ``fits[h]``: switch to
+    (p1, p2, p3), (p1, p3, p0) when that explains the quad's samples with a smaller sum of squared
+    residuals (no margin: neither diagonal had a junction); keep[row] = 0 for both rows when the
+    better one still leaves a mean squared residual above ``max_msr`` (not two triangles), or when
+    a quad of at least FILL_MIN_AREA voxels^2 holds fewer than FILL_MIN_DENSITY samples per
+    voxel^2 (no surface there: a real hole)."""
+    h = wp.tid()
+    r = first + 2 * h
+    keep[r] = 1
+    keep[r + 1] = 1
+    q = quads[h]
+    p0 = q[0]
+    p1 = q[1]
+    p2 = q[2]
+    p3 = q[3]
+    if tris[r + 1, 0] != p0 or tris[r + 1, 1] != p2:
+        return      # not a pair as fill_holes4 writes it
+    a = pos[p0]
+    b = pos[p1]
+    c = pos[p2]
+    d = pos[p3]
+    fit = fits[h]
+    ssr_cur = fit[0]
+    ssr_alt = fit[1]
+    cnt = int(fit[3])
+    area = 0.5 * (wp.length(wp.cross(b - a, c - a)) + wp.length(wp.cross(c - a, d - a))) / voxel_area
+    if area >= FILL_MIN_AREA and float(cnt) < FILL_MIN_DENSITY * area:
+        keep[r] = 0
+        keep[r + 1] = 0
+    elif cnt >= min_samples and wp.min(ssr_cur, ssr_alt) > max_msr * float(cnt):
+        keep[r] = 0
+        keep[r + 1] = 0
+    elif cnt >= min_samples and ssr_alt < ssr_cur:
+        tris[r, 0] = p1
+        tris[r, 1] = p2
+        tris[r, 2] = p3
+        tris[r + 1, 0] = p1
+        tris[r + 1, 1] = p3
+        tris[r + 1, 2] = p0
+        wp.atomic_add(changed, 0, 1)
+
+
+def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing, f, owner, nq: int, ns: int,
+                          voxel: float, max_dist: float = 2.0, min_samples: int = 3,
+                          max_msr: float = FILL_MAX_MSR, owner_rows=None, samples=None) -> tuple:
+    """Split each 4-edge hole that kernels/faces.py ``fill_holes4`` closed (rows ``first`` ..
+    ``first + 2 n_holes`` of ``tris``, the last ones) along the diagonal whose triangles predict
+    the BDF of the quad's samples better, and reopen it when neither predicts them (mean squared
+    residual above ``max_msr``: the hole is not two triangles but several faces, or holds the
+    samples of another sheet), or when it covers no surface (too few samples for its area: a real
+    hole, which on a noisy field no off-surface test reopens).
+    Same samples and prediction as the flips, without their significance test: no junction
+    favours either diagonal.
+
+    Returns:
+        (tris, T', holes switched to the other diagonal, holes reopened).
+    """
+    dev = tris.device
+    if n_holes == 0 or nq == 0:
+        return tris, nt, 0, 0
+    changed = wp.zeros(1, dtype=wp.int32, device=dev)
+    keep = wp.ones(nt, dtype=wp.int32, device=dev)
+    orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, ns)
+    quads = wp.empty(n_holes, dtype=wp.vec4i, device=dev)
+    nsamp = wp.empty(n_holes, dtype=wp.int32, device=dev)
+    wp.launch(holes_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
+    fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, max_dist * voxel)
+    wp.launch(holes_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
+                                                    float(voxel * voxel), changed, keep], device=dev)
+    offsets = wp.empty(nt, dtype=wp.int32, device=dev)
+    kept = exclusive_total(keep, offsets, nt)
+    switched = int(changed.numpy()[0])
+    if kept == nt:
+        return tris, nt, switched, 0
+    out = wp.empty((max(kept, 1), 3), dtype=wp.int32, device=dev)
+    wp.launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out], device=dev)
+    return out, kept, switched, (nt - kept) // 2

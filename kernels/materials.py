@@ -11,6 +11,9 @@ import warp as wp
 
 from .sparse_hash import find_segment, find_voxel
 
+# no FMA contraction, so CUDA rounds as the CPU backend does, and no adjoints (forward-only)
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
 WRAP_REPEAT = wp.constant(0)
 WRAP_CLAMP = wp.constant(1)
 WRAP_MIRROR = wp.constant(2)

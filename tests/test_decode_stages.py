@@ -288,7 +288,7 @@ def test_noisy_persistence_keeps_a_broad_shallow_peak(device, clamp):
     smoothed field, so a bump at 1 beside the peak cannot block the merge."""
     import warp as wp
     from bdf_warp.decoder import _smoothed_persistence_test
-    from bdf_warp.kernels import nms as K_nms
+    from bdf_warp.kernels import seeds as K_seeds
     n = 64
     row, col = lattice_csr(n)
     yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
@@ -305,8 +305,8 @@ def test_noisy_persistence_keeps_a_broad_shallow_peak(device, clamp):
         f_test, pers_test, sigma = _smoothed_persistence_test(fw, fw, r, c, nq, DEFAULTS["persistence_smooth"],
                                                               DEFAULTS["persistence_sigmas"])
         assert abs(sigma - 0.05) < 0.01
-        plain = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25)
-        tested = K_nms.persistent_seeds(fw, r, c, nq, 0.6, 0.25, f_test=f_test, persistence_test=pers_test)
+        plain = K_seeds.persistent_seeds(fw, r, c, nq, 0.6, 0.25)
+        tested = K_seeds.persistent_seeds(fw, r, c, nq, 0.6, 0.25, f_test=f_test, persistence_test=pers_test)
     def peaks(s):
         p = s["seeds"].numpy()[:s["ns"]]
         return np.stack([p // n, p % n], 1).astype(float)
@@ -355,8 +355,8 @@ def test_regression_steps_match_naive(noise, device):
     import warp as wp
     from bdf_warp._naive_decode import face_fit_naive, sample_faces_naive
     from bdf_warp.evaluate import add_bdf_noise
-    from bdf_warp.kernels import flips as K_flips
-    from bdf_warp.kernels import nms as K_nms
+    from bdf_warp.kernels import owners as K_owners
+    from bdf_warp.kernels import placement as K_place
     _, _, g = grid_of("fox", 128, device)
     g = add_bdf_noise(g, noise, clamp=False)
     # the placement's own positions (the output refit, a second placement pass, moves some)
@@ -367,12 +367,12 @@ def test_regression_steps_match_naive(noise, device):
     crossing, f, normal = st["quads"]["crossing"], st["quads"]["quad_bdf"], st["quads"]["normal"]
     seeds = st["seeds"]["seeds"]
     with wp.ScopedDevice(x.device):
-        frow, fcol, fkeys = K_nms.faces_by_vertex(tris, nt, ns)
+        frow, fcol, fkeys = K_place.faces_by_vertex(tris, nt, ns)
         face_of = wp.empty(nq, dtype=wp.int32)
-        K_nms.sample_faces(x, owner, crossing, nq, frow, fcol, tris, -0.02, face_of)
-        nrow, ncol = K_flips.owner_csr(owner, nq, ns)
-        fits = wp.empty(3 * nt, dtype=K_nms.vec12)
-        K_nms.face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, 0.0, 6,
+        K_place.sample_faces(x, owner, crossing, nq, frow, fcol, tris, -0.02, face_of)
+        nrow, ncol = K_owners.owner_csr(owner, nq, ns)
+        fits = wp.empty(3 * nt, dtype=K_place.vec12)
+        K_place.face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, 0.0, 6,
                         64.0 * h, fits)
     np_ = lambda a, n: a.numpy()[:n]
     X, O, TR = np_(x, ns), np_(owner, nq), np_(tris, nt)
@@ -597,7 +597,7 @@ def test_cuda_graph_failure_falls_back_to_the_host_loop(monkeypatch):
 def test_fill_holes3_closes_three_edge_holes_only(device):
     import warp as wp
     from bdf_warp._wp import init_warp, on_device
-    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp.kernels import holes as K_holes
     init_warp()
     # octahedron: 6 vertices, 8 outward faces; remove two faces that share no edge
     oct_faces = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
@@ -606,7 +606,7 @@ def test_fill_holes3_closes_three_edge_holes_only(device):
     with on_device(device):
         tris = wp.array(keep, dtype=wp.int32, device=device)
         quads = wp.empty((1, 4), dtype=wp.int32, device=device)
-        out, nt, nh = K_faces.fill_holes3(tris, len(keep), quads, 0, 6)
+        out, nt, nh = K_holes.fill_holes3(tris, len(keep), quads, 0, 6)
         got = out.numpy()[:nt]
     assert nh == 2 and nt == 8
     # the refilled faces are the removed ones, oriented like them (cyclic rotation allowed)
@@ -617,15 +617,15 @@ def test_fill_holes3_closes_three_edge_holes_only(device):
     # a lone triangle (its three boundary edges belong to one face) and a 4-edge hole stay open
     with on_device(device):
         lone = wp.array(np.array([[0, 1, 2]], np.int32), dtype=wp.int32, device=device)
-        _, _, nh1 = K_faces.fill_holes3(lone, 1, quads, 0, 3)
+        _, _, nh1 = K_holes.fill_holes3(lone, 1, quads, 0, 3)
         square = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]], np.int32)   # a pyramid without its base
-        _, _, nh2 = K_faces.fill_holes3(wp.array(square, dtype=wp.int32, device=device), 4, quads, 0, 5)
+        _, _, nh2 = K_holes.fill_holes3(wp.array(square, dtype=wp.int32, device=device), 4, quads, 0, 5)
     assert nh1 == 0 and nh2 == 0
     # two candidate holes (0, 1, 3) and (0, 1, 4) on one boundary edge (0, 1): filling both would
     # give (0, 1) three faces, so both stay open
     fan = np.array([[0, 1, 2], [0, 3, 5], [3, 1, 6], [4, 0, 7], [1, 4, 8]], np.int32)
     with on_device(device):
-        _, nt3, nh3 = K_faces.fill_holes3(wp.array(fan, dtype=wp.int32, device=device), 5, quads, 0, 9)
+        _, nt3, nh3 = K_holes.fill_holes3(wp.array(fan, dtype=wp.int32, device=device), 5, quads, 0, 9)
     assert nh3 == 0 and nt3 == 5
 
 
@@ -639,7 +639,7 @@ def _closed_with_every_edge_twice(tris):
 def test_fill_holes4_closes_four_edge_holes_only(device):
     import warp as wp
     from bdf_warp._wp import init_warp, on_device
-    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp.kernels import holes as K_holes
     from bdf_warp._naive_decode import fill_holes4_naive
     init_warp()
     # unit cube, 12 outward triangles; remove both triangles of the top face (z = 1)
@@ -655,7 +655,7 @@ def test_fill_holes4_closes_four_edge_holes_only(device):
         with on_device(device):
             q = wp.empty((1, 4), dtype=wp.int32, device=device)
             t = wp.array(tris, dtype=wp.int32, device=device)
-            out, nt, nh = K_faces.fill_holes4(t, len(tris), q, 0, nv, wp.array(pos, dtype=wp.vec3, device=device))
+            out, nt, nh = K_holes.fill_holes4(t, len(tris), q, 0, nv, wp.array(pos, dtype=wp.vec3, device=device))
             return out.numpy()[:nt], nh
 
     got, nh = fill(keep, 8, cube_v)
@@ -688,7 +688,7 @@ def test_fill_holes4_closes_four_edge_holes_only(device):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name,res,noise", [("fox", 128, 0.0), ("fox", 128, 0.05)])
 def test_fill_holes4_matches_naive_on_decoded_faces(device, name, res, noise):
-    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp.kernels import holes as K_holes
     from bdf_warp._naive_decode import fill_holes4_naive
     _, _, g = grid_of(name, res, device)
     if noise:
@@ -697,8 +697,8 @@ def test_fill_holes4_matches_naive_on_decoded_faces(device, name, res, noise):
                             g.bdf)
     st = decode_stages(g, dict(DEFAULTS, fill_holes=False))
     fc = st["faces"]
-    t3, n3, _ = K_faces.fill_holes3(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["ns"])
-    t4, n4, h4 = K_faces.fill_holes4(t3, n3, fc["quads"], fc["nquads"], st["ns"], st["pos"])
+    t3, n3, _ = K_holes.fill_holes3(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st["ns"])
+    t4, n4, h4 = K_holes.fill_holes4(t3, n3, fc["quads"], fc["nquads"], st["ns"], st["pos"])
     want = fill_holes4_naive(t3.numpy()[:n3], fc["quads"].numpy()[:fc["nquads"]], st["pos"].numpy()[:st["ns"]])
     assert h4 >= 3 and n4 == n3 + 2 * h4 and len(want) == 2 * h4
     assert {tuple(int(x) for x in np.roll(t, -int(np.argmin(t)))) for t in t4.numpy()[n3:n4]} == want
@@ -711,7 +711,7 @@ def test_choose_fill_diagonals_follows_the_samples(device):
     it is reopened when neither split explains them or no samples cover it."""
     import warp as wp
     from bdf_warp._wp import init_warp, on_device
-    from bdf_warp.kernels import flips as K_flips
+    from bdf_warp.kernels import holes as K_holes
     init_warp()
     # kite 0-1-2-3 (counter-clockwise in z = 0): diagonal 1-3 (length 2) is shorter than 0-2 (8)
     verts = np.array([[0, 0, 0], [5, -1, 0], [8, 0, 0], [5, 1, 0], [4, -3, 0]], np.float32)
@@ -726,7 +726,7 @@ def test_choose_fill_diagonals_follows_the_samples(device):
             fv = np.random.default_rng(0).uniform(1 / 3, 1, len(fv)).astype(np.float32)
         with on_device(device):
             t = wp.array(np.concatenate([before, filled]), dtype=wp.int32, device=device)
-            out, nt, switched, reopened = K_flips.choose_fill_diagonals(
+            out, nt, switched, reopened = K_holes.choose_fill_diagonals(
                 t, 3, 1, 1, wp.array(verts, dtype=wp.vec3, device=device), wp.array(p, dtype=wp.vec3, device=device),
                 wp.array(fv, dtype=wp.float32, device=device), wp.array(own, dtype=wp.int32, device=device), len(p),
                 5, 1.0)

@@ -1,20 +1,17 @@
-"""Decoder stage 3: parallel non-maximum suppression on the dual graph, and vertex placement.
+"""Decoder stage "placement": each vertex at sub-voxel accuracy from its region's BDF samples.
 
-Two seed rules: ``persistent_seeds`` (the default: basins by steepest ascent + pointer jumping,
-then persistence simplification) and ``find_seeds`` (plain k-hop NMS, below). ``place_vertices``
-then puts each vertex at sub-voxel accuracy from its region's BDF samples and decoded faces.
-
-A node is a seed (a mesh vertex) when its BDF reaches ``threshold`` and it beats every node
-within ``k`` hops. "Beats" compares packed 64-bit keys (float bits of max(f, 0) << 32 | ~id), so
-equal BDF values are ordered by node id (smaller id wins): the result is deterministic. The
-k-hop maximum is k rounds of a 1-hop max dilation, which costs O(k * E) and handles any k.
+Runs after the faces stage: ``place_vertices`` fits every seed from the BDF samples of its
+region and its decoded faces ("fit" / "regress"), ``anchor_nodes`` gives noisy fields smoothed
+starting nodes, ``fitted_vertices`` marks the vertices whose fit succeeded (the output refit
+keeps them fixed). Kernels are prefixed ``place_``.
 """
 import math
 
 import warp as wp
 
 from .dual_graph import dual_graph_col_kernel
-from .primitives import LOW32, csr_row_kernel
+from .primitives import csr_row_kernel
+from .seeds import nms_pack
 from .sparse_hash import sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -29,332 +26,12 @@ wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 # 0.98 / 0.995 gave recall 0.617 / 0.633 / 0.634 / 0.639 / 0.636 / 0.638.
 NORMAL_AGREE = wp.constant(0.95)
 # How far a noisy field's regression may move a vertex from its seed, in noise sigmas of the
-# predicted BDF change at the seed (nms_regress_kernel). 10 meshes at noise 0.05, mean recall:
+# predicted BDF change at the seed (place_regress_kernel). 10 meshes at noise 0.05, mean recall:
 # 3 / 5 / 8 / 12 / 20 -> 0.631 / 0.638 / 0.644 / 0.643 / 0.643 (0.624 without this rule).
 SEED_NOISE_SIGMAS = wp.constant(8.0)
 
-
-
-@wp.func
-def nms_pack(f: wp.float32, node: int) -> wp.int64:
-    """Order key: larger BDF first, then smaller node id (ids < 2^32)."""
-    fb = wp.max(f, 0.0)     # negative or -0.0 values would break the integer order of float bits
-    return (wp.int64(wp.cast(fb, wp.int32)) << wp.int64(32)) | (LOW32 - wp.int64(node))
-
-
-@wp.func
-def best_in_neighbourhood(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
-                          f: wp.array(dtype=wp.float32), u: int) -> int:
-    """The node of u's closed neighbourhood with the largest (f, node id) key."""
-    best = u
-    bk = nms_pack(f[u], u)
-    for e in range(row[u], row[u + 1]):
-        v = col[e]
-        kv = nms_pack(f[v], v)
-        if kv > bk:
-            bk = kv
-            best = v
-    return best
-
-
 @wp.kernel
-def nms_init_kernel(f: wp.array(dtype=wp.float32), key: wp.array(dtype=wp.int64)):
-    """key[u] = nms_pack(f[u], u)."""
-    u = wp.tid()
-    key[u] = nms_pack(f[u], u)
-
-
-@wp.kernel
-def nms_dilate_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
-                      key_in: wp.array(dtype=wp.int64), key_out: wp.array(dtype=wp.int64)):
-    """One hop of max dilation: key_out[u] = max of key_in over u and its neighbours."""
-    u = wp.tid()
-    best = key_in[u]
-    for e in range(row[u], row[u + 1]):
-        best = wp.max(best, key_in[col[e]])
-    key_out[u] = best
-
-
-@wp.kernel
-def nms_smooth_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
-                      f_in: wp.array(dtype=wp.float32), f_out: wp.array(dtype=wp.float32)):
-    """One round of box smoothing: f_out[u] = mean of f_in over u and its neighbours."""
-    u = wp.tid()
-    acc = f_in[u]
-    for e in range(row[u], row[u + 1]):
-        acc += f_in[col[e]]
-    f_out[u] = acc / wp.float32(1 + row[u + 1] - row[u])
-
-
-def smooth(f, row, col, nq: int, rounds: int):
-    """``rounds`` box-smoothing passes over the dual graph (a new array; f itself is untouched).
-
-    Why: i.i.d. noise on the BDF (a model's output) creates spurious local maxima and uphill
-    steps; each pass averages ~5 nodes (noise / ~2) while the cone around a vertex keeps its apex.
-    """
-    if rounds <= 0 or nq == 0:
-        return f
-    a = wp.clone(f)
-    b = wp.empty_like(f)
-    for _ in range(rounds):
-        wp.launch(nms_smooth_kernel, nq, [row, col, a, b], device=f.device)
-        a, b = b, a
-    return a
-
-
-@wp.kernel
-def nms_count_kernel(f: wp.array(dtype=wp.float32), key: wp.array(dtype=wp.int64), threshold: wp.float32,
-                     flags: wp.array(dtype=wp.int32)):
-    """flags[u] = 1 when u is its own k-hop maximum and f[u] >= threshold."""
-    u = wp.tid()
-    flags[u] = 0
-    if f[u] >= threshold and key[u] == nms_pack(f[u], u):
-        flags[u] = 1
-
-
-@wp.kernel
-def nms_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
-                     flags_in: wp.array(dtype=wp.int32), flags_out: wp.array(dtype=wp.int32)):
-    """Move every flagged node one hop uphill on f (to the best of its closed neighbourhood)."""
-    u = wp.tid()
-    if flags_in[u] == 0:
-        return
-    best = best_in_neighbourhood(row, col, f, u)
-    flags_out[best] = 1     # several seeds may land on one node: they merge
-
-
-@wp.kernel
-def nms_ascend_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
-                      protect: wp.float32, ptr: wp.array(dtype=wp.int32)):
-    """ptr[u] = the best node of u's closed neighbourhood (u itself at a local maximum).
-
-    A protected node (f >= protect) is a peak of its own even beside an equal or higher one:
-    two vertices 1-2 voxels apart mark adjacent nodes with 1.0, and a tie-break would drop one."""
-    u = wp.tid()
-    if f[u] >= protect:
-        ptr[u] = u
-        return
-    best = best_in_neighbourhood(row, col, f, u)
-    ptr[u] = best
-
-
-@wp.kernel
-def nms_jump_kernel(ptr_in: wp.array(dtype=wp.int32), ptr_out: wp.array(dtype=wp.int32)):
-    """Pointer jumping: ptr_out[u] = ptr_in[ptr_in[u]]."""
-    u = wp.tid()
-    ptr_out[u] = ptr_in[ptr_in[u]]
-
-
-@wp.func
-def nms_peak_beats(f: wp.array(dtype=wp.float32), f_test: wp.array(dtype=wp.float32), q: int, p: int) -> bool:
-    """Peak q ranks above peak p: higher f, then (ties: a noisy field clamped to [0, 1] puts many
-    peaks at exactly 1) higher f_test, then the smaller node id. Ranking clamped ties by id alone
-    can put a bump above the broad peak beside it, and then the test on f_test merges neither."""
-    if f[q] != f[p]:
-        return f[q] > f[p]
-    if f_test[q] != f_test[p]:
-        return f_test[q] > f_test[p]
-    return q < p
-
-
-@wp.kernel
-def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
-                      basin: wp.array(dtype=wp.int32), persistence: wp.float32, protect: wp.float32,
-                      f_test: wp.array(dtype=wp.float32), persistence_test: wp.float32,
-                      best: wp.array(dtype=wp.int64)):
-    """For every basin P, the highest saddle (min f over a boundary edge) into a basin Q whose peak
-    beats P's (on f_test), if P's peak descends less than ``persistence`` to it (and less than
-    ``persistence_test`` on f_test): best[P] = max (saddle, Q). Peaks with f >= protect never merge."""
-    u = wp.tid()
-    p = basin[u]
-    fp = f[p]
-    if fp >= protect:
-        return
-    for e in range(row[u], row[u + 1]):
-        v = col[e]
-        q = basin[v]
-        if q != p:
-            if nms_peak_beats(f, f_test, q, p):
-                sdl = wp.min(f[u], f[v])
-                if sdl >= fp - persistence and wp.min(f_test[u], f_test[v]) >= f_test[p] - persistence_test:
-                    wp.atomic_max(best, p, (wp.int64(wp.cast(wp.max(sdl, 0.0), wp.int32)) << wp.int64(32))
-                                  | wp.int64(q))
-
-
-@wp.kernel
-def nms_merge_kernel(best: wp.array(dtype=wp.int64), parent: wp.array(dtype=wp.int32),
-                     merged: wp.array(dtype=wp.int32)):
-    """Low-persistence peaks point to the basin they spill into; others to themselves."""
-    u = wp.tid()
-    b = best[u]
-    if b >= wp.int64(0):
-        parent[u] = wp.int32(b & LOW32)
-        wp.atomic_add(merged, 0, 1)
-    else:
-        parent[u] = u
-    best[u] = wp.int64(-1)
-
-
-@wp.kernel
-def nms_relabel_kernel(basin: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
-    """basin[u] = root of its peak after the merges."""
-    u = wp.tid()
-    basin[u] = root[basin[u]]
-
-
-@wp.kernel
-def nms_root_count_kernel(f: wp.array(dtype=wp.float32), basin: wp.array(dtype=wp.int32), threshold: wp.float32,
-                          flags: wp.array(dtype=wp.int32)):
-    """flags[u] = 1 for surviving peaks (their own basin) with f >= threshold."""
-    u = wp.tid()
-    flags[u] = 0
-    if basin[u] == u and f[u] >= threshold:
-        flags[u] = 1
-
-
-def _jump(ptr, tmp, n: int):
-    """Pointer jumping to the roots of ``ptr`` (acyclic up to self loops): ceil(log2 n) + 1 rounds."""
-    rounds = max(1, int(n).bit_length()) + 1
-    for _ in range(rounds):
-        wp.launch(nms_jump_kernel, n, [ptr, tmp], device=ptr.device)
-        ptr, tmp = tmp, ptr
-    return ptr, tmp
-
-
-def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float, protect: float = math.inf,
-                     max_rounds: int = 32, f_test=None, persistence_test: float | None = None) -> dict:
-    """Seeds = peaks of f that survive persistence simplification.
-
-    Every node climbs to a local maximum (steepest ascent + pointer jumping): the basins of the
-    field. A basin whose peak can reach a higher peak through a saddle at most ``persistence``
-    below it is merged into the basin it spills into (the highest such saddle), and this repeats
-    until nothing merges. On the ground-truth BDF a true vertex must descend to the edge saddle
-    (1/2) to reach any other vertex, a persistence of ~1/2, while the spurious maxima of the
-    sampling (on the creases near a vertex, on multi-crossed edges) are ~0.01-0.05 deep and
-    i.i.d. noise of sigma makes ~2-3 sigma deep ones; ``persistence`` sits between. But two
-    vertices a couple of voxels apart have a sampled saddle well above 1/2 (the BDF drops
-    ~1/(edge length) per voxel), so nodes with f >= ``protect`` never merge and are peaks even
-    beside another such node (no tie-break): the encoder marks every vertex it matched with
-    exactly 1.0, and two vertices 1-2 voxels apart mark adjacent nodes.
-
-    ``f_test`` / ``persistence_test`` (a noisy field): a merge must also descend less than
-    ``persistence_test`` on ``f_test`` (the field smoothed) between the same nodes. A noise bump
-    flattens out under smoothing; a real peak that rises only a little above a ridge beside it
-    (a vertex near a long edge) has a broad region and keeps its rise. Default: f, persistence.
-
-    Returns dict like :func:`find_seeds` plus ``merge_rounds``, ``local_maxima``, ``basin`` (Q,)
-    int32 (each node's peak node after the merges) and ``basin_seed`` (Q,) int32 (the seed index of
-    that peak, -1 below the threshold): on the ground-truth BDF the basins are the vertices'
-    dominance regions, since max(w1, w2, w3) rises toward the dominant vertex everywhere.
-    """
-    dev = f.device
-    seed_of_node = wp.full(max(nq, 1), -1, dtype=wp.int32, device=dev)
-    if nq == 0:
-        return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0,
-                    merge_rounds=0, local_maxima=0, basin=seed_of_node, basin_seed=seed_of_node)
-    protect = float(min(protect, 3.0e38))     # a float32 kernel argument: inf -> never reached
-    if f_test is None:
-        f_test, persistence_test = f, persistence
-    ptr = wp.empty(nq, dtype=wp.int32, device=dev)
-    tmp = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
-    basin, tmp = _jump(ptr, tmp, nq)
-    flags = wp.empty(nq, dtype=wp.int32, device=dev)
-    offsets = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_root_count_kernel, nq, [f, basin, -1.0e30, flags], device=dev)
-    wp.utils.array_scan(flags, offsets, inclusive=False)
-    local_maxima = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
-    best = wp.full(nq, -1, dtype=wp.int64, device=dev)
-    parent = wp.empty(nq, dtype=wp.int32, device=dev)
-    merged = wp.zeros(1, dtype=wp.int32, device=dev)
-    rounds = 0
-    for rounds in range(1, max_rounds + 1):
-        merged.zero_()
-        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
-                                          float(persistence_test), best],
-                  device=dev)
-        wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
-        if int(merged.numpy()[0]) == 0:
-            break
-        root, tmp = _jump(parent, tmp, nq)
-        parent = root
-        wp.launch(nms_relabel_kernel, nq, [basin, root], device=dev)
-    wp.launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
-    wp.utils.array_scan(flags, offsets, inclusive=False)
-    ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
-    seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
-    wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
-    basin_seed = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_basin_seed_kernel, nq, [basin, seed_of_node, basin_seed], device=dev)
-    return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns, merge_rounds=rounds, local_maxima=local_maxima,
-                basin=basin, basin_seed=basin_seed)
-
-
-@wp.kernel
-def nms_basin_seed_kernel(basin: wp.array(dtype=wp.int32), seed_of_node: wp.array(dtype=wp.int32),
-                          basin_seed: wp.array(dtype=wp.int32)):
-    """basin_seed[u] = the seed whose (merged) basin holds u, or -1 when its peak is below the threshold."""
-    u = wp.tid()
-    basin_seed[u] = seed_of_node[basin[u]]
-
-
-@wp.kernel
-def nms_write_kernel(flags: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
-                     seeds: wp.array(dtype=wp.int32), seed_of_node: wp.array(dtype=wp.int32)):
-    """Compact seeds in node order; seed_of_node[u] = seed index or -1."""
-    u = wp.tid()
-    if flags[u] == 1:
-        s = offsets[u]
-        seeds[s] = u
-        seed_of_node[u] = s
-    else:
-        seed_of_node[u] = -1
-
-
-def find_seeds(f, row, col, nq: int, k: int, threshold: float, f_peak=None, climb: int = 0) -> dict:
-    """Seeds by k-hop NMS.
-
-    Args:
-        f: wp.array (Q,) float32 node BDF used for the suppression (possibly smoothed).
-        row, col: CSR of the dual graph.
-        nq: Q.
-        k: hop radius (>= 1).
-        threshold: minimum f of a seed.
-        f_peak: optional (Q,) float32 field (the raw BDF) that each seed then climbs for
-            ``climb`` hops, so smoothing (which moves the maxima) does not move the vertices.
-        climb: hops of that climb.
-
-    Returns:
-        dict with ``seeds`` (S,) int32 node ids (increasing), ``seed_of_node`` (Q,) int32, ``ns``.
-    """
-    dev = f.device
-    seed_of_node = wp.full(max(nq, 1), -1, dtype=wp.int32, device=dev)
-    if nq == 0:
-        return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0)
-    a = wp.empty(nq, dtype=wp.int64, device=dev)
-    b = wp.empty(nq, dtype=wp.int64, device=dev)
-    wp.launch(nms_init_kernel, nq, [f, a], device=dev)
-    for _ in range(k):
-        wp.launch(nms_dilate_kernel, nq, [row, col, a, b], device=dev)
-        a, b = b, a
-    flags = wp.empty(nq, dtype=wp.int32, device=dev)
-    offsets = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_count_kernel, nq, [f, a, float(threshold), flags], device=dev)
-    if f_peak is not None and climb > 0:
-        other = wp.empty_like(flags)
-        for _ in range(climb):
-            other.zero_()
-            wp.launch(nms_climb_kernel, nq, [row, col, f_peak, flags, other], device=dev)
-            flags, other = other, flags
-    wp.utils.array_scan(flags, offsets, inclusive=False)
-    ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
-    seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
-    wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
-    return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns)
-
-
-@wp.kernel
-def nms_group_keys_kernel(group: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+def place_group_keys_kernel(group: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
                           vals: wp.array(dtype=wp.int32)):
     """keys[i] = group[i] << 32 | i (groups < 0 sort last), for a CSR of items by group."""
     i = wp.tid()
@@ -366,7 +43,7 @@ def nms_group_keys_kernel(group: wp.array(dtype=wp.int32), keys: wp.array(dtype=
 
 
 @wp.kernel
-def nms_face_keys_kernel(tris: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+def place_face_keys_kernel(tris: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
                          vals: wp.array(dtype=wp.int32)):
     """keys[3t+c] = vertex << 32 | t: a CSR of faces by vertex."""
     t = wp.tid()
@@ -376,7 +53,7 @@ def nms_face_keys_kernel(tris: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=
 
 
 @wp.kernel
-def nms_init_pos_kernel(seeds: wp.array(dtype=wp.int32), crossing: wp.array(dtype=wp.vec3),
+def place_init_pos_kernel(seeds: wp.array(dtype=wp.int32), crossing: wp.array(dtype=wp.vec3),
                         out: wp.array(dtype=wp.vec3)):
     """Initial vertex position: the seed's crossing point (within ~1 voxel of the vertex)."""
     s = wp.tid()
@@ -384,7 +61,7 @@ def nms_init_pos_kernel(seeds: wp.array(dtype=wp.int32), crossing: wp.array(dtyp
 
 
 @wp.kernel
-def nms_fix_kernel(mask: wp.array(dtype=wp.int32), fixed_pos: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
+def place_fix_kernel(mask: wp.array(dtype=wp.int32), fixed_pos: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
     """x[s] = fixed_pos[s] for the fixed vertices (mask[s] != 0)."""
     s = wp.tid()
     if mask[s] != 0:
@@ -392,7 +69,7 @@ def nms_fix_kernel(mask: wp.array(dtype=wp.int32), fixed_pos: wp.array(dtype=wp.
 
 
 @wp.kernel
-def nms_fitted_kernel(x: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32), anchors: wp.array(dtype=wp.int32),
+def place_fitted_kernel(x: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32), anchors: wp.array(dtype=wp.int32),
                       crossing: wp.array(dtype=wp.vec3), fitted: wp.array(dtype=wp.int32)):
     """fitted[s] = 1 unless vertex s sits exactly at its seed's crossing or at its anchor's."""
     s = wp.tid()
@@ -409,7 +86,7 @@ def fitted_vertices(x, seeds, ns: int, crossing, start=None) -> wp.array:
     starts or falls back (the seed's crossing, or ``start``'s: a reset, or fewer than two usable faces)."""
     out = wp.empty(max(ns, 1), dtype=wp.int32, device=x.device)
     if ns:
-        wp.launch(nms_fitted_kernel, ns, [x, seeds, seeds if start is None else start, crossing, out], device=x.device)
+        wp.launch(place_fitted_kernel, ns, [x, seeds, seeds if start is None else start, crossing, out], device=x.device)
     return out
 
 
@@ -417,7 +94,7 @@ vec5 = wp.types.vector(length=5, dtype=wp.float32)
 
 
 @wp.func
-def nms_face_others(tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec2i:
+def place_face_others(tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec2i:
     """The two vertices of face t other than s, in the face's order."""
     a = tris[t, 0]
     b = tris[t, 1]
@@ -429,10 +106,10 @@ def nms_face_others(tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec2
 
 
 @wp.func
-def nms_fan_frame(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec4:
+def place_fan_frame(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int) -> wp.vec4:
     """(unit normal n, |(p_a - x_s) x (p_b - x_s)|) of face t seen from its vertex s; all zero
     when the face is degenerate (no plane, or its edge opposite s has no length)."""
-    o = nms_face_others(tris, t, s)
+    o = place_face_others(tris, t, s)
     v = x_in[s]
     pa = x_in[o[0]]
     pb = x_in[o[1]]
@@ -445,15 +122,15 @@ def nms_fan_frame(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32
 
 
 @wp.func
-def nms_barycentrics_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+def place_barycentrics_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
                             p: wp.vec3, frame: wp.vec4) -> wp.vec4:
-    """``nms_barycentrics`` with the face's ``nms_fan_frame`` computed by the caller (once per
+    """``place_barycentrics`` with the face's ``place_fan_frame`` computed by the caller (once per
     face, not once per sample)."""
     nl = frame[3]
     if nl == 0.0:
         return wp.vec4(0.0, 0.0, 0.0, 0.0)
     n = wp.vec3(frame[0], frame[1], frame[2])
-    o = nms_face_others(tris, t, s)
+    o = place_face_others(tris, t, s)
     v = x_in[s]
     pa = x_in[o[0]]
     pb = x_in[o[1]]
@@ -464,39 +141,39 @@ def nms_barycentrics_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtyp
 
 
 @wp.func
-def nms_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+def place_barycentrics(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
                      p: wp.vec3) -> wp.vec4:
     """(w_s, w_a, w_b, 1) of p projected on face t (s first); (0, 0, 0, 0) when the face is
     degenerate (no plane, or its edge opposite s has no length)."""
-    return nms_barycentrics_framed(x_in, tris, t, s, p, nms_fan_frame(x_in, tris, t, s))
+    return place_barycentrics_framed(x_in, tris, t, s, p, place_fan_frame(x_in, tris, t, s))
 
 
 @wp.func
-def nms_fan_score_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+def place_fan_score_framed(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
                          p: wp.vec3, frame: wp.vec4) -> float:
-    """``nms_fan_score`` with the face's ``nms_fan_frame`` given."""
-    w = nms_barycentrics_framed(x_in, tris, t, s, p, frame)
+    """``place_fan_score`` with the face's ``place_fan_frame`` given."""
+    w = place_barycentrics_framed(x_in, tris, t, s, p, frame)
     if w[3] == 0.0:
         return -1.0e9
     return wp.min(w[0], wp.min(w[1], w[2]))
 
 
 @wp.func
-def nms_fan_score(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+def place_fan_score(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
                   p: wp.vec3) -> float:
     """The smallest barycentric of p in face t of s; -1e9 when t is degenerate."""
-    return nms_fan_score_framed(x_in, tris, t, s, p, nms_fan_frame(x_in, tris, t, s))
+    return place_fan_score_framed(x_in, tris, t, s, p, place_fan_frame(x_in, tris, t, s))
 
 
 @wp.func
-def nms_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
+def place_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), t: int, s: int,
                        p: wp.vec3) -> vec5:
     """For sample p and face t of vertex s: (m, m . p_a, score): m is the unit in-plane normal of
-    the edge (p_a, p_b) opposite s, pointing to s; score is ``nms_fan_score``."""
-    score = nms_fan_score(x_in, tris, t, s, p)
+    the edge (p_a, p_b) opposite s, pointing to s; score is ``place_fan_score``."""
+    score = place_fan_score(x_in, tris, t, s, p)
     if score <= -1.0e9:
         return vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
-    o = nms_face_others(tris, t, s)
+    o = place_face_others(tris, t, s)
     v = x_in[s]
     pa = x_in[o[0]]
     pb = x_in[o[1]]
@@ -510,7 +187,7 @@ def nms_fan_constraint(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.
 
 
 @wp.kernel
-def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
+def place_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
                       anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                       node_pos: wp.array(dtype=wp.vec3), f: wp.array(dtype=wp.float32),
                       nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
@@ -531,7 +208,7 @@ def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.ve
         p = node_pos[u]
         best = vec5(0.0, 0.0, 0.0, 0.0, -1.0e9)
         for j in range(frow[s], frow[s + 1]):
-            c = nms_fan_constraint(x_in, tris, fcol[j], s, p)
+            c = place_fan_constraint(x_in, tris, fcol[j], s, p)
             if c[4] > best[4]:
                 best = c
         if best[4] < min_bary:
@@ -553,7 +230,7 @@ def nms_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.ve
 
 
 @wp.kernel
-def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=wp.int32),
+def place_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=wp.int32),
                            node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
                            fcol: wp.array(dtype=wp.int32), frames: wp.array(dtype=wp.vec4),
                            tris: wp.array2d(dtype=wp.int32),
@@ -569,7 +246,7 @@ def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=
     best = float(-1.0e9)
     bt = int(-1)
     for j in range(frow[s], frow[s + 1]):
-        c = nms_fan_score_framed(x_in, tris, fcol[j], s, p, frames[j])
+        c = place_fan_score_framed(x_in, tris, fcol[j], s, p, frames[j])
         if c > best:
             best = c
             bt = j
@@ -577,7 +254,7 @@ def nms_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtype=
         # keep only samples geometrically in the corner region of s (w_s the largest
         # barycentric), where the BDF is w_s: ragged flood-fill owners (noise) do not leak
         # the neighbours' values into the regression, and no threshold on f biases it
-        w = nms_barycentrics_framed(x_in, tris, fcol[bt], s, p, frames[bt])
+        w = place_barycentrics_framed(x_in, tris, fcol[bt], s, p, frames[bt])
         if w[0] >= w[1] and w[0] >= w[2]:
             face_of[u] = fcol[bt]
 
@@ -586,7 +263,7 @@ vec12 = wp.types.vector(length=12, dtype=wp.float32)
 
 
 @wp.func
-def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                  opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
                  nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
                  tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
@@ -596,10 +273,10 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
     (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
     variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
     face plane, ``n . d = plane offset``. The sample arrays are in owner order (entry i is node
-    ncol[i], ``nms_owner_order_kernel``), so the loop over the nodes of s reads one contiguous run."""
+    ncol[i], ``place_owner_order_kernel``), so the loop over the nodes of s reads one contiguous run."""
     out = vec12()
     x0 = x_in[s]
-    o = nms_face_others(tris, t, s)
+    o = place_face_others(tris, t, s)
     a = o[0]
     c = o[1]
     n = wp.cross(x_in[a] - x0, x_in[c] - x0)
@@ -659,7 +336,7 @@ def nms_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
 
 
 @wp.kernel
-def nms_owner_samples_kernel(ncol: wp.array(dtype=wp.int32), node_pos: wp.array(dtype=wp.vec3),
+def place_owner_samples_kernel(ncol: wp.array(dtype=wp.int32), node_pos: wp.array(dtype=wp.vec3),
                              f: wp.array(dtype=wp.float32), node_normal: wp.array(dtype=wp.vec3),
                              opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
                              onormal: wp.array(dtype=wp.vec3)):
@@ -672,7 +349,7 @@ def nms_owner_samples_kernel(ncol: wp.array(dtype=wp.int32), node_pos: wp.array(
 
 
 @wp.kernel
-def nms_owner_faces_kernel(ncol: wp.array(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
+def place_owner_faces_kernel(ncol: wp.array(dtype=wp.int32), face_of: wp.array(dtype=wp.int32),
                            oface: wp.array(dtype=wp.int32)):
     """The samples' face (``sample_faces``) in owner order."""
     i = wp.tid()
@@ -687,12 +364,12 @@ def owner_ordered_samples(ncol, crossing, f, normal, nq: int) -> tuple:
     of = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
     onormal = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     if nq:
-        wp.launch(nms_owner_samples_kernel, nq, [ncol, crossing, f, normal, opos, of, onormal], device=dev)
+        wp.launch(place_owner_samples_kernel, nq, [ncol, crossing, f, normal, opos, of, onormal], device=dev)
     return opos, of, onormal
 
 
 @wp.kernel
-def nms_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+def place_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                         opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
                         nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
                         fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
@@ -707,19 +384,19 @@ def nms_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.
     if fixed[s] != 0:
         fits[j] = vec12()
         return
-    fits[j] = nms_face_fit(x_in, seeds, opos, of, nrow, ncol, tris, oface, onormal, min_f, min_samples,
+    fits[j] = place_face_fit(x_in, seeds, opos, of, nrow, ncol, tris, oface, onormal, min_f, min_samples,
                            reach, s, fcol[j])
 
 
 @wp.kernel
-def nms_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
+def place_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3),
                        anchor: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                        node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
                        fits: wp.array(dtype=vec12), plane_sigma: wp.float32, outlier: wp.float32,
                        reg: wp.float32, radius: wp.float32, noise_radius: wp.float32,
                        fixed: wp.array(dtype=wp.int32)):
     """One round of the regression placement of vertex s (see place_vertices, mode "regress"),
-    from the face fits of nms_pair_fit_kernel; a fixed vertex keeps its position."""
+    from the face fits of place_pair_fit_kernel; a fixed vertex keeps its position."""
     s = wp.tid()
     x0 = x_in[s]
     if fixed[s] != 0:
@@ -798,36 +475,36 @@ def faces_by_vertex(tris, nt: int, ns: int):
     dev = tris.device
     fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
     fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
-    wp.launch(nms_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
+    wp.launch(place_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
     frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)
     return frow, fcol, fkeys
 
 
 @wp.kernel
-def nms_fan_frames_kernel(x_in: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
+def place_fan_frames_kernel(x_in: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
                           fcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
                           frames: wp.array(dtype=wp.vec4)):
     s = wp.tid()
     for j in range(frow[s], frow[s + 1]):
-        frames[j] = nms_fan_frame(x_in, tris, fcol[j], s)
+        frames[j] = place_fan_frame(x_in, tris, fcol[j], s)
 
 
 def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float, face_of) -> None:
     """face_of[u] (Q,) int32 = the face of u's owner whose corner region of the owner holds sample u
-    (``nms_sample_face_kernel``), -1 for none. x: (S,) vec3 vertex positions.
+    (``place_sample_face_kernel``), -1 for none. x: (S,) vec3 vertex positions.
     The faces' frames are computed once per call, not once per (sample, face)."""
     dev = x.device
     frames = wp.empty(max(fcol.shape[0], 1), dtype=wp.vec4, device=dev)
     # one thread per vertex of the CSR (x may hold a placeholder row when there are none)
-    wp.launch(nms_fan_frames_kernel, frow.shape[0] - 1, [x, frow, fcol, tris, frames], device=dev)
-    wp.launch(nms_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
+    wp.launch(place_fan_frames_kernel, frow.shape[0] - 1, [x, frow, fcol, tris, frames], device=dev)
+    wp.launch(place_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
               device=dev)
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
               min_samples: int, reach: float, fits, ordered=None, fixed=None) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
-    over its samples (``nms_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
+    over its samples (``place_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
 
     The samples are read in owner order. Why: a pair's thread loops over every node of its
@@ -844,8 +521,8 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     opos, of, onormal = ordered
     oface = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
-        wp.launch(nms_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
-    wp.launch(nms_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, nrow, ncol, fkeys, fcol, tris, oface, onormal,
+        wp.launch(place_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
+    wp.launch(place_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, nrow, ncol, fkeys, fcol, tris, oface, onormal,
                                             float(min_f), int(min_samples), float(reach), fixed, fits], device=dev)
 
 
@@ -877,7 +554,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     voxel of the true vertex, by the encoder's peak rule) and is reset there when the solution
     moves more than ``radius_voxels`` away or has fewer than 3 samples.
 
-    ``mode="regress"`` (kernels ``nms_sample_face_kernel``, ``nms_pair_fit_kernel``, ``nms_regress_kernel``) fits,
+    ``mode="regress"`` (kernels ``place_sample_face_kernel``, ``place_pair_fit_kernel``, ``place_regress_kernel``) fits,
     per face of s, f ~ g . (p - x_s) + g0 by ordinary least squares over the samples that lie in
     the face and in the corner region of s (where f = w_s is linear), and puts x_s where the
     level lines f = 1 of its faces meet, on the faces' planes (mean DC normal of the samples).
@@ -899,7 +576,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         start: optional (S,) int32 nodes whose crossings replace the reset target (the radius is
             still measured from the seed's crossing in "regress").
         owner_rows: optional (row (S+1,), nodes) int32 CSR of the nodes of each seed, sorted by
-            node (kernels/flips.py ``owner_csr``), when the caller already has it.
+            node (kernels/owners.py ``owner_csr``), when the caller already has it.
         reach_voxels: "regress" only: samples farther than this from the vertex are left out of
             its face fits (None: all). The corner of a face hundreds of voxels wide owns 10^5-10^6
             samples, and the float32 normal equations summed over them drift by up to a voxel.
@@ -924,16 +601,16 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         return x
     # the fallback (``anchor``) is the crossing of ``start`` when given (noisy fields: a seed moved
     # uphill on a smoothed field), else the seed's own; the fit always starts at the seed
-    wp.launch(nms_init_pos_kernel, ns, [seeds if start is None else start, crossing, x], device=dev)
+    wp.launch(place_init_pos_kernel, ns, [seeds if start is None else start, crossing, x], device=dev)
     if iterations <= 0 or nt == 0 or nq == 0:
         return x
     anchor = wp.clone(x)
     if start is not None:
-        wp.launch(nms_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
+        wp.launch(place_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
     if owner_rows is None:
         keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         vals = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-        wp.launch(nms_group_keys_kernel, nq, [owner, keys, vals], device=dev)
+        wp.launch(place_group_keys_kernel, nq, [owner, keys, vals], device=dev)
         nrow, ncol = _csr(keys, vals, nq, ns)
     else:
         nrow, ncol = owner_rows
@@ -944,7 +621,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             mask = wp.zeros(ns, dtype=wp.int32, device=dev)
         else:
             fixed_pos, mask = fixed
-            wp.launch(nms_fix_kernel, ns, [mask, fixed_pos, x], device=dev)
+            wp.launch(place_fix_kernel, ns, [mask, fixed_pos, x], device=dev)
         face_of = wp.empty(nq, dtype=wp.int32, device=dev)
         fits = wp.empty(3 * nt, dtype=vec12, device=dev)
         ordered = owner_ordered_samples(ncol, crossing, f, normal, nq)
@@ -952,29 +629,22 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
                       reach_voxels * voxel, fits, ordered, fixed=mask)
-            wp.launch(nms_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
+            wp.launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
                                                float(noise_radius), mask], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):
-        wp.launch(nms_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
+        wp.launch(place_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
                                           float(min_f), float(min_bary), float(reg),
                                           float(radius_voxels * voxel)], device=dev)
         x, y = y, x
     return x
 
 
-@wp.kernel
-def nms_place_kernel(seeds: wp.array(dtype=wp.int32), center: wp.array(dtype=wp.vec3),
-                     out: wp.array(dtype=wp.vec3)):
-    """Vertex position = the seed quad's centre."""
-    s = wp.tid()
-    out[s] = center[seeds[s]]
-
 
 @wp.kernel
-def nms_anchor_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
+def place_anchor_climb_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
                             f: wp.array(dtype=wp.float32), owner: wp.array(dtype=wp.int32),
                             seeds: wp.array(dtype=wp.int32), hops: int, anchor: wp.array(dtype=wp.int32)):
     """anchor[s] = the node reached from seed s by steepest ascent on f (at most ``hops`` hops),
@@ -1007,15 +677,6 @@ def anchor_nodes(row, col, f_smooth, owner, seeds, ns: int, hops: int) -> wp.arr
     """
     out = wp.empty(max(ns, 1), dtype=wp.int32, device=seeds.device)
     if ns:
-        wp.launch(nms_anchor_climb_kernel, ns, [row, col, f_smooth, owner, seeds, int(hops), out],
+        wp.launch(place_anchor_climb_kernel, ns, [row, col, f_smooth, owner, seeds, int(hops), out],
                   device=seeds.device)
-    return out
-
-
-def seed_centers(seeds, ns: int, center) -> wp.array:
-    """Rough vertex positions (S,) vec3: the seed quads' centres (for orientation votes)."""
-    dev = center.device
-    out = wp.empty(max(ns, 1), dtype=wp.vec3, device=dev)
-    if ns:
-        wp.launch(nms_place_kernel, ns, [seeds, center, out], device=dev)
     return out
