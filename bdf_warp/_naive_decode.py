@@ -6,6 +6,12 @@
   tracking (Algorithm 1 of the paper's appendix).
 * :func:`off_surface_naive` - which output faces leave the band of surface voxels
   (kernels/offsurface.py), with Python sets and loops.
+* :func:`khop_seeds_naive` - the k-hop NMS seeds (kernels/seeds.py ``find_seeds``), by repeated
+  max dilation in numpy.
+* :func:`mesh_edges_naive` - the mesh edges (owner pairs across the fronts) and their front
+  lengths (kernels/faces.py ``mesh_edges``), with a Python Counter.
+* :func:`fill_holes3_naive` - the 3-edge holes that kernels/holes.py ``fill_holes3`` closes,
+  with Python dicts.
 * :func:`fill_holes4_naive` - the 4-edge holes that kernels/holes.py ``fill_holes4`` closes,
   with Python dicts.
 * :func:`holes_k_naive` - the 5-8 edge holes of kernels/holes.py and the cost of their best
@@ -288,6 +294,85 @@ def off_surface_naive(coords, lo, h, vertices, triangles, quads, max_steps: int 
     flags = [off(t) for t in np.asarray(_np(triangles)).reshape(-1, 3)]
     flags += [off(qd[[0, 1, 2]]) or off(qd[[0, 2, 3]]) for qd in np.asarray(_np(quads)).reshape(-1, 4)]
     return np.array(flags, dtype=bool)
+
+
+def khop_seeds_naive(row, col, f, k: int, threshold: float) -> set:
+    """Nodes whose (BDF, then smaller id) beats every node within k hops and whose BDF reaches
+    ``threshold``; row/col: the dual graph's CSR (numpy)."""
+    f = np.asarray(f, np.float64)
+    n = len(f)
+    order = np.lexsort((np.arange(n)[::-1], f))        # rank: larger f, then smaller id, is larger
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+    best = rank.copy()
+    for _ in range(k):
+        nb = best.copy()
+        for u in range(n):
+            if row[u + 1] > row[u]:
+                nb[u] = max(best[u], best[col[row[u]:row[u + 1]]].max())
+        best = nb
+    return {u for u in range(n) if best[u] == rank[u] and f[u] >= threshold}
+
+
+def mesh_edges_naive(row, col, owner) -> dict:
+    """{(a, b): front length} over dual edges u-v whose ends have different owners >= 0 (a < b)."""
+    from collections import Counter
+    c = Counter()
+    for u in range(len(row) - 1):
+        for v in col[row[u]:row[u + 1]]:
+            ou, ov = int(owner[u]), int(owner[v])
+            if v > u and ou >= 0 and ov >= 0 and ou != ov:
+                c[(min(ou, ov), max(ou, ov))] += 1
+    return dict(c)
+
+
+def _rotate_min(t):
+    i = int(np.argmin(t))
+    return tuple(int(x) for x in (t[i:] + t[:i]))
+
+
+def fill_holes3_naive(triangles, quads) -> set:
+    """The triangles ``kernels/holes.py`` ``fill_holes3`` adds, rotation-normalised.
+
+    A hole: three boundary edges (each in exactly one face) forming a triangle a-b-c whose edges
+    belong to three different faces; a hole sharing an edge with another hole stays open. The
+    new triangle walks its smallest-key edge against the face beside it.
+    """
+    faces = [list(map(int, t)) for t in triangles] + [list(map(int, q)) for q in quads]
+    use, owner_face, walks = {}, {}, {}
+    for fi, fc in enumerate(faces):
+        for i in range(len(fc)):
+            a, b = fc[i], fc[(i + 1) % len(fc)]
+            e = (min(a, b), max(a, b))
+            use[e] = use.get(e, 0) + 1
+            owner_face[e] = fi
+            walks[e] = (a, b)
+    boundary = {e for e, n in use.items() if n == 1}
+    adj = {}
+    for a, b in boundary:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    holes = set()
+    for a, b in boundary:
+        for c in adj[a] & adj[b]:
+            tri = tuple(sorted((a, b, c)))
+            es = [(tri[0], tri[1]), (tri[0], tri[2]), (tri[1], tri[2])]
+            if len({owner_face[e] for e in es}) == 3:
+                holes.add(tri)
+    edge_holes = {}
+    for h in holes:
+        for e in ((h[0], h[1]), (h[0], h[2]), (h[1], h[2])):
+            edge_holes[e] = edge_holes.get(e, 0) + 1
+    out = set()
+    for h in holes:
+        es = [(h[0], h[1]), (h[0], h[2]), (h[1], h[2])]
+        if any(edge_holes[e] != 1 for e in es):
+            continue
+        first = min(es)                                  # keys a << 32 | b order like the tuples
+        a, b = walks[first]                              # the face beside it walks a -> b
+        c = [x for x in h if x not in first][0]
+        out.add(_rotate_min([b, a, c]))                  # so the new triangle walks b -> a
+    return out
 
 
 def fill_holes4_naive(triangles, quads, positions):

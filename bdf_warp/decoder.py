@@ -1,17 +1,25 @@
 """BDF decoder: sparse grid -> native triangle mesh, and the plain Dual Contouring mesh.
 
-Pipeline (one Warp module per stage, see ``kernels/``):
+The pipeline is :data:`STAGES`, one function per stage, each over the Warp module named here
+(``kernels/``; the contract of each: docs/decoding.md, same numbering):
 
-1. ``dc_quads``   one DC quad per intersected edge whose four voxels exist;
-2. ``dual_graph`` node = quad (at its centre, carrying the edge's BDF), edge = shared quad side;
-3. ``nms``        seeds = persistent BDF maxima (or k-hop maxima) above a threshold, with their
-                  steepest-ascent basins, then sub-voxel placement;
-4. ``sssp``       multi-source delta-stepping shortest paths with w(u, v) = exp(alpha (f(v) - f(u)))
-                  from the seeds' basins (or the seeds alone) into the nodes of unseeded basins;
-                  owners by 64-bit atomic min of (distance bits, seed id);
-5. ``faces``      mesh edges = owner pairs across fronts; faces = 3-cycles (4-cycles without a
-                  recovered diagonal) that have a junction of their owners, oriented by the
-                  parity-oriented DC normals; holes of exactly 3 boundary edges are closed.
+1. quads        (dc_quads, repair) one DC quad per intersected edge whose four voxels exist,
+                after missing crossings are restored;
+2. dual_graph   (dual_graph) node = quad (its centre, carrying the edge's BDF), edge = shared side;
+3. seeds        (seeds) persistent BDF maxima (or k-hop maxima) above a threshold, with basins;
+4. regions      (sssp) multi-source shortest paths with w(u, v) = exp(alpha (f(v) - f(u))) from
+                the seeds' basins; owners by 64-bit atomic min of (distance bits, seed id);
+5. faces        (faces, holes) mesh edges = owner pairs across fronts; faces = 3-cycles (and
+                4-cycles without a recovered diagonal) with a junction of their owners; holes of
+                3 and 4 edges closed;
+6. placement    (placement, owners) every vertex at sub-voxel accuracy from its region's samples;
+7. holes, flips (holes, flips) the 4-edge holes' diagonals, holes of 5-8 edges, edge flips;
+8. orientation  (orient) faces reversed where the neighbours disagree, patches made consistent;
+9. refit        (placement) clean fields: failed vertex fits redone on the final faces;
+10. clean-up    (offsurface) clean fields: faces that leave the surface voxels dropped;
+11. stats       (faces) the report's face and edge counts.
+
+``decode(grid, options)`` runs them and builds the mesh; ``decode_stages`` keeps every result.
 """
 from __future__ import annotations
 

@@ -238,6 +238,8 @@ def test_khop_nms_seeds_are_khop_maxima(k, device):
         best = nb
     ref = {u for u in range(nq) if best[u] == key[u] and f[u] >= 0.5}
     assert seeds == ref
+    from bdf_warp._naive_decode import khop_seeds_naive
+    assert seeds == khop_seeds_naive(row, col, f, k, 0.5)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -1153,3 +1155,25 @@ def test_decode_options_validate_in_one_place():
     assert DEFAULTS == bdf_warp.DecodeOptions().as_dict()
     assert bdf_warp.DecodeOptions.from_mapping(bdf_warp.DecodeOptions(threshold=0.5), alpha=10.0) == \
         bdf_warp.DecodeOptions(threshold=0.5, alpha=10.0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name,res,noise", [("fox", 96, 0.0), ("spaceship_bob", 128, 0.05)])
+def test_mesh_edges_and_fill_holes3_match_naive(device, name, res, noise):
+    from bdf_warp._naive_decode import fill_holes3_naive, mesh_edges_naive
+    from bdf_warp.evaluate import add_bdf_noise
+    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp.kernels import holes as K_holes
+    _, _, g = grid_of(name, res, device)
+    st = decode_stages(add_bdf_noise(g, noise, seed=1), fill_holes=False)
+    gr, owner = st.graph, st.regions.owner
+    with_wp = st["graph"]
+    e = K_faces.mesh_edges(with_wp["row"], with_wp["col"], st["flood"]["owner"], st.quads.count)
+    keys = e["keys"].numpy()[:e["ne"]]
+    got = {(int(k >> 32), int(k & 0xFFFFFFFF)): int(m) for k, m in zip(keys, e["mult"].numpy()[:e["ne"]])}
+    assert got == mesh_edges_naive(gr.row.cpu().numpy(), gr.col.cpu().numpy(), owner.cpu().numpy())
+    fc = st["faces"]
+    out, nt, nh = K_holes.fill_holes3(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], st.seeds.count)
+    added = {tuple(int(x) for x in np.roll(t, -int(np.argmin(t)))) for t in out.numpy()[fc["nt"]:nt]}
+    want = fill_holes3_naive(st.faces.triangles.cpu().numpy(), st.faces.quads.cpu().numpy())
+    assert nh == len(added) == len(want) and added == want
