@@ -228,6 +228,20 @@ def cmd_render(args) -> int:
     from bdf_warp import render
     _check_output(args.output, (".png",))
     device = _device(args.device)
+    if args.materials:
+        # the textured original beside its round trip through the grid (baked textures)
+        from bdf_warp import materials
+        _check_input(args.input)
+        if args.input.lower().endswith(".npz"):
+            raise UsageError("render --materials takes a textured mesh file (the original is drawn beside it)")
+        v, f = load_mesh(args.input)
+        src = materials.material_source(args.input)
+        grid = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res,
+                               materials=src)
+        baked = materials.bake_textures(bdf_warp.decode(grid), grid, size=args.texture)
+        render.render_materials(src, baked, args.output, title=f"{os.path.basename(args.input)} at {args.res}^3")
+        print(f"wrote {args.output}")
+        return 0
     if args.input.lower().endswith(".npz"):
         _check_input(args.input, (".npz",))
         grid = bdf_warp.BDFGrid.load(args.input, device=device)
@@ -308,6 +322,9 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     rd.add_argument("-o", "--output", required=True, help="output .png")
     rd.add_argument("--res", type=int, default=256, help="resolution when the input is a mesh")
     rd.add_argument("--device", default="auto")
+    rd.add_argument("--materials", action="store_true",
+                    help="a textured mesh beside its round trip with baked PBR textures (needs xatlas)")
+    rd.add_argument("--texture", type=int, default=1024, help="with --materials: baked texture size")
     rd.set_defaults(func=cmd_render)
     # listed for --help; main() forwards "bench ..." to the suite's own parser before parsing
     sub.add_parser("bench", help="the benchmark suite (source checkout): bdf-warp bench [--quick] [--out DIR] ...")

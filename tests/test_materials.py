@@ -228,5 +228,30 @@ def test_roundtrip_command_writes_a_textured_glb(tmp_path, capsys):
     assert "1 material(s)" in text and "filled=" in text
     back = trimesh.load(out, force="mesh")
     assert back.visual.kind == "texture" and back.visual.material.baseColorTexture.size == (64, 64)
+    png = tmp_path / "cmp.png"
+    assert cli.main(["render", str(tmp_path / "in.glb"), "--materials", "--res", "20", "--texture", "64",
+                     "--device", "cpu", "-o", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert cli.main(["roundtrip", str(tmp_path / "in.glb"), "--materials", "-o", str(tmp_path / "x.ply")]) == 2
     assert "use one of .glb, .gltf" in capsys.readouterr().err
+
+
+def test_channel_order_and_ranges_follow_trellis2(device):
+    """TRELLIS.2's volumetric attributes (ovoxel api.h ``textured_mesh_to_volumetric_attr``) are
+    base colour (3), metallic, roughness, alpha in [0, 1]; its own voxel set is only the voxels
+    the surface enters, so it has no unsampled voxel. Here every grid voxel gets a value: the
+    ones DC adds beside a crossed edge take the nearest surface point (counted)."""
+    src = textured_box()
+    m = src.materials[0]
+    m.base_texture = m.mr_texture = None
+    m.base_color = np.array([0.9, 0.8, 0.7, 0.8], np.float32)
+    m.metallic, m.roughness = 0.3, 0.6
+    grid = grid_of(src, 12, device)
+    att = M.encode_materials(src, grid).cpu().numpy()
+    assert M.MATERIAL_CHANNELS == ("base_r", "base_g", "base_b", "metallic", "roughness", "alpha")
+    np.testing.assert_allclose(att, np.tile([0.9, 0.8, 0.7, 0.3, 0.6, 0.8], (len(grid), 1)), atol=1e-6)
+    assert grid.report["material_filled"] > 0
+    # out-of-range inputs are clamped into [0, 1] (a factor above 1 from a broken file)
+    m.base_color = np.array([2.0, -1.0, 0.5, 1.0], np.float32)
+    att = M.encode_materials(src, grid).cpu().numpy()
+    assert att.min() >= 0 and att.max() <= 1
