@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
-import time
 
 import numpy as np
 import torch
@@ -25,7 +24,7 @@ from .data_sources import TrainBatch, build_batches, open_source
 from .flow import BDFFlow, FlowConfig, flow_loss
 from .remesh import RemeshPipeline, load_vae
 from .sparse import SparseTensor
-from .training import Trainer, TrainingDiverged, apply_overrides, distributed_setup, load_config
+from .training import Trainer, TrainingDiverged, apply_overrides, distributed_setup, load_config, run_training
 from .vae import SHAPE_COLUMNS, BDFVAE
 
 
@@ -185,22 +184,7 @@ def main(argv=None) -> int:
                       args.out, device, rank, world, validate_fn=validator,
                       describe_batch=lambda b: (b.names, b.sparse.num_voxels),
                       extra_tensors={"latent_mean": mean, "latent_std": std}, progress=not args.no_progress)
-    if args.resume:
-        how = trainer.resume(args.resume)
-        if rank == 0:
-            print(f"resumed from {args.resume} at step {trainer.step} ({how})", file=sys.stderr)
-    trainer.log.write({"kind": "start", "step": trainer.step, "world": world, "meshes_per_rank": len(batches.names),
-                       "device": str(device), "parameters": sum(p.numel() for p in model.parameters()),
-                       "config": {k: v for k, v in cfg.items() if not k.startswith("_")}})
-    t0 = time.perf_counter()
-    rec = trainer.run(args.steps, args.time_limit)
-    if rank == 0:
-        print(f"stopped at step {trainer.step} ({rec.get('stopped')}) after {time.perf_counter() - t0:.0f} s; "
-              f"loss {rec.get('loss', float('nan')):.4f}; checkpoints in {args.out}", file=sys.stderr)
-    if world > 1:
-        import torch.distributed as dist
-        dist.destroy_process_group()
-    return 0
+    return run_training(trainer, args, len(batches.names))
 
 
 if __name__ == "__main__":

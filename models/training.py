@@ -460,3 +460,26 @@ class Trainer:
         rec["stopped"] = stopped
         rec["oom_skipped"] = self.oom_skipped
         return rec
+
+
+def run_training(trainer: "Trainer", args, meshes_per_rank: int) -> int:
+    """The command lines' common tail: resume (``args.resume``), log the start, train until
+    ``args.steps`` / ``args.time_limit``, report, and leave the process group. Returns 0."""
+    import sys
+    if args.resume:
+        how = trainer.resume(args.resume)
+        if trainer.rank == 0:
+            print(f"resumed from {args.resume} at step {trainer.step} ({how})", file=sys.stderr)
+    trainer.log.write({"kind": "start", "step": trainer.step, "world": trainer.world,
+                       "meshes_per_rank": meshes_per_rank, "device": str(trainer.device),
+                       "parameters": sum(p.numel() for p in trainer.model.parameters()),
+                       "config": trainer._public_config()})
+    t0 = time.perf_counter()
+    rec = trainer.run(args.steps, args.time_limit)
+    if trainer.rank == 0:
+        print(f"stopped at step {trainer.step} ({rec.get('stopped')}) after {time.perf_counter() - t0:.0f} s; "
+              f"loss {rec.get('loss', float('nan')):.4f}; checkpoints in {args.out}", file=sys.stderr)
+    if trainer.world > 1:
+        import torch.distributed as dist
+        dist.destroy_process_group()
+    return 0

@@ -226,19 +226,8 @@ def test_khop_nms_seeds_are_khop_maxima(k, device):
     nq = st["nq"]
     f = st["f_nms"].numpy()[:nq]
     row, col, _ = csr_edges(st)
-    key = f.astype(np.float64) * 4 - np.arange(nq) * 1e-12     # larger f, then smaller id
     seeds = set(st["seeds"]["seeds"].numpy()[:st["ns"]].tolist())
-    # brute-force k-hop maxima
-    best = key.copy()
-    for _ in range(k):
-        nb = best.copy()
-        for u in range(nq):
-            if row[u + 1] > row[u]:
-                nb[u] = max(best[u], best[col[row[u]:row[u + 1]]].max())
-        best = nb
-    ref = {u for u in range(nq) if best[u] == key[u] and f[u] >= 0.5}
-    assert seeds == ref
-    from bdf_warp._naive_decode import khop_seeds_naive
+    from bdf_warp._naive_decode import khop_seeds_naive     # brute-force k-hop maxima
     assert seeds == khop_seeds_naive(row, col, f, k, 0.5)
 
 
