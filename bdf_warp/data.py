@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from .grid import BDFGrid
+from .grid import BDFGrid, GridBatch
 from .preprocess import MANIFEST, TRELLIS_AABB, discover, load_mesh, read_manifest
 
 #: Channel count and transform of each grid field in the features.
@@ -268,8 +268,12 @@ def _check_features(features: Any) -> tuple:
     return features
 
 
-def collate(grids: Sequence[BDFGrid], features: Sequence[str] = DEFAULT_FEATURES) -> SparseBatch:
+def collate(grids: Sequence[BDFGrid] | GridBatch, features: Sequence[str] = DEFAULT_FEATURES) -> SparseBatch:
     """Concatenate grids into one :class:`SparseBatch`, on the grids' device.
+
+    A :class:`bdf_warp.GridBatch` (``encode_batch``'s output) is already concatenated: its
+    coords are taken as they are and each feature is one copy, with the same values as
+    collating its ``grids()``.
 
     Every output element is written once, straight from the grid tensors, by torch ops on the
     grids' device (``torch.cat`` into column views of the preallocated outputs): on CUDA nothing
@@ -277,8 +281,8 @@ def collate(grids: Sequence[BDFGrid], features: Sequence[str] = DEFAULT_FEATURES
     offsets go up through pinned memory, asynchronously).
 
     Args:
-        grids: non-empty sequence of BDFGrid, all on one device and of one resolution. Grids
-            with 0 voxels are allowed.
+        grids: non-empty sequence of BDFGrid, all on one device and of one resolution (grids
+            with 0 voxels are allowed), or a GridBatch.
         features: grid fields to stack as feature channels, in order (see
             ``FEATURE_WIDTHS``; "dual" and "intersected" are shifted by -0.5).
 
@@ -289,6 +293,8 @@ def collate(grids: Sequence[BDFGrid], features: Sequence[str] = DEFAULT_FEATURES
         TypeError: an item is not a BDFGrid.
         ValueError: empty list, mixed devices or resolutions, unknown features.
     """
+    if isinstance(grids, GridBatch):
+        return _collate_batch(grids, _check_features(features))
     if isinstance(grids, BDFGrid):
         grids = [grids]
     if not isinstance(grids, Sequence):
@@ -322,16 +328,34 @@ def collate(grids: Sequence[BDFGrid], features: Sequence[str] = DEFAULT_FEATURES
         torch.cat([g.coords for g in grids], dim=0, out=coords[:, 1:])
         batch_ids = torch.arange(len(grids), dtype=torch.int32, device=device)
         coords[:, 0] = torch.repeat_interleave(batch_ids, offsets.diff(), output_size=n)
-        col = 0
-        for f in features:
-            w = FEATURE_WIDTHS[f]
-            view = feats[:, col:col + w]
-            torch.cat([getattr(g, f) for g in grids], dim=0, out=view)   # bool -> float in the copy
-            if f in _CENTRED:
-                view.sub_(0.5)
-            col += w
+        _write_features(feats, features, lambda f: [getattr(g, f) for g in grids])
     aabbs = torch.stack([g.aabb.detach().to("cpu", torch.float32) for g in grids])
     return SparseBatch(coords, feats, offsets, counts, res, features, aabbs)
+
+
+def _write_features(feats: torch.Tensor, features: tuple, parts) -> None:
+    """Fill the (N, C) ``feats`` column group by group from ``parts(name)`` (tensors to stack)."""
+    col = 0
+    for f in features:
+        w = FEATURE_WIDTHS[f]
+        view = feats[:, col:col + w]
+        torch.cat(parts(f), dim=0, out=view)   # bool -> float in the copy
+        if f in _CENTRED:
+            view.sub_(0.5)
+        col += w
+
+
+def _collate_batch(gb: GridBatch, features: tuple) -> SparseBatch:
+    """:func:`collate` of an encode_batch result: no per-sample concatenation."""
+    if "material" in features:
+        raise ValueError("collate: a GridBatch has no material channels (encode_materials works per grid)")
+    n = int(gb.coords.shape[0])
+    feats = torch.empty((n, sum(FEATURE_WIDTHS[f] for f in features)), dtype=torch.float32, device=gb.device)
+    if n:
+        _write_features(feats, features, lambda f: [getattr(gb, f)])
+    counts = gb.counts
+    return SparseBatch(gb.coords, feats, _offsets(counts, gb.device), counts, gb.resolution, features,
+                       gb.aabbs.detach().to("cpu", torch.float32))
 
 
 def _offsets(counts: Sequence[int], device: torch.device) -> torch.Tensor:
@@ -617,22 +641,41 @@ class MeshDataset(Dataset):
             self._cache[i] = out
         return out
 
-    def __getitem__(self, i: int) -> BDFGrid:
-        """Item ``i`` encoded on ``self.device`` (augmented with the current epoch's draw)."""
-        from .encoder import encode
+    def _index(self, i: Any) -> int:
         if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
             raise TypeError(f"index must be an int, got {type(i).__name__}")
         if not -len(self) <= i < len(self):
             raise IndexError(f"index {i} out of range for {len(self)} meshes")
-        i = int(i) % len(self)
+        return int(i) % len(self)
+
+    def _tensors(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mesh ``i`` (augmented with the current epoch's draw) as tensors on ``self.device``."""
         v, f = self.mesh(i)
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, i])
             v, f = self.augment(v, f, rng)
         vt = torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)).to(self.device)
         ft = torch.from_numpy(np.ascontiguousarray(f, dtype=np.int64)).to(self.device)
+        return vt, ft
+
+    def __getitem__(self, i: int) -> BDFGrid:
+        """Item ``i`` encoded on ``self.device`` (augmented with the current epoch's draw)."""
+        from .encoder import encode
+        vt, ft = self._tensors(self._index(i))
         return encode(vt, ft, resolution=self.resolution, aabb=[list(TRELLIS_AABB[0]), list(TRELLIS_AABB[1])],
                       device=self.device)
+
+    def encode_batch(self, indices: Sequence[int]) -> GridBatch:
+        """Items ``indices`` encoded together (``bdf_warp.encode_batch``: one set of launches);
+        sample b is bit-identical to ``self[indices[b]]``."""
+        from .encoder import encode_batch
+        meshes = [self._tensors(self._index(i)) for i in indices]
+        return encode_batch(meshes, self.resolution, aabb=[list(TRELLIS_AABB[0]), list(TRELLIS_AABB[1])],
+                            device=self.device)
+
+    def __getitems__(self, indices: Sequence[int]) -> list[BDFGrid]:
+        """What a ``DataLoader`` with a batch size asks for: the batch through :meth:`encode_batch`."""
+        return self.encode_batch(list(indices)).grids()
 
 
 # -- size bucketing -------------------------------------------------------------------------------

@@ -12,7 +12,8 @@ from __future__ import annotations
 import os
 import time
 from contextlib import contextmanager
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -20,7 +21,7 @@ import warp as wp
 
 from . import validate as V
 from ._wp import init_warp, on_device, wa
-from .grid import BDFGrid
+from .grid import BDFGrid, GridBatch
 from .kernels import hermite as K_hermite
 from .kernels import intersect as K_intersect
 from .kernels import intersect_bvh as K_bvh
@@ -202,13 +203,138 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
             f"encoding {f32.shape[0]} faces at resolution {R} needs about {need / 2**30:.2f} GiB on "
             f"{device} but only {have / 2**30:.2f} GiB is free; lower the resolution or split the mesh")
     timer = _Timer(timings, device)
+    pk = _Packed.one(v32, f32, R, box, h32, device)
     with on_device(device):
-        grid = _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
-                                 regularization_weight, split_rounds, method)
+        out = _encode_packed(pk, timer, face_weight, boundary_weight, regularization_weight, split_rounds, method)
+    grid = BDFGrid(coords=out.coords[:, 1:].contiguous(), dual=out.dual, intersected=out.intersected, bdf=out.bdf,
+                   split=out.split, resolution=R, aabb=box.clone(), report=out.reports[0])
     if materials is not None:
         from .materials import encode_materials
         grid.material = encode_materials(materials, grid)
     return grid
+
+
+def encode_batch(meshes: Sequence, resolution: int = 512, aabb: Any = None, device: Any = None, *,
+                 face_weight: float = 1.0, boundary_weight: float = 0.2, regularization_weight: float = 1e-2,
+                 split_rounds: int = 8, timings: dict | None = None) -> GridBatch:
+    """Encode several meshes with one set of kernel launches (no Python loop over meshes).
+
+    Each sample's grid is bit-identical to ``encode`` of that mesh alone, with the same
+    arguments: the meshes share one lattice (mesh m's x offset by m*R), so every sort and
+    scan runs once for the batch and orders the results mesh by mesh. The only per-mesh host
+    work is validation and one BVH build per mesh (``wp.Mesh``).
+
+    Args:
+        meshes: non-empty sequence of ``(vertices (V_b, 3) float, faces (F_b, 3) int)`` pairs,
+            tensors or ndarrays, as ``encode`` takes them.
+        resolution: int R shared by every grid.
+        aabb: None (each mesh its default cube, as ``encode``), one (2, 3) cube for all, or
+            (B, 2, 3) / a list of B cubes (None entries allowed).
+        device: torch device; defaults to the device of the first mesh's vertices.
+        face_weight, boundary_weight, regularization_weight, split_rounds: as ``encode``.
+        timings: optional dict that receives per-stage seconds summed over chunks.
+
+    Returns:
+        GridBatch: coords (N, 4) int32 ``[b, i, j, k]`` and the per-voxel fields, ``offsets``
+        (B+1,), ``aabbs`` (B, 2, 3), one report per sample and a batch ``report``. A batch whose
+        estimated memory exceeds the device's free memory (or whose B*R exceeds the 21-bit
+        key axis) runs as several chunks, each one set of launches; ``report["chunks"]``
+        and ``report["split_reason"]`` say so.
+
+    Raises:
+        TypeError / ValueError: bad input, naming the sample (``meshes[3]: ...``); nothing is
+            encoded then.
+        InsufficientMemoryError: one mesh alone does not fit in free memory.
+    """
+    if isinstance(meshes, (str, bytes)) or not isinstance(meshes, Sequence):
+        raise TypeError(f"meshes must be a list of (vertices, faces) pairs, got {type(meshes).__name__}")
+    if len(meshes) == 0:
+        raise ValueError("encode_batch got an empty list of meshes")
+    R = V.check_resolution(resolution)
+    boxes = _batch_aabbs(aabb, len(meshes))
+    if device is None:
+        first = meshes[0][0] if isinstance(meshes[0], (tuple, list)) and len(meshes[0]) == 2 else None
+        device = first.device if isinstance(first, torch.Tensor) else torch.device("cpu")
+    prepared, needs = [], []
+    for b, item in enumerate(meshes):
+        try:
+            if not isinstance(item, (tuple, list)) or len(item) != 2:
+                raise TypeError(f"expected a (vertices, faces) pair, got {type(item).__name__}")
+            v32, f32, _R, box, h32, dev = _prepare(item[0], item[1], R, boxes[b], device)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"meshes[{b}]: {e}") from e
+        prepared.append((v32, f32, box, h32))
+        needs.append(estimate_encode_bytes(v32, f32, R, float(h32.min())))
+    device = dev
+    have = free_bytes_for(device, sum(needs))
+    chunks, reason = _chunks(needs, have, AXIS_LIMIT // R, device, R)
+    timer = _Timer(timings, device)
+    parts = []
+    with on_device(device):
+        for lo, hi in chunks:
+            pk = _Packed.many(prepared[lo:hi], R, device)
+            parts.append(_encode_packed(pk, timer, face_weight, boundary_weight, regularization_weight,
+                                        split_rounds))
+    coords = [p.coords for p in parts]
+    for (lo, _hi), c in zip(chunks, coords):
+        if lo:
+            c[:, 0] += lo
+    fields = [torch.cat([getattr(p, f) for p in parts]) if len(parts) > 1 else getattr(parts[0], f)
+              for f in ("dual", "intersected", "bdf", "split")]
+    counts = [n for p in parts for n in p.counts]
+    offsets = torch.zeros(len(meshes) + 1, dtype=torch.int64)
+    offsets[1:] = torch.tensor(counts, dtype=torch.int64).cumsum(0)
+    report = {"meshes": len(meshes), "chunks": len(chunks), "path": "eager", "estimated_bytes": int(sum(needs))}
+    if reason:
+        report["split_reason"] = reason
+    return GridBatch(torch.cat(coords) if len(coords) > 1 else coords[0], *fields, offsets=offsets, resolution=R,
+                     aabbs=torch.stack([p[2] for p in prepared]), reports=[r for p in parts for r in p.reports],
+                     report=report)
+
+
+#: Meshes of one launch set share the packed key's 21-bit x axis: B * R must stay below this.
+AXIS_LIMIT = K_hash.AXIS_MASK
+
+
+def _batch_aabbs(aabb: Any, n: int) -> list:
+    """One aabb (or None) per mesh from encode_batch's ``aabb`` argument."""
+    if aabb is None:
+        return [None] * n
+    if isinstance(aabb, (list, tuple)) and len(aabb) == n and all(
+            a is None or np.asarray(a if not isinstance(a, torch.Tensor) else a.cpu()).shape == (2, 3) for a in aabb):
+        return list(aabb)
+    arr = aabb.detach().cpu().numpy() if isinstance(aabb, torch.Tensor) else np.asarray(aabb, dtype=np.float64)
+    if arr.shape == (2, 3):
+        return [arr] * n
+    if arr.shape == (n, 2, 3):
+        return [arr[b] for b in range(n)]
+    raise ValueError(f"aabb must be None, (2, 3) or ({n}, 2, 3) for {n} meshes, got shape {arr.shape}")
+
+
+def _chunks(needs: list, have: int, max_meshes: int, device: torch.device, R: int) -> tuple[list, str]:
+    """Consecutive [lo, hi) runs of meshes whose summed estimate fits ``have`` bytes."""
+    for b, need in enumerate(needs):
+        if need > have:
+            raise InsufficientMemoryError(
+                f"meshes[{b}] alone needs about {need / 2**30:.2f} GiB at resolution {R} on {device} but "
+                f"only {have / 2**30:.2f} GiB is free; lower the resolution or split the mesh")
+    out, lo, total = [], 0, 0
+    reasons = set()
+    for b, need in enumerate(needs):
+        full_mem = total + need > have
+        full_axis = b - lo >= max_meshes
+        if b > lo and (full_mem or full_axis):
+            reasons.add("memory" if full_mem else "key axis")
+            out.append((lo, b))
+            lo, total = b, 0
+        total += need
+    out.append((lo, len(needs)))
+    reason = ""
+    if len(out) > 1:
+        reason = (f"split into {len(out)} chunks ({' and '.join(sorted(reasons))}: "
+                  f"{sum(needs) / 2**30:.2f} GiB estimated, {have / 2**30:.2f} GiB free, at most {max_meshes} "
+                  f"meshes of R={R} per chunk)")
+    return out, reason
 
 
 def _prepare(vertices, faces, resolution, aabb, device):
@@ -235,47 +361,138 @@ def _prepare(vertices, faces, resolution, aabb, device):
     return v32, f32, R, box, h32, device
 
 
-def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundary_weight,
-                      regularization_weight, split_rounds, method="scan") -> BDFGrid:
+@dataclass
+class _Packed:
+    """Meshes packed for one set of launches: mesh m owns vertex rows ``v_offsets[m]:v_offsets[m+1]``
+    and face rows ``f_offsets[m]:f_offsets[m+1]``; ``faces`` index the packed vertices and
+    ``local_faces`` the mesh's own (the per-mesh BVHs are built from those)."""
+
+    vertices: torch.Tensor          # (V, 3) float32
+    faces: torch.Tensor             # (F, 3) int32, packed vertex ids
+    local_faces: torch.Tensor       # (F, 3) int32, each mesh's own vertex ids
+    vertex_mesh: torch.Tensor       # (V,) int64
+    face_mesh: torch.Tensor         # (F,) int32
+    v_offsets: list                 # B+1 host ints
+    f_offsets: list                 # B+1 host ints
+    boxes: torch.Tensor             # (B, 2, 3) float32, CPU
+    h32: torch.Tensor               # (B, 3) float32, CPU: voxel size of each mesh's grid
+    resolution: int
+    device: torch.device
+
+    @property
+    def size(self) -> int:
+        return len(self.v_offsets) - 1
+
+    @staticmethod
+    def one(v32, f32, R, box, h32, device) -> "_Packed":
+        nv, nf = int(v32.shape[0]), int(f32.shape[0])
+        return _Packed(v32, f32, f32, torch.zeros(nv, dtype=torch.int64, device=device),
+                       torch.zeros(nf, dtype=torch.int32, device=device), [0, nv], [0, nf], box[None], h32[None],
+                       R, device)
+
+    @staticmethod
+    def many(prepared: list, R: int, device: torch.device) -> "_Packed":
+        """Pack ``[(v32, f32, box, h32), ...]`` (each from :func:`_prepare`)."""
+        if len(prepared) == 1:
+            v32, f32, box, h32 = prepared[0]
+            return _Packed.one(v32, f32, R, box, h32, device)
+        nv = [int(p[0].shape[0]) for p in prepared]
+        nf = [int(p[1].shape[0]) for p in prepared]
+        v_off = [0] + np.cumsum(nv).tolist()
+        f_off = [0] + np.cumsum(nf).tolist()
+        ids = torch.arange(len(prepared), device=device)
+        vertex_mesh = torch.repeat_interleave(ids, torch.tensor(nv, device=device))
+        face_mesh = torch.repeat_interleave(ids.int(), torch.tensor(nf, device=device))
+        local = torch.cat([p[1] for p in prepared])
+        shift = torch.tensor(v_off[:-1], dtype=torch.int32, device=device)[face_mesh.long()]
+        return _Packed(torch.cat([p[0] for p in prepared]), (local + shift[:, None]).contiguous(), local.contiguous(),
+                       vertex_mesh, face_mesh.contiguous(), v_off, f_off,
+                       torch.stack([p[2] for p in prepared]), torch.stack([p[3] for p in prepared]), R, device)
+
+
+@dataclass
+class _PackedGrids:
+    """Encoder output over a pack: per-voxel tensors in batch order ``coords (N, 4) [m, i, j, k]``."""
+
+    coords: torch.Tensor
+    dual: torch.Tensor
+    intersected: torch.Tensor
+    bdf: torch.Tensor
+    split: torch.Tensor
+    counts: list            # voxels per mesh (host ints)
+    reports: list           # one report dict per mesh
+
+
+def _per_mesh(index: torch.Tensor, n: int, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """(n,) int64 counts (or weight sums) of ``index`` values 0..n-1."""
+    w = None if weights is None else weights.double()
+    return torch.bincount(index.long(), weights=w, minlength=n).long()
+
+
+def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_weight: float,
+                   regularization_weight: float, split_rounds: int, method: str = "scan") -> _PackedGrids:
+    """The encoder's stages over every mesh of ``pk`` at once (one set of launches).
+
+    Meshes share one lattice along x (mesh m's voxel (i, j, k) is keyed as (m*R + i, j, k)), so
+    one sort orders every mesh's edges and voxels, mesh by mesh, each in its own single-mesh
+    order: the result of each mesh is bit-identical to encoding it alone. Per-mesh voxel sizes
+    and BVHs are read from small arrays indexed by mesh.
+    """
+    device, R, B = pk.device, pk.resolution, pk.size
+    v32, f32 = pk.vertices, pk.faces
     wdev = wa(v32).device
-    n_faces = f32.shape[0]
-    h = wp.vec3d(*[float(x) for x in h32.tolist()])
+    n_faces = int(f32.shape[0])
+    hs = wa(pk.h32.double().to(device).contiguous(), dtype=wp.vec3d)
+    face_mesh_w = wa(pk.face_mesh)
     with timer("frame"):
-        q = (v32 - box[0].to(device)).contiguous()          # float32 shift, as TRELLIS.2
+        lo = pk.boxes[:, 0].to(device)
+        q = (v32 - (lo[0] if B == 1 else lo[pk.vertex_mesh])).contiguous()   # float32 shift, as TRELLIS.2
         points = wa(q, dtype=wp.vec3f)
         faces_w = wa(f32)
-        # weld by exact float32 position: UV/normal seams are one vertex to the codec
-        _uniq, weld = torch.unique(v32, dim=0, return_inverse=True)
+        # weld by exact float32 position within each mesh: UV/normal seams are one vertex to the codec
+        if B == 1:
+            _uniq, weld = torch.unique(v32, dim=0, return_inverse=True)
+            weld_mesh = torch.zeros(int(_uniq.shape[0]), dtype=torch.int32, device=device)
+        else:
+            rows = torch.cat([pk.vertex_mesh[:, None].float(), v32], dim=1)   # mesh id first: sorts mesh by mesh
+            _uniq, weld = torch.unique(rows, dim=0, return_inverse=True)
+            weld_mesh = _uniq[:, 0].int().contiguous()
         n_welded = int(_uniq.shape[0])
         weld = weld.int().contiguous()
 
     # -- crossings -----------------------------------------------------------------------
     with timer("intersect"):
         if method == "bvh":
-            cr = _crossings_bvh(q, points, faces_w, h, R, n_faces, device)
+            cr = _crossings_bvh(q, points, faces_w, face_mesh_w, hs, pk.h32[0], R, n_faces, device)
         else:
-            cr = _crossings(points, faces_w, h, R, n_faces, device)
+            cr = _crossings(points, faces_w, face_mesh_w, hs, R, n_faces, device)
     degenerate = cr["degenerate"]
     n_cross = int(cr["face"].shape[0])
     cr_face, cr_axis, cr_voxel, cr_point, cr_bdf = cr["face"], cr["axis"], cr["voxel"], cr["point"], cr["bdf"]
     cr_key = torch.empty(2 * max(n_cross, 1), dtype=torch.int64, device=device)
     cr_key[:n_cross] = cr["edge_key"]
 
-    n_degenerate = int(degenerate.sum())
-    report = {"faces": n_faces, "vertices": int(v32.shape[0]), "welded_vertices": n_welded,
-              "degenerate_faces": n_degenerate, "crossings": n_cross}
+    used = _used_welded(f32, degenerate, weld, n_welded)
+    base = torch.stack([
+        torch.tensor([pk.f_offsets[m + 1] - pk.f_offsets[m] for m in range(B)], device=device),
+        torch.tensor([pk.v_offsets[m + 1] - pk.v_offsets[m] for m in range(B)], device=device),
+        _per_mesh(weld_mesh, B), _per_mesh(pk.face_mesh, B, degenerate), _per_mesh(pk.face_mesh[cr_face.long()], B),
+        _per_mesh(weld_mesh, B, used)])
     if n_cross == 0:
-        grid = _empty_grid(R, box, device)
-        used = _used_welded(f32, degenerate, weld, n_welded)
-        report.update(edges=0, multi_crossed_edges=0, voxels=0, lost_vertices=int(used.sum()), shared_peaks=0,
-                      unused_vertices=n_welded - int(used.sum()), boundary_segments=0, split_agreement=1.0)
-        grid.report = report
-        return grid
+        rows = base.tolist()
+        reports = [{"faces": rows[0][m], "vertices": rows[1][m], "welded_vertices": rows[2][m],
+                    "degenerate_faces": rows[3][m], "crossings": 0, "edges": 0, "multi_crossed_edges": 0,
+                    "voxels": 0, "lost_vertices": rows[5][m], "shared_peaks": 0,
+                    "unused_vertices": rows[2][m] - rows[5][m], "boundary_segments": 0, "split_agreement": 1.0}
+                   for m in range(B)]
+        e = _empty_grid(R, pk.boxes[0], device)
+        return _PackedGrids(torch.empty((0, 4), dtype=torch.int32, device=device), e.dual, e.intersected, e.bdf,
+                            e.split, [0] * B, reports)
 
     # -- edges and voxels ----------------------------------------------------------------
     with timer("hermite"):
         order = torch.arange(2 * n_cross, dtype=torch.int32, device=device)
-        key_bits = int(np.ceil(np.log2(3.0 * R ** 3 + 1)))
+        key_bits = int(np.ceil(np.log2(3.0 * R ** 3 * B + 1)))
         K_hash.sort_pairs(wa(cr_key), wa(order), n_cross, key_bits)
         edge_keys, edge_run, n_edges = K_hash.unique_sorted(wa(cr_key), n_cross)
         edge_kept = torch.empty(n_edges, dtype=torch.int32, device=device)
@@ -289,7 +506,7 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
         wp.launch(K_hermite.hermite_voxel_keys_kernel, n_edges,
                   [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), R, wa(vkeys)])
         entries = torch.arange(8 * n_edges, dtype=torch.int32, device=device)
-        K_hash.sort_pairs(wa(vkeys), wa(entries), 4 * n_edges, int(np.ceil(np.log2(float(R) ** 3 + 1))))
+        K_hash.sort_pairs(wa(vkeys), wa(entries), 4 * n_edges, int(np.ceil(np.log2(float(R) ** 3 * B + 1))))
         linear_keys, voxel_run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_edges)
         del vkeys
         voxel_keys = wp.empty(n_vox, dtype=wp.int64, device=wdev)
@@ -310,81 +527,119 @@ def _encode_on_device(v32, f32, R, box, h32, device, timer, face_weight, boundar
     # -- vertex peaks ----------------------------------------------------------------------
     with timer("peaks"):
         best = torch.full((n_welded,), K_peaks.NO_PEAK, dtype=torch.int64, device=device)
-        inv_voxel = 1.0 / float(h32.max())
+        inv_voxel = torch.tensor([1.0 / float(h.max()) for h in pk.h32], dtype=torch.float64, device=device)
         wp.launch(K_peaks.peaks_candidates_kernel, n_cross,
-                  [wa(cr_face), wa(cr_point, wp.vec3d), wa(cr_edge), faces_w, points, wa(weld), inv_voxel,
-                   wa(best)])
+                  [wa(cr_face), wa(cr_point, wp.vec3d), wa(cr_edge), faces_w, points, wa(weld), face_mesh_w,
+                   wa(inv_voxel), wa(best)])
         votes = torch.zeros(n_edges, dtype=torch.int32, device=device)
         wp.launch(K_peaks.peaks_count_kernel, n_welded, [wa(best), wa(votes)])
-        used = _used_welded(f32, degenerate, weld, n_welded)
-        counts = torch.zeros(3, dtype=torch.int32, device=device)
+        counts = torch.zeros((B, 3), dtype=torch.int32, device=device)
         wp.launch(K_peaks.peaks_write_kernel, n_welded,
-                  [wa(best), wa(votes), wa(edge_voxel), wa(edge_axis), wa(used), wa(bdf), wa(counts)])
+                  [wa(best), wa(votes), wa(edge_voxel), wa(edge_axis), wa(used), wa(weld_mesh), wa(bdf), wa(counts)])
 
     # -- QEF dual vertices -------------------------------------------------------------------
     with timer("qef"):
-        mesh = wp.Mesh(points=points, indices=faces_w.flatten())
-        seg_a, seg_b = _boundary_segments(q, f32)
+        # one BVH per mesh, over its own faces: the face term then sums in the single-mesh order
+        bvhs = _mesh_bvhs(pk, points)
+        bvh_ids = wp.array([m.id for m in bvhs], dtype=wp.uint64, device=wdev)
+        face_offset = torch.tensor(pk.f_offsets[:-1], dtype=torch.int32, device=device)
+        seg_a, seg_b, seg_v = _boundary_segments(q, f32)
+        seg_mesh = pk.vertex_mesh[seg_v].int().contiguous()
         n_seg = int(seg_a.shape[0])
         rec_voxel = torch.empty(0, dtype=torch.int32, device=device)
         rec_seg = torch.empty(0, dtype=torch.int32, device=device)
         n_rec = 0
         if boundary_weight > 0 and n_seg:
             seg_counts = torch.empty(n_seg, dtype=torch.int32, device=device)
-            wp.launch(K_qef.qef_boundary_count_kernel, n_seg, [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h,
-                                                              wa(seg_counts)])
+            wp.launch(K_qef.qef_boundary_count_kernel, n_seg,
+                      [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), wa(seg_mesh), hs, wa(seg_counts)])
             seg_offsets = torch.zeros(n_seg + 1, dtype=torch.int32, device=device)
             n_rec = scan_with_total(wa(seg_counts), wa(seg_offsets))
             rec_voxel = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             rec_seg = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             if n_rec:
                 wp.launch(K_qef.qef_boundary_write_kernel, n_rec,
-                          [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), h, voxel_keys, n_vox, R, wa(seg_offsets),
-                           n_seg, wa(rec_voxel), wa(rec_seg)])
+                          [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), wa(seg_mesh), hs, voxel_keys, n_vox, R,
+                           wa(seg_offsets), n_seg, wa(rec_voxel), wa(rec_seg)])
                 # stable sort by voxel: each voxel's boundary records in segment order (-1 first)
                 K_hash.sort_pairs(wa(rec_voxel), wa(rec_seg), n_rec, 32)
-        planes = wp.empty(max(int(faces_w.shape[0]), 1), dtype=wp.vec4d, device=wdev)
-        wp.launch(K_qef.qef_face_planes_kernel, int(faces_w.shape[0]), [points, faces_w, planes])
+        planes = wp.empty(max(n_faces, 1), dtype=wp.vec4d, device=wdev)
+        wp.launch(K_qef.qef_face_planes_kernel, n_faces, [points, faces_w, planes])
         dual = torch.empty((n_vox, 3), dtype=torch.float32, device=device)
         wp.launch(K_qef.qef_solve_kernel, n_vox,
-                  [voxel_keys, n_vox, R, h, voxel_run, wa(entries), edge_run, wa(order), wa(cr_face),
-                   wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), planes, mesh.id,
+                  [voxel_keys, n_vox, R, hs, voxel_run, wa(entries), edge_run, wa(order), wa(cr_face),
+                   wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), planes, bvh_ids, wa(face_offset),
                    wa(rec_voxel), wa(rec_seg), n_rec, wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d),
                    float(face_weight), float(boundary_weight), float(regularization_weight), wa(dual)])
 
     # -- split weights ---------------------------------------------------------------------
     with timer("split"):
         split = torch.ones((n_vox, 1), dtype=torch.float32, device=device)
-        agreement = 1.0
+        agree = torch.zeros(B, dtype=torch.int32, device=device)
         if split_rounds > 0:
             pref = torch.empty(n_edges, dtype=torch.int32, device=device)
+            hmax = pk.h32.max(dim=1).values.double()
             wp.launch(K_split.split_preference_kernel, n_edges,
-                      [wa(quads, wp.vec4i), wa(coords), wa(dual), wp.vec3f(*h32.tolist()), mesh.id,
-                       SPLIT_QUERY_VOXELS * float(h32.max()), SPLIT_TIE_VOXELS * float(h32.max()), wa(pref)])
+                      [wa(quads, wp.vec4i), wa(coords), wa(dual), R, wa(pk.h32.to(device).contiguous(), wp.vec3f),
+                       bvh_ids, wa((SPLIT_QUERY_VOXELS * hmax).float().to(device)),
+                       wa((SPLIT_TIE_VOXELS * hmax).float().to(device)), wa(pref)])
             nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
             for _ in range(split_rounds):
                 nxt = nvotes.clone()
                 wp.launch(K_split.split_vote_kernel, n_edges, [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(nxt)])
                 nvotes = nxt
-            agree = torch.zeros(1, dtype=torch.int32, device=device)
-            wp.launch(K_split.split_agreement_kernel, n_edges, [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(agree)])
+            wp.launch(K_split.split_agreement_kernel, n_edges,
+                      [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(coords), R, wa(agree)])
             wp.launch(K_split.split_write_kernel, n_vox, [wa(nvotes), wa(split)])
-            agreement = float(agree.item()) / n_edges
+        del bvhs
 
-    lost, shared, unused_v = (int(x) for x in counts.tolist())
-    report.update(edges=n_edges, multi_crossed_edges=int(edge_multi.sum()), voxels=n_vox, lost_vertices=lost,
-                  shared_peaks=shared, unused_vertices=unused_v, boundary_segments=n_seg,
-                  split_agreement=round(agreement, 6))
-    return BDFGrid(coords=coords, dual=dual, intersected=intersected, bdf=bdf, split=split, resolution=R,
-                   aabb=box.clone(), report=report)
+    # -- reports: one host read for every mesh's counts ------------------------------------
+    voxel_mesh = coords[:, 0] // R
+    edge_mesh = wp.to_torch(edge_keys) // (3 * R ** 3)
+    rows = torch.cat([base, torch.stack([
+        _per_mesh(edge_mesh, B), _per_mesh(edge_mesh, B, edge_multi), _per_mesh(voxel_mesh, B),
+        _per_mesh(seg_mesh, B), agree.long()]), counts.long().T]).tolist()
+    reports = []
+    for m in range(B):
+        faces_m, verts_m, welded_m, degen_m, cross_m, _used_m, edges_m, multi_m, vox_m, seg_m, agree_m = \
+            (rows[k][m] for k in range(11))
+        lost, shared, unused_v = rows[11][m], rows[12][m], rows[13][m]
+        rep = {"faces": faces_m, "vertices": verts_m, "welded_vertices": welded_m, "degenerate_faces": degen_m,
+               "crossings": cross_m}
+        if cross_m == 0:        # as the single-mesh early exit reports it
+            rep.update(edges=0, multi_crossed_edges=0, voxels=0, lost_vertices=lost, shared_peaks=0,
+                       unused_vertices=unused_v, boundary_segments=0, split_agreement=1.0)
+        else:
+            agreement = float(agree_m) / edges_m if split_rounds > 0 else 1.0
+            rep.update(edges=edges_m, multi_crossed_edges=multi_m, voxels=vox_m, lost_vertices=lost,
+                       shared_peaks=shared, unused_vertices=unused_v, boundary_segments=seg_m,
+                       split_agreement=round(agreement, 6))
+        reports.append(rep)
+    if B > 1:
+        coords = torch.cat([voxel_mesh[:, None], coords], dim=1)
+        coords[:, 1] -= voxel_mesh * R
+    else:
+        coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+    return _PackedGrids(coords, dual, intersected, bdf, split, rows[8], reports)
 
 
-def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -> dict:
-    """Run kernels.intersect: count rows -> scan -> rows -> scan -> test -> scan -> write."""
+def _mesh_bvhs(pk: _Packed, points: wp.array) -> list:
+    """One ``wp.Mesh`` per packed mesh, over views of the packed points and its own face indices."""
+    if pk.size == 1:
+        return [wp.Mesh(points=points, indices=wa(pk.local_faces).flatten())]
+    flat = wa(pk.local_faces).flatten()
+    return [wp.Mesh(points=points[pk.v_offsets[m]:pk.v_offsets[m + 1]],
+                    indices=flat[3 * pk.f_offsets[m]:3 * pk.f_offsets[m + 1]]) for m in range(pk.size)]
+
+
+def _crossings(points, faces_w, face_mesh, hs, R: int, n_faces: int, device: torch.device) -> dict:
+    """Run kernels.intersect: count rows -> scan -> rows -> scan -> test -> scan -> write.
+
+    ``face_mesh`` (F,) int32 and ``hs`` (B,) vec3d give each face its mesh's voxel size."""
     degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
     row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
     wp.launch(K_intersect.intersect_count_rows_kernel, n_faces,
-              [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
+              [points, faces_w, face_mesh, hs, R, wa(degenerate), wa(row_counts)])
     row_offsets = torch.zeros(3 * n_faces + 1, dtype=torch.int32, device=device)
     n_rows = scan_with_total(wa(row_counts), wa(row_offsets))
     row_pair = torch.empty(n_rows, dtype=torch.int32, device=device)
@@ -393,11 +648,11 @@ def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -
     row_ncols = torch.empty_like(row_pair)
     if n_rows:
         wp.launch(K_intersect.intersect_write_rows_kernel, 3 * n_faces,
-                  [points, faces_w, h, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0), wa(row_ncols)])
+                  [points, faces_w, face_mesh, hs, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0), wa(row_ncols)])
     col_offsets = torch.zeros(n_rows + 1, dtype=torch.int32, device=device)
     n_cand = scan_with_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
     hits = torch.empty(n_cand, dtype=torch.int32, device=device)
-    row_args = [points, faces_w, h, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0)]
+    row_args = [points, faces_w, face_mesh, hs, R, n_rows, wa(col_offsets), wa(row_pair), wa(row_y), wa(row_col0)]
     if n_cand:
         wp.launch(K_intersect.intersect_test_kernel, n_cand, row_args + [wa(hits)])
     hit_offsets = torch.zeros(n_cand + 1, dtype=torch.int32, device=device)
@@ -412,11 +667,13 @@ def _crossings(points, faces_w, h, R: int, n_faces: int, device: torch.device) -
     return out
 
 
-def _crossings_bvh(q, points, faces_w, h, R: int, n_faces: int, device: torch.device) -> dict:
-    """Run kernels.intersect_bvh: one thread per lattice line in the mesh's box, BVH candidates."""
+def _crossings_bvh(q, points, faces_w, face_mesh, hs, h32, R: int, n_faces: int, device: torch.device) -> dict:
+    """Run kernels.intersect_bvh (one mesh): one thread per lattice line in its box, BVH candidates."""
     degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
     row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
-    wp.launch(K_intersect.intersect_count_rows_kernel, n_faces, [points, faces_w, h, R, wa(degenerate), wa(row_counts)])
+    wp.launch(K_intersect.intersect_count_rows_kernel, n_faces,
+              [points, faces_w, face_mesh, hs, R, wa(degenerate), wa(row_counts)])
+    h = wp.vec3d(*[float(x) for x in h32.tolist()])
     del row_counts
     qmin = q.min(dim=0).values.double().cpu().numpy()
     qmax = q.max(dim=0).values.double().cpu().numpy()
@@ -477,8 +734,9 @@ def crossings(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None
     v32, f32, R, box, h32, device = _prepare(vertices, faces, resolution, aabb, device)
     with on_device(device):
         q = (v32 - box[0].to(device)).contiguous()
-        h = wp.vec3d(*[float(x) for x in h32.tolist()])
-        cr = _crossings(wa(q, dtype=wp.vec3f), wa(f32), h, R, f32.shape[0], device)
+        hs = wa(h32.double()[None].to(device).contiguous(), dtype=wp.vec3d)
+        face_mesh = wa(torch.zeros(f32.shape[0], dtype=torch.int32, device=device))
+        cr = _crossings(wa(q, dtype=wp.vec3f), wa(f32), face_mesh, hs, R, f32.shape[0], device)
         order = torch.sort(cr["edge_key"], stable=True).indices
     out = {k: (t[order] if isinstance(t, torch.Tensor) and k != "degenerate" else t) for k, t in cr.items()}
     out["aabb"] = box
@@ -495,7 +753,8 @@ def _used_welded(f32: torch.Tensor, degenerate: torch.Tensor, weld: torch.Tensor
 
 
 def _boundary_segments(q: torch.Tensor, f32: torch.Tensor):
-    """Endpoints (S, 3) float64 of face edges used by exactly one face (by index, as TRELLIS.2)."""
+    """Face edges used by exactly one face (by index, as TRELLIS.2): endpoints (S, 3) float64
+    and the first endpoint's vertex id (S,) int64 (packed meshes share no vertex ids)."""
     f = f32.long()
     e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], dim=0)
     e = torch.sort(e, dim=1).values
@@ -505,7 +764,7 @@ def _boundary_segments(q: torch.Tensor, f32: torch.Tensor):
     b = uniq[counts == 1]
     i, j = b // n, b % n
     qd = q.double()
-    return qd[i].contiguous(), qd[j].contiguous()
+    return qd[i].contiguous(), qd[j].contiguous(), i
 
 
 def _empty_grid(R: int, box: torch.Tensor, device: torch.device) -> BDFGrid:

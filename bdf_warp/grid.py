@@ -177,6 +177,64 @@ class BDFGrid:
         return grid
 
 
+@dataclass
+class GridBatch:
+    """The grids of several meshes encoded together (``bdf_warp.encode_batch``), concatenated
+    along voxels in batch order: sample ``b`` owns rows ``offsets[b]:offsets[b+1]``.
+
+    Attributes:
+        coords: Tensor (N, 4) int32. ``[batch index, i, j, k]`` per voxel; each sample's rows
+            are sorted lexicographically, as a ``BDFGrid``'s.
+        dual, intersected, bdf, split: Tensors (N, 3) float32, (N, 3) bool, (N, 3) float32,
+            (N, 1) float32: the ``BDFGrid`` fields of every voxel.
+        offsets: Tensor (B+1,) int64 on the CPU. Row offsets of the samples.
+        resolution: int. Voxels per axis R, shared by every sample.
+        aabbs: Tensor (B, 2, 3) float32 on the CPU. Each sample's grid cube.
+        reports: list of B dicts. Each sample's encoder report (as ``BDFGrid.report``).
+        report: dict. The batch: ``meshes``, ``chunks`` (launch sets it ran as), ``path``
+            (``"eager"``), ``estimated_bytes`` and, when split, ``split_reason``.
+    """
+
+    coords: torch.Tensor
+    dual: torch.Tensor
+    intersected: torch.Tensor
+    bdf: torch.Tensor
+    split: torch.Tensor
+    offsets: torch.Tensor
+    resolution: int
+    aabbs: torch.Tensor
+    reports: list
+    report: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.offsets.shape[0]) - 1
+
+    @property
+    def counts(self) -> tuple:
+        """Voxels per sample (host ints)."""
+        return tuple(self.offsets.diff().tolist())
+
+    @property
+    def device(self) -> torch.device:
+        return self.coords.device
+
+    def grid(self, b: int) -> BDFGrid:
+        """Sample ``b`` as a ``BDFGrid`` (field views; coords copied to (n, 3) contiguous)."""
+        if isinstance(b, bool) or not isinstance(b, (int, np.integer)):
+            raise TypeError(f"sample index must be an int, got {type(b).__name__}")
+        if not -len(self) <= b < len(self):
+            raise IndexError(f"sample {b} out of range for a batch of {len(self)}")
+        b = int(b) % len(self)
+        lo, hi = int(self.offsets[b]), int(self.offsets[b + 1])
+        return BDFGrid(coords=self.coords[lo:hi, 1:].contiguous(), dual=self.dual[lo:hi],
+                       intersected=self.intersected[lo:hi], bdf=self.bdf[lo:hi], split=self.split[lo:hi],
+                       resolution=self.resolution, aabb=self.aabbs[b].clone(), report=dict(self.reports[b]))
+
+    def grids(self) -> list:
+        """Every sample as a ``BDFGrid`` (see :meth:`grid`)."""
+        return [self.grid(b) for b in range(len(self))]
+
+
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 

@@ -3,7 +3,8 @@
 # On the device machine (repo copy as cwd, warp on PYTHONPATH, ../shared copied to .devshared):
 #   BDF_WARP_SHARED=$PWD/.devshared bash benchmarks/run_on_gpu.sh [SECTION ...]
 # Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess;
-# encode-cuda and decode-cuda are shorter CUDA-only variants for short runs.
+# encode-cuda and decode-cuda are shorter CUDA-only variants for short runs; encode-batch (not in the
+# default list) times encode_batch against the per-mesh loop (PACK=<meshpack of corpus train meshes>).
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
 # results elsewhere and re-packs them into one archive after every section (a call cut off keeps them).
@@ -36,6 +37,9 @@ for s in $sections; do
     decode-cuda)   # short runs: the 1k/10k/100k tiers on CUDA only
       timeout "${T_DECODE:-110}" python3 -m benchmarks.bench_decode --out "$out" --devices cuda \
         --meshes fox bunny10k_textured/bunny10k_textured.obj c3d_nefertiti.obj --res 256 512 1024 2>&1 | tail -12 ;;
+    encode-batch)
+      timeout "${T_ENCODE_BATCH:-300}" python3 -m benchmarks.bench_encode_batch --device cuda --res 512 \
+        --batches 8,32,64,128,256 --meshes 256 --repeats 3 ${PACK:+--pack "$PACK"} --out "$out" 2>&1 | tail -8 ;;
     sssp)
       timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
     capacity)

@@ -167,10 +167,11 @@ def row_span(t: wp.mat33d, y_idx: int, mid: int, hc: wp.float64) -> wp.vec4d:
 
 @wp.kernel
 def intersect_count_rows_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
-                                h: wp.vec3d, resolution: int,
+                                face_mesh: wp.array(dtype=wp.int32), hs: wp.array(dtype=wp.vec3d), resolution: int,
                                 degenerate: wp.array(dtype=wp.int32), row_counts: wp.array(dtype=wp.int32)):
     """Rows (lattice-line heights) of each (face, axis); flags degenerate faces."""
     f = wp.tid()
+    h = hs[face_mesh[f]]
     q0 = face_points(points, faces, f, 0)
     q1 = face_points(points, faces, f, 1)
     q2 = face_points(points, faces, f, 2)
@@ -195,7 +196,8 @@ def intersect_count_rows_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.arra
 
 @wp.kernel
 def intersect_write_rows_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
-                                h: wp.vec3d, resolution: int, row_offsets: wp.array(dtype=wp.int32),
+                                face_mesh: wp.array(dtype=wp.int32), hs: wp.array(dtype=wp.vec3d), resolution: int,
+                                row_offsets: wp.array(dtype=wp.int32),
                                 row_pair: wp.array(dtype=wp.int32), row_y: wp.array(dtype=wp.int32),
                                 row_col0: wp.array(dtype=wp.int32), row_ncols: wp.array(dtype=wp.int32)):
     """One record per row: its (face, axis), height index and candidate column range."""
@@ -206,6 +208,7 @@ def intersect_write_rows_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.arra
     count = row_offsets[pair + 1] - first
     if count == 0:
         return
+    h = hs[face_mesh[f]]
     p0 = proj(face_points(points, faces, f, 0), a)
     p1 = proj(face_points(points, faces, f, 1), a)
     p2 = proj(face_points(points, faces, f, 2), a)
@@ -256,20 +259,22 @@ def evaluate_candidate(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype
 
 @wp.kernel
 def intersect_test_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
-                          h: wp.vec3d, resolution: int, n_rows: int, col_offsets: wp.array(dtype=wp.int32),
+                          face_mesh: wp.array(dtype=wp.int32), hs: wp.array(dtype=wp.vec3d), resolution: int, n_rows: int, col_offsets: wp.array(dtype=wp.int32),
                           row_pair: wp.array(dtype=wp.int32), row_y: wp.array(dtype=wp.int32),
                           row_col0: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32)):
     """hits[t] = 1 when candidate t (a lattice line of some row) crosses the row's face."""
     t = wp.tid()
     r = find_segment(col_offsets, n_rows, t)
     x_idx = row_col0[r] + (t - col_offsets[r])
-    res = evaluate_candidate(points, faces, h, resolution, row_pair[r], row_y[r], x_idx)
+    pair = row_pair[r]
+    h = hs[face_mesh[pair // 3]]
+    res = evaluate_candidate(points, faces, h, resolution, pair, row_y[r], x_idx)
     hits[t] = wp.where(res[3] > wp.float64(0.0), 1, 0)
 
 
 @wp.kernel
 def intersect_write_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
-                           h: wp.vec3d, resolution: int, n_rows: int, col_offsets: wp.array(dtype=wp.int32),
+                           face_mesh: wp.array(dtype=wp.int32), hs: wp.array(dtype=wp.vec3d), resolution: int, n_rows: int, col_offsets: wp.array(dtype=wp.int32),
                            row_pair: wp.array(dtype=wp.int32), row_y: wp.array(dtype=wp.int32),
                            row_col0: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
                            hit_offsets: wp.array(dtype=wp.int32),
@@ -277,7 +282,11 @@ def intersect_write_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(d
                            cross_voxel: wp.array(dtype=wp.vec3i), cross_point: wp.array(dtype=wp.vec3d),
                            cross_weights: wp.array(dtype=wp.vec3d), cross_bdf: wp.array(dtype=wp.float32),
                            cross_edge_key: wp.array(dtype=wp.int64)):
-    """Write the crossing record of every hit candidate at its scanned slot."""
+    """Write the crossing record of every hit candidate at its scanned slot.
+
+    A batch of meshes shares one lattice along x: mesh ``m``'s voxel (i, j, k) is written as
+    (m*R + i, j, k), so the edge keys of all meshes sort mesh by mesh (one mesh: m = 0).
+    """
     t = wp.tid()
     if hits[t] == 0:
         return
@@ -289,6 +298,8 @@ def intersect_write_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(d
     a = pair - 3 * f
     b = (a + 1) % 3
     c = (a + 2) % 3
+    m = face_mesh[f]
+    h = hs[m]
     res = evaluate_candidate(points, faces, h, resolution, pair, y_idx, x_idx)
     p0 = proj(face_points(points, faces, f, 0), a)
     p1 = proj(face_points(points, faces, f, 1), a)
@@ -301,6 +312,7 @@ def intersect_write_kernel(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(d
     voxel[a] = z_idx
     voxel[b] = x_idx
     voxel[c] = y_idx
+    voxel[0] = voxel[0] + m * resolution
     point = wp.vec3d()
     point[a] = res[0]
     point[b] = x

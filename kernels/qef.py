@@ -122,10 +122,12 @@ def in_face_voxel_range(points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtyp
 
 
 @wp.func
-def voxel_index(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, v: wp.vec3i, resolution: int) -> int:
+def voxel_index(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, v: wp.vec3i, resolution: int,
+                mesh: int) -> int:
+    """Row of mesh ``mesh``'s voxel ``v`` (its own frame) in the batch's sorted keys, or -1."""
     if v[0] < 0 or v[1] < 0 or v[2] < 0 or v[0] >= resolution or v[1] >= resolution or v[2] >= resolution:
         return -1
-    return find_key(voxel_keys, n_voxels, voxel_key(v[0], v[1], v[2]))
+    return find_key(voxel_keys, n_voxels, voxel_key(v[0] + mesh * resolution, v[1], v[2]))
 
 
 @wp.func
@@ -138,10 +140,12 @@ def seg_cells(seg_a: wp.vec3d, seg_b: wp.vec3d, h: wp.vec3d) -> wp.vec3i:
 
 
 @wp.kernel
-def qef_boundary_count_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
+def qef_boundary_count_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d),
+                              seg_mesh: wp.array(dtype=wp.int32), hs: wp.array(dtype=wp.vec3d),
                               counts: wp.array(dtype=wp.int32)):
     """Voxels a boundary segment passes: its start voxel plus one per lattice plane it crosses."""
     s = wp.tid()
+    h = hs[seg_mesh[s]]
     a = seg_a[s]
     b = seg_b[s]
     if wp.length(b - a) < wp.float64(1e-6):
@@ -152,7 +156,8 @@ def qef_boundary_count_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(d
 
 
 @wp.kernel
-def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d), h: wp.vec3d,
+def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d),
+                              seg_mesh: wp.array(dtype=wp.int32), hs: wp.array(dtype=wp.vec3d),
                               voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
                               offsets: wp.array(dtype=wp.int32), n_seg: int,
                               rec_voxel: wp.array(dtype=wp.int32), rec_seg: wp.array(dtype=wp.int32)):
@@ -165,6 +170,8 @@ def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(d
     t = wp.tid()
     s = find_segment(offsets, n_seg, t)
     j = t - offsets[s]
+    m = seg_mesh[s]
+    h = hs[m]
     a = seg_a[s]
     b = seg_b[s]
     d = b - a
@@ -191,7 +198,7 @@ def qef_boundary_write_kernel(seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(d
                 cur[o] = entered
             else:
                 cur[o] = int(wp.floor(p[o] / h[o]))
-    vi = voxel_index(voxel_keys, n_voxels, cur, resolution)
+    vi = voxel_index(voxel_keys, n_voxels, cur, resolution, m)
     rec_voxel[t] = wp.int32(vi)
     rec_seg[t] = wp.int32(s)
 
@@ -294,22 +301,32 @@ def solve_constrained(q: wp.mat44d, lo: wp.vec3d, hi: wp.vec3d, fallback: wp.vec
 
 
 @wp.kernel
-def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int, h: wp.vec3d,
+def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolution: int,
+                     hs: wp.array(dtype=wp.vec3d),
                      voxel_run: wp.array(dtype=wp.int32), voxel_entries: wp.array(dtype=wp.int32),
                      run_start: wp.array(dtype=wp.int32),
                      order: wp.array(dtype=wp.int32), cross_face: wp.array(dtype=wp.int32),
                      cross_point: wp.array(dtype=wp.vec3d),
                      points: wp.array(dtype=wp.vec3f), faces: wp.array2d(dtype=wp.int32),
-                     degenerate: wp.array(dtype=wp.int32), planes: wp.array(dtype=wp.vec4d), mesh: wp.uint64,
+                     degenerate: wp.array(dtype=wp.int32), planes: wp.array(dtype=wp.vec4d),
+                     bvh: wp.array(dtype=wp.uint64), face_offset: wp.array(dtype=wp.int32),
                      rec_voxel: wp.array(dtype=wp.int32), rec_seg: wp.array(dtype=wp.int32), n_rec: int,
                      seg_a: wp.array(dtype=wp.vec3d), seg_b: wp.array(dtype=wp.vec3d),
                      face_weight: wp.float64, boundary_weight: wp.float64, regularization_weight: wp.float64,
                      dual: wp.array2d(dtype=wp.float32)):
-    """Accumulate every QEF term of one voxel in a fixed order and solve for its dual vertex."""
+    """Accumulate every QEF term of one voxel in a fixed order and solve for its dual vertex.
+
+    Batches: the voxel's mesh m is its x key over R; ``bvh[m]`` holds that mesh's faces alone
+    (the face term sums in its BVH's order, as for a single mesh), numbered from
+    ``face_offset[m]`` in the packed arrays.
+    """
     vi = wp.tid()
     key = voxel_keys[vi]
     v = wp.vec3i(int((key >> wp.int64(42)) & wp.int64(2097151)), int((key >> wp.int64(21)) & wp.int64(2097151)),
                  int(key & wp.int64(2097151)))
+    mi = v[0] // resolution
+    v[0] = v[0] - mi * resolution
+    h = hs[mi]
     q = wp.mat44d()
     mean = wp.vec3d()
     cnt = wp.float64(0.0)
@@ -328,9 +345,11 @@ def qef_solve_kernel(voxel_keys: wp.array(dtype=wp.int64), n_voxels: int, resolu
         pad = wp.float64(1e-3) * h
         lo_f = wp.vec3f(wp.float32(lo[0] - pad[0]), wp.float32(lo[1] - pad[1]), wp.float32(lo[2] - pad[2]))
         hi_f = wp.vec3f(wp.float32(hi[0] + pad[0]), wp.float32(hi[1] + pad[1]), wp.float32(hi[2] + pad[2]))
-        query = wp.mesh_query_aabb(mesh, lo_f, hi_f)
-        f = int(0)
-        while wp.mesh_query_aabb_next(query, f):
+        query = wp.mesh_query_aabb(bvh[mi], lo_f, hi_f)
+        fl = int(0)
+        first = face_offset[mi]
+        while wp.mesh_query_aabb_next(query, fl):
+            f = first + fl
             if degenerate[f] == 0 and in_face_voxel_range(points, faces, f, v, h):
                 v0 = to_d(points[faces[f, 0]])
                 v1 = to_d(points[faces[f, 1]])

@@ -14,16 +14,27 @@ wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 @wp.kernel
 def split_preference_kernel(quads: wp.array(dtype=wp.vec4i), coords: wp.array2d(dtype=wp.int32),
-                            dual: wp.array2d(dtype=wp.float32), h: wp.vec3f, mesh: wp.uint64, max_dist: float,
-                            tie: float, preference: wp.array(dtype=wp.int32)):
-    """Preferred diagonal of each DC quad (+1: 0-2, -1: 1-3, 0: no preference)."""
+                            dual: wp.array2d(dtype=wp.float32), resolution: int, hs: wp.array(dtype=wp.vec3f),
+                            bvh: wp.array(dtype=wp.uint64), max_dists: wp.array(dtype=wp.float32),
+                            ties: wp.array(dtype=wp.float32), preference: wp.array(dtype=wp.int32)):
+    """Preferred diagonal of each DC quad (+1: 0-2, -1: 1-3, 0: no preference).
+
+    ``coords`` are batch coordinates (mesh m's x is offset by m*R); per-mesh voxel size, BVH,
+    query radius and tie tolerance come from ``hs``, ``bvh``, ``max_dists``, ``ties``.
+    """
     u = wp.tid()
     q = quads[u]
+    mi = coords[q[0], 0] // resolution
+    h = hs[mi]
+    mesh = bvh[mi]
+    max_dist = max_dists[mi]
+    tie = ties[mi]
+    x0 = mi * resolution
     m02 = wp.vec3f()
     m13 = wp.vec3f()
     for k in range(4):
         vi = q[k]
-        p = wp.cw_mul(wp.vec3f(float(coords[vi, 0]) + dual[vi, 0], float(coords[vi, 1]) + dual[vi, 1],
+        p = wp.cw_mul(wp.vec3f(float(coords[vi, 0] - x0) + dual[vi, 0], float(coords[vi, 1]) + dual[vi, 1],
                                float(coords[vi, 2]) + dual[vi, 2]), h)
         if k == 0 or k == 2:
             m02 += 0.5 * p
@@ -72,12 +83,14 @@ def split_vote_kernel(quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtyp
 
 @wp.kernel
 def split_agreement_kernel(quads: wp.array(dtype=wp.vec4i), preference: wp.array(dtype=wp.int32),
-                           votes: wp.array(dtype=wp.int32), agree: wp.array(dtype=wp.int32)):
-    """Count quads whose final diagonal is their preference (ties count as agreeing)."""
+                           votes: wp.array(dtype=wp.int32), coords: wp.array2d(dtype=wp.int32), resolution: int,
+                           agree: wp.array(dtype=wp.int32)):
+    """Count each mesh's quads whose final diagonal is their preference (ties count as agreeing)."""
     u = wp.tid()
     pref = preference[u]
-    if pref == 0 or quad_choice(votes, quads[u]) == pref:
-        wp.atomic_add(agree, 0, 1)
+    q = quads[u]
+    if pref == 0 or quad_choice(votes, q) == pref:
+        wp.atomic_add(agree, coords[q[0], 0] // resolution, 1)
 
 
 @wp.kernel
