@@ -29,6 +29,8 @@
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
@@ -314,6 +316,80 @@ def khop_seeds_naive(row, col, f, k: int, threshold: float) -> set:
     return {u for u in range(n) if best[u] == rank[u] and f[u] >= threshold}
 
 
+def persistent_seeds_naive(row, col, f, threshold: float, persistence: float, protect: float = math.inf,
+                           f_test=None, persistence_test: float | None = None, max_rounds: int = 32) -> dict:
+    """Serial reference of ``kernels.seeds.persistent_seeds``: steepest-ascent basins, then
+    rounds of persistence merges, each basin spilling into the highest qualifying saddle.
+
+    Nodes are ordered by (max(f, 0), smaller id); a node with f >= ``protect`` is its own peak
+    and never merges. Basin P merges into a neighbouring basin Q whose peak beats P's (higher f,
+    then higher f_test, then smaller id) across the edge u-v with the highest saddle
+    min(f[u], f[v]) (ties: the larger Q) when f[P] - saddle <= ``persistence`` and the same
+    descent on ``f_test`` is at most ``persistence_test`` (float32 arithmetic, as the kernels).
+
+    Returns dict: seeds (sorted list), basin (Q,) int64, local_maxima, merge_rounds.
+    """
+    f = np.asarray(f, np.float32)
+    n = len(f)
+    ft = f if f_test is None else np.asarray(f_test, np.float32)
+    per = np.float32(persistence)
+    pt = per if f_test is None else np.float32(persistence_test)
+    protect = np.float32(min(protect, 3.0e38))
+    key = np.maximum(f, np.float32(0)).astype(np.float64)
+
+    def nbrs(u):
+        return col[row[u]:row[u + 1]]
+
+    def root(ptr, u):
+        while ptr[u] != u:
+            u = ptr[u]
+        return u
+
+    ptr = np.arange(n)
+    for u in range(n):
+        if f[u] >= protect:
+            continue
+        best = u
+        for v in nbrs(u):
+            if (key[v], -v) > (key[best], -best):
+                best = v
+        ptr[u] = best
+    basin = np.array([root(ptr, u) for u in range(n)])
+    local_maxima = int((basin == np.arange(n)).sum())
+
+    def beats(q, p):
+        if f[q] != f[p]:
+            return f[q] > f[p]
+        if ft[q] != ft[p]:
+            return ft[q] > ft[p]
+        return q < p
+
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        spill = {}
+        for u in range(n):
+            p = basin[u]
+            if f[p] >= protect:
+                continue
+            for v in nbrs(u):
+                q = basin[v]
+                if q == p or not beats(q, p):
+                    continue
+                sdl = min(f[u], f[v])
+                if sdl >= np.float32(f[p] - per) and min(ft[u], ft[v]) >= np.float32(ft[p] - pt):
+                    cand = (max(float(sdl), 0.0), int(q))
+                    if p not in spill or cand > spill[p]:
+                        spill[p] = cand
+        if not spill:
+            break
+        parent = np.arange(n)
+        for p, (_s, q) in spill.items():
+            parent[p] = q
+        basin = np.array([root(parent, b) for b in basin])
+    seeds = [u for u in range(n) if basin[u] == u and f[u] >= np.float32(threshold)]
+    return dict(seeds=seeds, basin=basin, local_maxima=local_maxima, merge_rounds=rounds)
+
+
 def mesh_edges_naive(row, col, owner) -> dict:
     """{(a, b): front length} over dual edges u-v whose ends have different owners >= 0 (a < b)."""
     from collections import Counter
@@ -470,27 +546,6 @@ def _projected_barycentrics(x, tri, s, p):
     return np.stack([wv, wa, 1.0 - wv - wa], 1)
 
 
-def _bary_naive(p, a, b, c):
-    """(w_a, w_b, w_c, plane distance) of p's projection into triangle abc, float64."""
-    n = np.cross(b - a, c - a)
-    n2 = float(n @ n)
-    if n2 <= 0.0:
-        return np.array([-1.0, -1.0, -1.0]), 1e30
-    wa = float(np.cross(c - b, p - b) @ n) / n2
-    wb = float(np.cross(a - c, p - c) @ n) / n2
-    return np.array([wa, wb, 1.0 - wa - wb]), abs(float((p - a) @ n)) / np.sqrt(n2)
-
-
-def _split_pred_naive(p, a, b, c, d):
-    """Quad abcd split along a-c: (predicted BDF, smallest barycentric, plane distance) from the
-    triangle of the two that holds p best."""
-    w1, d1 = _bary_naive(p, a, b, c)
-    w2, d2 = _bary_naive(p, a, c, d)
-    if w1.min() >= w2.min():
-        return w1.max(), w1.min(), d1
-    return w2.max(), w2.min(), d2
-
-
 def quad_fit_naive(owners, corners, positions, samples, sample_owner, f, max_dist: float):
     """Per quad r with owner vertices owners[r] (4,) and corner vertices corners[r] (4,) (ids into
     positions (V, 3)): over the samples (N, 3) owned by its 4 owners that lie in it under both
@@ -500,17 +555,133 @@ def quad_fit_naive(owners, corners, positions, samples, sample_owner, f, max_dis
     owners, corners = np.asarray(owners), np.asarray(corners)
     X, P, F, O = (np.asarray(a, np.float64) for a in (positions, samples, f, sample_owner))
     out = np.zeros((len(owners), 4))
+    by_owner = {}
+    for j, own in enumerate(O.astype(np.int64).tolist()):
+        by_owner.setdefault(own, []).append(j)
     for r, (o, q) in enumerate(zip(owners, corners)):
         q0, q1, q2, q3 = X[q]
-        for own in o:
-            for j in np.nonzero(O == own)[0]:
-                p = P[j]
-                s02 = _split_pred_naive(p, q0, q1, q2, q3)
-                s13 = _split_pred_naive(p, q1, q2, q3, q0)
-                if min(s02[1], s13[1]) < -1e-3 or max(s02[2], s13[2]) > max_dist:
-                    continue
-                out[r] += [(F[j] - s02[0]) ** 2, (F[j] - s13[0]) ** 2, (s02[0] - s13[0]) ** 2, 1.0]
+        js = [j for own in o for j in by_owner.get(int(own), ())]
+        if not js:
+            continue
+        p, fj = P[js], F[js]
+        s02 = _split_pred_rows(p, q0, q1, q2, q3)
+        s13 = _split_pred_rows(p, q1, q2, q3, q0)
+        keep = (np.minimum(s02[1], s13[1]) >= -1e-3) & (np.maximum(s02[2], s13[2]) <= max_dist)
+        out[r] = [((fj - s02[0]) ** 2)[keep].sum(), ((fj - s13[0]) ** 2)[keep].sum(),
+                  ((s02[0] - s13[0]) ** 2)[keep].sum(), float(keep.sum())]
     return out
+
+
+def _split_pred_rows(p, a, b, c, d):
+    """Quad abcd split along a-c, for every row of p (k, 3): (predicted BDF, smallest barycentric,
+    plane distance) from the triangle of the two that holds the point best (float64)."""
+    def bary(a, b, c):
+        n = np.cross(b - a, c - a)
+        n2 = float(n @ n)
+        if n2 <= 0.0:
+            k = len(p)
+            return np.full((k, 3), -1.0), np.full(k, 1e30)
+        wa = np.cross(c - b, p - b) @ n / n2
+        wb = np.cross(a - c, p - c) @ n / n2
+        return np.stack([wa, wb, 1.0 - wa - wb], 1), np.abs((p - a) @ n) / np.sqrt(n2)
+    w1, d1 = bary(a, b, c)
+    w2, d2 = bary(a, c, d)
+    first = w1.min(1) >= w2.min(1)
+    w = np.where(first[:, None], w1, w2)
+    return w.max(1), w.min(1), np.where(first, d1, d2)
+
+
+def flip_edges_naive(triangles, quads, positions, samples, f, owner, voxel: float, rounds: int = 2,
+                     max_dist: float = 2.0, rel_margin: float = 0.25, abs_margin: float = 1e-3, z: float = 2.0,
+                     min_samples: int = 3, fold_tol: float = 1.0) -> dict:
+    """Serial float64 reference of ``kernels.flips.flip_edges`` (module docstring there).
+
+    Per round: every interior edge u-v of two triangles (u, v, x), (v, u, y) (the reference
+    triangle walks u -> v; where both walk it one way, the larger triangle is the reference)
+    whose flip would not duplicate an edge and whose quad is convex (up to ``fold_tol`` voxels
+    of fold) is fitted on the samples of its four vertices (``quad_fit_naive``, corners
+    (v, x, u, y)); it is a candidate when the other diagonal lowers the squared residual by
+    more than ``rel_margin * ssr + abs_margin`` and by ``z`` noise deviations. A candidate whose
+    gain beats (ties: the smaller edge key) every other candidate edge of its two triangles
+    flips, unless a smaller edge key makes the same new edge; winners become (v, x, y), (x, u, y).
+
+    Args: triangles (T, 3), quads (Q, 4), positions (V, 3), samples (N, 3), f (N,), owner (N,)
+    (the sample's vertex, -1 none); voxel: world voxel size (``max_dist``, ``fold_tol`` in voxels).
+
+    Returns dict: triangles (T, 3) int64 after the flips, flipped (int), examined (convex interior
+    quads of the first round), and per round ``gains``: {(min, max) edge: gain} of its candidates.
+    """
+    tris = np.array(_np(triangles), np.int64).reshape(-1, 3)
+    quads = np.asarray(_np(quads), np.int64).reshape(-1, 4)
+    X = np.asarray(_np(positions), np.float64)
+    nt = len(tris)
+    flipped, examined, gains_per_round = 0, 0, []
+    key = lambda a, b: (min(a, b), max(a, b))
+    for rnd in range(rounds):
+        halves = {}
+        for t in range(nt):
+            for i in range(3):
+                halves.setdefault(key(tris[t, i], tris[t, (i + 1) % 3]), []).append(3 * t + i)
+        for qd in quads:
+            for i in range(4):
+                halves.setdefault(key(qd[i], qd[(i + 1) % 4]), []).append(-1)
+        cands, owners, corners, edges_of = {}, [], [], []
+        for e, hs in halves.items():
+            if len(hs) != 2 or min(hs) < 0:
+                continue
+            (t1, i1), (t2, i2) = divmod(hs[0], 3), divmod(hs[1], 3)
+            u, v, a, b = tris[t1, i1], tris[t1, (i1 + 1) % 3], tris[t2, i2], tris[t2, (i2 + 1) % 3]
+            if not (a == v and b == u):
+                if a != u or b != v:
+                    continue
+                xa, ya = tris[t1, (i1 + 2) % 3], tris[t2, (i2 + 2) % 3]
+                if np.linalg.norm(np.cross(X[v] - X[u], X[ya] - X[u])) > \
+                        np.linalg.norm(np.cross(X[v] - X[u], X[xa] - X[u])):
+                    (t1, i1), (t2, i2) = (t2, i2), (t1, i1)
+                    u, v = tris[t1, i1], tris[t1, (i1 + 1) % 3]
+            x, y = tris[t1, (i1 + 2) % 3], tris[t2, (i2 + 2) % 3]
+            if x == y or key(x, y) in halves:
+                continue
+            pu, pv, px, py = X[u], X[v], X[x], X[y]
+            n = np.cross(pv - pu, px - pu) + np.cross(pu - pv, py - pv)
+            side = lambda a, b, p: np.dot(np.cross(b - a, p - a), n)
+            if side(px, py, pu) * side(px, py, pv) >= 0:
+                continue
+            if side(pu, pv, px) * side(pu, pv, py) >= 0:
+                el = np.linalg.norm(pv - pu)
+                dx = np.linalg.norm(np.cross(pv - pu, px - pu))
+                dy = np.linalg.norm(np.cross(pv - pu, py - pu))
+                if min(dx, dy) >= fold_tol * voxel * el:
+                    continue
+            owners.append((u, v, x, y))
+            corners.append((v, x, u, y))
+            edges_of.append((e, (t1, t2), (u, v, x, y)))
+        if rnd == 0:
+            examined = len(edges_of)
+        fits = quad_fit_naive(owners, corners, X, samples, owner, f, max_dist * voxel) if owners else []
+        for (e, tt, uvxy), fit in zip(edges_of, fits):
+            ssr_cur, ssr_alt, dd, cnt = fit
+            if cnt < min_samples:
+                continue
+            g = ssr_cur - ssr_alt
+            if g > rel_margin * ssr_cur + abs_margin and g > z * 2.0 * np.sqrt(ssr_alt / cnt * dd):
+                cands[e] = (g, tt, uvxy)
+        gains_per_round.append({e: c[0] for e, c in cands.items()})
+        if not cands:
+            break
+        winners = {}
+        for e, (g, (t1, t2), (u, v, x, y)) in cands.items():
+            others = {key(tris[t, i], tris[t, (i + 1) % 3]) for t in (t1, t2) for i in range(3)} - {e}
+            if all(o not in cands or g > cands[o][0] or (g == cands[o][0] and e < o) for o in others):
+                nk = key(x, y)
+                if nk not in winners or e < winners[nk]:
+                    winners[nk] = e
+        for e in winners.values():
+            _g, (t1, t2), (u, v, x, y) = cands[e]
+            tris[t1] = (v, x, y)
+            tris[t2] = (x, u, y)
+            flipped += 1
+    return dict(triangles=tris, flipped=flipped, examined=examined, gains=gains_per_round)
 
 
 def sample_faces_naive(positions, owner, crossing, triangles, min_bary):

@@ -255,6 +255,74 @@ def test_persistence_seeds(device):
     assert st2["ns"] <= ns
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("case", ["exact-protect", "exact", "noisy", "noisy-test-field"])
+def test_persistence_seeds_match_naive(device, case):
+    """kernels.seeds.persistent_seeds against its serial reference on a decoded dual graph:
+    the same seeds, basins, local-maximum count and merge rounds."""
+    import warp as wp
+
+    from bdf_warp._naive_decode import persistent_seeds_naive
+    from bdf_warp.kernels import seeds as K_seeds
+    _, _, g = grid_of("fox", 80, device)
+    st = decode_stages(g, dict(DEFAULTS))
+    nq = st["nq"]
+    row, col, _ = csr_edges(st)
+    f = st["f_nms"].numpy()[:nq].astype(np.float32)
+    rng = np.random.default_rng(0)
+    protect, f_test, pers_test = (1.0 if case == "exact-protect" else math.inf), None, None
+    if case.startswith("noisy"):
+        f = np.clip(f + rng.normal(0, 0.05, nq).astype(np.float32), 0, 1).astype(np.float32)
+    if case == "noisy-test-field":
+        # a one-round box smoothing of f, as the decoder's test field
+        deg = np.diff(row)
+        f_test = ((f + np.add.reduceat(f[col], row[:-1]) * (deg > 0)) / (1 + deg)).astype(np.float32)
+        pers_test = 0.02
+    dev = st["graph"]["row"].device
+    wf = wp.array(f, dtype=wp.float32, device=dev)
+    wt = None if f_test is None else wp.array(f_test, dtype=wp.float32, device=dev)
+    got = K_seeds.persistent_seeds(wf, st["graph"]["row"], st["graph"]["col"], nq, 0.5, 0.1, protect=protect,
+                                   f_test=wt, persistence_test=pers_test)
+    ref = persistent_seeds_naive(row, col, f, 0.5, 0.1, protect=protect, f_test=f_test, persistence_test=pers_test)
+    assert got["seeds"].numpy()[:got["ns"]].tolist() == ref["seeds"]
+    assert np.array_equal(got["basin"].numpy()[:nq], ref["basin"])
+    assert got["local_maxima"] == ref["local_maxima"] and got["merge_rounds"] == ref["merge_rounds"]
+    assert ref["local_maxima"] > len(ref["seeds"]) > 0 and ref["merge_rounds"] >= 2   # merges happened
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name,res,noise", [("fox", 96, 0.0), ("fox", 128, 0.05), ("spaceship_bob", 96, 0.0)])
+def test_flip_edges_match_naive(device, name, res, noise):
+    """kernels.flips.flip_edges against its serial float64 reference on the decoder's own input
+    (the faces before the flips, with the placed vertices and the BDF samples): the same
+    triangles after both rounds, the same flip count and the same number of quads examined."""
+    import warp as wp
+
+    from bdf_warp._naive_decode import flip_edges_naive
+    from bdf_warp._wp import on_device
+    from bdf_warp.kernels import flips as K_flips
+    _, _, g = grid_of(name, res, device)
+    if noise:
+        gen = torch.Generator().manual_seed(0)
+        g.bdf = torch.where(g.intersected, (g.bdf + noise * torch.randn(g.bdf.shape, generator=gen).to(device))
+                            .clamp(0, 1), g.bdf)
+    st = decode_stages(g, dict(DEFAULTS, flip_edges=False, repair_orientation=False, drop_off_surface=False,
+                               refit_min_samples=0))
+    fc, q, nq, ns = st["faces"], st["quads"], st["nq"], st["ns"]
+    tris = fc["tris"].numpy()[:fc["nt"]].copy()
+    voxel = float(g.voxel_size.max())
+    with on_device(device):
+        t = wp.array(tris, dtype=wp.int32, device=fc["tris"].device)
+        out, nflip, examined = K_flips.flip_edges(t, len(tris), fc["quads"], fc["nquads"], st["pos"], q["crossing"],
+                                                  q["quad_bdf"], st["flood"]["owner"], nq, ns, voxel)
+    ref = flip_edges_naive(tris, fc["quads"].numpy()[:fc["nquads"]], st["pos"].numpy()[:ns],
+                           q["crossing"].numpy()[:nq], q["quad_bdf"].numpy()[:nq], st["flood"]["owner"].numpy()[:nq],
+                           voxel)
+    assert ref["flipped"] > 0
+    assert nflip == ref["flipped"] and examined == ref["examined"]
+    np.testing.assert_array_equal(out.numpy()[:len(tris)], ref["triangles"])
+
+
 def lattice_csr(n: int):
     """CSR of an n x n 4-neighbour lattice (row (n*n+1,), col) as int32 numpy arrays."""
     idx = np.arange(n * n).reshape(n, n)
