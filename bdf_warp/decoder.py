@@ -129,7 +129,7 @@ NOISY_SHARE = 1e-4
 # Bend weights (w3, w4) of the non-manifold matching (option nonmanifold_bend). Chosen on the 23
 # low/mid meshes at 512: exact fields peak near (0.2, 0.1) (recall 0.856; (2, 0.4) 0.852 with
 # precision 0.857); noise 0.05 keeps rising to (2, 0.4) (recall 0.750) and is flat beyond
-# ((5, 0.5) 0.749, (20, 2) 0.749). Sweep: benchmarks/results/decode-quality-log.md, step 18.
+# ((5, 0.5) 0.749, (20, 2) 0.749). Sweep: docs/decoding-log.md, step 18.
 NONMANIFOLD_BEND = (0.2, 0.1)
 NONMANIFOLD_BEND_NOISY = (2.0, 0.4)
 
