@@ -334,6 +334,8 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     pk.add_argument("-o", "--output", required=True, help="output .npz")
     pk.add_argument("--split", help="with an INDEX.tsv: keep this split (train, val)")
     pk.add_argument("--max-faces", type=int, help="with an INDEX.tsv: keep meshes with at most this many faces")
+    pk.add_argument("--category", nargs="+", help="with an INDEX.tsv that has a category column: keep these")
+    pk.add_argument("--every", type=int, default=1, help="keep every k-th selected mesh, in order (default 1)")
     pk.set_defaults(func=cmd_pack)
     for add in extensions:
         add(sub)
@@ -347,12 +349,19 @@ def cmd_pack(args) -> int:
     for s in args.sources:
         if s.lower().endswith(".tsv"):
             rows = read_corpus_index(s, args.split, args.max_faces)
+            if args.category:
+                if rows and "category" not in rows[0]:
+                    raise UsageError(f"{s} has no 'category' column")
+                rows = [r for r in rows if r["category"] in args.category]
             paths += [r["path"] for r in rows]
             names += [r["file"] for r in rows]
         else:
             for a in discover(s):
                 paths.append(a.path)
                 names.append(a.key)
+    if args.every < 1:
+        raise UsageError(f"--every must be >= 1, got {args.every}")
+    paths, names = paths[::args.every], names[::args.every]
     if not paths:
         raise UsageError("no meshes selected")
     rep = pack_meshes(paths, args.output, names=names, progress=True)

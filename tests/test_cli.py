@@ -96,3 +96,22 @@ def test_bench_forwards_to_the_suite(tmp_path):
     assert cli.main(["bench", "--quick", "--sections", "train", "--devices", "cpu", "--out", str(tmp_path)]) == 0
     suite = json.loads((tmp_path / "suite.json").read_text())
     assert suite["quick"] and suite["train_view"][0]["meshes_per_s"] > 0
+
+
+def test_pack_selects_by_split_category_and_every(tmp_path):
+    """bdf-warp pack over an INDEX.tsv: --split, --category and --every pick the rows in order."""
+    from bdf_warp.meshpack import MeshPack
+    names = ["fox", "block_coin", "flag", "spaceship_bob"]
+    for n in names:
+        shutil.copy(assets.path(n), tmp_path / os.path.basename(assets.path(n)))
+    rows = ["file\tfaces\tcategory\tsplit"]
+    for i, n in enumerate(names):
+        rows.append(f"{os.path.basename(assets.path(n))}\t100\t{'low' if i % 2 == 0 else 'high'}\t"
+                    f"{'val' if i < 3 else 'train'}")
+    (tmp_path / "INDEX.tsv").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "p.npz"
+    assert cli.main(["pack", str(tmp_path / "INDEX.tsv"), "--split", "val", "--every", "2", "-o", str(out)]) == 0
+    assert MeshPack(out).names == [os.path.basename(assets.path(n)) for n in ("fox", "flag")]
+    assert cli.main(["pack", str(tmp_path / "INDEX.tsv"), "--category", "high", "-o", str(out)]) == 0
+    assert MeshPack(out).names == [os.path.basename(assets.path(n)) for n in ("block_coin", "spaceship_bob")]
+    assert cli.main(["pack", str(tmp_path / "INDEX.tsv"), "--every", "0", "-o", str(out)]) == 2
