@@ -100,3 +100,13 @@ def test_min_altitudes_of_known_triangles():
     v = np.array([[0, 0, 0], [4, 0, 0], [0, 3, 0], [1, 0, 0], [2, 0, 0]], np.float32)
     alt = min_altitudes(v, np.array([[0, 1, 2], [0, 3, 4]]))
     assert np.allclose(alt, [12 / 5, 0.0])          # 3-4-5 triangle: altitude onto the hypotenuse; collinear
+
+
+def test_encode_batch_benchmark_runs_and_checks_identity(tmp_path):
+    """benchmarks.bench_encode_batch at a tiny size: it exits 0 only when the batch equals the loop."""
+    from benchmarks import bench_encode_batch
+    assert bench_encode_batch.main(["--device", "cpu", "--res", "32", "--batches", "2,3", "--meshes", "3",
+                                    "--repeats", "1", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "encode_batch_cpu_32.json").read_text())["rows"]
+    assert [r["batch"] for r in rows] == [2, 3] and all(r["identical"] for r in rows)
+    assert all(r["batch_launches"] < r["loop_launches"] for r in rows)
