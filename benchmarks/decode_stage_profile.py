@@ -1,0 +1,87 @@
+"""Why a low-poly asset decodes slower than a dense scan: per-stage decode time beside the work
+each stage does (nodes, seeds, flood rounds, samples per seed) and the launches and host reads.
+
+    python -m benchmarks.decode_stage_profile [--meshes quat_spaceship_Challenger.glb ...]
+        [--res 512 1024] [--device cpu|cuda] [--out benchmarks/results]
+
+Each decode runs twice (the second is reported; Warp's kernels are compiled by then). Launches
+and host reads (``wp.array.numpy``) are counted in a third call. The flood fill is a sequence
+of relaxation rounds, so its time grows with the rounds it needs, which grow with how many
+dual-graph nodes lie between a region's seed and its far edge; a large flat face of a low-poly
+asset covers many voxels per vertex. Writes ``decode_stage_profile_<device>.{json,md}``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+import bdf_warp
+from benchmarks.bench_encode_batch import counted
+from benchmarks.common import MESHES, load_mesh, machine_info, sync, write_results
+
+DEFAULT_MESHES = ["quat_spaceship_Challenger.glb", "quat_spaceship_Bob.glb", "c3d_nefertiti.obj"]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--meshes", nargs="+", default=DEFAULT_MESHES)
+    ap.add_argument("--res", type=int, nargs="+", default=[512, 1024])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    rows = []
+    for name in args.meshes:
+        path = MESHES / name
+        if not path.exists():
+            print(f"skipping {name}: not in {MESHES}", file=sys.stderr)
+            continue
+        v, f = load_mesh(path)
+        vt, ft = torch.from_numpy(v).to(device), torch.from_numpy(f).to(device)
+        for res in args.res:
+            grid = bdf_warp.encode(vt, ft, resolution=res)
+            bdf_warp.decode(grid)
+            sync(device)
+            t0 = time.perf_counter()
+            mesh = bdf_warp.decode(grid)
+            sync(device)
+            wall = time.perf_counter() - t0
+            c = counted(lambda: bdf_warp.decode(grid))
+            rep = mesh.report
+            times = rep["times"]
+            row = {"mesh": name, "faces": int(f.shape[0]), "res": res, "voxels": len(grid), "nodes": rep["nodes"],
+                   "seeds": rep["seeds"], "nodes_per_seed": rep["nodes"] / max(rep["seeds"], 1),
+                   "flood_rounds": rep["iterations"], "relaxations": rep["relaxations"], "wall_s": wall,
+                   "launches": c["launches"], "host_reads": c["host_reads"],
+                   "times_s": {k: float(x) for k, x in times.items()}}
+            rows.append(row)
+            top = sorted(times.items(), key=lambda kv: -kv[1])[:3]
+            print(f"{name} @{res}: {wall * 1e3:.0f} ms, {row['nodes']} nodes, {row['nodes_per_seed']:.0f} nodes/seed, "
+                  f"{row['flood_rounds']} flood rounds, {c['launches']} launches, {c['host_reads']} host reads; "
+                  + ", ".join(f"{k} {x * 1e3:.0f} ms" for k, x in top), file=sys.stderr)
+    stages = list(rows[0]["times_s"]) if rows else []
+    info = machine_info()
+    card = info.get("gpu") if device.type == "cuda" else f"{info.get('cpu')} x{info.get('cpu_count')}"
+    md = [f"# Decode time by stage against the work it does ({device.type}: {card})", "",
+          f"    python -m benchmarks.decode_stage_profile --meshes {' '.join(args.meshes)} "
+          f"--res {' '.join(map(str, args.res))} --device {device.type}", "",
+          "| mesh | faces | R | nodes | nodes/seed | flood rounds | launches | host reads | decode ms | "
+          + " | ".join(f"{s} ms" for s in stages) + " |",
+          "|" + "---|" * (9 + len(stages))]
+    for r in rows:
+        md.append(f"| {r['mesh']} | {r['faces']} | {r['res']} | {r['nodes']:,} | {r['nodes_per_seed']:.0f} | "
+                  f"{r['flood_rounds']} | {r['launches']} | {r['host_reads']} | {r['wall_s'] * 1e3:.0f} | "
+                  + " | ".join(f"{r['times_s'].get(s, 0.0) * 1e3:.0f}" for s in stages) + " |")
+    payload = {"benchmark": "decode_stage_profile", "device": device.type, "rows": rows, "machine": info}
+    path = write_results(f"decode_stage_profile_{device.type}", payload, "\n".join(md) + "\n", args.out)
+    print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
