@@ -5,7 +5,8 @@
 # Sections (default: all, in this order): tests encode decode sssp capacity suite profile preprocess;
 # encode-cuda and decode-cuda are shorter CUDA-only variants for short runs; encode-batch (not in the
 # default list) times encode_batch against the per-mesh loop (PACK=<meshpack of corpus train meshes>);
-# trellis (not in the default list either) builds TRELLIS.2's CPU encoder here and times it beside ours.
+# trellis (not in the default list either) builds TRELLIS.2's CPU encoder here and times it beside ours;
+# decode-profile times the decode stages of low-poly assets beside a dense scan.
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
 # results elsewhere and re-packs them into one archive after every section (a call cut off keeps them).
@@ -44,6 +45,9 @@ for s in $sections; do
     trellis)       # TRELLIS.2's CPU encoder on this host's CPU beside encode on cpu and cuda (EIGEN_DIR: Eigen headers)
       timeout "${T_TRELLIS:-400}" python3 -m benchmarks.bench_trellis_cpu --res 512 1024 --meshes 16 --devices cpu cuda \
         ${PACK:+--pack "$PACK"} --out "$out" 2>&1 | tail -30 ;;
+    decode-profile)  # per-stage decode time against nodes per vertex: low-poly assets beside Nefertiti
+      timeout "${T_DECODE_PROFILE:-200}" python3 -m benchmarks.decode_stage_profile --device cuda --res 512 1024 \
+        --out "$out" 2>&1 | tail -8 ;;
     sssp)
       timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
     capacity)
