@@ -32,6 +32,7 @@ one of the two, not both: a sampler built on a sharded dataset does not shard ag
 from __future__ import annotations
 
 import os
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
 
@@ -815,7 +816,9 @@ class VoxelBudgetBatches:
     epoch])``) and calls ``dataset.set_epoch(epoch)`` (fresh augmentations). Grids join the
     current batch until it holds ``batch_size`` of them or the next one would take it past
     ``max_voxels``; that grid then opens the next batch (a grid larger than the budget gets a
-    batch of its own and is counted in ``oversize``). Nothing is skipped.
+    batch of its own and is counted in ``oversize``). Nothing is skipped. A dataset with
+    ``encode_batch`` (MeshDataset) encodes the items it needs next together, one call per batch
+    (those that do not fit wait for the next batch); the batches are the same as one by one.
 
     The position is ``state_dict()`` = ``{"epoch", "cursor"}``: the item the next batch starts
     with. Restoring it (``load_state_dict``) gives the same batches again, bit for bit, because
@@ -854,34 +857,52 @@ class VoxelBudgetBatches:
         n = len(self.dataset)
         return np.random.default_rng([self.seed, epoch]).permutation(n) if self.shuffle else np.arange(n)
 
+    def _ahead(self, epoch: int, cursor: int, k: int, orders: dict) -> list:
+        """The next ``k`` items from position (epoch, cursor), encoded: one ``encode_batch`` per
+        epoch they span when the dataset has it (MeshDataset), else one item at a time.
+        Returns [(epoch, cursor, index, grid), ...] in visiting order."""
+        items = []
+        while len(items) < k:
+            if epoch not in orders:
+                orders.clear()
+                orders[epoch] = self._order(epoch)
+            order = orders[epoch]
+            if cursor >= len(order):
+                epoch, cursor = epoch + 1, 0
+                continue
+            items.append((epoch, cursor, int(order[cursor])))
+            cursor += 1
+        out = []
+        for ep in sorted({e for e, _c, _i in items}):
+            group = [it for it in items if it[0] == ep]
+            if hasattr(self.dataset, "set_epoch"):
+                self.dataset.set_epoch(ep)
+            if hasattr(self.dataset, "encode_batch") and len(group) > 1:
+                grids = self.dataset.encode_batch([i for _e, _c, i in group]).grids()
+            else:
+                grids = [self.dataset[i] for _e, _c, i in group]
+            out += [(e, c, i, g) for (e, c, i), g in zip(group, grids)]
+        return out
+
     def __iter__(self):
-        cached = None                       # (epoch, cursor, grid): the grid that did not fit last time
+        # grids encoded ahead (the rest of the last encode_batch) wait here, in visiting order;
+        # a batch is the same whether its grids were encoded one by one or together
+        pending: deque = deque()
         orders: dict = {}
         while True:
             grids, indices, total = [], [], 0
             epoch, cursor = self.epoch, self.cursor
             while len(grids) < self.batch_size:
-                if epoch not in orders:
-                    orders = {epoch: self._order(epoch)}
-                order = orders[epoch]
-                if cursor >= len(order):
-                    epoch, cursor = epoch + 1, 0
-                    continue
-                i = int(order[cursor])
-                if cached is not None and cached[:2] == (epoch, cursor):
-                    g = cached[2]
-                else:
-                    if hasattr(self.dataset, "set_epoch"):
-                        self.dataset.set_epoch(epoch)
-                    g = self.dataset[i]
-                cached = None
+                if not pending:
+                    pending.extend(self._ahead(epoch, cursor, self.batch_size - len(grids), orders))
+                e, c, i, g = pending[0]
                 if grids and self.max_voxels is not None and total + len(g) > self.max_voxels:
-                    cached = (epoch, cursor, g)     # it opens the next batch
-                    break
+                    break                           # it opens the next batch
+                pending.popleft()
                 grids.append(g)
                 indices.append(i)
                 total += len(g)
-                cursor += 1
+                epoch, cursor = e, c + 1
             if self.max_voxels is not None and len(grids) == 1 and total > self.max_voxels:
                 self.oversize += 1
             self.epoch, self.cursor = epoch, cursor

@@ -142,3 +142,41 @@ def test_mesh_dataset_batches_through_encode_batch(device):
     loader = torch.utils.data.DataLoader(ds, batch_size=3, collate_fn=collate)
     batch = next(iter(loader))
     assert batch.batch_size == 3 and batch.counts == tuple(len(ds[i]) for i in range(3))
+
+
+class _OneByOne(torch.utils.data.Dataset):
+    """A MeshDataset seen without its encode_batch: the budgeted batches encode item by item."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        return self.ds[i]
+
+    def set_epoch(self, e):
+        self.ds.set_epoch(e)
+
+
+def test_voxel_budget_batches_encode_together_and_give_the_same_batches():
+    from bdf_warp import assets
+    from bdf_warp.data import VoxelBudgetBatches
+    paths = [assets.path(n) for n in ("fox", "block_coin", "flag", "spaceship_bob")]
+    ds = MeshDataset(paths, 40, augment=True, device="cpu", seed=5)
+    sizes = [len(ds[i]) for i in range(4)]
+    budget = sorted(sizes)[1] + sorted(sizes)[2]          # some batches break on the budget
+    together = VoxelBudgetBatches(ds, batch_size=3, max_voxels=budget, seed=2)
+    alone = VoxelBudgetBatches(_OneByOne(ds), batch_size=3, max_voxels=budget, seed=2)
+    calls = []
+    encode_batch = ds.encode_batch
+    ds.encode_batch = lambda idx: calls.append(list(idx)) or encode_batch(idx)
+    a, b = iter(together), iter(alone)
+    for _ in range(6):                                    # 6 batches cross epoch boundaries
+        (ga, ia), (gb, ib) = next(a), next(b)
+        assert ia == ib and len(ga) == len(gb)
+        assert all(_same(x, y) for x, y in zip(ga, gb))
+        assert together.state_dict() == alone.state_dict()
+    assert calls and max(len(c) for c in calls) > 1       # encode_batch did the encoding
+
