@@ -24,12 +24,11 @@ import os
 import sys
 
 import torch
-import warp as wp
 
 import bdf_warp
 from bdf_warp.data import collate
 from bdf_warp.testing import SHARED
-from benchmarks.common import load_mesh, machine_info, sync, time_call, write_results
+from benchmarks.common import counted, load_mesh, machine_info, sync, time_call, write_results
 
 CORPUS = SHARED / "corpus" / "quaternius"
 MAX_FACES = 10_000
@@ -61,27 +60,6 @@ def corpus_meshes(n: int, pack: str | None = None) -> tuple[list, str]:
     from bdf_warp import assets
     base = [load_mesh(assets.path(a)) for a in ("fox", "spaceship_bob", "block_coin", "flag")]
     return [base[i % len(base)] for i in range(n)], "bundled assets, repeated"
-
-
-def counted(fn) -> dict:
-    """Warp launches and host reads of one ``fn()``."""
-    counts = {"launches": 0, "host_reads": 0}
-    launch, numpy = wp.launch, wp.array.numpy
-
-    def counted_launch(*a, **k):
-        counts["launches"] += 1
-        return launch(*a, **k)
-
-    def counted_numpy(self):
-        counts["host_reads"] += 1
-        return numpy(self)
-
-    wp.launch, wp.array.numpy = counted_launch, counted_numpy
-    try:
-        fn()
-    finally:
-        wp.launch, wp.array.numpy = launch, numpy
-    return counts
 
 
 def main(argv=None) -> int:

@@ -76,3 +76,26 @@ def write_results(name: str, payload: dict, markdown: str, out_dir: Path | None 
     (out_dir / f"{name}.json").write_text(json.dumps(payload, indent=1, default=float))
     (out_dir / f"{name}.md").write_text(markdown)
     return out_dir / f"{name}.json"
+
+
+def counted(fn) -> dict:
+    """Warp kernel launches and Warp host reads (``wp.array.numpy``) of one ``fn()``;
+    torch's own size reads (``int(tensor)``, ``.tolist()``) are not counted."""
+    import warp as wp
+    counts = {"launches": 0, "host_reads": 0}
+    launch, numpy = wp.launch, wp.array.numpy
+
+    def counted_launch(*a, **k):
+        counts["launches"] += 1
+        return launch(*a, **k)
+
+    def counted_numpy(self):
+        counts["host_reads"] += 1
+        return numpy(self)
+
+    wp.launch, wp.array.numpy = counted_launch, counted_numpy
+    try:
+        fn()
+    finally:
+        wp.launch, wp.array.numpy = launch, numpy
+    return counts

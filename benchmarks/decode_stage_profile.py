@@ -13,16 +13,13 @@ asset covers many voxels per vertex. Writes ``decode_stage_profile_<device>.{jso
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
-import numpy as np
 import torch
 
 import bdf_warp
-from benchmarks.bench_encode_batch import counted
-from benchmarks.common import MESHES, load_mesh, machine_info, sync, write_results
+from benchmarks.common import MESHES, counted, load_mesh, machine_info, sync, write_results
 
 DEFAULT_MESHES = ["quat_spaceship_Challenger.glb", "quat_spaceship_Bob.glb", "c3d_nefertiti.obj"]
 

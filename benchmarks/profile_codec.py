@@ -22,7 +22,7 @@ import torch
 import warp as wp
 
 import bdf_warp
-from benchmarks.common import MESHES, load_mesh, machine_info
+from benchmarks.common import MESHES, counted, load_mesh, machine_info
 
 
 def profile(fn, device, repeats=5):
@@ -48,22 +48,7 @@ def profile(fn, device, repeats=5):
 def host_profile(fn, device, top=25):
     """Host view of one call: launches, host reads (``wp.array.numpy``), and the ``top`` functions by
     own time (cProfile; time blocked in a host read shows up under the read's synchronisation)."""
-    counts = {"launches": 0, "host_reads": 0}
-    launch, numpy = wp.launch, wp.array.numpy
-
-    def counted_launch(*a, **k):
-        counts["launches"] += 1
-        return launch(*a, **k)
-
-    def counted_numpy(self):
-        counts["host_reads"] += 1
-        return numpy(self)
-
-    wp.launch, wp.array.numpy = counted_launch, counted_numpy
-    try:
-        fn()
-    finally:
-        wp.launch, wp.array.numpy = launch, numpy
+    counts = counted(fn)
     prof = cProfile.Profile()
     prof.enable()
     fn()
