@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     import bdf_warp
     from bdf_warp.meshpack import MeshPack
     from bdf_warp.models.remesh import RemeshPipeline, load_vae, remesh
-    from bdf_warp.models.vae import reconstruct
+    from bdf_warp.models.vae import MODEL_DECODE_OPTIONS, reconstruct
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vae", required=True)
     ap.add_argument("--flow")
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
                                        dev, args.reps)
         row["vae_ms"] = 1e3 * _time(lambda: reconstruct(vae, [grid]), dev, args.reps)
         rec = reconstruct(vae, [grid])[0]
-        row["decode_ms"] = 1e3 * _time(lambda: bdf_warp.decode(rec), dev, args.reps)
+        row["decode_ms"] = 1e3 * _time(lambda: bdf_warp.decode(rec, MODEL_DECODE_OPTIONS), dev, args.reps)
         if pipe is not None:
             dense = bdf_warp.decode_dc(grid)
             row["remesh_ms"] = 1e3 * _time(lambda: remesh(dense.vertices, dense.triangles, resolution=args.res,

@@ -53,7 +53,7 @@ def _timed(dev, fn):
 def cmd_vae(args) -> int:
     import bdf_warp
     from bdf_warp.models.remesh import load_vae
-    from bdf_warp.models.vae import reconstruct
+    from bdf_warp.models.vae import MODEL_DECODE_OPTIONS, reconstruct
     dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     vaes = []
     for spec in args.checkpoint:
@@ -73,7 +73,7 @@ def cmd_vae(args) -> int:
                       voxels=len(grid))
                 for label, vae in vaes:
                     rec, t_vae = _timed(dev, lambda: reconstruct(vae, [grid])[0])
-                    m, t_dec = _timed(dev, lambda: bdf_warp.decode(rec))
+                    m, t_dec = _timed(dev, lambda: bdf_warp.decode(rec, MODEL_DECODE_OPTIONS))
                     w.add(f"{label}/{set_name}/{name}", m.vertices, m.triangles, m.quads, vae_s=t_vae, decode_s=t_dec,
                           voxels=len(grid))
             except Exception as e:                     # a failing mesh is a row with its error

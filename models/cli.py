@@ -29,7 +29,7 @@ def cmd_vae_roundtrip(args) -> int:
     import bdf_warp
     from bdf_warp import metrics
     from .remesh import load_vae
-    from .vae import estimate_vae_bytes, reconstruct
+    from .vae import MODEL_DECODE_OPTIONS, estimate_vae_bytes, reconstruct
     _check_input(args.mesh)
     if args.output:
         _check_output(args.output, OUT_MESH_SUFFIXES)
@@ -55,7 +55,7 @@ def cmd_vae_roundtrip(args) -> int:
     sync()
     t_vae = time.perf_counter() - t0
     t0 = time.perf_counter()
-    mesh = bdf_warp.decode(rec)
+    mesh = bdf_warp.decode(rec, MODEL_DECODE_OPTIONS)
     sync()
     t_dec = time.perf_counter() - t0
     voxel = float(grid.voxel_size.max())
@@ -77,7 +77,7 @@ def cmd_vae_roundtrip(args) -> int:
         print(f"wrote {args.output}")
     if args.png:
         from bdf_warp import render
-        render.render_vae_roundtrip(vn, f, grid, rec, bdf_warp.decode(rec), args.png,
+        render.render_vae_roundtrip(vn, f, grid, rec, mesh, args.png,
                                     title=f"{os.path.basename(args.mesh)} @ {args.res}^3, VAE round trip")
         print(f"wrote {args.png}")
     return 0

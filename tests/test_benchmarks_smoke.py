@@ -110,3 +110,20 @@ def test_encode_batch_benchmark_runs_and_checks_identity(tmp_path):
     rows = json.loads((tmp_path / "encode_batch_cpu_32.json").read_text())["rows"]
     assert [r["batch"] for r in rows] == [2, 3] and all(r["identical"] for r in rows)
     assert all(r["batch_launches"] < r["loop_launches"] for r in rows)
+
+
+def test_vae_decode_sweep_predicts_and_scores(tmp_path):
+    """benchmarks.vae_decode_sweep on one bundled mesh at a small size with the shipped VAE."""
+    from bdf_warp import assets
+    from bdf_warp.meshpack import pack_meshes
+    from benchmarks import vae_decode_sweep
+    pack = tmp_path / "p.npz"
+    pack_meshes([assets.path("fox")], pack)
+    pred = tmp_path / "pred"
+    assert vae_decode_sweep.main(["predict", "--pack", f"tune={pack}", "--res", "64", "--device", "cpu",
+                                  "--out", str(pred)]) == 0
+    assert vae_decode_sweep.main(["sweep", "--pred", str(pred), "--set", "tune", "--options",
+                                  '{"persistence": 0.125}', "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "vae_decode_sweep_tune.json").read_text())["rows"]
+    assert [r["options"] for r in rows] == [{}, {"persistence": 0.125}] and rows[0]["meshes"] == 1
+    assert all(0.0 <= r["f@1v"] <= 1.0 for r in rows)
