@@ -336,6 +336,7 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     pk.add_argument("--max-faces", type=int, help="with an INDEX.tsv: keep meshes with at most this many faces")
     pk.add_argument("--category", nargs="+", help="with an INDEX.tsv that has a category column: keep these")
     pk.add_argument("--every", type=int, default=1, help="keep every k-th selected mesh, in order (default 1)")
+    pk.add_argument("--limit", type=int, help="then keep only the first N")
     pk.set_defaults(func=cmd_pack)
     for add in extensions:
         add(sub)
@@ -362,6 +363,10 @@ def cmd_pack(args) -> int:
     if args.every < 1:
         raise UsageError(f"--every must be >= 1, got {args.every}")
     paths, names = paths[::args.every], names[::args.every]
+    if args.limit is not None:
+        if args.limit < 1:
+            raise UsageError(f"--limit must be >= 1, got {args.limit}")
+        paths, names = paths[:args.limit], names[:args.limit]
     if not paths:
         raise UsageError("no meshes selected")
     rep = pack_meshes(paths, args.output, names=names, progress=True)

@@ -230,7 +230,7 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 #: latents). Their peaks are lower and smoother than an exact or noisy field's, and the codec's
 #: default persistence (0.25) merges true vertices away. Chosen on 10 training-split meshes among
 #: persistence 0.05-0.2 (``benchmarks/results/models/vae_decode_sweep_tune.md``); on the 16 held-out
-#: val meshes the shipped VAE goes from F@1V 0.201 to 0.246 (``vae_decode_sweep_val16.md``).
+#: val meshes the shipped VAE goes from F@1V 0.215 to 0.255 (``vae_decode_sweep_val16.md``).
 MODEL_DECODE_OPTIONS = {"persistence": 0.125}
 
 

@@ -114,4 +114,6 @@ def test_pack_selects_by_split_category_and_every(tmp_path):
     assert MeshPack(out).names == [os.path.basename(assets.path(n)) for n in ("fox", "flag")]
     assert cli.main(["pack", str(tmp_path / "INDEX.tsv"), "--category", "high", "-o", str(out)]) == 0
     assert MeshPack(out).names == [os.path.basename(assets.path(n)) for n in ("block_coin", "spaceship_bob")]
+    assert cli.main(["pack", str(tmp_path / "INDEX.tsv"), "--every", "2", "--limit", "1", "-o", str(out)]) == 0
+    assert MeshPack(out).names == [os.path.basename(assets.path("fox"))]
     assert cli.main(["pack", str(tmp_path / "INDEX.tsv"), "--every", "0", "-o", str(out)]) == 2
