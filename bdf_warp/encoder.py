@@ -206,7 +206,7 @@ def encode(vertices: Any, faces: Any, resolution: int = 512, aabb: Any = None, d
     pk = _Packed.one(v32, f32, R, box, h32, device)
     with on_device(device):
         out = _encode_packed(pk, timer, face_weight, boundary_weight, regularization_weight, split_rounds, method)
-    grid = BDFGrid(coords=out.coords[:, 1:].contiguous(), dual=out.dual, intersected=out.intersected, bdf=out.bdf,
+    grid = BDFGrid(coords=out.coords, dual=out.dual, intersected=out.intersected, bdf=out.bdf,
                    split=out.split, resolution=R, aabb=box.clone(), report=out.reports[0])
     if materials is not None:
         from .materials import encode_materials
@@ -275,10 +275,9 @@ def encode_batch(meshes: Sequence, resolution: int = 512, aabb: Any = None, devi
             pk = _Packed.many(prepared[lo:hi], R, device)
             parts.append(_encode_packed(pk, timer, face_weight, boundary_weight, regularization_weight,
                                         split_rounds))
-    coords = [p.coords for p in parts]
-    for (lo, _hi), c in zip(chunks, coords):
-        if lo:
-            c[:, 0] += lo
+    batch = [(p.mesh if p.mesh is not None else torch.zeros_like(p.coords[:, 0])) + lo
+             for (lo, _hi), p in zip(chunks, parts)]
+    coords = torch.cat([torch.cat(batch)[:, None]] + [torch.cat([p.coords for p in parts])], dim=1)
     fields = [torch.cat([getattr(p, f) for p in parts]) if len(parts) > 1 else getattr(parts[0], f)
               for f in ("dual", "intersected", "bdf", "split")]
     counts = [n for p in parts for n in p.counts]
@@ -287,7 +286,7 @@ def encode_batch(meshes: Sequence, resolution: int = 512, aabb: Any = None, devi
     report = {"meshes": len(meshes), "chunks": len(chunks), "path": "eager", "estimated_bytes": int(sum(needs))}
     if reason:
         report["split_reason"] = reason
-    return GridBatch(torch.cat(coords) if len(coords) > 1 else coords[0], *fields, offsets=offsets, resolution=R,
+    return GridBatch(coords, *fields, offsets=offsets, resolution=R,
                      aabbs=torch.stack([p[2] for p in prepared]), reports=[r for p in parts for r in p.reports],
                      report=report)
 
@@ -412,9 +411,11 @@ class _Packed:
 
 @dataclass
 class _PackedGrids:
-    """Encoder output over a pack: per-voxel tensors in batch order ``coords (N, 4) [m, i, j, k]``."""
+    """Encoder output over a pack, per-voxel tensors in batch order: ``coords`` (N, 3) int32 in each
+    mesh's own lattice and ``mesh`` (N,) int32, the voxel's mesh (None for a pack of one)."""
 
     coords: torch.Tensor
+    mesh: torch.Tensor | None
     dual: torch.Tensor
     intersected: torch.Tensor
     bdf: torch.Tensor
@@ -423,10 +424,19 @@ class _PackedGrids:
     reports: list           # one report dict per mesh
 
 
-def _per_mesh(index: torch.Tensor, n: int, weights: torch.Tensor | None = None) -> torch.Tensor:
-    """(n,) int64 counts (or weight sums) of ``index`` values 0..n-1."""
-    w = None if weights is None else weights.double()
-    return torch.bincount(index.long(), weights=w, minlength=n).long()
+def _run_bounds(sorted_values: torch.Tensor, starts) -> torch.Tensor:
+    """(B+1,) int64 row bounds of the B runs of a non-decreasing array, run m holding the values
+    from ``starts[m]`` on (the packed arrays are ordered mesh by mesh, so no pass over them)."""
+    first = torch.searchsorted(sorted_values.contiguous(),
+                               torch.as_tensor(starts, dtype=sorted_values.dtype, device=sorted_values.device))
+    return torch.cat([first, first.new_tensor([sorted_values.numel()])])
+
+
+def _run_sums(values: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """(B,) int64 sums of ``values`` over the runs ``bounds`` (:func:`_run_bounds`)."""
+    cs = torch.zeros(values.numel() + 1, dtype=torch.int64, device=values.device)
+    cs[1:] = torch.cumsum(values.reshape(-1).long(), 0)
+    return cs[bounds[1:]] - cs[bounds[:-1]]
 
 
 def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_weight: float,
@@ -473,11 +483,12 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
     cr_key[:n_cross] = cr["edge_key"]
 
     used = _used_welded(f32, degenerate, weld, n_welded)
+    f_bounds = torch.tensor(pk.f_offsets, dtype=torch.int64, device=device)
+    w_bounds = _run_bounds(weld_mesh, list(range(B)))
     base = torch.stack([
-        torch.tensor([pk.f_offsets[m + 1] - pk.f_offsets[m] for m in range(B)], device=device),
-        torch.tensor([pk.v_offsets[m + 1] - pk.v_offsets[m] for m in range(B)], device=device),
-        _per_mesh(weld_mesh, B), _per_mesh(pk.face_mesh, B, degenerate), _per_mesh(pk.face_mesh[cr_face.long()], B),
-        _per_mesh(weld_mesh, B, used)])
+        f_bounds.diff(), torch.tensor(pk.v_offsets, dtype=torch.int64, device=device).diff(), w_bounds.diff(),
+        _run_sums(degenerate, f_bounds), _run_bounds(cr_face, pk.f_offsets[:-1]).diff(),   # crossings come face by face
+        _run_sums(used, w_bounds)])
     if n_cross == 0:
         rows = base.tolist()
         reports = [{"faces": rows[0][m], "vertices": rows[1][m], "welded_vertices": rows[2][m],
@@ -486,8 +497,8 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
                     "unused_vertices": rows[2][m] - rows[5][m], "boundary_segments": 0, "split_agreement": 1.0}
                    for m in range(B)]
         e = _empty_grid(R, pk.boxes[0], device)
-        return _PackedGrids(torch.empty((0, 4), dtype=torch.int32, device=device), e.dual, e.intersected, e.bdf,
-                            e.split, [0] * B, reports)
+        return _PackedGrids(e.coords, None if B == 1 else e.coords[:, 0], e.dual, e.intersected, e.bdf, e.split,
+                            [0] * B, reports)
 
     # -- edges and voxels ----------------------------------------------------------------
     with timer("hermite"):
@@ -594,11 +605,10 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
         del bvhs
 
     # -- reports: one host read for every mesh's counts ------------------------------------
-    voxel_mesh = coords[:, 0] // R
-    edge_mesh = wp.to_torch(edge_keys) // (3 * R ** 3)
+    e_bounds = _run_bounds(wp.to_torch(edge_keys), [3 * R ** 3 * m for m in range(B)])
     rows = torch.cat([base, torch.stack([
-        _per_mesh(edge_mesh, B), _per_mesh(edge_mesh, B, edge_multi), _per_mesh(voxel_mesh, B),
-        _per_mesh(seg_mesh, B), agree.long()]), counts.long().T]).tolist()
+        e_bounds.diff(), _run_sums(edge_multi, e_bounds), _run_bounds(coords[:, 0], [R * m for m in range(B)]).diff(),
+        _run_bounds(seg_v, pk.v_offsets[:-1]).diff(), agree.long()]), counts.long().T]).tolist()
     reports = []
     for m in range(B):
         faces_m, verts_m, welded_m, degen_m, cross_m, _used_m, edges_m, multi_m, vox_m, seg_m, agree_m = \
@@ -615,12 +625,11 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
                        shared_peaks=shared, unused_vertices=unused_v, boundary_segments=seg_m,
                        split_agreement=round(agreement, 6))
         reports.append(rep)
-    if B > 1:
-        coords = torch.cat([voxel_mesh[:, None], coords], dim=1)
-        coords[:, 1] -= voxel_mesh * R
-    else:
-        coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
-    return _PackedGrids(coords, dual, intersected, bdf, split, rows[8], reports)
+    voxel_mesh = None
+    if B > 1:                   # back to each mesh's own lattice
+        voxel_mesh = coords[:, 0] // R
+        coords[:, 0] -= voxel_mesh * R
+    return _PackedGrids(coords, voxel_mesh, dual, intersected, bdf, split, rows[8], reports)
 
 
 def _mesh_bvhs(pk: _Packed, points: wp.array) -> list:
