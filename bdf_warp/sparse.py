@@ -190,3 +190,35 @@ def parent_map(fine_coords: torch.Tensor, fine_resolution: int, coarse_coords: t
         raise ValueError(f"{missing} of {n} fine voxels have no parent in coarse_coords: the coarse structure "
                          f"must hold [b, i >> 1, j >> 1, k >> 1] of every fine voxel")
     return out
+
+
+def conv_tiles(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor, tile_n: int = 64,
+               block_dim: int = 128, table_t: torch.Tensor | None = None) -> torch.Tensor:
+    """Submanifold convolution forward in Warp tiles (``kernels/conv_tiles.py``), for benchmarks.
+
+    Args:
+        feats: Tensor (N, Ci) float32, float16 or bfloat16, contiguous.
+        table: Tensor (N, K^3) int32 neighbour map.
+        weight: Tensor (K^3, Ci, Co) of ``feats``' dtype, contiguous (taps first).
+        tile_n: voxels per block; block_dim: threads per block.
+        table_t: the table transposed ``(K^3, N)`` contiguous, when already made.
+
+    Returns:
+        Tensor (N, Co) float32 (no bias, no autograd: the models use the Triton kernel).
+    """
+    from .kernels.conv_tiles import conv_tiles_kernel
+    dtypes = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
+    if feats.dtype not in dtypes or weight.dtype != feats.dtype:
+        raise TypeError(f"feats and weight must share float32/float16/bfloat16, got {feats.dtype}, {weight.dtype}")
+    n, ci = feats.shape
+    taps, _, co = weight.shape
+    out = torch.empty((n, co), dtype=torch.float32, device=feats.device)
+    if n == 0:
+        return out
+    if table_t is None:
+        table_t = table.t().contiguous()
+    kernel = conv_tiles_kernel(ci, co, taps, tile_n, dtypes[feats.dtype], block_dim)
+    with on_device(feats.device):
+        wp.launch_tiled(kernel, dim=[(n + tile_n - 1) // tile_n], block_dim=block_dim,
+                        inputs=[wa(feats, dtypes[feats.dtype]), wa(table_t), wa(weight, dtypes[feats.dtype]), wa(out)])
+    return out

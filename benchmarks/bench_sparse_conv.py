@@ -1,19 +1,29 @@
-"""Sparse 3^3 convolution throughput on real grids, gather -> GEMM against per-offset scatter,
-beside a dense ``conv3d`` of equal work and the card's bf16 matrix peak.
+"""Sparse 3^3 submanifold convolution on real grids: the fused Triton kernel beside the old
+per-offset scatter, a Warp tile kernel, spconv (when importable) and a dense ``conv3d`` of equal
+voxels, forward and forward + backward, in one run.
 
-    python -m benchmarks.bench_sparse_conv --pack .device_data/val.npz --res 512 --out sparse_conv.json
+    python -m benchmarks.bench_sparse_conv --pack .device_data/val.npz --batch-pack .device_data/train.npz \
+        --res 512 --out benchmarks/results/models/sparse_conv_h100.json
 
-A batch of real grids (the first meshes of a pack, encoded at ``--res``, collated until
-``--voxels`` voxels) is the structure. For each channel width C it times, median of ``--reps``
-after warm-up, a forward and a forward + backward of ``SparseConv3d(C, C)`` under bf16 autocast
-(fp32 on the CPU), for both implementations; the kernel maps' build (Warp) is timed apart.
-Effective TFLOP/s count 2 * 27 * C^2 per active voxel (a dense conv's work on the active voxels);
-the dense ``conv3d`` runs on a D^3 grid with D^3 close to the voxel count, so both do equal work.
+Structures (encoded with ``bdf_warp.encode`` at ``--res``, aabb [-0.5, 0.5]^3):
+  * ``mesh``: the pack's mesh with the most voxels under ``--voxels`` (1Story_Mat.glb, 2.86M at 512^3);
+  * ``batch``: the first meshes of ``--batch-pack`` collated until ``--batch-voxels`` (a training batch).
+
+For each channel width C, ``SparseConv3d(C, C)`` under bf16 autocast (spconv in fp16, its fast
+path), median of ``--reps`` after warm-up, the kernel maps built beforehand (timed apart).
+Effective TFLOP/s count only the neighbours that exist: ``2 C^2`` per (voxel, existing
+neighbour) pair, three times that for forward + backward (input and weight gradients); the dense
+``conv3d`` runs on a D^3 grid with D^3 close to the voxel count and counts all 27 taps. ``%peak``
+is against a measured 8192^3 bf16 matmul.
+
+``--sweep`` also times a few tile configurations of the fused forward and weight gradient
+(``BDF_WARP_CONV_FWD`` / ``BDF_WARP_CONV_WGRAD``), which is how the defaults were chosen.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -48,86 +58,201 @@ def bf16_peak(dev, n: int = 8192, reps: int = 10) -> float:
     return 2 * n ** 3 / t / 1e12
 
 
-def main(argv=None) -> int:
+def _structures(args, dev):
+    """{"mesh": (SparseStructure, names), "batch": ...} from the packs."""
     import bdf_warp
     from bdf_warp.data import collate
     from bdf_warp.meshpack import MeshPack
-    from bdf_warp.models.sparse import SparseConv3d, SparseStructure, SparseTensor
+    from bdf_warp.models.sparse import SparseStructure
+    aabb = [[-0.5] * 3, [0.5] * 3]
+
+    def enc(pack, i):
+        v, f = pack.mesh(i)
+        return bdf_warp.encode(torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev), resolution=args.res, aabb=aabb)
+    out = {}
+    pack = MeshPack(args.pack)
+    if args.mesh:
+        best = pack.names.index(args.mesh)
+    else:   # the largest grid under the cap, by faces first (encoding every mesh costs time)
+        order = sorted(range(len(pack)), key=lambda i: -len(pack.mesh(i)[1]))[:args.scan]
+        sizes = [(len(enc(pack, i)), i) for i in order]
+        best = max((s for s in sizes if s[0] <= args.voxels), default=min(sizes))[1]
+    g = enc(pack, best)
+    out["mesh"] = (SparseStructure(collate([g]).coords, args.res, 1), [pack.names[best]])
+    if args.batch_pack:
+        bp = MeshPack(args.batch_pack)
+        grids, names, total = [], [], 0
+        for i in range(len(bp)):
+            g = enc(bp, i)
+            grids.append(g)
+            names.append(bp.names[i])
+            total += len(g)
+            if total >= args.batch_voxels:
+                break
+        b = collate(grids)
+        out["batch"] = (SparseStructure(b.coords, b.resolution, b.batch_size), names)
+    return out
+
+
+def _time_module(conv_fn, x, dev, reps, amp_dtype):
+    def fwd():
+        with torch.no_grad(), torch.autocast("cuda", dtype=amp_dtype, enabled=dev.type == "cuda"):
+            return conv_fn(x)
+
+    def fwd_bwd():
+        xx = x.detach().requires_grad_(True)
+        with torch.autocast("cuda", dtype=amp_dtype, enabled=dev.type == "cuda"):
+            y = conv_fn(xx)
+        y.backward(torch.ones_like(y))
+    return _median_time(fwd, dev, reps), _median_time(fwd_bwd, dev, reps)
+
+
+def _spconv_runner(s, C, dev):
+    """A callable ``feats (N, C) fp16 -> (N, C)`` through spconv's SubMConv3d with its index
+    pairs built once (as our maps are), or None when spconv is not importable."""
+    try:
+        import spconv.pytorch as spconv
+    except Exception:
+        return None
+    conv = spconv.SubMConv3d(C, C, 3, indice_key="subm0", bias=True).to(dev).half()
+    R = s.resolution
+    st = spconv.SparseConvTensor(torch.zeros(len(s), C, device=dev, dtype=torch.half), s.coords.int(), [R] * 3,
+                                 s.batch_size)
+    first = conv(st)                                  # builds and caches the index pairs
+
+    def run(feats):
+        return conv(first.replace_feature(feats.half())).features
+    return run
+
+
+def _sweep(s, dev, reps, channels):
+    """Tile configurations of the fused kernels, forward and forward + backward at each width."""
+    from bdf_warp.models.sparse import SparseConv3d, SparseTensor
+    from bdf_warp.models.sparse import conv_triton as kt
+    rows = []
+    fwd_cfgs = ["128,{c},{k},4,2,1", "128,{c},{k},4,2,0", "64,{c},{k},4,2,1", "128,{c},{k},8,2,1",
+                "128,{c},{k},4,3,1", "256,{c},{k},8,2,1", "64,{c},{k},2,2,1"]
+    wg_cfgs = ["64,{c},{k},4,2,1", "128,{c},{k},4,2,1", "64,{c},{k},4,2,0", "128,{c},{k},8,2,1", "32,{c},{k},4,2,1"]
+    for C in channels:
+        c = kt._pow2(C)
+        k = kt._pow2(C, hi=64)
+        conv = SparseConv3d(C, C, impl="fused").to(dev)
+        x = torch.randn(len(s), C, device=dev)
+        for f in fwd_cfgs:
+            os.environ["BDF_WARP_CONV_FWD"] = f.format(c=c, k=k)
+            try:
+                tf, _ = _time_module(lambda t: conv(SparseTensor(t, s)).feats, x, dev, reps, torch.bfloat16)
+                rows.append({"channels": C, "kernel": "fwd", "config": os.environ["BDF_WARP_CONV_FWD"], "ms": tf * 1e3})
+            except Exception as e:
+                rows.append({"channels": C, "kernel": "fwd", "config": os.environ["BDF_WARP_CONV_FWD"],
+                             "error": str(e)[:200]})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+        os.environ.pop("BDF_WARP_CONV_FWD")
+        xb = x.to(torch.bfloat16)
+        gy = torch.randn(len(s), C, device=dev, dtype=torch.bfloat16)
+        table = s.neighbors(3)
+        for f in wg_cfgs:
+            os.environ["BDF_WARP_CONV_WGRAD"] = f.format(c=kt._pow2(C, hi=64), k=kt._pow2(C, hi=64))
+            try:
+                t = _median_time(lambda: kt.conv_weight_grad(xb, gy, table, False), dev, reps)
+                rows.append({"channels": C, "kernel": "wgrad", "config": os.environ["BDF_WARP_CONV_WGRAD"],
+                             "ms": t * 1e3})
+            except Exception as e:
+                rows.append({"channels": C, "kernel": "wgrad", "config": os.environ["BDF_WARP_CONV_WGRAD"],
+                             "error": str(e)[:200]})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+        os.environ.pop("BDF_WARP_CONV_WGRAD")
+    return rows
+
+
+def main(argv=None) -> int:
+    from bdf_warp.models.sparse import SparseConv3d, SparseTensor
+    from bdf_warp.models.sparse.conv import fused_available
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pack", required=True)
+    ap.add_argument("--pack", required=True, help="the pack of the one-mesh structure (val.npz)")
+    ap.add_argument("--mesh", help="that mesh's name (default: the pack's largest grid under --voxels)")
+    ap.add_argument("--voxels", type=int, default=3_000_000)
+    ap.add_argument("--scan", type=int, default=12, help="meshes (most faces first) searched for the largest grid")
+    ap.add_argument("--batch-pack", help="the pack of the training-batch structure (train.npz)")
+    ap.add_argument("--batch-voxels", type=int, default=1_150_000)
     ap.add_argument("--res", type=int, default=512)
-    ap.add_argument("--voxels", type=int, default=2_000_000)
-    ap.add_argument("--channels", type=int, nargs="+", default=[16, 32, 64])
+    ap.add_argument("--channels", type=int, nargs="+", default=[16, 32, 64, 96])
+    ap.add_argument("--impls", nargs="+", default=["fused", "scatter", "warp_tiles", "spconv", "dense"])
     ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--sweep", action="store_true", help="also time tile configurations of the fused kernels")
     ap.add_argument("--device")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    pack = MeshPack(args.pack)
-    grids, total, names = [], 0, []
-    for i in range(len(pack)):
-        v, f = pack.mesh(i)
-        g = bdf_warp.encode(torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev), resolution=args.res,
-                            aabb=[[-0.5] * 3, [0.5] * 3])
-        grids.append(g)
-        names.append(pack.names[i])
-        total += len(g)
-        if total >= args.voxels:
-            break
-    batch = collate(grids)
-    n = batch.num_voxels
+    structures = _structures(args, dev)
+    peak = bf16_peak(dev) if dev.type == "cuda" else None
+    rows, meta = [], {}
+    for sname, (s, names) in structures.items():
+        n = len(s)
+        t_map = _median_time(lambda: s.__class__(s.coords, s.resolution, s.batch_size).neighbors(3), dev, 3)
+        table = s.neighbors(3)
+        pairs = int((table >= 0).sum())
+        meta[sname] = {"voxels": n, "meshes": names, "neighbours_per_voxel": pairs / max(n, 1),
+                       "kernel_map_ms": t_map * 1e3}
+        print(json.dumps({"structure": sname, **meta[sname]}), file=sys.stderr, flush=True)
+        for C in args.channels:
+            x = torch.randn(n, C, device=dev)
+            flops = 2 * C * C * pairs
+            for impl in args.impls:
+                row = {"structure": sname, "impl": impl, "channels": C, "voxels": n}
+                try:
+                    if impl in ("fused", "scatter"):
+                        if impl == "fused" and not fused_available(dev):
+                            continue
+                        conv = SparseConv3d(C, C, impl=impl).to(dev)
+                        tf, tb = _time_module(lambda t: conv(SparseTensor(t, s)).feats, x, dev, args.reps, torch.bfloat16)
+                    elif impl == "warp_tiles":
+                        from bdf_warp.sparse import conv_tiles
+                        dt = torch.bfloat16 if dev.type == "cuda" else torch.float32
+                        w = torch.randn(27, C, C, device=dev, dtype=dt)
+                        xt, tt = x.to(dt), table.t().contiguous()
+                        tf = _median_time(lambda: conv_tiles(xt, table, w, table_t=tt), dev, args.reps)
+                        tb = None                          # forward only: it decided the language
+                    elif impl == "spconv":
+                        run = _spconv_runner(s, C, dev)
+                        if run is None:
+                            continue
+                        tf, tb = _time_module(run, x.half(), dev, args.reps, torch.float16)
+                    elif impl == "dense":
+                        D = round(n ** (1 / 3))
+                        dt = torch.bfloat16 if dev.type == "cuda" else torch.float32
+                        dense = torch.randn(1, C, D, D, D, device=dev, dtype=dt)
+                        wd = torch.randn(C, C, 3, 3, 3, device=dev, dtype=dt, requires_grad=True)
+                        tf = _median_time(lambda: F.conv3d(dense, wd, padding=1), dev, args.reps)
 
-    def build():
-        s = SparseStructure(batch.coords, batch.resolution, batch.batch_size)
-        s.neighbors(3)
-        return s
-    t_map = _median_time(build, dev, max(3, args.reps // 2))
-    s = build()
-    valid = float((s.neighbors(3) >= 0).float().mean()) * 27
-    amp = dev.type == "cuda"
-    rows = []
-    for C in args.channels:
-        x = torch.randn(n, C, device=dev)
-        flops = 2 * 27 * C * C * n
-        row = {"channels": C}
-        for impl in ("gather", "scatter"):
-            conv = SparseConv3d(C, C, impl=impl).to(dev)
-
-            def fwd():
-                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-                    return conv(SparseTensor(x, s)).feats
-
-            def fwd_bwd():
-                xx = x.detach().requires_grad_(True)
-                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-                    y = conv(SparseTensor(xx, s)).feats
-                y.float().sum().backward()
-            try:
-                tf = _median_time(fwd, dev, args.reps)
-                tb = _median_time(fwd_bwd, dev, args.reps)
-                row[impl] = {"forward_ms": tf * 1e3, "forward_backward_ms": tb * 1e3,
-                             "voxels_per_s_forward": n / tf, "tflops_forward": flops / tf / 1e12,
-                             "tflops_forward_backward": 3 * flops / tb / 1e12}
-            except torch.OutOfMemoryError as e:
-                row[impl] = {"error": f"out of memory: {e}"[:200]}
-            if dev.type == "cuda":
-                torch.cuda.empty_cache()
-        D = round(n ** (1 / 3))
-        dense = torch.randn(1, C, D, D, D, device=dev, dtype=torch.bfloat16 if amp else torch.float32)
-        w = torch.randn(C, C, 3, 3, 3, device=dev, dtype=dense.dtype)
-        try:
-            td = _median_time(lambda: F.conv3d(dense, w, padding=1), dev, args.reps)
-            row["dense_conv3d"] = {"grid": D, "voxels": D ** 3, "forward_ms": td * 1e3,
-                                   "tflops_forward": 2 * 27 * C * C * D ** 3 / td / 1e12}
-        except (torch.OutOfMemoryError, RuntimeError) as e:
-            row["dense_conv3d"] = {"error": str(e)[:200]}
-        del dense, w
-        rows.append(row)
-        print(json.dumps(row), file=sys.stderr, flush=True)
-    out = {"device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
+                        def dense_fb():
+                            xx = dense.detach().requires_grad_(True)
+                            F.conv3d(xx, wd, padding=1).backward(torch.ones_like(dense))
+                        tb = _median_time(dense_fb, dev, args.reps)
+                        row.update(dense_grid=D, dense_voxels=D ** 3)
+                        flops_d = 2 * 27 * C * C * D ** 3
+                    else:
+                        raise ValueError(f"unknown impl {impl}")
+                except torch.OutOfMemoryError as e:
+                    row["error"] = f"out of memory: {e}"[:200]
+                    rows.append(row)
+                    continue
+                f = flops_d if impl == "dense" else flops
+                row.update(fwd_ms=tf * 1e3, fwd_bwd_ms=None if tb is None else tb * 1e3,
+                           fwd_tflops=f / tf / 1e12, fwd_bwd_tflops=None if tb is None else 3 * f / tb / 1e12)
+                if peak:
+                    row["fwd_pct_peak"] = 100 * row["fwd_tflops"] / peak
+                    if tb is not None:
+                        row["fwd_bwd_pct_peak"] = 100 * row["fwd_bwd_tflops"] / peak
+                rows.append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
+                if dev.type == "cuda":
+                    torch.cuda.empty_cache()
+    out = {"gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
            "torch": torch.__version__, "warp": __import__("warp").__version__, "resolution": args.res,
-           "voxels": n, "meshes": names, "neighbours_per_voxel": valid, "kernel_map_ms": t_map * 1e3,
-           "bf16_peak_tflops": bf16_peak(dev) if dev.type == "cuda" else None, "rows": rows}
+           "bf16_peak_tflops": peak, "structures": meta, "rows": rows}
+    if args.sweep:
+        out["sweep"] = _sweep(structures["mesh"][0], dev, args.reps, args.channels)
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:

@@ -26,6 +26,8 @@ def main(argv=None) -> None:
     ap.add_argument("--arch", type=int, nargs="+", default=[90], help="CUBIN architectures (90 = H100/H200)")
     ap.add_argument("--ptx-arch", type=int, nargs="+", default=[75, 90], help="PTX architectures")
     ap.add_argument("--modules", nargs="+", default=MODULES)
+    ap.add_argument("--conv-tiles", type=int, nargs="*", default=[16, 32, 64, 96],
+                    help="channel counts of the benchmark's Warp tile convolutions to build")
     args = ap.parse_args(argv)
     wp.init()
     for name in args.modules:
@@ -34,6 +36,17 @@ def main(argv=None) -> None:
         wp.compile_aot_module(mod, device=None, arch=args.arch, use_ptx=False)
         wp.compile_aot_module(mod, device=None, arch=args.ptx_arch, use_ptx=True)
         print(f"{name:14s} {time.perf_counter() - t0:6.1f} s", flush=True)
+    if args.conv_tiles:
+        # the Warp tile convolutions that benchmarks/bench_sparse_conv.py times (cuBLASDx builds are slow)
+        from bdf_warp.kernels.conv_tiles import conv_tiles_kernel
+        for c in args.conv_tiles:
+            t0 = time.perf_counter()
+            try:
+                k = conv_tiles_kernel(c, c, 27, 64, wp.bfloat16)
+                wp.compile_aot_module(k.module, device=None, arch=args.arch, use_ptx=False)
+            except Exception as e:      # a failed tile build must not cost the rest of the cache
+                print(f"conv_tiles {c}: {e}", flush=True)
+            print(f"conv_tiles {c:3d}   {time.perf_counter() - t0:6.1f} s", flush=True)
     print(f"cache: {wp.config.kernel_cache_dir}")
 
 

@@ -6,7 +6,8 @@
 # encode-cuda and decode-cuda are shorter CUDA-only variants for short runs; encode-batch (not in the
 # default list) times encode_batch against the per-mesh loop (PACK=<meshpack of corpus train meshes>);
 # trellis (not in the default list either) builds TRELLIS.2's CPU encoder here and times it beside ours;
-# decode-profile times the decode stages of low-poly assets beside a dense scan.
+# decode-profile times the decode stages of low-poly assets beside a dense scan; conv checks and
+# measures the fused sparse convolution (DATA: the packs of benchmarks/make_device_data.sh).
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
 # results elsewhere and re-packs them into one archive after every section (a call cut off keeps them).
@@ -48,6 +49,15 @@ for s in $sections; do
     decode-profile)  # per-stage decode time against nodes per vertex: low-poly assets beside Nefertiti
       timeout "${T_DECODE_PROFILE:-200}" python3 -m benchmarks.decode_stage_profile --device cuda --res 512 1024 \
         --out "$out" 2>&1 | tail -8 ;;
+    conv)          # the fused convolution: its CUDA tests, the side-by-side benchmark with the tile sweep, the VAE step
+      timeout "${T_CONV_TESTS:-150}" python3 -m pytest -p no:cacheprovider -q -k cuda tests/test_sparse.py \
+        tests/test_sparse_fused.py tests/test_vae.py 2>&1 | tail -30 > "$out/tests_cuda_conv.txt"; tail -3 "$out/tests_cuda_conv.txt"
+      timeout "${T_CONV_BENCH:-240}" python3 -m benchmarks.bench_sparse_conv --pack "${DATA:-.device_data}/val.npz" \
+        --batch-pack "${DATA:-.device_data}/train.npz" --res 512 --sweep --impls ${CONV_IMPLS:-fused scatter warp_tiles dense} \
+        --out "$out/sparse_conv.json" 2>&1 | grep -E '^\{"(structure|channels)' | cut -c1-220 | tail -70
+      timeout "${T_VAE_STEP:-150}" python3 -m benchmarks.profile_vae_step --pack "${DATA:-.device_data}/train.npz" \
+        --val-pack "${DATA:-.device_data}/val16.npz" --checkpoint checkpoints/vae_512.safetensors --res 512 \
+        --out-md "$out/train_step.md" --out-json "$out/train_step.json" 2>&1 | tail -45 ;;
     sssp)
       timeout "${T_SSSP:-150}" python3 -m benchmarks.bench_sssp --devices cuda --out "$out" 2>&1 | tail -8 ;;
     capacity)

@@ -1,18 +1,27 @@
-"""Sparse convolutions as gather -> GEMM (autograd through torch; maps from Warp kernels).
+"""Sparse convolutions: a fused implicit-GEMM kernel on CUDA, gather/scatter GEMMs as the reference.
 
-Weights use TRELLIS.2's layout ``(Co, K, K, K, Ci)``. For the K^3 submanifold convolution each
-output voxel gathers its K^3 neighbours' features into one row of ``K^3 Ci`` values (zeros for
-missing neighbours) and one GEMM with the weight as ``(Co, K^3 Ci)`` gives every output; the
-gather's backward is an index-add. ``impl="scatter"`` is the other classic formulation (per
-offset: gather the voxels that have that neighbour, matmul, scatter-add into the outputs). It
-only touches the neighbours that exist (about 11 of 27 on a surface grid), and it is the default:
-on a 2.86M-voxel 512^3 grid on an H100 (bf16) a forward + backward takes 63 / 79 / 111 ms at
-16 / 32 / 64 channels against 219 / 228 / 379 ms for the gather, and it is also faster on the
-CPU (``benchmarks/bench_sparse_conv.py``; ``benchmarks/results/models/sparse_conv_h100.json``).
+Weights use TRELLIS.2's layout ``(Co, K, K, K, Ci)``.
+
+``impl`` of :func:`sparse_conv3d` (and :class:`SparseConv3d`):
+  * ``"fused"`` (the default on CUDA, ``"auto"``): one Triton kernel per convolution
+    (``conv_triton``): tiles of output voxels, the K^3 offsets looped inside the kernel, the
+    neighbours gathered through the table into the tensor-core operands, one write per output.
+    Its backward is the same kernel over the mirrored taps (input gradient) and per-offset
+    gathered GEMMs reduced over voxel chunks (weight gradient). No host synchronisation.
+    It needs a *submanifold* table (symmetric: ``table[t, o] = s`` iff ``table[s, K^3-1-o] = t``),
+    which is what ``SparseStructure.neighbors`` builds.
+  * ``"scatter"`` (the default on the CPU): per offset, gather the voxels that have that
+    neighbour, matmul, scatter-add into the outputs.
+  * ``"gather"``: one gather of ``K^3 Ci`` values per voxel and one GEMM; the naive form.
+
+The gather and scatter paths are the reference that the tests hold the fused kernel to; the
+measurements are in ``benchmarks/bench_sparse_conv.py`` and
+``benchmarks/results/models/sparse_conv_h100.json``.
 """
 from __future__ import annotations
 
 import math
+import os
 
 import torch
 from torch import nn
@@ -48,8 +57,65 @@ def _check_weight(weight: torch.Tensor, taps: int, ci: int) -> None:
         raise ValueError(f"weight must be (Co, K, K, K, {ci}) with K^3 = {taps}, got {tuple(weight.shape)}")
 
 
+IMPLS = ("auto", "fused", "scatter", "gather")
+
+
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    dev = x.device.type
+    if torch.is_autocast_enabled(dev):
+        return torch.get_autocast_dtype(dev)
+    return x.dtype
+
+
+def fused_available(device: torch.device | str) -> bool:
+    """Whether the fused kernel can run on ``device``: CUDA with Triton importable, or any device
+    under Triton's interpreter (``TRITON_INTERPRET=1``, used by the CPU tests)."""
+    dev = torch.device(device)
+    if dev.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+        return False
+    try:
+        from . import conv_triton  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _FusedSubmConv(torch.autograd.Function):
+    """The fused kernel under autograd (see the module docstring for the three launches)."""
+
+    @staticmethod
+    def forward(ctx, feats, table, weight, bias, dtype):
+        from . import conv_triton as kt
+        co, taps, ci = weight.shape[0], table.shape[1], weight.shape[4]
+        x = feats.to(dtype).contiguous()
+        w = weight.reshape(co, taps, ci).permute(1, 2, 0).to(dtype).contiguous()   # (taps, ci, co)
+        ieee = dtype == torch.float32
+        out = kt.conv_forward(x, table, w, bias, dtype, ieee)
+        ctx.save_for_backward(x, table, w)
+        ctx.shapes = (feats.dtype, weight.shape, weight.dtype, ieee)
+        return out
+
+    @staticmethod
+    def backward(ctx, gy):
+        from . import conv_triton as kt
+        x, table, w = ctx.saved_tensors
+        feats_dtype, wshape, wdtype, ieee = ctx.shapes
+        gy = gy.to(x.dtype).contiguous()
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            # the mirrored taps of a symmetric table, with each tap's weight transposed: (taps, co, ci)
+            w_mirror = w.flip(0).transpose(1, 2).contiguous()
+            gx = kt.conv_forward(gy, table, w_mirror, None, x.dtype, ieee).to(feats_dtype)
+        if ctx.needs_input_grad[2]:
+            g = kt.conv_weight_grad(x, gy, table, ieee)                          # (taps, ci, co) fp32
+            gw = g.permute(2, 0, 1).reshape(wshape).to(wdtype)
+        if ctx.needs_input_grad[3]:
+            gb = gy.float().sum(0)
+        return gx, None, gw, gb, None
+
+
 def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
-                  impl: str = "scatter") -> torch.Tensor:
+                  impl: str = "auto") -> torch.Tensor:
     """Submanifold sparse convolution over a neighbour table.
 
     Args:
@@ -57,20 +123,41 @@ def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor
         table: Tensor (N, K^3) int32 from ``bdf_warp.sparse.neighbor_map`` (-1: no neighbour).
         weight: Tensor (Co, K, K, K, Ci).
         bias: optional Tensor (Co,).
-        impl: "gather" (one gather of K^3 Ci per voxel, one GEMM) or "scatter" (per offset).
+        impl: "auto" (``"fused"`` on CUDA with Triton, else ``"scatter"``), "fused",
+            "scatter" or "gather" (see the module docstring).
 
     Returns:
-        Tensor (N, Co): ``out[t] = sum_o weight[:, o] @ feats[table[t, o]] + bias``.
+        Tensor (N, Co): ``out[t] = sum_o weight[:, o] @ feats[table[t, o]] + bias``, in the
+        autocast dtype under autocast, else in ``feats``' dtype.
     """
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+    if not isinstance(feats, torch.Tensor) or feats.dim() != 2:
+        raise ValueError(f"feats must be a (N, Ci) tensor, got {getattr(feats, 'shape', type(feats))}")
+    if not isinstance(table, torch.Tensor) or table.dim() != 2 or table.shape[0] != feats.shape[0]:
+        raise ValueError(f"table must be (N, K^3) with N = {feats.shape[0]} rows, got {tuple(getattr(table, 'shape', ()))}")
     n, ci = feats.shape
     taps = table.shape[1]
     _check_weight(weight, taps, ci)
     co = weight.shape[0]
+    if impl == "auto":
+        impl = "fused" if feats.is_cuda and fused_available(feats.device) \
+            and _compute_dtype(feats) != torch.float64 else "scatter"
+    if impl == "fused":
+        if not fused_available(feats.device):
+            raise ValueError(f"impl='fused' needs CUDA and Triton (or TRITON_INTERPRET=1 on the CPU); "
+                             f"feats are on {feats.device}")
+        if table.dtype != torch.int32:
+            raise TypeError(f"table must be int32, got {table.dtype}")
+        dtype = _compute_dtype(feats)
+        if dtype not in (torch.float32, torch.float16, torch.bfloat16):
+            raise TypeError(f"the fused kernel computes in float32, float16 or bfloat16, not {dtype}")
+        return _FusedSubmConv.apply(feats, table.contiguous(), weight, bias, dtype)
     w = weight.reshape(co, taps, ci)
     if impl == "gather":
         g = gather_rows(feats, table)
         out = g.reshape(n, taps * ci) @ w.reshape(co, taps * ci).t().to(g.dtype)
-    elif impl == "scatter":
+    else:
         x = _autocast_input(feats)
         out = None
         for o in range(taps):
@@ -80,8 +167,8 @@ def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor
             if out is None:
                 out = torch.zeros((n, co), dtype=contrib.dtype, device=feats.device)
             out = out.index_add(0, valid, contrib)
-    else:
-        raise ValueError(f"impl must be 'gather' or 'scatter', got {impl!r}")
+        if out is None:                                   # a table with no columns
+            out = torch.zeros((n, co), dtype=x.dtype, device=feats.device)
     if bias is not None:
         out = out + bias.to(out.dtype)
     return out
@@ -100,14 +187,17 @@ class SparseConv3d(nn.Module):
         in_channels, out_channels: int.
         kernel_size: odd int (3).
         bias: add a learned bias.
-        impl: "gather" or "scatter" (see :func:`sparse_conv3d`).
+        impl: "auto" (fused on CUDA, scatter on the CPU), "fused", "scatter" or "gather"
+            (see :func:`sparse_conv3d`).
 
     Shapes: SparseTensor (N, Ci) -> SparseTensor (N, Co) on the same structure.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = True,
-                 impl: str = "scatter"):
+                 impl: str = "auto"):
         super().__init__()
+        if impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
         self.kernel_size = kernel_size
         self.impl = impl
         self.weight = nn.Parameter(torch.empty(out_channels, kernel_size, kernel_size, kernel_size, in_channels))

@@ -1,0 +1,235 @@
+"""Fused implicit-GEMM submanifold convolution in Triton: the CUDA path of ``sparse_conv3d``.
+
+One kernel per convolution: a program owns ``BLOCK_N`` output voxels and a ``BLOCK_CO`` slice of
+the output channels, loops over the K^3 offsets inside the kernel, gathers each offset's
+neighbour rows through the table straight into the MMA operands (missing neighbours are masked
+loads, so they cost no memory traffic) and accumulates in fp32 on the tensor cores; the output is
+written once. There is no host synchronisation, no per-offset launch and no gathered copy.
+
+Backward:
+  * input gradient: the same kernel over the mirrored taps. A submanifold table is symmetric
+    (``table[t, o] = s`` exactly when ``table[s, K^3-1-o] = t``), so
+    ``dX[s] = sum_o W[K^3-1-o]^T dY[table[s, o]]``: a forward pass with the weight flipped
+    along the taps and transposed.
+  * weight gradient: per-offset gathered GEMMs ``X[table[:, o]]^T dY`` over chunks of voxels,
+    written as per-chunk partial sums (fp32) and reduced with one ``sum``: deterministic, no
+    atomics.
+
+Kernels take ``w`` as ``(TAPS, CI, CO)`` contiguous; ``models.sparse.conv`` converts the
+``(Co, K, K, K, Ci)`` parameter layout. Importing this module imports Triton; it is imported
+only on the CUDA path (or with ``TRITON_INTERPRET=1``, which runs the same kernels on CPU
+tensors through Triton's interpreter, for tests on machines without a GPU).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import triton
+import triton.language as tl
+
+
+# -- kernels -------------------------------------------------------------------------------------
+@triton.jit
+def _tap_product(acc, x_ptr, w_ptr, idx, o, co, cmask,
+                 CI: tl.constexpr, CO: tl.constexpr, BLOCK_CI: tl.constexpr, IEEE: tl.constexpr):
+    """acc += X[idx] (BLOCK_N, CI) @ W[o] (CI, BLOCK_CO), the rows with idx < 0 read as zero."""
+    valid = idx >= 0
+    idx64 = idx.to(tl.int64)
+    for k0 in tl.static_range(0, CI, BLOCK_CI):
+        ci = k0 + tl.arange(0, BLOCK_CI)
+        kmask = ci < CI
+        a = tl.load(x_ptr + idx64[:, None] * CI + ci[None, :], mask=valid[:, None] & kmask[None, :], other=0.0)
+        b = tl.load(w_ptr + (o * CI + ci[:, None]) * CO + co[None, :], mask=kmask[:, None] & cmask[None, :],
+                    other=0.0)
+        if IEEE:
+            acc = tl.dot(a, b, acc, input_precision="ieee")
+        else:
+            acc = tl.dot(a, b, acc)
+    return acc
+
+
+@triton.jit
+def subm_conv_fwd_kernel(x_ptr, table_ptr, w_ptr, bias_ptr, out_ptr, N,
+                         CI: tl.constexpr, CO: tl.constexpr, TAPS: tl.constexpr,
+                         BLOCK_N: tl.constexpr, BLOCK_CO: tl.constexpr, BLOCK_CI: tl.constexpr,
+                         HAS_BIAS: tl.constexpr, SKIP_EMPTY: tl.constexpr, IEEE: tl.constexpr):
+    """out[t] = sum_o W[o]^T x[table[t, o]] (+ bias): one output tile, every tap, one write."""
+    pid_n = tl.program_id(0)
+    pid_c = tl.program_id(1)
+    rows = (pid_n * BLOCK_N + tl.arange(0, BLOCK_N)).to(tl.int64)
+    rmask = rows < N
+    co = pid_c * BLOCK_CO + tl.arange(0, BLOCK_CO)
+    cmask = co < CO
+    acc = tl.zeros((BLOCK_N, BLOCK_CO), dtype=tl.float32)
+    for o in range(TAPS):
+        idx = tl.load(table_ptr + rows * TAPS + o, mask=rmask, other=-1)
+        if SKIP_EMPTY:
+            # a tile of a surface grid has no neighbour at a third to a half of the offsets
+            if tl.max(idx, axis=0) >= 0:
+                acc = _tap_product(acc, x_ptr, w_ptr, idx, o, co, cmask, CI, CO, BLOCK_CI, IEEE)
+        else:
+            acc = _tap_product(acc, x_ptr, w_ptr, idx, o, co, cmask, CI, CO, BLOCK_CI, IEEE)
+    if HAS_BIAS:
+        acc += tl.load(bias_ptr + co, mask=cmask, other=0.0).to(tl.float32)[None, :]
+    tl.store(out_ptr + rows[:, None] * CO + co[None, :], acc.to(out_ptr.dtype.element_ty),
+             mask=rmask[:, None] & cmask[None, :])
+
+
+@triton.jit
+def _wgrad_rows(acc, x_ptr, gy_ptr, idx, valid, rows, ci, co, kmask, cmask,
+                CI: tl.constexpr, CO: tl.constexpr, IEEE: tl.constexpr):
+    """acc += X[idx]^T (CI, BLOCK_N) @ gy[rows] (BLOCK_N, CO), rows without a neighbour skipped."""
+    a = tl.load(x_ptr + idx.to(tl.int64)[:, None] * CI + ci[None, :], mask=valid[:, None] & kmask[None, :],
+                other=0.0)
+    g = tl.load(gy_ptr + rows[:, None] * CO + co[None, :], mask=valid[:, None] & cmask[None, :], other=0.0)
+    if IEEE:
+        acc = tl.dot(tl.trans(a), g, acc, input_precision="ieee")
+    else:
+        acc = tl.dot(tl.trans(a), g, acc)
+    return acc
+
+
+@triton.jit
+def subm_conv_wgrad_kernel(x_ptr, gy_ptr, table_ptr, part_ptr, N, ITERS,
+                           CI: tl.constexpr, CO: tl.constexpr, TAPS: tl.constexpr,
+                           BLOCK_N: tl.constexpr, BLOCK_CI: tl.constexpr, BLOCK_CO: tl.constexpr,
+                           SKIP_EMPTY: tl.constexpr, IEEE: tl.constexpr):
+    """part[chunk, o] = sum over the chunk's voxels t of x[table[t, o]]^T gy[t]  (CI, CO) fp32."""
+    pid = tl.program_id(0)
+    chunk = pid // TAPS          # the taps of one chunk are neighbours in launch order: they share gy in L2
+    o = pid % TAPS
+    ci = tl.program_id(1) * BLOCK_CI + tl.arange(0, BLOCK_CI)
+    co = tl.program_id(2) * BLOCK_CO + tl.arange(0, BLOCK_CO)
+    kmask = ci < CI
+    cmask = co < CO
+    acc = tl.zeros((BLOCK_CI, BLOCK_CO), dtype=tl.float32)
+    start = chunk.to(tl.int64) * ITERS * BLOCK_N
+    for it in range(ITERS):
+        rows = start + it * BLOCK_N + tl.arange(0, BLOCK_N)
+        rmask = rows < N
+        idx = tl.load(table_ptr + rows * TAPS + o, mask=rmask, other=-1)
+        valid = idx >= 0
+        if SKIP_EMPTY:
+            if tl.max(idx, axis=0) >= 0:
+                acc = _wgrad_rows(acc, x_ptr, gy_ptr, idx, valid, rows, ci, co, kmask, cmask, CI, CO, IEEE)
+        else:
+            acc = _wgrad_rows(acc, x_ptr, gy_ptr, idx, valid, rows, ci, co, kmask, cmask, CI, CO, IEEE)
+    base = (chunk.to(tl.int64) * TAPS + o) * CI * CO
+    tl.store(part_ptr + base + ci[:, None] * CO + co[None, :], acc, mask=kmask[:, None] & cmask[None, :])
+
+
+# -- launch configuration ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ConvConfig:
+    """Tile sizes of one launch (``BDF_WARP_CONV_FWD`` / ``BDF_WARP_CONV_WGRAD`` override them as
+    ``"block_n,block_c,block_k,warps,stages,skip"``, for sweeps)."""
+
+    block_n: int
+    block_c: int        # output channels per program (forward) / CO tile (weight gradient)
+    block_k: int        # input channels per MMA step (forward) / CI tile (weight gradient)
+    num_warps: int
+    num_stages: int
+    skip_empty: bool
+
+
+def _pow2(c: int, lo: int = 16, hi: int = 128) -> int:
+    return max(lo, min(hi, triton.next_power_of_2(int(c))))
+
+
+def _override(name: str) -> ConvConfig | None:
+    v = os.environ.get(name)
+    if not v:
+        return None
+    bn, bc, bk, w, s, skip = (int(t) for t in v.split(","))
+    return ConvConfig(bn, bc, bk, w, s, bool(skip))
+
+
+def fwd_config(ci: int, co: int) -> ConvConfig:
+    """Forward / input-gradient tiles: the whole output width per program (each gathered row is
+    read once), input channels in steps of up to 64."""
+    o = _override("BDF_WARP_CONV_FWD")
+    if o is not None:
+        return o
+    bc = _pow2(co)
+    return ConvConfig(block_n=128 if bc <= 64 else 64, block_c=bc, block_k=_pow2(ci, hi=64),
+                      num_warps=4, num_stages=2, skip_empty=True)
+
+
+def wgrad_config(ci: int, co: int) -> ConvConfig:
+    """Weight-gradient tiles: a (CI, CO) accumulator of up to 64 x 64 per program."""
+    o = _override("BDF_WARP_CONV_WGRAD")
+    if o is not None:
+        return o
+    return ConvConfig(block_n=64, block_c=_pow2(co, hi=64), block_k=_pow2(ci, hi=64),
+                      num_warps=4, num_stages=2, skip_empty=True)
+
+
+#: Upper bound on the weight gradient's per-chunk partial sums (fp32), in bytes.
+WGRAD_PARTIAL_BYTES = 64 << 20
+#: Programs the weight gradient aims to launch (chunks x taps x channel tiles).
+WGRAD_TARGET_PROGRAMS = 4096
+
+
+# -- launchers -----------------------------------------------------------------------------------
+def conv_forward(x: torch.Tensor, table: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None,
+                 out_dtype: torch.dtype, ieee: bool) -> torch.Tensor:
+    """Launch the fused forward.
+
+    Args:
+        x: Tensor (N, CI) contiguous, the compute dtype.
+        table: Tensor (N, TAPS) int32 contiguous (-1: no neighbour).
+        w: Tensor (TAPS, CI, CO) contiguous, the compute dtype.
+        bias: optional Tensor (CO,).
+        out_dtype: dtype of the result.
+        ieee: fp32 products without TF32 (fp32 inputs).
+
+    Returns:
+        Tensor (N, CO) ``out_dtype``.
+    """
+    n, ci = x.shape
+    taps, _, co = w.shape
+    out = torch.empty((n, co), dtype=out_dtype, device=x.device)
+    if n == 0:
+        return out
+    cfg = fwd_config(ci, co)
+    grid = (triton.cdiv(n, cfg.block_n), triton.cdiv(co, cfg.block_c))
+    subm_conv_fwd_kernel[grid](x, table, w, bias if bias is not None else w, out, n,
+                               CI=ci, CO=co, TAPS=taps, BLOCK_N=cfg.block_n, BLOCK_CO=cfg.block_c,
+                               BLOCK_CI=cfg.block_k, HAS_BIAS=bias is not None, SKIP_EMPTY=cfg.skip_empty,
+                               IEEE=ieee, num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+    return out
+
+
+def conv_weight_grad(x: torch.Tensor, gy: torch.Tensor, table: torch.Tensor, ieee: bool) -> torch.Tensor:
+    """Launch the weight gradient.
+
+    Args:
+        x: Tensor (N, CI) the forward's input (compute dtype).
+        gy: Tensor (N, CO) the output's gradient (compute dtype).
+        table: Tensor (N, TAPS) int32.
+        ieee: fp32 products without TF32.
+
+    Returns:
+        Tensor (TAPS, CI, CO) float32: ``sum_t x[table[t, o]]^T gy[t]``.
+    """
+    n, ci = x.shape
+    co = gy.shape[1]
+    taps = table.shape[1]
+    if n == 0:
+        return torch.zeros((taps, ci, co), dtype=torch.float32, device=x.device)
+    cfg = wgrad_config(ci, co)
+    tiles = triton.cdiv(ci, cfg.block_k) * triton.cdiv(co, cfg.block_c)
+    blocks = triton.cdiv(n, cfg.block_n)
+    by_memory = max(1, WGRAD_PARTIAL_BYTES // (taps * ci * co * 4))
+    chunks = max(1, min(blocks, by_memory, triton.cdiv(WGRAD_TARGET_PROGRAMS, taps * tiles)))
+    iters = triton.cdiv(blocks, chunks)
+    chunks = triton.cdiv(blocks, iters)
+    part = torch.empty((chunks, taps, ci, co), dtype=torch.float32, device=x.device)
+    grid = (chunks * taps, triton.cdiv(ci, cfg.block_k), triton.cdiv(co, cfg.block_c))
+    subm_conv_wgrad_kernel[grid](x, gy, table, part, n, iters, CI=ci, CO=co, TAPS=taps,
+                                 BLOCK_N=cfg.block_n, BLOCK_CI=cfg.block_k, BLOCK_CO=cfg.block_c,
+                                 SKIP_EMPTY=cfg.skip_empty, IEEE=ieee,
+                                 num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+    return part.sum(0) if chunks > 1 else part[0]
