@@ -13,14 +13,22 @@ from ..cli import _check_input, _check_output, _device, _print_table, load_mesh,
 from ..cli import OUT_MESH_SUFFIXES, save_mesh
 
 
-def cmd_train_vae(args) -> int:
-    from .train_vae import main
-    return main(args.rest)
+#: Commands whose arguments go straight to a module's own parser (``--help`` and every option
+#: included), so ``bdf-warp train-vae ARGS`` is ``python -m bdf_warp.models.train_vae ARGS``.
+PASSTHROUGH = {"train-vae": "train_vae", "train-flow": "train_flow"}
+
+
+def _passthrough(name: str, argv: list[str]) -> int:
+    import importlib
+    return importlib.import_module(f".{PASSTHROUGH[name]}", __package__).main(argv)
+
+
+def cmd_train_vae(args) -> int:       # reached only through the codec parser's own help listing
+    return _passthrough("train-vae", args.rest)
 
 
 def cmd_train_flow(args) -> int:
-    from .train_flow import main
-    return main(args.rest)
+    return _passthrough("train-flow", args.rest)
 
 
 def cmd_vae_roundtrip(args) -> int:
@@ -170,7 +178,11 @@ def add_model_commands(sub) -> None:
 def main(argv=None) -> int:
     """The ``bdf-warp`` console script: codec and model commands."""
     from .checkpoint import CheckpointError
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
+        if argv[:1] and argv[0] in PASSTHROUGH:
+            # argparse's REMAINDER positional does not take arguments that start with "--"
+            return _passthrough(argv[0], argv[1:])
         return codec_main(argv, extensions=(add_model_commands,))
     except (FileNotFoundError, CheckpointError) as e:
         print(f"bdf-warp: error: {e}", file=sys.stderr)
