@@ -16,6 +16,9 @@ from ..cli import OUT_MESH_SUFFIXES, save_mesh
 #: Commands whose arguments go straight to a module's own parser (``--help`` and every option
 #: included), so ``bdf-warp train-vae ARGS`` is ``python -m bdf_warp.models.train_vae ARGS``.
 PASSTHROUGH = {"train-vae": "train_vae", "train-flow": "train_flow"}
+#: The validation curves ``plot-log`` draws by default (a run is judged by them: the training loss
+#: is flat noise long before the F-scores stop moving).
+VAL_KEYS = ("val_f@0.5v", "val_f@1v", "val_face_recall", "val_field")
 
 
 def _passthrough(name: str, argv: list[str]) -> int:
@@ -156,7 +159,8 @@ def add_model_commands(sub) -> None:
     p.add_argument("log", nargs="+", help="[label=]path/to/log.jsonl; a label given twice joins its logs")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--train", nargs="*", default=["loss", "excess"], help="train keys, one panel each")
-    p.add_argument("--val", nargs="*", default=[], help="validation keys, one panel each")
+    p.add_argument("--val", nargs="*", default=list(VAL_KEYS),
+                   help="validation keys, one panel each (those the logs hold; default: %(default)s)")
     p.add_argument("--title", default="")
     p.set_defaults(func=cmd_plot_log)
     m = sub.add_parser("remesh", help="any mesh -> an artist-style native mesh (flow model + VAE + codec)")
