@@ -180,6 +180,7 @@ def main(argv=None) -> int:
     ap.add_argument("--impls", nargs="+", default=["fused", "scatter", "warp_tiles", "spconv", "dense"])
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--sweep", action="store_true", help="also time tile configurations of the fused kernels")
+    ap.add_argument("--sweep-channels", type=int, nargs="+", default=[32, 64])
     ap.add_argument("--device")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
@@ -251,8 +252,10 @@ def main(argv=None) -> int:
     out = {"gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
            "torch": torch.__version__, "warp": __import__("warp").__version__, "resolution": args.res,
            "bf16_peak_tflops": peak, "structures": meta, "rows": rows}
-    if args.sweep:
-        out["sweep"] = _sweep(structures["mesh"][0], dev, args.reps, args.channels)
+    if args.sweep:      # before the file is written, so a cut-off sweep still leaves the rows
+        if args.out:
+            open(args.out, "w").write(json.dumps(out, indent=1))
+        out["sweep"] = _sweep(structures["mesh"][0], dev, args.reps, args.sweep_channels)
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:
