@@ -39,7 +39,7 @@ vae)
   # side by side on one card (each process fills the other's launch gaps); VAE_RUNS picks others
   for spec in ${VAE_RUNS:-bce_lr5e-4:optim.lr=5e-4 mse_lr5e-4:optim.lr=5e-4,loss.kind=\"mse\"}; do
     name=${spec%%:*}; args=(); IFS=, read -ra sets <<< "${spec#*:}"; for s in "${sets[@]}"; do args+=(--set "$s"); done
-    resume=(); [ -n "${VAE_RESUME:-}" ] && [ "$name" = "bce_lr5e-4" ] && resume=(--resume "$VAE_RESUME")
+    resume=(); [ -n "${VAE_RESUME:-}" ] && resume=(--resume "$VAE_RESUME")     # every run from the same start
     python3 -m bdf_warp.models.train_vae --config "$VAE_CONFIG" --out "$RUNS/vae_$name" --train-pack "$DATA/train.npz" \
       --val-pack "$DATA/val16.npz" --time-limit "$T" --no-progress --set data.max_voxels=${MAX_VOXELS:-1500000} \
       --set optim.warmup_steps=${WARMUP:-50} "${args[@]}" \
@@ -48,7 +48,12 @@ vae)
   wait
   for d in "$RUNS"/vae_*/; do n=$(basename "$d"); cp "$d/release.safetensors" "$OUT/$n.safetensors"; done
   tar -czf "$OUT/vae_logs.tgz" "$RUNS"/vae_*.txt "$RUNS"/vae_*/log.jsonl
-  tail -n 2 "$RUNS"/vae_*.txt ;;
+  tail -n 2 "$RUNS"/vae_*.txt
+  if [ -n "${VAL16_EVAL:-}" ]; then   # val16 generations of every run's release (scored on the CPU: model_eval score)
+    ck=(); for d in "$RUNS"/vae_*/; do ck+=(--checkpoint "$(basename "$d")=$d/release.safetensors"); done
+    timeout "${VAL16_EVAL}" python3 -m benchmarks.model_eval vae "${ck[@]}" --pack "val16=$DATA/val16.npz" --res "$RES" \
+      --out "$OUT/vae_val16_eval.npz" > "$RUNS/vae_val16_eval.txt" 2>&1; tail -n 1 "$RUNS/vae_val16_eval.txt"
+  fi ;;
 flow)
   T=${FLOW_SECONDS:-400}
   best=$(best_vae); echo "best VAE: $best" | tee "$OUT/best_vae.txt"
