@@ -50,12 +50,12 @@ for s in $sections; do
       timeout "${T_DECODE_PROFILE:-200}" python3 -m benchmarks.decode_stage_profile --device cuda --res 512 1024 \
         --out "$out" 2>&1 | tail -8 ;;
     conv)          # the fused convolution: its CUDA tests, the side-by-side benchmark with the tile sweep, the VAE step
-      timeout "${T_CONV_TESTS:-140}" python3 -m pytest -p no:cacheprovider -q -k cuda tests/test_sparse.py \
+      timeout "${T_CONV_TESTS:-110}" python3 -m pytest -p no:cacheprovider -q -k cuda tests/test_sparse.py \
         tests/test_sparse_fused.py tests/test_vae.py 2>&1 | tail -30 > "$out/tests_cuda_conv.txt"; tail -3 "$out/tests_cuda_conv.txt"
-      timeout "${T_CONV_BENCH:-210}" python3 -m benchmarks.bench_sparse_conv --pack "${DATA:-.device_data}/val.npz" \
+      timeout "${T_CONV_BENCH:-200}" python3 -m benchmarks.bench_sparse_conv --pack "${DATA:-.device_data}/val.npz" \
         --batch-pack "${BATCH_PACK:-${DATA:-.device_data}/train.npz}" --res 512 ${CONV_SWEEP---sweep} --impls ${CONV_IMPLS:-fused scatter warp_tiles dense} \
         --out "$out/sparse_conv.json" 2>&1 | grep -E '^\{"(structure|channels)' | cut -c1-220 | tail -70
-      timeout "${T_VAE_STEP:-130}" python3 -m benchmarks.profile_vae_step --pack "${BATCH_PACK:-${DATA:-.device_data}/train.npz}" \
+      timeout "${T_VAE_STEP:-120}" python3 -m benchmarks.profile_vae_step --pack "${BATCH_PACK:-${DATA:-.device_data}/train.npz}" \
         --val-pack "${DATA:-.device_data}/val16.npz" --checkpoint checkpoints/vae_512.safetensors --res 512 \
         --out-md "$out/train_step.md" --out-json "$out/train_step.json" 2>&1 | tail -45 ;;
     sssp)
