@@ -6,3 +6,7 @@ MODULES = ["primitives", "sparse_hash", "intersect", "intersect_bvh", "hermite",
            "proximity", "kernel_maps", "materials"]
 #: Modules of host helpers that define no kernels (nothing to compile).
 HELPERS = ["device_loop"]
+#: Modules whose kernels are built per shape by a factory (``module="unique"``); the tools that
+#: compile every module skip them (``benchmarks/precompile_cuda.py --conv-tiles`` builds the
+#: shapes the benchmark uses).
+FACTORIES = ["conv_tiles"]

@@ -37,6 +37,7 @@ def test_module_list_covers_every_kernel_file():
     from pathlib import Path
     import bdf_warp.kernels as K
     files = {p.stem for p in Path(K.__file__).parent.glob("*.py") if p.stem != "__init__"}
-    assert files == set(MODULES) | set(HELPERS)
+    from bdf_warp.kernels import FACTORIES
+    assert files == set(MODULES) | set(HELPERS) | set(FACTORIES)
     for name in HELPERS:
         assert "@wp.kernel" not in (Path(K.__file__).parent / f"{name}.py").read_text()

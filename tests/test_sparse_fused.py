@@ -47,10 +47,9 @@ def _grid_structure(device, names=("fox",), resolution=64):
     grids = []
     for name in names:
         v, f = load_bundled(name)
-        # encode on the CPU (Warp's CPU backend), run the convolution wherever the test runs
-        grids.append(encode(torch.from_numpy(v), torch.from_numpy(f), resolution=resolution))
+        grids.append(encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=resolution))
     batch = collate(grids)
-    return SparseStructure(batch.coords.to(device), batch.resolution, batch.batch_size)
+    return SparseStructure(batch.coords, batch.resolution, batch.batch_size)
 
 
 def _rel(a, b):
