@@ -148,3 +148,28 @@ def test_conv_under_bf16_autocast_on_cuda():
         y = conv(SparseTensor(x, s)).feats
     assert y.dtype == torch.bfloat16
     torch.testing.assert_close(y.float(), ref, rtol=5e-2, atol=5e-2)
+
+
+def test_down_and_up_gradients_match_plain_autograd(device):
+    """The gather-only backwards of the stride-2 maps (no index-add) give plain autograd's gradients."""
+    from bdf_warp.models.sparse.conv import gather_rows
+    torch.manual_seed(2)
+    R, B = 8, 2
+    c = torch.from_numpy(random_structure(R, B, 0.35, seed=5)).to(device)
+    s = SparseStructure(c, R, B)
+    m, coarse = s.down()
+    x = torch.randn(len(s), 3, dtype=torch.float64, device=device, requires_grad=True)
+    h = torch.randn(len(coarse), 4, dtype=torch.float64, device=device, requires_grad=True)
+    down = SparseDownsample(3, 4).double().to(device)
+    up = SparseUpsample(4, 3).double().to(device)
+    gd = torch.randn(len(coarse), 4, dtype=torch.float64, device=device)
+    gu = torch.randn(len(s), 3, dtype=torch.float64, device=device)
+    got = torch.autograd.grad((down(SparseTensor(x, s)).feats * gd).sum() + (up(SparseTensor(h, coarse), s).feats * gu).sum(),
+                              [x, h, down.weight, up.weight])
+    # the same layers through index_select (whose backward is autograd's index-add)
+    zr = gather_rows(x, m.children).reshape(len(coarse), -1) @ down.weight.reshape(4, -1).t() + down.bias
+    y = (h.index_select(0, m.parent.long()) @ up.weight.reshape(3 * 8, 4).t()).view(-1, 3, 8)
+    ur = torch.gather(y, 2, s.octant().view(-1, 1, 1).expand(-1, 3, 1)).squeeze(2) + up.bias
+    ref = torch.autograd.grad((zr * gd).sum() + (ur * gu).sum(), [x, h, down.weight, up.weight])
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

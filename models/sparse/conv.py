@@ -174,6 +174,43 @@ def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor
     return out
 
 
+class _GatherChildren(torch.autograd.Function):
+    """``(P, 8, C)`` children rows of each parent; the backward is a gather, not an index-add:
+    every child sits at exactly one ``(parent, octant)`` slot, so its gradient is read from there
+    (no atomics, deterministic)."""
+
+    @staticmethod
+    def forward(ctx, x, children, slot):
+        ctx.save_for_backward(slot)
+        return gather_rows(x, children)
+
+    @staticmethod
+    def backward(ctx, g):
+        (slot,) = ctx.saved_tensors
+        return g.reshape(-1, g.shape[-1]).index_select(0, slot), None, None
+
+
+class _GatherParents(torch.autograd.Function):
+    """``(N, C)`` each fine voxel's parent row; the backward sums each parent's children through
+    the children table (a gather and a sum: no atomics, deterministic)."""
+
+    @staticmethod
+    def forward(ctx, h, parent, children):
+        ctx.save_for_backward(children)
+        return h.index_select(0, parent)
+
+    @staticmethod
+    def backward(ctx, g):
+        (children,) = ctx.saved_tensors
+        acc = torch.float32 if g.dtype in (torch.float16, torch.bfloat16) else g.dtype
+        return gather_rows(g, children).sum(1, dtype=acc).to(g.dtype), None, None
+
+
+def _child_slot(structure: SparseStructure, m) -> torch.Tensor:
+    """Tensor (N,) int64: each voxel's row ``parent * 8 + octant`` in its parent's children."""
+    return m.parent.long() * 8 + structure.octant()
+
+
 def _init_weight(weight: torch.Tensor, fan_in: int) -> None:
     # nn.Conv3d's default (kaiming uniform with a = sqrt(5))
     bound = 1.0 / math.sqrt(fan_in)
@@ -228,7 +265,7 @@ class SparseDownsample(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         m, parent = x.structure.down()
-        g = gather_rows(x.feats, m.children)                          # (P, 8, Ci)
+        g = _GatherChildren.apply(_autocast_input(x.feats), m.children, _child_slot(x.structure, m))   # (P, 8, Ci)
         co = self.weight.shape[0]
         out = g.reshape(g.shape[0], -1) @ self.weight.reshape(co, -1).t().to(g.dtype)
         if self.bias is not None:
@@ -257,7 +294,7 @@ class SparseUpsample(nn.Module):
         if coarse is not x.structure and len(coarse) != len(x.structure):
             raise ValueError(f"x lives on {x.structure} but the fine structure's parents are {coarse}")
         co, ci = self.weight.shape[0], self.weight.shape[4]
-        h = _autocast_input(x.feats).index_select(0, m.parent)          # (N, Ci)
+        h = _GatherParents.apply(_autocast_input(x.feats), m.parent.long(), m.children)   # (N, Ci)
         # all 8 octant outputs in one GEMM, then keep the fine voxel's own (no host sync)
         w = self.weight.reshape(co * 8, ci).to(h.dtype)                  # rows (co, octant)
         y = (h @ w.t()).view(-1, co, 8)
