@@ -67,6 +67,15 @@ def _loss(model, batch, loss_cfg):
     return vae_loss(out.logits, out.mean, out.logvar, f[:, BDF_COLUMNS], f[:, INTERSECTED_COLUMNS] > 0, loss_cfg)
 
 
+def train_step(model, opt, batch, loss_cfg, dev) -> None:
+    """One forward (bf16 autocast on CUDA) + backward + optimiser step."""
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+        loss = _loss(model, batch, loss_cfg)["loss"]
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
 def time_steps(model, opt, batch, loss_cfg, dev, reps: int, warmup: int = 3) -> dict:
     amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda")
     ph = {"forward": [], "backward": [], "optimizer": [], "step": []}
@@ -91,11 +100,7 @@ def time_steps(model, opt, batch, loss_cfg, dev, reps: int, warmup: int = 3) -> 
     _sync(dev)
     t0 = time.perf_counter()
     for _ in range(reps):
-        with amp:
-            loss = _loss(model, batch, loss_cfg)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        train_step(model, opt, batch, loss_cfg, dev)
     _sync(dev)
     free = (time.perf_counter() - t0) / reps
     out = {f"{k}_ms": statistics.median(v) * 1e3 for k, v in ph.items()}
@@ -108,16 +113,11 @@ def count_syncs(model, opt, batch, loss_cfg, dev) -> int:
     """Host synchronisations in one forward + backward + optimiser step (CUDA only)."""
     if dev.type != "cuda":
         return -1
-    amp = torch.autocast("cuda", dtype=torch.bfloat16)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         torch.cuda.set_sync_debug_mode("warn")
         try:
-            with amp:
-                loss = _loss(model, batch, loss_cfg)["loss"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            train_step(model, opt, batch, loss_cfg, dev)
         finally:
             torch.cuda.set_sync_debug_mode("default")
     return sum("synchroniz" in str(x.message) for x in w)
@@ -125,15 +125,10 @@ def count_syncs(model, opt, batch, loss_cfg, dev) -> int:
 
 def profile_ops(model, opt, batch, loss_cfg, dev, steps: int, top: int) -> dict:
     from torch.profiler import ProfilerActivity, profile
-    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda")
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
     with profile(activities=acts) as prof:
         for _ in range(steps):
-            with amp:
-                loss = _loss(model, batch, loss_cfg)["loss"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            train_step(model, opt, batch, loss_cfg, dev)
         _sync(dev)
     ev = prof.key_averages()
     key = "self_device_time_total" if dev.type == "cuda" else "self_cpu_time_total"
