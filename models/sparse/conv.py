@@ -20,6 +20,7 @@ measurements are in ``benchmarks/bench_sparse_conv.py`` and
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 
@@ -70,8 +71,13 @@ def _compute_dtype(x: torch.Tensor) -> torch.dtype:
 def fused_available(device: torch.device | str) -> bool:
     """Whether the fused kernel can run on ``device``: CUDA with Triton importable, or any device
     under Triton's interpreter (``TRITON_INTERPRET=1``, used by the CPU tests)."""
-    dev = torch.device(device)
-    if dev.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+    return _fused_available(torch.device(device).type, os.environ.get("TRITON_INTERPRET") == "1")
+
+
+@functools.lru_cache(maxsize=None)
+def _fused_available(device_type: str, interpret: bool) -> bool:
+    # called on every convolution: the import attempt is made once per (device type, interpreter)
+    if device_type != "cuda" and not interpret:
         return False
     try:
         from . import conv_triton  # noqa: F401
@@ -141,8 +147,8 @@ def sparse_conv3d(feats: torch.Tensor, table: torch.Tensor, weight: torch.Tensor
     _check_weight(weight, taps, ci)
     co = weight.shape[0]
     if impl == "auto":
-        impl = "fused" if feats.is_cuda and fused_available(feats.device) \
-            and _compute_dtype(feats) != torch.float64 else "scatter"
+        impl = "fused" if feats.is_cuda and _compute_dtype(feats) != torch.float64 \
+            and fused_available(feats.device) else "scatter"
     if impl == "fused":
         if not fused_available(feats.device):
             raise ValueError(f"impl='fused' needs CUDA and Triton (or TRITON_INTERPRET=1 on the CPU); "
