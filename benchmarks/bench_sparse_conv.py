@@ -16,8 +16,11 @@ neighbour) pair, three times that for forward + backward (input and weight gradi
 ``conv3d`` runs on a D^3 grid with D^3 close to the voxel count and counts all 27 taps. ``%peak``
 is against a measured 8192^3 bf16 matmul.
 
-``--sweep`` also times a few tile configurations of the fused forward and weight gradient
-(``BDF_WARP_CONV_FWD`` / ``BDF_WARP_CONV_WGRAD``), which is how the defaults were chosen.
+``--sweep`` first times tile configurations of the fused forward and weight gradient
+(``BDF_WARP_CONV_FWD`` / ``BDF_WARP_CONV_WGRAD``) at each ``--sweep-channels`` width;
+``--tuned-out FILE`` writes the fastest per card and shape (``models/sparse/conv_tuned.json`` is
+such a file) and the rows after it use that table; ``--impls fused_untuned`` times the heuristic
+tiles beside it.
 """
 from __future__ import annotations
 
@@ -125,43 +128,65 @@ def _spconv_runner(s, C, dev):
     return run
 
 
-def _sweep(s, dev, reps, channels):
-    """Tile configurations of the fused kernels, forward and forward + backward at each width."""
-    from bdf_warp.models.sparse import SparseConv3d, SparseTensor
+def _sweep_candidates(C: int) -> tuple[list[str], list[str]]:
+    """Tile configurations ``block_n,block_c,block_k,warps,stages,skip`` tried at C -> C channels:
+    forward (also the input gradient) and weight gradient."""
+    from bdf_warp.models.sparse import conv_triton as kt
+    c = kt._pow2(C)
+    ks = sorted({k for k in (16, 32, 64) if k <= kt._pow2(C, hi=64)})
+    fwd = {f"{bn},{c},{k},{w},{st},1" for bn in (64, 128) for k in ks for w in (4, 8) for st in (2, 3)}
+    fwd |= {f"256,{c},{ks[-1]},8,2,1", f"128,{c},{ks[-1]},4,2,0"}
+    if c > 32:                        # output-channel tiles below the whole width (re-gathers rows)
+        fwd |= {f"128,{bc},{ks[-1]},4,2,1" for bc in (32, 64) if bc < c}
+    wk = sorted({k for k in (16, 32, 64) if k <= kt._pow2(C, hi=64)})
+    wg = {f"{bn},{bc},{bk},{w},2,1" for bn in (32, 64, 128) for bc in wk[-2:] for bk in wk[-2:] for w in (4, 8)}
+    wg |= {f"64,{wk[-1]},{wk[-1]},4,3,1", f"64,{wk[-1]},{wk[-1]},4,2,0"}
+    return sorted(fwd), sorted(wg)
+
+
+def _sweep(s, dev, reps, channels, tuned_out=None):
+    """Tile configurations of the fused kernels at each width on structure ``s``: the forward
+    (which is also the input gradient's kernel) and the weight gradient, each timed alone. The
+    fastest of each goes to ``tuned_out`` (merged into that JSON under this card's architecture),
+    the file ``conv_triton`` reads its tiles from."""
     from bdf_warp.models.sparse import conv_triton as kt
     rows = []
-    fwd_cfgs = ["128,{c},{k},4,2,1", "128,{c},{k},4,2,0", "64,{c},{k},4,2,1", "128,{c},{k},8,2,1",
-                "128,{c},{k},4,3,1", "256,{c},{k},8,2,1", "64,{c},{k},2,2,1"]
-    wg_cfgs = ["64,{c},{k},4,2,1", "128,{c},{k},4,2,1", "64,{c},{k},4,2,0", "128,{c},{k},8,2,1", "32,{c},{k},4,2,1"]
+    x_all = torch.randn(len(s), max(channels), device=dev, dtype=torch.bfloat16)
+    table = s.neighbors(3)
     for C in channels:
-        c = kt._pow2(C)
-        k = kt._pow2(C, hi=64)
-        conv = SparseConv3d(C, C, impl="fused").to(dev)
-        x = torch.randn(len(s), C, device=dev)
-        for f in fwd_cfgs:
-            os.environ["BDF_WARP_CONV_FWD"] = f.format(c=c, k=k)
-            try:
-                tf, _ = _time_module(lambda t: conv(SparseTensor(t, s)).feats, x, dev, reps, torch.bfloat16)
-                rows.append({"channels": C, "kernel": "fwd", "config": os.environ["BDF_WARP_CONV_FWD"], "ms": tf * 1e3})
-            except Exception as e:
-                rows.append({"channels": C, "kernel": "fwd", "config": os.environ["BDF_WARP_CONV_FWD"],
-                             "error": str(e)[:200]})
-            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-        os.environ.pop("BDF_WARP_CONV_FWD")
-        xb = x.to(torch.bfloat16)
+        fwd_cfgs, wg_cfgs = _sweep_candidates(C)
+        x = x_all[:, :C].contiguous()
+        w = (torch.randn(27, C, C, device=dev) * 0.05).to(torch.bfloat16)
         gy = torch.randn(len(s), C, device=dev, dtype=torch.bfloat16)
-        table = s.neighbors(3)
-        for f in wg_cfgs:
-            os.environ["BDF_WARP_CONV_WGRAD"] = f.format(c=kt._pow2(C, hi=64), k=kt._pow2(C, hi=64))
-            try:
-                t = _median_time(lambda: kt.conv_weight_grad(xb, gy, table, False), dev, reps)
-                rows.append({"channels": C, "kernel": "wgrad", "config": os.environ["BDF_WARP_CONV_WGRAD"],
-                             "ms": t * 1e3})
-            except Exception as e:
-                rows.append({"channels": C, "kernel": "wgrad", "config": os.environ["BDF_WARP_CONV_WGRAD"],
-                             "error": str(e)[:200]})
-            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-        os.environ.pop("BDF_WARP_CONV_WGRAD")
+        for kind, cfgs, var in (("fwd", fwd_cfgs, "BDF_WARP_CONV_FWD"), ("wgrad", wg_cfgs, "BDF_WARP_CONV_WGRAD")):
+            for f in cfgs:
+                os.environ[var] = f
+                try:
+                    if kind == "fwd":
+                        fn = lambda: kt.conv_forward(x, table, w, None, torch.bfloat16, False)  # noqa: E731
+                    else:
+                        fn = lambda: kt.conv_weight_grad(x, gy, table, False)  # noqa: E731
+                    fn()
+                    rows.append({"channels": C, "kernel": kind, "config": f, "ms": _median_time(fn, dev, reps) * 1e3})
+                except Exception as e:   # a configuration the compiler rejects (shared memory, shapes)
+                    rows.append({"channels": C, "kernel": kind, "config": f, "error": str(e)[:200]})
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+            os.environ.pop(var)
+    if tuned_out:
+        table_json = {}
+        if os.path.exists(tuned_out):
+            with open(tuned_out) as f:
+                table_json = json.load(f)
+        arch = kt._arch(dev)
+        for C in channels:
+            for kind in ("fwd", "wgrad"):
+                ok = [r for r in rows if r["channels"] == C and r["kernel"] == kind and "ms" in r]
+                if ok:
+                    best = min(ok, key=lambda r: r["ms"])
+                    table_json.setdefault(arch, {}).setdefault(kind, {})[f"{C},{C}"] = best["config"]
+        with open(tuned_out, "w") as f:
+            json.dump(table_json, f, indent=1, sort_keys=True)
+        print(f"wrote {tuned_out}", file=sys.stderr)
     return rows
 
 
@@ -180,13 +205,20 @@ def main(argv=None) -> int:
     ap.add_argument("--impls", nargs="+", default=["fused", "scatter", "warp_tiles", "spconv", "dense"])
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--sweep", action="store_true", help="also time tile configurations of the fused kernels")
-    ap.add_argument("--sweep-channels", type=int, nargs="+", default=[32, 64])
+    ap.add_argument("--sweep-channels", type=int, nargs="+", default=[16, 32, 64, 96])
+    ap.add_argument("--sweep-reps", type=int, default=5)
+    ap.add_argument("--tuned-out", help="write the sweep's fastest tiles to this JSON (conv_triton's table)")
     ap.add_argument("--device")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     structures = _structures(args, dev)
     peak = bf16_peak(dev) if dev.type == "cuda" else None
+    sweep = None
+    if args.sweep:    # first, so the rows below run with the tiles it picked (``fused_untuned``: without)
+        sweep = _sweep(structures["mesh"][0], dev, args.sweep_reps, args.sweep_channels, args.tuned_out)
+        if args.tuned_out:
+            os.environ["BDF_WARP_CONV_TUNED"] = os.path.abspath(args.tuned_out)
     rows, meta = [], {}
     for sname, (s, names) in structures.items():
         n = len(s)
@@ -202,11 +234,22 @@ def main(argv=None) -> int:
             for impl in args.impls:
                 row = {"structure": sname, "impl": impl, "channels": C, "voxels": n}
                 try:
-                    if impl in ("fused", "scatter"):
-                        if impl == "fused" and not fused_available(dev):
+                    if impl in ("fused", "fused_untuned", "scatter"):
+                        if impl != "scatter" and not fused_available(dev):
                             continue
-                        conv = SparseConv3d(C, C, impl=impl).to(dev)
-                        tf, tb = _time_module(lambda t: conv(SparseTensor(t, s)).feats, x, dev, args.reps, torch.bfloat16)
+                        conv = SparseConv3d(C, C, impl="scatter" if impl == "scatter" else "fused").to(dev)
+                        saved = os.environ.get("BDF_WARP_CONV_TUNED")
+                        if impl == "fused_untuned":      # the heuristic tiles: a table that names nothing
+                            os.environ["BDF_WARP_CONV_TUNED"] = os.devnull + ".none"
+                        try:
+                            tf, tb = _time_module(lambda t: conv(SparseTensor(t, s)).feats, x, dev, args.reps,
+                                                  torch.bfloat16)
+                        finally:
+                            if impl == "fused_untuned":
+                                if saved is None:
+                                    os.environ.pop("BDF_WARP_CONV_TUNED")
+                                else:
+                                    os.environ["BDF_WARP_CONV_TUNED"] = saved
                     elif impl == "warp_tiles":
                         from bdf_warp.sparse import conv_tiles
                         dt = torch.bfloat16 if dev.type == "cuda" else torch.float32
@@ -252,10 +295,8 @@ def main(argv=None) -> int:
     out = {"gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
            "torch": torch.__version__, "warp": __import__("warp").__version__, "resolution": args.res,
            "bf16_peak_tflops": peak, "structures": meta, "rows": rows}
-    if args.sweep:      # before the file is written, so a cut-off sweep still leaves the rows
-        if args.out:
-            open(args.out, "w").write(json.dumps(out, indent=1))
-        out["sweep"] = _sweep(structures["mesh"][0], dev, args.reps, args.sweep_channels)
+    if sweep is not None:
+        out["sweep"] = sweep
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:

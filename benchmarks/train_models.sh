@@ -37,9 +37,14 @@ vae)
   card | tee "$OUT/card.txt"
   T=${VAE_SECONDS:-420}
   # side by side on one card (each process fills the other's launch gaps); VAE_RUNS picks others
-  for spec in ${VAE_RUNS:-bce_lr5e-4:optim.lr=5e-4 mse_lr5e-4:optim.lr=5e-4,loss.kind=\"mse\"}; do
-    name=${spec%%:*}; args=(); IFS=, read -ra sets <<< "${spec#*:}"; for s in "${sets[@]}"; do args+=(--set "$s"); done
+  # VAE_RUNS: space-separated "name:set;set;..." (sets as --set takes them; "resume=PATH" or "resume=none"
+  # overrides VAE_RESUME for that run)
+  for spec in ${VAE_RUNS:-bce_lr5e-4:optim.lr=5e-4 mse_lr5e-4:optim.lr=5e-4;loss.kind=\"mse\"}; do
+    name=${spec%%:*}; args=(); IFS=';' read -ra sets <<< "${spec#*:}"
     resume=(); [ -n "${VAE_RESUME:-}" ] && resume=(--resume "$VAE_RESUME")     # every run from the same start
+    for s in "${sets[@]}"; do
+      case $s in resume=none) resume=() ;; resume=*) resume=(--resume "${s#resume=}") ;; *) args+=(--set "$s") ;; esac
+    done
     python3 -m bdf_warp.models.train_vae --config "$VAE_CONFIG" --out "$RUNS/vae_$name" --train-pack "$DATA/train.npz" \
       --val-pack "$DATA/val16.npz" --time-limit "$T" --no-progress --set data.max_voxels=${MAX_VOXELS:-1500000} \
       --set optim.warmup_steps=${WARMUP:-50} "${args[@]}" \

@@ -24,7 +24,7 @@ from .data_sources import TrainBatch, build_batches, open_source
 from .flow import BDFFlow, FlowConfig, flow_loss
 from .remesh import RemeshPipeline, load_vae
 from .sparse import SparseTensor
-from .training import Trainer, TrainingDiverged, apply_overrides, distributed_setup, load_config, run_training
+from .training import Trainer, apply_overrides, distributed_setup, load_config, run_training
 from .vae import SHAPE_COLUMNS, BDFVAE
 
 
@@ -65,11 +65,11 @@ def flow_loss_fn(vae: BDFVAE, mean: torch.Tensor, std: torch.Tensor, drop_prob: 
     """``(model, TrainBatch) -> {"loss"}`` for the Trainer (VAE frozen, no gradients through it)."""
     def fn(model, batch: TrainBatch) -> dict:
         x, z = vae_latents(vae, batch)
-        if not bool(torch.isfinite(z.feats).all()):
-            raise TrainingDiverged(f"the frozen VAE gave non-finite latents on the batch of {batch.names}")
+        finite = torch.isfinite(z.feats).all()        # checked by the Trainer with the loss, in one sync
         x0 = z.replace((z.feats - mean) / std)
         density = torch.log(torch.tensor([max(f, 1) for f in batch.faces], dtype=torch.float32, device=mean.device))
-        return flow_loss(model, x0, None, density, drop_prob, shape=(x.feats[:, SHAPE_COLUMNS], x.structure))
+        res = flow_loss(model, x0, None, density, drop_prob, shape=(x.feats[:, SHAPE_COLUMNS], x.structure))
+        return {**res, "finite": finite, "finite_what": "latents of the frozen VAE"}
     return fn
 
 

@@ -26,7 +26,7 @@ from ..meshpack import mesh_source_names
 from .data_sources import TrainBatch, build_batches, open_source
 from .losses import LossConfig, vae_loss
 from .sparse import SparseTensor
-from .training import Trainer, TrainingDiverged, apply_overrides, distributed_setup, load_config, run_training
+from .training import Trainer, apply_overrides, distributed_setup, load_config, run_training
 from .vae import BDF_COLUMNS, INTERSECTED_COLUMNS, BDFVAE, VAEConfig, reconstruct
 
 
@@ -35,11 +35,11 @@ def vae_loss_fn(loss_cfg: LossConfig):
     def fn(model, batch: TrainBatch) -> dict:
         x = SparseTensor.from_batch(batch.sparse)
         feats = batch.sparse.features
-        if not bool(torch.isfinite(feats).all()):
-            raise TrainingDiverged(f"non-finite input features in the batch of {batch.names}")
         out = model(x)
-        return vae_loss(out.logits, out.mean, out.logvar, feats[:, BDF_COLUMNS], feats[:, INTERSECTED_COLUMNS] > 0,
-                        loss_cfg)
+        res = vae_loss(out.logits, out.mean, out.logvar, feats[:, BDF_COLUMNS], feats[:, INTERSECTED_COLUMNS] > 0,
+                       loss_cfg)
+        # checked by the Trainer with the loss, in the step's one synchronisation
+        return {**res, "finite": torch.isfinite(feats).all(), "finite_what": "input features"}
     return fn
 
 

@@ -28,6 +28,15 @@ from .checkpoint import check_model_config, load_checkpoint, save_checkpoint
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
 
 
+def scalars_to_floats(rec: dict) -> dict:
+    """``rec`` with its tensor values read back as Python floats, in one device transfer."""
+    keys = [k for k, v in rec.items() if isinstance(v, torch.Tensor)]
+    if not keys:
+        return rec
+    vals = torch.stack([rec[k].float().reshape(()) for k in keys]).tolist()
+    return {**rec, **dict(zip(keys, vals))}
+
+
 class TrainingDiverged(RuntimeError):
     """The loss or the gradients became NaN/Inf; no checkpoint was written for that step."""
 
@@ -156,9 +165,10 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.current_decay()
-        for k, v in model.state_dict().items():
-            if k in self.shadow:
-                self.shadow[k].mul_(d).add_(v.detach().float(), alpha=1.0 - d)
+        own = model.state_dict()
+        keys = [k for k in self.shadow if k in own]
+        # one multi-tensor launch instead of two kernels a tensor: shadow += (1 - d) (v - shadow)
+        torch._foreach_lerp_([self.shadow[k] for k in keys], [own[k].detach().float() for k in keys], 1.0 - d)
         self.updates += 1
 
     def copy_to(self, model: nn.Module) -> None:
@@ -357,10 +367,15 @@ class Trainer:
         self.log.write(res)
         return res
 
-    def train_step(self, batch) -> dict:
+    def train_step(self, batch, sync_scalars: bool = True) -> dict:
         """One optimiser step; raises :class:`TrainingDiverged` before touching the weights.
 
-        Returns the step's scalars, or None when the batch ran out of CUDA memory and was skipped
+        The loss, the gradient norm and the loss function's own check (an optional boolean
+        tensor ``out["finite"]``, e.g. finite inputs, named by ``out["finite_what"]``) are tested together on the device, so a
+        step waits for the GPU once; which of them failed is worked out only on failure.
+
+        Returns the step's scalars (tensors still on the device with ``sync_scalars=False``; see
+        :func:`scalars_to_floats`), or None when the batch ran out of CUDA memory and was skipped
         (counted in ``oom_skipped``; more than ``max_oom_streak`` in a row, or any under DDP, raise)."""
         model = self.ddp or self.model
         model.train()
@@ -372,9 +387,8 @@ class Trainer:
             with self._autocast():
                 out = self.loss_fn(model, batch)
             loss = out["loss"]
-            if bool(torch.isfinite(loss)):
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()        # also when non-finite: under DDP every rank must reach the all-reduce
         except torch.OutOfMemoryError:
             # A batch too large for the card's free memory (other processes, fragmentation) is
             # survivable on one process: drop its gradients, count it, log it, go on. Under DDP the
@@ -391,23 +405,35 @@ class Trainer:
                 raise
             return None
         self._oom_streak = 0
-        if not bool(torch.isfinite(loss)):
-            raise TrainingDiverged(f"step {self.step}: the loss is {float(loss.detach())} on the batch of "
-                                   f"{names[:8]}{'...' if len(names) > 8 else ''}; no checkpoint was "
-                                   f"written for this step (the last one is {self.state_path})")
         params = [p for p in self.model.parameters() if p.grad is not None]
         if self.optim_cfg.grad_clip > 0:
             gn = torch.nn.utils.clip_grad_norm_(params, self.optim_cfg.grad_clip)
         else:
             gn = torch.norm(torch.stack([p.grad.norm() for p in params]))
-        if not bool(torch.isfinite(gn)):
+        loss = loss.detach()
+        checks = [torch.isfinite(loss), torch.isfinite(gn)]
+        if "finite" in out:
+            checks.append(out["finite"].reshape(()))
+        if not bool(torch.stack(checks).all()):            # the step's one host synchronisation
+            who = f"{names[:8]}{'...' if len(names) > 8 else ''}"
+            if "finite" in out and not bool(out["finite"]):
+                what = out.get("finite_what", "inputs")
+                raise TrainingDiverged(f"step {self.step}: non-finite {what} in the batch of {who}; no "
+                                       f"checkpoint was written for this step (the last one is {self.state_path})")
+            if not bool(torch.isfinite(loss)):
+                raise TrainingDiverged(f"step {self.step}: the loss is {float(loss)} on the batch of {who}; no "
+                                       f"checkpoint was written for this step (the last one is {self.state_path})")
             raise TrainingDiverged(f"step {self.step}: the gradient norm is {float(gn)} on the batch of "
-                                   f"{names[:8]}; no checkpoint was written for this step")
+                                   f"{who}; no checkpoint was written for this step")
         self.optimizer.step()
         self.ema.update(self.model)
         self.step += 1
-        rec = {k: float(v.detach()) for k, v in out.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
-        rec.update(lr=lr, grad_norm=float(gn), voxels=voxels, meshes=len(names))
+        rec = {k: v.detach() for k, v in out.items()
+               if k != "finite" and isinstance(v, torch.Tensor) and v.numel() == 1}
+        rec["grad_norm"] = gn.detach()
+        if sync_scalars:
+            rec = scalars_to_floats(rec)
+        rec.update(lr=lr, voxels=voxels, meshes=len(names))
         return rec
 
     def run(self, steps: int | None = None, time_limit: float | None = None) -> dict:
@@ -424,14 +450,16 @@ class Trainer:
             t0 = time.perf_counter()
             batch = next(it)
             t_data = time.perf_counter() - t0
-            rec = self.train_step(batch)
+            rec = self.train_step(batch, sync_scalars=False)   # read back only on log steps
             if rec is None:                 # skipped for memory (logged as an "oom" line)
                 continue
             window["voxels"] += rec["voxels"]
             window["meshes"] += rec["meshes"]
             window["data_s"] += t_data
             window["steps"] += 1
-            if self.step % self.run_cfg.log_every == 0 or self.step == total:
+            logged = self.step % self.run_cfg.log_every == 0 or self.step == total
+            if logged:
+                rec = scalars_to_floats(rec)
                 if self.device.type == "cuda":
                     torch.cuda.synchronize(self.device)
                 now = time.perf_counter()
@@ -443,7 +471,7 @@ class Trainer:
                     rec["peak_mem_gib"] = torch.cuda.max_memory_allocated(self.device) / 2 ** 30
                 self.log.write({"kind": "train", **rec})
                 window = {"voxels": 0, "meshes": 0, "t": now, "data_s": 0.0, "steps": 0}
-            bar.update(1, f"loss {rec['loss']:.4f}")
+            bar.update(1, f"loss {rec['loss']:.4f}" if logged else None)
             if self.validate_fn and self.run_cfg.val_every and self.step % self.run_cfg.val_every == 0 \
                     and self.rank == 0:
                 self.validate()
@@ -453,6 +481,7 @@ class Trainer:
                 stopped = "time"
                 break
         bar.close()
+        rec = scalars_to_floats(rec)
         if self.validate_fn and self.rank == 0 and (not self.run_cfg.val_every or self.step % self.run_cfg.val_every):
             self.validate()
         self.save()

@@ -166,3 +166,35 @@ def test_impl_errors():
         sparse_conv3d(x, s.neighbors(3)[:-1], w)
     with pytest.raises(ValueError, match=r"weight must be \(Co, K, K, K, 4\)"):
         sparse_conv3d(x, s.neighbors(3), torch.randn(3, 3, 3, 3, 5))
+
+
+def test_tuned_table_is_used_and_exact(fdevice, tmp_path, monkeypatch):
+    """A tile table (``conv_tuned.json``'s format) is honoured per card and shape, shapes it does
+    not name fall back to the heuristics, and the tuned tiles give the reference's numbers."""
+    import json
+    from bdf_warp.models.sparse import conv_triton as kt
+    arch = kt._arch(fdevice)
+    path = tmp_path / "tuned.json"
+    path.write_text(json.dumps({arch: {"fwd": {"16,16": "32,16,16,4,2,0"}, "wgrad": {"16,16": "32,16,16,4,2,0"}}}))
+    monkeypatch.setenv("BDF_WARP_CONV_TUNED", str(path))
+    assert kt.fwd_config(16, 16, fdevice) == kt.ConvConfig(32, 16, 16, 4, 2, False)
+    assert kt.wgrad_config(16, 16, fdevice).block_n == 32
+    assert kt.fwd_config(32, 32, fdevice) == kt.fwd_config(32, 32, None)      # not in the table
+    s = _random_structure(9, 2, 0.3, seed=11, device=fdevice)
+    _compare(s, 16, 16, torch.float32, FP32_TOL)
+
+
+def test_shipped_tuned_table_parses():
+    """Every entry of the shipped table is a valid configuration of powers of two."""
+    import json
+    from bdf_warp.models.sparse import conv_triton as kt
+    if not kt.TUNED_FILE.exists():
+        pytest.skip("no tuned table shipped")
+    for arch, kinds in json.loads(kt.TUNED_FILE.read_text()).items():
+        for kind, shapes in kinds.items():
+            assert kind in ("fwd", "wgrad"), (arch, kind)
+            for shape, v in shapes.items():
+                ci, co = (int(t) for t in shape.split(","))
+                c = kt._parse(v)
+                for n in (c.block_n, c.block_c, c.block_k):
+                    assert n >= 16 and n & (n - 1) == 0, (arch, kind, shape, v)

@@ -169,6 +169,24 @@ def test_nan_stops_training_without_overwriting_the_checkpoint(tmp_path):
     assert (tmp_path / "state.safetensors").read_bytes() == before
 
 
+def test_non_finite_inputs_stop_training_before_the_weights_move(tmp_path):
+    """The loss function's ``finite`` check is tested with the loss in the step's one sync, and
+    named in the error; the weights are left as they were."""
+    cfg = tiny_config(steps=2, ckpt_every=0, val_every=0)
+    t = _trainer(cfg, tmp_path)
+    real = t.loss_fn
+
+    def poisoned(model, batch):
+        batch.sparse.features[0, 0] = float("inf")
+        return real(model, batch)
+
+    t.loss_fn = poisoned
+    before = [p.detach().clone() for p in t.model.parameters()]
+    with pytest.raises(TrainingDiverged, match=r"step 0: non-finite input features in the batch of"):
+        t.run()
+    assert all(torch.equal(a, p) for a, p in zip(before, t.model.parameters()))
+
+
 def test_ema_warms_up_instead_of_keeping_the_initial_weights():
     from bdf_warp.models.training import EMA
     m = torch.nn.Linear(4, 4)

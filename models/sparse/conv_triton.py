@@ -22,8 +22,11 @@ tensors through Triton's interpreter, for tests on machines without a GPU).
 """
 from __future__ import annotations
 
+import functools
+import json
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import triton
@@ -138,18 +141,53 @@ def _pow2(c: int, lo: int = 16, hi: int = 128) -> int:
     return max(lo, min(hi, triton.next_power_of_2(int(c))))
 
 
-def _override(name: str) -> ConvConfig | None:
-    v = os.environ.get(name)
-    if not v:
-        return None
+def _parse(v: str) -> ConvConfig:
     bn, bc, bk, w, s, skip = (int(t) for t in v.split(","))
     return ConvConfig(bn, bc, bk, w, s, bool(skip))
 
 
-def fwd_config(ci: int, co: int) -> ConvConfig:
-    """Forward / input-gradient tiles: the whole output width per program (each gathered row is
-    read once), input channels in steps of up to 64."""
-    o = _override("BDF_WARP_CONV_FWD")
+def _override(name: str) -> ConvConfig | None:
+    v = os.environ.get(name)
+    return _parse(v) if v else None
+
+
+#: Measured tile choices per GPU architecture (``benchmarks/bench_sparse_conv.py --sweep
+#: --tuned-out``): ``{"sm90": {"fwd": {"CI,CO": "block_n,block_c,block_k,warps,stages,skip"},
+#: "wgrad": {...}}}``. ``BDF_WARP_CONV_TUNED`` names another file (a sweep's output); shapes and
+#: cards the file does not name use the heuristics below.
+TUNED_FILE = Path(__file__).with_name("conv_tuned.json")
+
+
+@functools.lru_cache(maxsize=None)
+def _tuned_table(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        return {}
+
+
+@functools.lru_cache(maxsize=None)
+def _arch(device: torch.device) -> str:
+    if device.type != "cuda":
+        return device.type
+    major, minor = torch.cuda.get_device_capability(device)
+    return f"sm{major}{minor}"
+
+
+def _tuned(kind: str, ci: int, co: int, device: torch.device | None) -> ConvConfig | None:
+    if device is None:
+        return None
+    table = _tuned_table(os.environ.get("BDF_WARP_CONV_TUNED") or str(TUNED_FILE))
+    v = table.get(_arch(device), {}).get(kind, {}).get(f"{ci},{co}")
+    return _parse(v) if v else None
+
+
+def fwd_config(ci: int, co: int, device: torch.device | None = None) -> ConvConfig:
+    """Forward / input-gradient tiles: an environment override, else the measured choice for this
+    card and shape, else the whole output width per program (each gathered row is read once) and
+    input channels in steps of up to 64."""
+    o = _override("BDF_WARP_CONV_FWD") or _tuned("fwd", ci, co, device)
     if o is not None:
         return o
     bc = _pow2(co)
@@ -157,9 +195,10 @@ def fwd_config(ci: int, co: int) -> ConvConfig:
                       num_warps=4, num_stages=2, skip_empty=True)
 
 
-def wgrad_config(ci: int, co: int) -> ConvConfig:
-    """Weight-gradient tiles: a (CI, CO) accumulator of up to 64 x 64 per program."""
-    o = _override("BDF_WARP_CONV_WGRAD")
+def wgrad_config(ci: int, co: int, device: torch.device | None = None) -> ConvConfig:
+    """Weight-gradient tiles: an override, else the measured choice, else a (CI, CO) accumulator
+    of up to 64 x 64 per program."""
+    o = _override("BDF_WARP_CONV_WGRAD") or _tuned("wgrad", ci, co, device)
     if o is not None:
         return o
     return ConvConfig(block_n=64, block_c=_pow2(co, hi=64), block_k=_pow2(ci, hi=64),
@@ -193,7 +232,7 @@ def conv_forward(x: torch.Tensor, table: torch.Tensor, w: torch.Tensor, bias: to
     out = torch.empty((n, co), dtype=out_dtype, device=x.device)
     if n == 0:
         return out
-    cfg = fwd_config(ci, co)
+    cfg = fwd_config(ci, co, x.device)
     grid = (triton.cdiv(n, cfg.block_n), triton.cdiv(co, cfg.block_c))
     subm_conv_fwd_kernel[grid](x, table, w, bias if bias is not None else w, out, n,
                                CI=ci, CO=co, TAPS=taps, BLOCK_N=cfg.block_n, BLOCK_CO=cfg.block_c,
@@ -219,7 +258,7 @@ def conv_weight_grad(x: torch.Tensor, gy: torch.Tensor, table: torch.Tensor, iee
     taps = table.shape[1]
     if n == 0:
         return torch.zeros((taps, ci, co), dtype=torch.float32, device=x.device)
-    cfg = wgrad_config(ci, co)
+    cfg = wgrad_config(ci, co, x.device)
     tiles = triton.cdiv(ci, cfg.block_k) * triton.cdiv(co, cfg.block_c)
     blocks = triton.cdiv(n, cfg.block_n)
     by_memory = max(1, WGRAD_PARTIAL_BYTES // (taps * ci * co * 4))
