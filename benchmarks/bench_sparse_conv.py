@@ -133,14 +133,14 @@ def _sweep_candidates(C: int) -> tuple[list[str], list[str]]:
     forward (also the input gradient) and weight gradient."""
     from bdf_warp.models.sparse import conv_triton as kt
     c = kt._pow2(C)
-    ks = sorted({k for k in (16, 32, 64) if k <= kt._pow2(C, hi=64)})
-    fwd = {f"{bn},{c},{k},{w},{st},1" for bn in (64, 128) for k in ks for w in (4, 8) for st in (2, 3)}
+    ks = [k for k in (16, 32, 64) if k <= kt._pow2(C, hi=64)][-2:]          # the two largest K steps
+    fwd = {f"{bn},{c},{k},{w},{st},1" for bn in (64, 128) for k in ks for w, st in ((4, 2), (4, 3), (8, 2))}
     fwd |= {f"256,{c},{ks[-1]},8,2,1", f"128,{c},{ks[-1]},4,2,0"}
     if c > 32:                        # output-channel tiles below the whole width (re-gathers rows)
         fwd |= {f"128,{bc},{ks[-1]},4,2,1" for bc in (32, 64) if bc < c}
-    wk = sorted({k for k in (16, 32, 64) if k <= kt._pow2(C, hi=64)})
-    wg = {f"{bn},{bc},{bk},{w},2,1" for bn in (32, 64, 128) for bc in wk[-2:] for bk in wk[-2:] for w in (4, 8)}
-    wg |= {f"64,{wk[-1]},{wk[-1]},4,3,1", f"64,{wk[-1]},{wk[-1]},4,2,0"}
+    wg = {f"{bn},{bc},{bk},4,2,1" for bn in (64, 128) for bc in ks for bk in ks}
+    wg |= {f"32,{ks[-1]},{ks[-1]},4,2,1", f"64,{ks[-1]},{ks[-1]},8,2,1", f"64,{ks[-1]},{ks[-1]},4,3,1",
+           f"64,{ks[-1]},{ks[-1]},4,2,0"}
     return sorted(fwd), sorted(wg)
 
 
@@ -202,7 +202,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-voxels", type=int, default=1_150_000)
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--channels", type=int, nargs="+", default=[16, 32, 64, 96])
-    ap.add_argument("--impls", nargs="+", default=["fused", "scatter", "warp_tiles", "spconv", "dense"])
+    ap.add_argument("--impls", nargs="*", default=["fused", "scatter", "warp_tiles", "spconv", "dense"],
+                    help="also fused_untuned (the heuristic tiles); none: only the --sweep")
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--sweep", action="store_true", help="also time tile configurations of the fused kernels")
     ap.add_argument("--sweep-channels", type=int, nargs="+", default=[16, 32, 64, 96])
