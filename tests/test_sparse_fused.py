@@ -198,3 +198,26 @@ def test_shipped_tuned_table_parses():
                 c = kt._parse(v)
                 for n in (c.block_n, c.block_c, c.block_k):
                     assert n >= 16 and n & (n - 1) == 0, (arch, kind, shape, v)
+
+
+@pytest.mark.parametrize("ci,co,fwd,wgrad", [
+    (24, 40, "32,32,16,4,2,1,16", "32,32,16,4,2,1,16,16"),   # 40 = 32 + 16 out, 24 = 16 + 16 in
+    (48, 48, "32,32,16,4,2,1,16", "32,32,32,4,2,1,16,16"),   # 48 = 32 + 16 both ways
+])
+def test_split_tiles_match_reference(fdevice, monkeypatch, ci, co, fwd, wgrad):
+    """The split kernels (two output tiles per program; four weight-gradient tiles) for widths that
+    are not powers of two, forward and every gradient, fp32 and reduced precision."""
+    from bdf_warp.models.sparse import conv_triton as kt
+    monkeypatch.setenv("BDF_WARP_CONV_FWD", fwd)
+    monkeypatch.setenv("BDF_WARP_CONV_WGRAD", wgrad)
+    assert kt.fwd_config(ci, co).block_c2 == 16
+    s = _random_structure(9, 2, 0.3, seed=5, device=fdevice)
+    _compare(s, ci, co, torch.float32, FP32_TOL, seed=1)
+    dt = _low(fdevice)
+    _compare(s, ci, co, dt, LOW_TOL[dt], seed=2)
+
+
+def test_tile_configuration_errors():
+    from bdf_warp.models.sparse import conv_triton as kt
+    with pytest.raises(ValueError, match="block_n,block_c,block_k"):
+        kt._parse("64,64")

@@ -123,11 +123,135 @@ def subm_conv_wgrad_kernel(x_ptr, gy_ptr, table_ptr, part_ptr, N, ITERS,
     tl.store(part_ptr + base + ci[:, None] * CO + co[None, :], acc, mask=kmask[:, None] & cmask[None, :])
 
 
+@triton.jit
+def _tap_product_split(acc, acc2, x_ptr, w_ptr, idx, o, co, co2, cmask2,
+                       CI: tl.constexpr, CO: tl.constexpr, BLOCK_CI: tl.constexpr, IEEE: tl.constexpr):
+    """As ``_tap_product`` into two output tiles (``co`` whole, ``co2`` masked) from one gathered A."""
+    valid = idx >= 0
+    idx64 = idx.to(tl.int64)
+    for k0 in tl.static_range(0, CI, BLOCK_CI):
+        ci = k0 + tl.arange(0, BLOCK_CI)
+        kmask = ci < CI
+        a = tl.load(x_ptr + idx64[:, None] * CI + ci[None, :], mask=valid[:, None] & kmask[None, :], other=0.0)
+        wrow = w_ptr + (o * CI + ci[:, None]) * CO
+        b = tl.load(wrow + co[None, :], mask=kmask[:, None], other=0.0)
+        b2 = tl.load(wrow + co2[None, :], mask=kmask[:, None] & cmask2[None, :], other=0.0)
+        if IEEE:
+            acc = tl.dot(a, b, acc, input_precision="ieee")
+            acc2 = tl.dot(a, b2, acc2, input_precision="ieee")
+        else:
+            acc = tl.dot(a, b, acc)
+            acc2 = tl.dot(a, b2, acc2)
+    return acc, acc2
+
+
+@triton.jit
+def subm_conv_fwd_split_kernel(x_ptr, table_ptr, w_ptr, bias_ptr, out_ptr, N,
+                               CI: tl.constexpr, CO: tl.constexpr, TAPS: tl.constexpr,
+                               BLOCK_N: tl.constexpr, BLOCK_CO: tl.constexpr, BLOCK_CO2: tl.constexpr,
+                               BLOCK_CI: tl.constexpr, HAS_BIAS: tl.constexpr, SKIP_EMPTY: tl.constexpr,
+                               IEEE: tl.constexpr):
+    """``subm_conv_fwd_kernel`` for an output width that is not a power of two (96 = 64 + 32): the
+    program's output row is two tiles, ``BLOCK_CO`` and ``BLOCK_CO2`` wide, fed by the same gathered
+    rows, so no product is padded to the next power of two (128)."""
+    pid_n = tl.program_id(0)
+    rows = (pid_n * BLOCK_N + tl.arange(0, BLOCK_N)).to(tl.int64)
+    rmask = rows < N
+    co = tl.arange(0, BLOCK_CO)
+    co2 = BLOCK_CO + tl.arange(0, BLOCK_CO2)
+    cmask2 = co2 < CO
+    acc = tl.zeros((BLOCK_N, BLOCK_CO), dtype=tl.float32)
+    acc2 = tl.zeros((BLOCK_N, BLOCK_CO2), dtype=tl.float32)
+    for o in range(TAPS):
+        idx = tl.load(table_ptr + rows * TAPS + o, mask=rmask, other=-1)
+        if SKIP_EMPTY:
+            if tl.max(idx, axis=0) >= 0:
+                acc, acc2 = _tap_product_split(acc, acc2, x_ptr, w_ptr, idx, o, co, co2, cmask2,
+                                               CI, CO, BLOCK_CI, IEEE)
+        else:
+            acc, acc2 = _tap_product_split(acc, acc2, x_ptr, w_ptr, idx, o, co, co2, cmask2, CI, CO, BLOCK_CI, IEEE)
+    if HAS_BIAS:
+        acc += tl.load(bias_ptr + co).to(tl.float32)[None, :]
+        acc2 += tl.load(bias_ptr + co2, mask=cmask2, other=0.0).to(tl.float32)[None, :]
+    dst = out_ptr + rows[:, None] * CO
+    tl.store(dst + co[None, :], acc.to(out_ptr.dtype.element_ty), mask=rmask[:, None])
+    tl.store(dst + co2[None, :], acc2.to(out_ptr.dtype.element_ty), mask=rmask[:, None] & cmask2[None, :])
+
+
+@triton.jit
+def _wgrad_rows_split(a11, a12, a21, a22, x_ptr, gy_ptr, idx, valid, rows, ci, ci2, co, co2, kmask2, cmask2,
+                      CI: tl.constexpr, CO: tl.constexpr, IEEE: tl.constexpr):
+    """The four tiles of ``X[idx]^T gy[rows]`` for split widths, each row block gathered once."""
+    src = x_ptr + idx.to(tl.int64)[:, None] * CI
+    x1 = tl.trans(tl.load(src + ci[None, :], mask=valid[:, None], other=0.0))
+    x2 = tl.trans(tl.load(src + ci2[None, :], mask=valid[:, None] & kmask2[None, :], other=0.0))
+    g_src = gy_ptr + rows[:, None] * CO
+    g1 = tl.load(g_src + co[None, :], mask=valid[:, None], other=0.0)
+    g2 = tl.load(g_src + co2[None, :], mask=valid[:, None] & cmask2[None, :], other=0.0)
+    if IEEE:
+        a11 = tl.dot(x1, g1, a11, input_precision="ieee")
+        a12 = tl.dot(x1, g2, a12, input_precision="ieee")
+        a21 = tl.dot(x2, g1, a21, input_precision="ieee")
+        a22 = tl.dot(x2, g2, a22, input_precision="ieee")
+    else:
+        a11 = tl.dot(x1, g1, a11)
+        a12 = tl.dot(x1, g2, a12)
+        a21 = tl.dot(x2, g1, a21)
+        a22 = tl.dot(x2, g2, a22)
+    return a11, a12, a21, a22
+
+
+@triton.jit
+def subm_conv_wgrad_split_kernel(x_ptr, gy_ptr, table_ptr, part_ptr, N, ITERS,
+                                 CI: tl.constexpr, CO: tl.constexpr, TAPS: tl.constexpr, BLOCK_N: tl.constexpr,
+                                 BLOCK_CI: tl.constexpr, BLOCK_CI2: tl.constexpr,
+                                 BLOCK_CO: tl.constexpr, BLOCK_CO2: tl.constexpr,
+                                 SKIP_EMPTY: tl.constexpr, IEEE: tl.constexpr):
+    """``subm_conv_wgrad_kernel`` for widths that are not powers of two: one program holds the whole
+    (CI, CO) gradient of its (chunk, tap) as four tiles (CI = BLOCK_CI + BLOCK_CI2 and CO = BLOCK_CO +
+    BLOCK_CO2, the second of each masked), each row block gathered once."""
+    pid = tl.program_id(0)
+    chunk = pid // TAPS
+    o = pid % TAPS
+    ci = tl.arange(0, BLOCK_CI)
+    ci2 = BLOCK_CI + tl.arange(0, BLOCK_CI2)
+    co = tl.arange(0, BLOCK_CO)
+    co2 = BLOCK_CO + tl.arange(0, BLOCK_CO2)
+    kmask2 = ci2 < CI
+    cmask2 = co2 < CO
+    a11 = tl.zeros((BLOCK_CI, BLOCK_CO), dtype=tl.float32)
+    a12 = tl.zeros((BLOCK_CI, BLOCK_CO2), dtype=tl.float32)
+    a21 = tl.zeros((BLOCK_CI2, BLOCK_CO), dtype=tl.float32)
+    a22 = tl.zeros((BLOCK_CI2, BLOCK_CO2), dtype=tl.float32)
+    start = chunk.to(tl.int64) * ITERS * BLOCK_N
+    for it in range(ITERS):
+        rows = start + it * BLOCK_N + tl.arange(0, BLOCK_N)
+        rmask = rows < N
+        idx = tl.load(table_ptr + rows * TAPS + o, mask=rmask, other=-1)
+        valid = idx >= 0
+        if SKIP_EMPTY:
+            if tl.max(idx, axis=0) >= 0:
+                a11, a12, a21, a22 = _wgrad_rows_split(a11, a12, a21, a22, x_ptr, gy_ptr, idx, valid, rows,
+                                                       ci, ci2, co, co2, kmask2, cmask2, CI, CO, IEEE)
+        else:
+            a11, a12, a21, a22 = _wgrad_rows_split(a11, a12, a21, a22, x_ptr, gy_ptr, idx, valid, rows,
+                                                   ci, ci2, co, co2, kmask2, cmask2, CI, CO, IEEE)
+    base = part_ptr + (chunk.to(tl.int64) * TAPS + o) * CI * CO
+    tl.store(base + ci[:, None] * CO + co[None, :], a11)
+    tl.store(base + ci[:, None] * CO + co2[None, :], a12, mask=cmask2[None, :])
+    tl.store(base + ci2[:, None] * CO + co[None, :], a21, mask=kmask2[:, None])
+    tl.store(base + ci2[:, None] * CO + co2[None, :], a22, mask=kmask2[:, None] & cmask2[None, :])
+
+
 # -- launch configuration ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ConvConfig:
     """Tile sizes of one launch (``BDF_WARP_CONV_FWD`` / ``BDF_WARP_CONV_WGRAD`` override them as
-    ``"block_n,block_c,block_k,warps,stages,skip"``, for sweeps)."""
+    ``"block_n,block_c,block_k,warps,stages,skip[,block_c2[,block_k2]]"``, for sweeps).
+
+    ``block_c2`` / ``block_k2`` > 0 select the split kernels for widths that are not powers of two:
+    the output (forward) or the output and input channels (weight gradient) as a ``block_c`` +
+    ``block_c2`` (``block_k`` + ``block_k2``) pair of tiles covering the whole width."""
 
     block_n: int
     block_c: int        # output channels per program (forward) / CO tile (weight gradient)
@@ -135,6 +259,8 @@ class ConvConfig:
     num_warps: int
     num_stages: int
     skip_empty: bool
+    block_c2: int = 0
+    block_k2: int = 0
 
 
 def _pow2(c: int, lo: int = 16, hi: int = 128) -> int:
@@ -142,8 +268,11 @@ def _pow2(c: int, lo: int = 16, hi: int = 128) -> int:
 
 
 def _parse(v: str) -> ConvConfig:
-    bn, bc, bk, w, s, skip = (int(t) for t in v.split(","))
-    return ConvConfig(bn, bc, bk, w, s, bool(skip))
+    t = [int(x) for x in v.split(",")]
+    if len(t) not in (6, 7, 8):
+        raise ValueError(f"a tile configuration is 'block_n,block_c,block_k,warps,stages,skip"
+                         f"[,block_c2[,block_k2]]', got {v!r}")
+    return ConvConfig(t[0], t[1], t[2], t[3], t[4], bool(t[5]), *t[6:])
 
 
 def _override(name: str) -> ConvConfig | None:
@@ -233,6 +362,12 @@ def conv_forward(x: torch.Tensor, table: torch.Tensor, w: torch.Tensor, bias: to
     if n == 0:
         return out
     cfg = fwd_config(ci, co, x.device)
+    if cfg.block_c2 and cfg.block_c < co <= cfg.block_c + cfg.block_c2:
+        subm_conv_fwd_split_kernel[(triton.cdiv(n, cfg.block_n),)](
+            x, table, w, bias if bias is not None else w, out, n, CI=ci, CO=co, TAPS=taps, BLOCK_N=cfg.block_n,
+            BLOCK_CO=cfg.block_c, BLOCK_CO2=cfg.block_c2, BLOCK_CI=cfg.block_k, HAS_BIAS=bias is not None,
+            SKIP_EMPTY=cfg.skip_empty, IEEE=ieee, num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+        return out
     grid = (triton.cdiv(n, cfg.block_n), triton.cdiv(co, cfg.block_c))
     subm_conv_fwd_kernel[grid](x, table, w, bias if bias is not None else w, out, n,
                                CI=ci, CO=co, TAPS=taps, BLOCK_N=cfg.block_n, BLOCK_CO=cfg.block_c,
@@ -259,13 +394,21 @@ def conv_weight_grad(x: torch.Tensor, gy: torch.Tensor, table: torch.Tensor, iee
     if n == 0:
         return torch.zeros((taps, ci, co), dtype=torch.float32, device=x.device)
     cfg = wgrad_config(ci, co, x.device)
-    tiles = triton.cdiv(ci, cfg.block_k) * triton.cdiv(co, cfg.block_c)
+    split = bool(cfg.block_c2 and cfg.block_k2 and cfg.block_c < co <= cfg.block_c + cfg.block_c2
+                 and cfg.block_k < ci <= cfg.block_k + cfg.block_k2)
+    tiles = 1 if split else triton.cdiv(ci, cfg.block_k) * triton.cdiv(co, cfg.block_c)
     blocks = triton.cdiv(n, cfg.block_n)
     by_memory = max(1, WGRAD_PARTIAL_BYTES // (taps * ci * co * 4))
     chunks = max(1, min(blocks, by_memory, triton.cdiv(WGRAD_TARGET_PROGRAMS, taps * tiles)))
     iters = triton.cdiv(blocks, chunks)
     chunks = triton.cdiv(blocks, iters)
     part = torch.empty((chunks, taps, ci, co), dtype=torch.float32, device=x.device)
+    if split:
+        subm_conv_wgrad_split_kernel[(chunks * taps,)](
+            x, gy, table, part, n, iters, CI=ci, CO=co, TAPS=taps, BLOCK_N=cfg.block_n, BLOCK_CI=cfg.block_k,
+            BLOCK_CI2=cfg.block_k2, BLOCK_CO=cfg.block_c, BLOCK_CO2=cfg.block_c2, SKIP_EMPTY=cfg.skip_empty,
+            IEEE=ieee, num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+        return part.sum(0) if chunks > 1 else part[0]
     grid = (chunks * taps, triton.cdiv(ci, cfg.block_k), triton.cdiv(co, cfg.block_c))
     subm_conv_wgrad_kernel[grid](x, gy, table, part, n, iters, CI=ci, CO=co, TAPS=taps,
                                  BLOCK_N=cfg.block_n, BLOCK_CI=cfg.block_k, BLOCK_CO=cfg.block_c,
