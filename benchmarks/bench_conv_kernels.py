@@ -179,7 +179,7 @@ def main(argv=None) -> int:
                 row = {"channels": C, "kernel": "spconv", "fwd_ms": sp[0], "fwd_bwd_ms": sp[1]}
                 out["rows"].append(row)
                 print(json.dumps(row), flush=True)
-        del x, gy
+        x = gy = None                    # free before the next width
         torch.cuda.empty_cache()
     if args.out:
         with open(args.out, "w") as f:
