@@ -60,7 +60,7 @@ def structure_keys(coords: torch.Tensor, resolution: int, check: bool = True) ->
         coords: Tensor (N, 4) int32 ``[b, i, j, k]``.
         resolution: int R (coordinates must lie in ``[0, R)``).
         check: raise ``ValueError`` unless the keys strictly increase (sorted, no duplicates) and
-            the coordinates lie in range; this reads two numbers back from the device.
+            the coordinates lie in range; this reads three numbers back from the device, in one read.
     """
     _check_coords(coords, resolution)
     coords = coords.contiguous()
@@ -68,22 +68,22 @@ def structure_keys(coords: torch.Tensor, resolution: int, check: bool = True) ->
     keys = torch.empty(n, dtype=torch.int64, device=coords.device)
     if n == 0:
         return keys
-    if check:
-        lo = int(coords.min())
-        hi = int(coords[:, 1:].max())
-        if lo < 0 or hi >= resolution:
-            raise ValueError(f"coords must be non-negative with i, j, k < resolution {resolution}; "
-                             f"found values in [{lo}, {hi}]")
     with on_device(coords.device):
         wp.launch(K.kmap_keys_kernel, n, [wa(coords), wp.int64(resolution), wa(keys)])
-        if check and n > 1:
-            bad = torch.zeros(1, dtype=torch.int32, device=coords.device)
+        if not check:
+            return keys
+        bad = torch.zeros(1, dtype=torch.int32, device=coords.device)
+        if n > 1:
             wp.launch(K.kmap_order_violations_kernel, n - 1, [wa(keys), wa(bad)])
-            nbad = int(bad.item())
-            if nbad:
-                raise ValueError(f"coords are not sorted by (batch, i, j, k) without duplicates: {nbad} of "
-                                 f"{n - 1} neighbouring rows are out of order or equal; sort them with "
-                                 f"bdf_warp.sparse.sort_coords")
+    # the range and the order read back together: one device read
+    lo, hi, nbad = torch.stack([coords.min().long(), coords[:, 1:].max().long(), bad[0].long()]).tolist()
+    if lo < 0 or hi >= resolution:
+        raise ValueError(f"coords must be non-negative with i, j, k < resolution {resolution}; "
+                         f"found values in [{lo}, {hi}]")
+    if nbad:
+        raise ValueError(f"coords are not sorted by (batch, i, j, k) without duplicates: {nbad} of "
+                         f"{n - 1} neighbouring rows are out of order or equal; sort them with "
+                         f"bdf_warp.sparse.sort_coords")
     return keys
 
 
@@ -124,18 +124,25 @@ def neighbor_map(coords: torch.Tensor, resolution: int, kernel_size: int = 3, *,
     return table
 
 
-def downsample_map(coords: torch.Tensor, resolution: int) -> DownsampleMap:
+def downsample_map(coords: torch.Tensor, resolution: int, *, check: bool = True,
+                   batch_size: int | None = None) -> DownsampleMap:
     """Stride-2 parents of a sorted structure, with the child -> parent and parent -> children maps.
 
     Args:
         coords: Tensor (N, 4) int32, sorted.
         resolution: int R of ``coords``.
+        check: validate ``coords`` first (one device read); False for a structure already
+            validated (as ``SparseStructure`` does for every level after the first).
+        batch_size: the samples' count when known (else read from the last row: one device read).
 
     Returns:
         :class:`DownsampleMap` (the parents at resolution ``ceil(R / 2)``). One host read (the
         parent count) sizes the outputs.
     """
-    structure_keys(coords, resolution)          # validates
+    if check:
+        structure_keys(coords, resolution)
+    else:
+        _check_coords(coords, resolution)
     coords = coords.contiguous()
     n = coords.shape[0]
     device = coords.device
@@ -144,7 +151,7 @@ def downsample_map(coords: torch.Tensor, resolution: int) -> DownsampleMap:
         return DownsampleMap(torch.empty((0, 4), dtype=torch.int32, device=device), rp,
                              torch.empty(0, dtype=torch.int32, device=device),
                              torch.empty((0, 8), dtype=torch.int32, device=device))
-    batch = int(coords[-1, 0]) + 1
+    batch = int(coords[-1, 0]) + 1 if batch_size is None else int(batch_size)
     with on_device(device):
         keys = torch.empty(2 * n, dtype=torch.int64, device=device)
         index = torch.empty(2 * n, dtype=torch.int32, device=device)

@@ -37,6 +37,10 @@ def test_downsample_and_parent_maps_match_naive(device, resolution):
     np.testing.assert_array_equal(m.children.cpu().numpy(), children)
     assert m.resolution == (resolution + 1) // 2
     np.testing.assert_array_equal(sparse.parent_map(ct, resolution, m.coords).cpu().numpy(), parent)
+    # a structure already validated: no check and the batch size given, the same maps
+    t = sparse.downsample_map(ct, resolution, check=False, batch_size=2)
+    for a, b in ((t.coords, m.coords), (t.parent, m.parent), (t.children, m.children)):
+        assert torch.equal(a, b)
 
 
 def test_maps_refuse_bad_structures(device):

@@ -56,7 +56,9 @@ class SparseStructure:
     def down(self) -> tuple[kmaps.DownsampleMap, "SparseStructure"]:
         """The stride-2 coarsening: ``(DownsampleMap, parent structure)``, built once."""
         if self._down is None:
-            m = kmaps.downsample_map(self.coords, self.resolution)
+            # validated at construction (or built by a downsample): no second check, no reads but
+            # the parent count
+            m = kmaps.downsample_map(self.coords, self.resolution, check=False, batch_size=self.batch_size)
             self._down = (m, SparseStructure(m.coords, m.resolution, self.batch_size, check=False))
         return self._down
 
