@@ -6,7 +6,8 @@
 #   bash benchmarks/train_models.sh eval    # remesh outputs, conv/model speed, the models' CUDA tests
 # Inputs: mesh packs in $DATA (train.npz, val.npz, val16.npz, meshes_lowmid.npz; `bdf-warp pack`).
 # Run folders go to $RUNS; what to keep (checkpoints, logs, bundles, JSON) is copied to $OUT.
-# Time limits per phase: VAE_SECONDS, FLOW_SECONDS; batch voxel budget MAX_VOXELS; warm-up WARMUP. Resume: VAE_RESUME / FLOW_RESUME = a checkpoint.
+# Time limits per phase: VAE_SECONDS, FLOW_SECONDS (training seconds); VAE_WALL / FLOW_WALL end each training
+# process within that many seconds of its start, setup and the final saves included (use it under a call's limit); batch voxel budget MAX_VOXELS; warm-up WARMUP. Resume: VAE_RESUME / FLOW_RESUME = a checkpoint.
 # VAE_CONFIG / FLOW_CONFIG / RES choose other configs (a dry run: vae_tiny, flow_tiny, RES=32).
 set -u
 DATA=${DATA:-.device_data}; RUNS=${RUNS:-runs}; OUT=${OUT:-out/models}
@@ -46,7 +47,8 @@ vae)
       case $s in resume=none) resume=() ;; resume=*) resume=(--resume "${s#resume=}") ;; *) args+=(--set "$s") ;; esac
     done
     python3 -m bdf_warp.models.train_vae --config "$VAE_CONFIG" --out "$RUNS/vae_$name" --train-pack "$DATA/train.npz" \
-      --val-pack "$DATA/val16.npz" --time-limit "$T" --no-progress --set data.max_voxels=${MAX_VOXELS:-1500000} \
+      --val-pack "$DATA/val16.npz" --time-limit "$T" ${VAE_WALL:+--wall-limit "$VAE_WALL"} --no-progress \
+      --set data.max_voxels=${MAX_VOXELS:-1500000} \
       --set optim.warmup_steps=${WARMUP:-50} "${args[@]}" \
       "${resume[@]}" > "$RUNS/vae_$name.txt" 2>&1 &
   done
@@ -64,7 +66,7 @@ flow)
   best=$(best_vae); echo "best VAE: $best" | tee "$OUT/best_vae.txt"
   resume=(); [ -n "${FLOW_RESUME:-}" ] && resume=(--resume "$FLOW_RESUME")
   python3 -m bdf_warp.models.train_flow --config "$FLOW_CONFIG" --out "$RUNS/flow" --vae "$RUNS/$best/release.safetensors" \
-    --train-pack "$DATA/train.npz" --val-pack "$DATA/val16.npz" --time-limit "$T" --no-progress \
+    --train-pack "$DATA/train.npz" --val-pack "$DATA/val16.npz" --time-limit "$T" ${FLOW_WALL:+--wall-limit "$FLOW_WALL"} --no-progress \
     --set data.max_voxels=2000000 "${resume[@]}" > "$RUNS/flow.txt" 2>&1 &
   python3 -m benchmarks.model_eval vae --checkpoint "bce=$RUNS/$best/release.safetensors" \
     --checkpoint "mse=$RUNS/vae_mse_lr5e-4/release.safetensors" --pack "val=$DATA/val.npz" \

@@ -24,7 +24,7 @@ from .data_sources import TrainBatch, build_batches, open_source
 from .flow import BDFFlow, FlowConfig, flow_loss
 from .remesh import RemeshPipeline, load_vae
 from .sparse import SparseTensor
-from .training import Trainer, apply_overrides, distributed_setup, load_config, run_training
+from .training import Trainer, add_time_arguments, apply_overrides, distributed_setup, load_config, run_training
 from .vae import SHAPE_COLUMNS, BDFVAE
 
 
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vae", help="the frozen VAE's checkpoint (default: the config's vae.checkpoint)")
     ap.add_argument("--resume")
     ap.add_argument("--steps", type=int)
-    ap.add_argument("--time-limit", type=float)
+    add_time_arguments(ap)
     ap.add_argument("--device")
     ap.add_argument("--train-pack")
     ap.add_argument("--val-pack")

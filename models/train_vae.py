@@ -26,7 +26,7 @@ from ..meshpack import mesh_source_names
 from .data_sources import TrainBatch, build_batches, open_source
 from .losses import LossConfig, vae_loss
 from .sparse import SparseTensor
-from .training import Trainer, apply_overrides, distributed_setup, load_config, run_training
+from .training import Trainer, add_time_arguments, apply_overrides, distributed_setup, load_config, run_training
 from .vae import BDF_COLUMNS, INTERSECTED_COLUMNS, BDFVAE, VAEConfig, reconstruct
 
 
@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", required=True, help="run folder: log.jsonl, state.safetensors, release.safetensors")
     ap.add_argument("--resume", help="a state.safetensors (exact) or release.safetensors (warm restart)")
     ap.add_argument("--steps", type=int, help="stop at this total step count (default: train.steps)")
-    ap.add_argument("--time-limit", type=float, help="stop after this many seconds and write the checkpoints")
+    add_time_arguments(ap)
     ap.add_argument("--device", help="cpu or cuda (default: cuda when present)")
     ap.add_argument("--train-pack", help="use this mesh pack as data.train")
     ap.add_argument("--val-pack", help="use this mesh pack as data.val")

@@ -20,6 +20,9 @@ from dataclasses import dataclass, fields
 from typing import Callable
 
 import torch
+
+#: When this process started (for ``--wall-limit``: a deadline counted from the start, setup included).
+PROCESS_START = time.perf_counter()
 from torch import nn
 
 from ..progress import ProgressBar
@@ -477,6 +480,7 @@ class Trainer:
                 self.validate()
             if self.run_cfg.ckpt_every and self.step % self.run_cfg.ckpt_every == 0:
                 self.save()
+                self.save(precision="bf16")     # a run killed later still leaves a usable release
             if time_limit is not None and time.perf_counter() - t_start > time_limit:
                 stopped = "time"
                 break
@@ -489,6 +493,28 @@ class Trainer:
         rec["stopped"] = stopped
         rec["oom_skipped"] = self.oom_skipped
         return rec
+
+
+def add_time_arguments(ap) -> None:
+    """``--time-limit`` (seconds of training) and ``--wall-limit`` (a deadline for the whole
+    process), shared by the training command lines."""
+    ap.add_argument("--time-limit", type=float, help="stop after this many seconds of training and write the checkpoints")
+    ap.add_argument("--wall-limit", type=float,
+                    help="end the whole process (setup, training, the last validation and the checkpoints) "
+                         "within this many seconds of its start; training stops --wall-reserve seconds before")
+    ap.add_argument("--wall-reserve", type=float, default=60.0,
+                    help="seconds kept for the last validation and the checkpoints under --wall-limit (60)")
+
+
+def training_seconds(args) -> float | None:
+    """The training time limit of ``add_time_arguments``' options, counted from now."""
+    limits = []
+    if getattr(args, "time_limit", None) is not None:
+        limits.append(float(args.time_limit))
+    if getattr(args, "wall_limit", None) is not None:
+        left = float(args.wall_limit) - float(args.wall_reserve) - (time.perf_counter() - PROCESS_START)
+        limits.append(max(left, 0.0))
+    return min(limits) if limits else None
 
 
 def run_training(trainer: "Trainer", args, meshes_per_rank: int) -> int:
@@ -504,7 +530,7 @@ def run_training(trainer: "Trainer", args, meshes_per_rank: int) -> int:
                        "parameters": sum(p.numel() for p in trainer.model.parameters()),
                        "config": trainer._public_config()})
     t0 = time.perf_counter()
-    rec = trainer.run(args.steps, args.time_limit)
+    rec = trainer.run(args.steps, training_seconds(args))
     if trainer.rank == 0:
         print(f"stopped at step {trainer.step} ({rec.get('stopped')}) after {time.perf_counter() - t0:.0f} s; "
               f"loss {rec.get('loss', float('nan')):.4f}; checkpoints in {args.out}", file=sys.stderr)

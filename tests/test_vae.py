@@ -319,3 +319,19 @@ def test_training_curves_png_from_logs(tmp_path):
     assert open(out, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="none of the keys"):
         plot_training_log({"tiny": str(log)}, str(tmp_path / "x.png"), train_keys=("nope",))
+
+
+def test_wall_limit_counts_from_the_process_start(monkeypatch):
+    """``--wall-limit`` leaves ``--wall-reserve`` seconds for the last validation and the saves,
+    counted from the process start; the smaller of it and ``--time-limit`` wins."""
+    import argparse
+    from bdf_warp.models import training
+    monkeypatch.setattr(training, "PROCESS_START", training.time.perf_counter() - 100.0)
+    ap = argparse.ArgumentParser()
+    training.add_time_arguments(ap)
+    assert training.training_seconds(ap.parse_args([])) is None
+    assert training.training_seconds(ap.parse_args(["--time-limit", "30"])) == 30.0
+    left = training.training_seconds(ap.parse_args(["--wall-limit", "400"]))
+    assert 239.0 < left <= 240.0                     # 400 - 60 reserve - 100 already spent
+    assert training.training_seconds(ap.parse_args(["--wall-limit", "400", "--time-limit", "30"])) == 30.0
+    assert training.training_seconds(ap.parse_args(["--wall-limit", "120"])) == 0.0
