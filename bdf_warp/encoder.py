@@ -94,7 +94,8 @@ def estimate_crossings(v: torch.Tensor, f: torch.Tensor, h: float) -> float:
     cross = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     area_proj = 0.5 * cross.abs().sum()
     span = (p.max(dim=1).values - p.min(dim=1).values).sum()
-    return float(area_proj) / (h * h) + 3.0 * float(span) / h + 3.0 * f.shape[0]
+    area, length = torch.stack([area_proj, span]).tolist()          # one device read
+    return area / (h * h) + 3.0 * length / h + 3.0 * f.shape[0]
 
 
 def available_bytes(device: torch.device) -> int:
@@ -345,13 +346,10 @@ def _prepare(vertices, faces, resolution, aabb, device):
         device = torch.device("cuda", torch.cuda.current_device())
     v_in = V.as_tensor(vertices, "vertices", device)
     f_in = V.as_tensor(faces, "faces", device)
-    V.check_vertices(v_in)
-    V.check_faces(f_in, v_in.shape[0])
+    lo_mesh, hi_mesh = V.check_mesh_tensors(v_in, f_in)      # the checks and the bounds: one device read
     R = V.check_resolution(resolution)
     v32 = v_in.float().contiguous()
     f32 = f_in.int().contiguous()
-    lo_mesh = v32.min(dim=0).values.cpu().numpy()
-    hi_mesh = v32.max(dim=0).values.cpu().numpy()
     if aabb is None:
         aabb = default_aabb(lo_mesh, hi_mesh, R)
     box = V.check_aabb(aabb, lo_mesh, hi_mesh)

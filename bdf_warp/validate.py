@@ -26,12 +26,7 @@ def as_tensor(x: Any, name: str, device: torch.device | None) -> torch.Tensor:
 
 
 def check_vertices(v: torch.Tensor) -> None:
-    if v.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"vertices must be float32 or float64, got {v.dtype}")
-    if v.dim() != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {tuple(v.shape)}")
-    if v.shape[0] == 0:
-        raise ValueError("the mesh is empty: vertices has 0 rows")
+    check_vertices_shape(v)
     bad = ~torch.isfinite(v).all(dim=1)
     if bool(bad.any()):
         first = int(torch.nonzero(bad)[0, 0])
@@ -44,13 +39,48 @@ def check_vertices(v: torch.Tensor) -> None:
             raise ValueError(f"vertices[{first}] = {v[first].tolist()} overflows float32")
 
 
-def check_faces(f: torch.Tensor, n_vertices: int) -> None:
+def check_mesh_tensors(v: torch.Tensor, f: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """``check_vertices`` and ``check_faces`` with one device read, and the float32 bounds of the
+    vertices from the same read: ``(lo (3,), hi (3,))`` numpy float32.
+
+    The shapes and dtypes are checked first (no read); the value checks (finite, float32 range,
+    index range) are flags computed on the device and read back with the bounds. Only when a flag
+    is set do the detailed checks run, for their error messages."""
+    for check in (lambda: check_vertices_shape(v), lambda: check_faces_shape(f)):
+        check()
+    v32 = v.float()
+    flags = [~torch.isfinite(v).all(), (f < 0).any(), (f >= v.shape[0]).any()]
+    if v.dtype == torch.float64:
+        flags.append((v.abs() > float(np.finfo(np.float32).max)).any())
+    head = torch.stack(flags).double()
+    vals = torch.cat([head, v32.min(dim=0).values.double(), v32.max(dim=0).values.double()]).tolist()
+    if any(vals[:len(flags)]):
+        check_vertices(v)
+        check_faces(f, v.shape[0])
+    k = len(flags)
+    return np.array(vals[k:k + 3], dtype=np.float32), np.array(vals[k + 3:k + 6], dtype=np.float32)
+
+
+def check_vertices_shape(v: torch.Tensor) -> None:
+    if v.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"vertices must be float32 or float64, got {v.dtype}")
+    if v.dim() != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {tuple(v.shape)}")
+    if v.shape[0] == 0:
+        raise ValueError("the mesh is empty: vertices has 0 rows")
+
+
+def check_faces_shape(f: torch.Tensor) -> None:
     if f.dtype not in (torch.int32, torch.int64):
         raise TypeError(f"faces must be int32 or int64, got {f.dtype}")
     if f.dim() != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must have shape (F, 3) (triangles), got {tuple(f.shape)}")
     if f.shape[0] == 0:
         raise ValueError("the mesh is empty: faces has 0 rows")
+
+
+def check_faces(f: torch.Tensor, n_vertices: int) -> None:
+    check_faces_shape(f)
     neg = f < 0
     if bool(neg.any()):
         row = int(torch.nonzero(neg.any(dim=1))[0, 0])
