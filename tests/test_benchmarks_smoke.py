@@ -127,3 +127,53 @@ def test_vae_decode_sweep_predicts_and_scores(tmp_path):
     rows = json.loads((tmp_path / "vae_decode_sweep_tune.json").read_text())["rows"]
     assert [r["options"] for r in rows] == [{}, {"persistence": 0.125}] and rows[0]["meshes"] == 1
     assert all(0.0 <= r["f@1v"] <= 1.0 for r in rows)
+
+
+def test_conv_kernel_bench_table_matches_the_kernel_maps():
+    """bench_conv_kernels builds its neighbour table in torch (no Warp on the GPU image); it must
+    be the kernel maps' table, tap order included (the input gradient relies on o <-> 26 - o)."""
+    import torch
+    from benchmarks.bench_conv_kernels import neighbor_table
+    from bdf_warp.models.sparse import SparseStructure
+    g = torch.Generator().manual_seed(0)
+    rows = []
+    for b in range(2):
+        ijk = torch.nonzero(torch.rand((10, 10, 10), generator=g) < 0.3)
+        rows.append(torch.cat([torch.full((len(ijk), 1), b), ijk], 1))
+    coords = torch.cat(rows).int()
+    s = SparseStructure(coords, 10, 2)
+    assert torch.equal(neighbor_table(coords, 10), s.neighbors(3))
+
+
+def test_profile_train_loop_runs_a_tiny_config(tmp_path):
+    from benchmarks.profile_train_loop import main
+    from bdf_warp.meshpack import pack_meshes
+    assets = ROOT / "bdf_warp" / "assets"
+    pack = tmp_path / "p.npz"
+    pack_meshes([str(assets / n) for n in ("fox.ply", "block_coin.ply", "flag.ply")], pack)
+    out = tmp_path / "loop.json"
+    assert main(["--config", "vae_tiny", "--train-pack", str(pack), "--max-voxels", "20000", "--set",
+                 "data.resolution=32", "--warmup", "1", "--steps", "2", "--profile-steps", "1", "--device", "cpu",
+                 "--out-json", str(out), "--out-md", str(tmp_path / "loop.md")]) == 0
+    r = json.loads(out.read_text())["rows"][0]
+    assert r["steps"] == 2 and r["voxels_per_step"] > 0 and r["host"]
+
+
+def test_vae_ablation_table_reads_run_logs(tmp_path):
+    from benchmarks.vae_ablation_table import main
+    from bdf_warp.models.training import load_config
+    cfg = load_config("vae_512")
+    for name, lp, f1 in (("a", 10.0, 0.30), ("b", 30.0, 0.35)):
+        c = json.loads(json.dumps(cfg))
+        c["loss"]["lambda_point"] = lp
+        d = tmp_path / name
+        d.mkdir()
+        lines = [{"kind": "start", "step": 100, "config": c, "parameters": 5},
+                 {"kind": "train", "step": 120, "time": 30.0, "voxels_per_s": 2e6},
+                 {"kind": "val", "step": 120, "val_field": 0.6, "val_f@0.5v": f1 - 0.05, "val_f@1v": f1}]
+        (d / "log.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    out = tmp_path / "t.md"
+    assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--card", "test", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| a | (base) |" in text and "`loss.lambda_point=30.0`" in text and "| 0.350 |" in text
+    assert "100–120 | 0.5 | 2.0M" in text
