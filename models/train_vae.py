@@ -36,8 +36,9 @@ def vae_loss_fn(loss_cfg: LossConfig):
         x = SparseTensor.from_batch(batch.sparse)
         feats = batch.sparse.features
         out = model(x)
+        table = x.structure.neighbors(3) if loss_cfg.lambda_peak > 0 else None
         res = vae_loss(out.logits, out.mean, out.logvar, feats[:, BDF_COLUMNS], feats[:, INTERSECTED_COLUMNS] > 0,
-                       loss_cfg)
+                       loss_cfg, table=table)
         # checked by the Trainer with the loss, in the step's one synchronisation
         return {**res, "finite": torch.isfinite(feats).all(), "finite_what": "input features"}
     return fn
@@ -76,8 +77,9 @@ class VAEValidator:
             with ctx:
                 out = model(x, sample=False)
             f = batch.features
+            table = x.structure.neighbors(3) if self.loss_cfg.lambda_peak > 0 else None
             l = vae_loss(out.logits, out.mean, out.logvar, f[:, BDF_COLUMNS], f[:, INTERSECTED_COLUMNS] > 0,
-                         self.loss_cfg)
+                         self.loss_cfg, table=table)
             sums["field"] += float(l["field"]) * len(grids)
             sums["kl"] += float(l["kl"]) * len(grids)
             n += len(grids)

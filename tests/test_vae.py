@@ -335,3 +335,50 @@ def test_wall_limit_counts_from_the_process_start(monkeypatch):
     assert 239.0 < left <= 240.0                     # 400 - 60 reserve - 100 already spent
     assert training.training_seconds(ap.parse_args(["--wall-limit", "400", "--time-limit", "30"])) == 30.0
     assert training.training_seconds(ap.parse_args(["--wall-limit", "120"])) == 0.0
+
+
+def _peak_loss_naive(logits, target, inter, table, margin):
+    """A loop over (vertex edge, competitor) pairs, as peak_loss's docstring defines them."""
+    from bdf_warp.models.losses import PEAK_GAP, POINT_THRESHOLD
+    total, count = 0.0, 0
+    for r in range(logits.shape[0]):
+        for a in range(3):
+            if not (inter[r, a] and target[r, a] > POINT_THRESHOLD):
+                continue
+            for o in range(27):
+                n = int(table[r, o])
+                if n < 0:
+                    continue
+                for b in range(3):
+                    if inter[n, b] and target[n, b] < target[r, a] - PEAK_GAP:
+                        total += max(0.0, margin - float(logits[r, a] - logits[n, b]))
+                        count += 1
+    return total / max(count, 1)
+
+
+def test_peak_loss_matches_naive_and_is_off_by_default():
+    from bdf_warp import encode
+    from bdf_warp.data import collate
+    from bdf_warp.models.losses import LossConfig, peak_loss, vae_loss
+    from bdf_warp.models.sparse import SparseStructure
+    from bdf_warp.testing import load_bundled
+    v, f = load_bundled("block_coin")
+    b = collate([encode(torch.from_numpy(v), torch.from_numpy(f), resolution=24)])
+    s = SparseStructure(b.coords, b.resolution, b.batch_size)
+    table = s.neighbors(3)
+    target, inter = b.features[:, 6:9], b.features[:, 3:6] > 0
+    torch.manual_seed(0)
+    logits = torch.randn(len(s), 3, dtype=torch.float64, requires_grad=True)
+    got = peak_loss(logits, target, inter, table, margin=1.0)
+    want = _peak_loss_naive(logits.detach(), target, inter, table, 1.0)
+    assert abs(float(got.detach()) - want) < 1e-6 * want and want > 0        # the loss computes in fp32
+    got.backward()                                  # the vertex edges are pushed up, competitors down
+    vert = (target > 0.999) & inter
+    assert float(logits.grad[vert].sum()) < 0
+    mean = torch.zeros(4, 2)
+    base = vae_loss(logits.detach(), mean, mean, target, inter, LossConfig())
+    assert "peak" not in base                        # off by default: the paper's objective, unchanged
+    on = vae_loss(logits.detach(), mean, mean, target, inter, LossConfig(lambda_peak=0.5), table=table)
+    assert torch.allclose(on["loss"], base["loss"] + 0.5 * on["peak"])
+    with pytest.raises(ValueError, match="neighbour table"):
+        vae_loss(logits.detach(), mean, mean, target, inter, LossConfig(lambda_peak=0.5))
