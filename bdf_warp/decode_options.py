@@ -202,6 +202,10 @@ class DecodeOptions:
           Re-measured with today's noisy placement (sigma 0.05, 40 meshes): recall
           unchanged, precision 0.702 -> 0.736, median CD 3.47e-5 -> 4.04e-5: pass True
           on noisy fields to trade a closed surface for fewer wrong faces.
+      noisy ("auto" | bool, "auto"): which defaults the "auto" options above take. "auto"
+          decides from the field (more than NOISY_SHARE of the node values outside [1/3, 1]);
+          True / False force the noisy / clean ones. A VAE's prediction is smooth and lies
+          inside [1/3, 1], so "auto" reads it as clean.
     """
 
     repair_crossings: bool = True
@@ -229,6 +233,7 @@ class DecodeOptions:
     flip_edges: bool = True
     repair_orientation: bool = True
     drop_off_surface: bool | str = "auto"
+    noisy: bool | str = "auto"
     owners: str = "basins"
     use_graph: bool = True
     max_iterations: int | None = None
@@ -238,6 +243,9 @@ class DecodeOptions:
         k = opt["nms_hops"]
         if not isinstance(k, int) or isinstance(k, bool) or k < 1:
             raise ValueError(f"nms_hops must be an int >= 1, got {k!r}")
+        nz = opt["noisy"]
+        if nz != "auto" and not isinstance(nz, bool):
+            raise ValueError(f"noisy must be 'auto', True or False, got {nz!r}")
         pr = opt["protect"]
         if pr != "auto" and (not isinstance(pr, (int, float)) or isinstance(pr, bool) or pr != pr):
             raise ValueError(f"protect must be 'auto' or a number (math.inf: no protection), got {pr!r}")

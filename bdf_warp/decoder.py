@@ -559,7 +559,7 @@ def _stage_dual_graph(d: _Decode) -> bool:
     # noise (a model's output) puts values outside it. The share outside decides "auto".
     fq = wp.to_torch(q["quad_bdf"])[:nq]
     out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
-    d.noisy = out_of_range > NOISY_SHARE
+    d.noisy = out_of_range > NOISY_SHARE if opt["noisy"] == "auto" else bool(opt["noisy"])
     d.report.update(out_of_range=out_of_range, noisy=int(d.noisy))
     bend = opt["nonmanifold_bend"]
     if bend == "auto":

@@ -109,6 +109,8 @@ def test_bad_input_types_and_values():
         decode(g, alpah=3.0)
     with pytest.raises(ValueError, match="nms_hops"):
         decode(g, nms_hops=0)
+    with pytest.raises(ValueError, match="noisy must be"):
+        decode(g, noisy="yes")
     with pytest.raises(ValueError, match="delta"):
         decode(g, delta=0.0)
     with pytest.raises(ValueError, match="delta"):
@@ -201,3 +203,16 @@ def test_fill_holes_limits_the_hole_sizes_closed():
     assert runs[True]["filled_holes_k"] > 0
     faces = [runs[k]["faces"] for k in (False, 3, 4, True)]
     assert faces == sorted(faces) and len(set(faces)) == 4
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_noisy_option_forces_the_defaults(device):
+    """``noisy`` True / False override the field's own verdict (report["noisy"]); "auto" keeps it,
+    and forcing the verdict the field already has changes nothing."""
+    g = fox_grid(device, 48)
+    auto = decode(g)
+    assert auto.report["noisy"] == 0
+    forced = decode(g, noisy=True)
+    assert forced.report["noisy"] == 1
+    same = decode(g, noisy=False)
+    assert torch.equal(same.vertices, auto.vertices) and torch.equal(same.triangles, auto.triangles)
