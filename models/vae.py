@@ -227,11 +227,15 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 
 
 #: ``bdf_warp.decode`` options for fields a model predicts (VAE reconstructions, generated
-#: latents). Their peaks are lower and smoother than an exact or noisy field's, and the codec's
-#: default persistence (0.25) merges true vertices away. Chosen on 10 training-split meshes among
-#: persistence 0.05-0.2 (``benchmarks/results/models/vae_decode_sweep_tune.md``); on the 16 held-out
-#: val meshes the shipped VAE goes from F@1V 0.215 to 0.255 (``vae_decode_sweep_val16.md``).
-MODEL_DECODE_OPTIONS = {"persistence": 0.125}
+#: latents). Such a field is smooth and stays inside [1/3, 1], so the decoder's "auto" reads it as
+#: clean, but it is not: ``noisy=True`` takes the noisy-field defaults (no protected seeds,
+#: regression placement with the noise radius, smoothed anchors, off-surface faces kept), and
+#: ``persistence_smooth=0`` leaves out the smoothed second merge test, which merged a model's
+#: low peaks away. Chosen on 20 training-split meshes with the step-6422 VAE
+#: (``benchmarks/results/models/vae_decode_sweep_tune_step6422.md``: F@1V 0.414 -> 0.631 against
+#: ``{"persistence": 0.125}`` alone); scored once on val16: F@0.5V / F@1V 0.323 / 0.383 -> 0.551 / 0.618,
+#: faces out / in 0.88 -> 1.14 (``vae_decode_sweep_val16_step6422.md``).
+MODEL_DECODE_OPTIONS = {"persistence": 0.125, "noisy": True, "persistence_smooth": 0}
 
 
 @torch.no_grad()
