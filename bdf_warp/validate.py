@@ -46,8 +46,8 @@ def check_mesh_tensors(v: torch.Tensor, f: torch.Tensor) -> tuple[np.ndarray, np
     The shapes and dtypes are checked first (no read); the value checks (finite, float32 range,
     index range) are flags computed on the device and read back with the bounds. Only when a flag
     is set do the detailed checks run, for their error messages."""
-    for check in (lambda: check_vertices_shape(v), lambda: check_faces_shape(f)):
-        check()
+    check_vertices_shape(v)
+    check_faces_shape(f)
     v32 = v.float()
     flags = [~torch.isfinite(v).all(), (f < 0).any(), (f >= v.shape[0]).any()]
     if v.dtype == torch.float64:

@@ -20,13 +20,14 @@ from dataclasses import dataclass, fields
 from typing import Callable
 
 import torch
-
-#: When this process started (for ``--wall-limit``: a deadline counted from the start, setup included).
-PROCESS_START = time.perf_counter()
 from torch import nn
 
 from ..progress import ProgressBar
 from .checkpoint import check_model_config, load_checkpoint, save_checkpoint
+
+#: When this module was imported, at the process start (for ``--wall-limit``: a deadline counted
+#: from the start, setup included).
+PROCESS_START = time.perf_counter()
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
 

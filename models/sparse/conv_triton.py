@@ -267,6 +267,7 @@ def _pow2(c: int, lo: int = 16, hi: int = 128) -> int:
     return max(lo, min(hi, triton.next_power_of_2(int(c))))
 
 
+@functools.lru_cache(maxsize=None)    # looked up on every launch: parse each string once
 def _parse(v: str) -> ConvConfig:
     t = [int(x) for x in v.split(",")]
     if len(t) not in (6, 7, 8):
