@@ -41,7 +41,8 @@ def sources(res: int) -> list[tuple[str, str]]:
     return out
 
 
-def compute(res: int) -> dict:
+def compute(res: int, device: str = "cpu") -> dict:
+    """Hashes of the meshes decoded on ``device`` from grids encoded on the CPU (one grid for both)."""
     import bdf_warp
     from bdf_warp.evaluate import add_bdf_noise
     from bdf_warp.io import load_mesh
@@ -50,7 +51,7 @@ def compute(res: int) -> dict:
         v, f = load_mesh(path)
         grid = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=res, device="cpu")
         for label, g in (("exact", grid), (f"noise{NOISE}", add_bdf_noise(grid, NOISE, seed=0))):
-            m = bdf_warp.decode(g)
+            m = bdf_warp.decode(g.to(device))
             result[f"{name}@{res}/{label}"] = {"hash": mesh_hash(m), "vertices": int(len(m.vertices)),
                                                "triangles": int(len(m.triangles)), "quads": int(len(m.quads))}
             print(f"{name}@{res}/{label}: {result[f'{name}@{res}/{label}']['hash'][:16]}", file=sys.stderr, flush=True)
@@ -63,12 +64,18 @@ def main(argv=None) -> int:
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--write")
     g.add_argument("--check")
+    ap.add_argument("--device", default="cpu", help="decode here (the grids are encoded on the CPU): "
+                    "--device cuda --check the CPU file checks that CUDA decodes the same meshes")
+    ap.add_argument("--shared", help="the folder of ../shared/meshes' files (default: that folder)")
     a = ap.parse_args(argv)
-    got = compute(a.res)
+    if a.shared:
+        global SHARED
+        SHARED = a.shared
+    got = compute(a.res, a.device)
     if a.write:
         import warp
         with open(a.write, "w") as fh:
-            json.dump({"device": "cpu", "warp": warp.__version__, "torch": torch.__version__, "meshes": got}, fh,
+            json.dump({"device": a.device, "warp": warp.__version__, "torch": torch.__version__, "meshes": got}, fh,
                       indent=1)
         print(f"wrote {len(got)} hashes to {a.write}")
         return 0

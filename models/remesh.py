@@ -62,19 +62,80 @@ def load_vae(path: str | None = None, device: Any = None, use_ema: bool = True) 
     return vae.to(_device(device)).eval()
 
 
+# A flow checkpoint carries the frozen VAE it was trained on (its latents are that VAE's), so a
+# later VAE checkpoint cannot silently pair with an old flow: tensors "extra/vae/<name>" (EMA
+# weights) and config["vae"]["model"] (the VAE's model config).
+BUNDLED_VAE = "vae/"
+
+
+def vae_bundle_tensors(vae: BDFVAE) -> dict:
+    """name -> Tensor of ``vae``'s weights for a flow checkpoint's extras (``BUNDLED_VAE`` prefix).
+    bf16 when every weight is exactly a bf16 value (a VAE loaded from a release), else float32."""
+    out = {}
+    for name, t in vae.state_dict().items():
+        t = t.detach().cpu()
+        if t.is_floating_point():
+            t = t.float()
+            b = t.to(torch.bfloat16)
+            t = b if torch.equal(b.float(), t) else t
+        out[BUNDLED_VAE + name] = t.contiguous()
+    return out
+
+
+def bundled_vae(ck, device: Any = None) -> BDFVAE | None:
+    """The VAE a flow checkpoint (a loaded ``Checkpoint``) carries, or None for one without."""
+    from .checkpoint import CheckpointError
+    weights = {k[len(BUNDLED_VAE):]: v for k, v in ck.extra.items() if k.startswith(BUNDLED_VAE)}
+    if not weights:
+        return None
+    model_cfg = ck.config.get("vae", {}).get("model")
+    if model_cfg is None:
+        raise CheckpointError(f"{ck.path}: it carries VAE weights but no config['vae']['model']")
+    vae = BDFVAE(VAEConfig.from_dict(model_cfg))
+    own = vae.state_dict()
+    if set(own) != set(weights):
+        raise CheckpointError(f"{ck.path}: its VAE weights do not fit its config['vae']['model']")
+    vae.load_state_dict({k: weights[k].to(own[k].dtype) for k in own})
+    vae.checkpoint_path = f"{ck.path} (bundled: {ck.config['vae'].get('checkpoint', '?')})"
+    vae.checkpoint_step = ck.config["vae"].get("step")
+    return vae.to(_device(device)).eval()
+
+
+def _flow_from_checkpoint(ck, device: torch.device):
+    from .checkpoint import CheckpointError
+    flow = BDFFlow(FlowConfig.from_dict(ck.config.get("model", {})))
+    ck.load_model(flow, use_ema=True)
+    if "latent_mean" not in ck.extra or "latent_std" not in ck.extra:
+        raise CheckpointError(f"{ck.path}: a flow checkpoint without latent statistics (latent_mean/latent_std)")
+    flow.checkpoint_path, flow.checkpoint_step = ck.path, ck.step
+    return flow.to(device).eval(), ck.extra["latent_mean"].float().to(device), ck.extra["latent_std"].float().to(device)
+
+
 def load_flow(path: str | None = None, device: Any = None, use_ema: bool = True):
     """``(flow model, latent_mean (C,), latent_std (C,), config dict)`` of a flow checkpoint."""
-    from .checkpoint import CheckpointError
     path = path or default_checkpoint("flow")
     ck = load_checkpoint(path, "flow", hint=HOW_TO_GET)
+    if not use_ema:
+        ck.ema = {}
+    flow, mean, std = _flow_from_checkpoint(ck, _device(device))
+    return flow, mean, std, ck.config
+
+
+def attach_vae(flow_path: str, vae_path: str, out: str) -> int:
+    """Write ``out``: the flow checkpoint ``flow_path`` with the VAE of ``vae_path`` (EMA weights)
+    bundled in, for a flow trained before checkpoints carried their VAE. Returns the file's size."""
+    from .checkpoint import save_checkpoint
+    ck = load_checkpoint(flow_path, "flow", hint=HOW_TO_GET)
+    vae = load_vae(vae_path, "cpu")
     flow = BDFFlow(FlowConfig.from_dict(ck.config.get("model", {})))
-    ck.load_model(flow, use_ema=use_ema)
-    if "latent_mean" not in ck.extra or "latent_std" not in ck.extra:
-        raise CheckpointError(f"{path}: a flow checkpoint without latent statistics (latent_mean/latent_std)")
-    dev = _device(device)
-    flow.checkpoint_path, flow.checkpoint_step = path, ck.step
-    return (flow.to(dev).eval(), ck.extra["latent_mean"].float().to(dev), ck.extra["latent_std"].float().to(dev),
-            ck.config)
+    ck.load_model(flow)
+    config = dict(ck.config)
+    config["vae"] = dict(config.get("vae", {}), checkpoint=os.path.basename(vae_path), model=vae.config.to_dict(),
+                         step=vae.checkpoint_step)
+    extra = {k: v for k, v in ck.extra.items() if not k.startswith(BUNDLED_VAE) and not k.startswith("rng_")}
+    extra.update(vae_bundle_tensors(vae))
+    return save_checkpoint(out, kind="flow", config=config, model=flow, ema=ck.ema, step=ck.step, state=ck.state,
+                           extra_tensors=extra, precision=ck.precision)
 
 
 class RemeshPipeline:
@@ -96,9 +157,14 @@ class RemeshPipeline:
 
     @classmethod
     def from_checkpoints(cls, vae: str | None = None, flow: str | None = None, device: Any = None):
+        """The flow of ``flow`` (default: the shipped one) with the VAE it carries; ``vae`` (a
+        checkpoint path) replaces that VAE, and is the VAE of a flow that carries none (default:
+        the shipped VAE)."""
         dev = _device(device)
-        f, mu, sd, _ = load_flow(flow, dev)
-        return cls(load_vae(vae, dev), f, mu, sd)
+        ck = load_checkpoint(flow or default_checkpoint("flow"), "flow", hint=HOW_TO_GET)
+        f, mu, sd = _flow_from_checkpoint(ck, dev)
+        v = load_vae(vae, dev) if vae is not None else (bundled_vae(ck, dev) or load_vae(None, dev))
+        return cls(v, f, mu, sd)
 
     @property
     def device(self) -> torch.device:

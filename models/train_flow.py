@@ -22,7 +22,7 @@ from ..data import MeshDataset, collate
 from ..meshpack import mesh_source_names
 from .data_sources import TrainBatch, build_batches, open_source
 from .flow import BDFFlow, FlowConfig, flow_loss
-from .remesh import RemeshPipeline, load_vae
+from .remesh import RemeshPipeline, bundled_vae, load_vae, vae_bundle_tensors
 from .sparse import SparseTensor
 from .training import Trainer, add_time_arguments, apply_overrides, distributed_setup, load_config, run_training
 from .vae import SHAPE_COLUMNS, BDFVAE
@@ -157,7 +157,14 @@ def main(argv=None) -> int:
         cfg.setdefault("vae", {})["checkpoint"] = args.vae
     rank, world, device = distributed_setup(args.device)
     seed = int(cfg.get("train", {}).get("seed", 0))
-    vae = load_vae(cfg["vae"]["checkpoint"], device, use_ema=cfg["vae"].get("use_ema", True))
+    resumed = load_checkpoint(args.resume, "flow") if args.resume else None
+    # a resumed run keeps the VAE its checkpoint carries (the latents it learnt are that VAE's)
+    vae = bundled_vae(resumed, device) if resumed is not None and not args.vae else None
+    if vae is None:
+        vae = load_vae(cfg["vae"]["checkpoint"], device, use_ema=cfg["vae"].get("use_ema", True))
+    else:
+        cfg["vae"] = dict(resumed.config["vae"])
+    cfg["vae"].update(model=vae.config.to_dict(), step=vae.checkpoint_step)
     for p in vae.parameters():
         p.requires_grad_(False)
     model_cfg = FlowConfig.from_dict(cfg.get("model", {}))
@@ -169,9 +176,8 @@ def main(argv=None) -> int:
     model = BDFFlow(model_cfg).to(device)
     torch.manual_seed(seed + rank)
     batches = build_batches(cfg, device, rank, world)
-    if args.resume:
-        ck = load_checkpoint(args.resume, "flow")
-        mean, std = ck.extra["latent_mean"].to(device), ck.extra["latent_std"].to(device)
+    if resumed is not None:
+        mean, std = resumed.extra["latent_mean"].to(device), resumed.extra["latent_std"].to(device)
     else:
         mean, std = latent_statistics(vae, batches, int(cfg.get("latent_stats_batches", 16)), device)
         if world > 1:                                   # every rank normalises alike
@@ -183,7 +189,8 @@ def main(argv=None) -> int:
     trainer = Trainer("flow", cfg, model, batches, flow_loss_fn(vae, mean, std, float(loss_cfg.get("cond_drop", 0.1))),
                       args.out, device, rank, world, validate_fn=validator,
                       describe_batch=lambda b: (b.names, b.sparse.num_voxels),
-                      extra_tensors={"latent_mean": mean, "latent_std": std}, progress=not args.no_progress)
+                      extra_tensors={"latent_mean": mean, "latent_std": std, **vae_bundle_tensors(vae)},
+                      progress=not args.no_progress)
     return run_training(trainer, args, len(batches.names))
 
 

@@ -10,10 +10,11 @@ import torch.nn.functional as F
 from bdf_warp import BDFMesh, encode, normalize
 from bdf_warp.data import collate
 from bdf_warp.models import train_flow, train_vae
-from bdf_warp.models.checkpoint import load_checkpoint
+from bdf_warp.models.checkpoint import load_checkpoint, save_checkpoint
 from bdf_warp.models.flow import (BDFFlow, FlowConfig, apply_rope, flow_loss, rope_tables, sample,
                                   varlen_attention)
-from bdf_warp.models.remesh import RemeshPipeline, load_flow, load_vae, remesh
+from bdf_warp.models.remesh import (BUNDLED_VAE, RemeshPipeline, attach_vae, bundled_vae, load_flow, load_vae,
+                                   remesh)
 from bdf_warp.models.sparse import SparseTensor
 from bdf_warp.testing import load_bundled
 
@@ -164,6 +165,42 @@ def test_flow_checkpoint_holds_latent_statistics_and_resumes(tiny_checkpoints):
     assert a.step == b.step == 6
     for k in b.model:
         assert torch.equal(a.model[k], b.model[k]), k
+
+
+def _same_weights(a, b) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return set(sa) == set(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_a_flow_checkpoint_carries_the_vae_it_was_trained_on(tiny_checkpoints, tmp_path):
+    vae_path, flow, root, data = tiny_checkpoints
+    vae = load_vae(vae_path, "cpu")
+    ck = load_checkpoint(flow, "flow")
+    carried = bundled_vae(ck, "cpu")
+    assert carried is not None and carried.config == vae.config and _same_weights(carried, vae)
+    # the bf16 release's weights are carried as bf16, exactly
+    assert all(t.dtype == torch.bfloat16 for k, t in ck.extra.items() if k.startswith(BUNDLED_VAE)
+               and t.is_floating_point())
+    # no VAE named: the carried one, not the shipped vae_512 (another config altogether)
+    pipe = RemeshPipeline.from_checkpoints(flow=flow, device="cpu")
+    assert _same_weights(pipe.vae, vae)
+    # a flow saved without its VAE (written before flows carried one) gets it back from attach_vae
+    model, _, _, cfg = load_flow(flow, "cpu")
+    cfg = dict(cfg, vae={"checkpoint": vae_path})
+    plain = tmp_path / "plain.safetensors"
+    save_checkpoint(plain, kind="flow", config=cfg, model=model, step=ck.step, precision="bf16",
+                    extra_tensors={k: v for k, v in ck.extra.items() if not k.startswith(BUNDLED_VAE)})
+    assert bundled_vae(load_checkpoint(plain, "flow")) is None
+    out = tmp_path / "with_vae.safetensors"
+    attach_vae(str(plain), vae_path, str(out))
+    again = bundled_vae(load_checkpoint(out, "flow"), "cpu")
+    assert again is not None and _same_weights(again, vae)
+    # a resume without --vae keeps the carried VAE even when the config names another file
+    common = ["--config", "flow_tiny", "--device", "cpu", "--no-progress", "--set", "vae.checkpoint=\"missing\""]
+    assert train_flow.main(common + data + ["--out", str(tmp_path / "resumed"), "--steps", str(ck.step + 1),
+                                            "--resume", flow]) == 0
+    resumed = bundled_vae(load_checkpoint(tmp_path / "resumed" / "release.safetensors", "flow"), "cpu")
+    assert _same_weights(resumed, vae)
 
 
 def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
