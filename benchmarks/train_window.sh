@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One GPU job of a training window: several runs share the card, each resumes its own exact state
 # from an earlier job on the same machine ($RUNS/<run>/state.safetensors) or starts as its spec says.
-# Every run ends within WALL seconds (setup and final saves included); releases and logs go to $OUT.
+# Every run ends within WALL seconds (setup and final saves included; training stops WALL_RESERVE
+# seconds before); releases and logs go to $OUT.
 #   WALL=540 RUNS=/tmp/runs DATA=/tmp/data bash benchmarks/train_window.sh \
 #     "vae w_base warm=checkpoints/vae_512.safetensors optim.lr=5e-4" \
 #     "vae s_wide model.enc_channels=[32,64,64,96,96] optim.lr=1e-3" \
@@ -31,7 +32,7 @@ for spec in "$@"; do
     mod=bdf_warp.models.train_flow; cfg=${FLOW_CONFIG:-flow_512}
   fi
   python3 -m $mod --config "$cfg" --out "$RUNS/$name" --train-pack "$DATA/train.npz" --val-pack "$DATA/val16.npz" \
-    --time-limit 100000 --wall-limit "$WALL" --no-progress "${vae[@]}" "${args[@]}" "${resume[@]}" \
+    --time-limit 100000 --wall-limit "$WALL" --wall-reserve "${WALL_RESERVE:-45}" --no-progress "${vae[@]}" "${args[@]}" "${resume[@]}" \
     >> "$RUNS/$name.txt" 2>&1 &
 done
 wait

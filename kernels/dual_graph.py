@@ -292,7 +292,15 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
             wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree,
                                                     pairs, counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
-        ne = int(offsets[m - 1:m].numpy()[0]) + int(counts[m - 1:m].numpy()[0])
+        # the edge total and the side statistics in one host read
+        both = wp.empty(2 + STAT_SLOTS, dtype=wp.int32, device=dev)
+        wp.copy(both, offsets, 0, m - 1, 1)
+        wp.copy(both, counts, 1, m - 1, 1)
+        wp.copy(both, stats, 2, 0, STAT_SLOTS)
+        host = both.numpy()
+        ne, st = int(host[0]) + int(host[1]), host[2:]
+    else:
+        st = stats.numpy()
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
     if ne:
         wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys],
@@ -304,6 +312,5 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
     wp.launch(csr_row_kernel, nq + 1, [edge_keys, ne, row], device=dev)
     if ne:
         wp.launch(dual_graph_col_kernel, ne, [edge_keys, col], device=dev)
-    st = stats.numpy()
     return dict(row=row, col=col, ne=ne, boundary_sides=int(st[STAT_BOUNDARY]),
                 nonmanifold_sides=int(st[STAT_NONMANIFOLD]))

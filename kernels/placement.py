@@ -265,7 +265,7 @@ vec12 = wp.types.vector(length=12, dtype=wp.float32)
 @wp.func
 def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                  opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                 nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
+                 plist: wp.array(dtype=wp.int32), lo: int, hi: int, ncol: wp.array(dtype=wp.int32),
                  tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
                  onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
                  s: int, t: int) -> vec12:
@@ -273,7 +273,9 @@ def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32
     (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
     variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
     face plane, ``n . d = plane offset``. The sample arrays are in owner order (entry i is node
-    ncol[i], ``place_owner_order_kernel``), so the loop over the nodes of s reads one contiguous run."""
+    ncol[i], ``owner_ordered_samples``); plist[lo:hi] lists the pair's candidate samples in that
+    order (``pair_samples``), so the sums add the same terms in the same order as a loop over
+    every node of s would."""
     out = vec12()
     x0 = x_in[s]
     o = place_face_others(tris, t, s)
@@ -296,7 +298,8 @@ def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32
     nsum = wp.vec3(0.0, 0.0, 0.0)
     psum = wp.vec3(0.0, 0.0, 0.0)
     cnt = int(0)
-    for i in range(nrow[s], nrow[s + 1]):
+    for k in range(lo, hi):
+        i = plist[k]
         if oface[i] != t or of[i] < min_f or ncol[i] == seeds[s]:
             continue
         nu = onormal[i]
@@ -368,24 +371,89 @@ def owner_ordered_samples(ncol, crossing, f, normal, nq: int) -> tuple:
     return opos, of, onormal
 
 
+@wp.func
+def place_pair_of(frow: wp.array(dtype=wp.int32), fcol: wp.array(dtype=wp.int32), s: int, t: int) -> int:
+    """The first pair of vertex s with face t in the faces-by-vertex CSR (-1: none). A face that
+    lists s twice (degenerate) makes two equal pairs; both read the first one's samples."""
+    for j in range(frow[s], frow[s + 1]):
+        if fcol[j] == t:
+            return j
+    return -1
+
+
+@wp.kernel
+def place_sample_pair_kernel(nrow: wp.array(dtype=wp.int32), ns: int, ncol: wp.array(dtype=wp.int32),
+                           seeds: wp.array(dtype=wp.int32), x_in: wp.array(dtype=wp.vec3),
+                           opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                           oface: wp.array(dtype=wp.int32), frow: wp.array(dtype=wp.int32),
+                           fcol: wp.array(dtype=wp.int32), fixed: wp.array(dtype=wp.int32),
+                           min_f: wp.float32, reach: wp.float32, none_key: int,
+                           keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
+    """keys[i] = the (vertex, face) pair whose fit may use sample i (owner order), none_key when
+    no fit can: the sample's face and the tests of place_face_fit that need no face frame (BDF,
+    not the seed, within reach). vals[i] = i."""
+    i = wp.tid()
+    vals[i] = i
+    keys[i] = none_key
+    t = oface[i]
+    if t < 0 or i >= nrow[ns]:
+        return
+    lo = int(0)         # the seed whose run holds i: the first s with nrow[s + 1] > i
+    hi = ns - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if nrow[mid + 1] <= i:
+            lo = mid + 1
+        else:
+            hi = mid
+    s = lo
+    if fixed[s] != 0 or of[i] < min_f or ncol[i] == seeds[s]:
+        return
+    d = opos[i] - x_in[s]
+    if wp.length(d) > reach:
+        return
+    j = place_pair_of(frow, fcol, s, t)
+    if j >= 0:
+        keys[i] = j
+
+
+@wp.kernel
+def place_key_starts_kernel(keys: wp.array(dtype=wp.int32), n: int, start: wp.array(dtype=wp.int32)):
+    """start[j] = the first position of the sorted keys[0:n] whose key is >= j (launch over j)."""
+    j = wp.tid()
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < j:
+            lo = mid + 1
+        else:
+            hi = mid
+    start[j] = lo
+
+
 @wp.kernel
 def place_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
                         opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                        nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
+                        ncol: wp.array(dtype=wp.int32), plist: wp.array(dtype=wp.int32),
+                        pstart: wp.array(dtype=wp.int32), frow: wp.array(dtype=wp.int32),
                         fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
                         tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
                         onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
                         reach: wp.float32, fixed: wp.array(dtype=wp.int32), fits: wp.array(dtype=vec12)):
     """fits[j] = the face fit of (vertex, face) pair j of the faces-by-vertex CSR (sorted keys
-    vertex << 32 | face); no fit (zeros) for a fixed vertex. One thread per pair, not per vertex:
-    each fit loops over all nodes of its vertex, and the regression reads every fit twice."""
+    vertex << 32 | face); no fit (zeros) for a fixed vertex. One thread per pair, over the pair's
+    own samples (``pair_samples``): looping over every node of the vertex made the vertices of
+    large faces (10^4-10^5 nodes at 1024^3) set the kernel's time on a GPU."""
     j = wp.tid()
     s = wp.int32(fkeys[j] >> wp.int64(32))
     if fixed[s] != 0:
         fits[j] = vec12()
         return
-    fits[j] = place_face_fit(x_in, seeds, opos, of, nrow, ncol, tris, oface, onormal, min_f, min_samples,
-                           reach, s, fcol[j])
+    t = fcol[j]
+    jf = place_pair_of(frow, fcol, s, t)
+    fits[j] = place_face_fit(x_in, seeds, opos, of, plist, pstart[jf], pstart[jf + 1], ncol, tris, oface, onormal,
+                           min_f, min_samples, reach, s, t)
 
 
 @wp.kernel
@@ -507,11 +575,12 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     over its samples (``place_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
 
-    The samples are read in owner order. Why: a pair's thread loops over every node of its
-    vertex, and through ncol each step was two dependent random reads; the few vertices with
-    ~1.5k nodes (Nefertiti at 1024^3, median 35) then set the kernel's time on a GPU (2.3 ms per
-    round on an H100). In owner order the loop reads one contiguous run. fixed: optional (S,) int32,
-    nonzero for vertices whose fits are not needed (``place_vertices``' ``fixed``)."""
+    The samples are read in owner order, and each pair's thread loops over its own candidate
+    samples only (``pair_samples``). Why: a loop over every node of the vertex made the few
+    vertices with many nodes set the kernel's time on a GPU: ~1.5k nodes on Nefertiti at 1024^3
+    (2.3 ms a round on an H100 when each step also gathered through ncol), and 10^4-10^5 on
+    low-poly assets, whose large faces give one vertex a whole corner of samples. fixed: optional
+    (S,) int32, nonzero for vertices whose fits are not needed (``place_vertices``' ``fixed``)."""
     dev = x.device
     if fixed is None:
         fixed = wp.zeros(max(x.shape[0], 1), dtype=wp.int32, device=dev)
@@ -522,8 +591,34 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     oface = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
         wp.launch(place_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
-    wp.launch(place_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, nrow, ncol, fkeys, fcol, tris, oface, onormal,
-                                            float(min_f), int(min_samples), float(reach), fixed, fits], device=dev)
+    frow = wp.empty(nrow.shape[0], dtype=wp.int32, device=dev)     # the faces of each vertex
+    wp.launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
+    plist, pstart = pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt, fixed, min_f, reach)
+    wp.launch(place_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, ncol, plist, pstart, frow, fkeys, fcol, tris,
+                                            oface, onormal, float(min_f), int(min_samples), float(reach), fixed,
+                                            fits], device=dev)
+
+
+def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fixed, min_f: float, reach: float):
+    """The candidate samples of every (vertex, face) pair, each pair's in owner order:
+    (plist (2 Q,) int32 owner-order sample indices, pstart (3 nt + 1,) int32 run starts by pair).
+    A stable sort of the samples by pair (``place_sample_pair_kernel``'s keys) keeps owner order
+    within a pair, so the fits add the same terms in the same order as before, bit for bit."""
+    dev = x.device
+    nq = oface.shape[0]
+    ns = nrow.shape[0] - 1
+    npairs = 3 * nt
+    keys = wp.empty(2 * max(nq, 1), dtype=wp.int32, device=dev)
+    plist = wp.empty(2 * max(nq, 1), dtype=wp.int32, device=dev)
+    pstart = wp.empty(npairs + 1, dtype=wp.int32, device=dev)
+    if nq == 0 or ns == 0:
+        pstart.zero_()
+        return plist, pstart
+    wp.launch(place_sample_pair_kernel, nq, [nrow, ns, ncol, seeds, x, opos, of, oface, frow, fcol, fixed,
+                                           float(min_f), float(reach), npairs, keys, plist], device=dev)
+    wp.utils.radix_sort_pairs(keys, plist, nq, 0, max(npairs.bit_length(), 1))
+    wp.launch(place_key_starts_kernel, npairs + 1, [keys, nq, pstart], device=dev)
+    return plist, pstart
 
 
 # "regress": a face fit whose residual variance exceeds this many times the smallest of its vertex's

@@ -27,12 +27,22 @@ def csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=w
     row[u] = wp.int32(lo)
 
 
+def last_sum(offsets: wp.array, counts: wp.array, i: int) -> int:
+    """offsets[i] + counts[i] (the total of an exclusive scan when i is the last entry), in one
+    host read: both entries are copied on the device into one pair first (two reads cost two syncs)."""
+    pair = wp.empty(2, dtype=counts.dtype, device=counts.device)
+    wp.copy(pair, offsets, 0, i, 1)
+    wp.copy(pair, counts, 1, i, 1)
+    a, b = pair.numpy()
+    return int(a) + int(b)
+
+
 def exclusive_total(counts: wp.array, offsets: wp.array, n: int) -> int:
     """Exclusive scan of counts[0:n] into offsets; returns the total (one host sync)."""
     if n == 0:
         return 0
     wp.utils.array_scan(counts[:n], offsets[:n], inclusive=False)
-    return int(offsets[n - 1:n].numpy()[0]) + int(counts[n - 1:n].numpy()[0])
+    return last_sum(offsets, counts, n - 1)
 
 
 def scanned_total(counts: wp.array, offsets: wp.array) -> int:
@@ -40,7 +50,7 @@ def scanned_total(counts: wp.array, offsets: wp.array) -> int:
     n = counts.shape[0]
     if n == 0:
         return 0
-    return int(offsets[n - 1:n].numpy()[0]) + int(counts[n - 1:n].numpy()[0])
+    return last_sum(offsets, counts, n - 1)
 
 
 def scan_with_total(counts: wp.array, offsets: wp.array) -> int:

@@ -13,7 +13,7 @@ import math
 
 import warp as wp
 
-from .primitives import LOW32
+from .primitives import LOW32, last_sum
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -251,7 +251,7 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_root_count_kernel, nq, [f, basin, -1.0e30, flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    local_maxima = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
+    local_maxima = last_sum(offsets, flags, nq - 1)
     best = wp.full(nq, -1, dtype=wp.int64, device=dev)
     parent = wp.empty(nq, dtype=wp.int32, device=dev)
     merged = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -269,7 +269,7 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
         wp.launch(nms_relabel_kernel, nq, [basin, root], device=dev)
     wp.launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
+    ns = last_sum(offsets, flags, nq - 1)
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
     wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     basin_seed = wp.empty(nq, dtype=wp.int32, device=dev)
@@ -335,7 +335,7 @@ def find_seeds(f, row, col, nq: int, k: int, threshold: float, f_peak=None, clim
             wp.launch(nms_climb_kernel, nq, [row, col, f_peak, flags, other], device=dev)
             flags, other = other, flags
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    ns = int(offsets[nq - 1:nq].numpy()[0]) + int(flags[nq - 1:nq].numpy()[0])
+    ns = last_sum(offsets, flags, nq - 1)
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
     wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns)

@@ -5,6 +5,8 @@ binary searches (O(log N), branch-light, deterministic on every device).
 """
 import warp as wp
 
+from .primitives import last_sum
+
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
@@ -190,7 +192,7 @@ def unique_sorted(keys: wp.array, count: int):
     offsets = wp.empty(count, dtype=wp.int32, device=device)
     wp.launch(sparse_run_start_kernel, count, [keys, flags], device=device)
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    n_unique = int(offsets[count - 1:count].numpy()[0] + flags[count - 1:count].numpy()[0])
+    n_unique = last_sum(offsets, flags, count - 1)
     unique = wp.empty(n_unique, dtype=wp.int64, device=device)
     run_start = wp.full(n_unique + 1, count, dtype=wp.int32, device=device)
     wp.launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start], device=device)
