@@ -14,7 +14,7 @@ mkdir -p "$RUNS" "$OUT"
 [ -e bdf_warp/kernels ] || ln -s ../kernels bdf_warp/kernels
 [ -e bdf_warp/models ] || ln -s ../models bdf_warp/models
 export PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$OUT/card.txt"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$RUNS/card.txt"   # in logs.tgz
 names=()
 for spec in "$@"; do
   read -ra w <<< "$spec"; kind=${w[0]}; name=${w[1]}; names+=("$name")
