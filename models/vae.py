@@ -231,11 +231,15 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 #: clean, but it is not: ``noisy=True`` takes the noisy-field defaults (no protected seeds,
 #: regression placement with the noise radius, smoothed anchors, off-surface faces kept), and
 #: ``persistence_smooth=0`` leaves out the smoothed second merge test, which merged a model's
-#: low peaks away. Chosen on 20 training-split meshes with the step-6422 VAE
-#: (``benchmarks/results/models/vae_decode_sweep_tune_step6422.md``: F@1V 0.414 -> 0.631 against
-#: ``{"persistence": 0.125}`` alone); scored once on val16: F@0.5V / F@1V 0.323 / 0.383 -> 0.551 / 0.618,
-#: faces out / in 0.88 -> 1.14 (``vae_decode_sweep_val16_step6422.md``).
-MODEL_DECODE_OPTIONS = {"persistence": 0.125, "noisy": True, "persistence_smooth": 0}
+#: low peaks away. A model's seeds sit farther from the true vertex than i.i.d. noise puts them,
+#: so the regression may move a vertex ``fit_noise_radius=24`` (noisy default 8) noise-over-slope
+#: units, and the vertices whose fit failed are fitted again from >= 4 samples on the final faces
+#: (``refit_min_samples``; noisy default: no refit). Chosen on 20 training-split meshes with the
+#: step-6422 VAE (``benchmarks/results/models/vae_decode_sweep_tune_step6422.md``, then
+#: ``vae_decode_sweep_tune_step6422_radius.md``: F@1V 0.414 ({"persistence": 0.125} alone) ->
+#: 0.631 (noisy, no smoothed test) -> 0.698 (these)).
+MODEL_DECODE_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
+                        "refit_min_samples": 4}
 
 
 @torch.no_grad()
