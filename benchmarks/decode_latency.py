@@ -83,6 +83,15 @@ def main(argv=None) -> int:
         for r in json.load(open(args.before))["rows"]:
             before[(r["mesh"], r["res"])] = r
     rows = []
+    info = machine_info()
+    payload = {"gpu": info.get("gpu") if device.type == "cuda" else None, "device": device.type,
+               "command": "python -m benchmarks.decode_latency " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "rows": rows, "machine": info}
+
+    def write():        # after every row: a run cut off by a time limit keeps what it measured
+        with open(args.out, "w") as fh:
+            json.dump(payload, fh, indent=1)
+
     for k, (name, v, f) in enumerate(mesh_sources(args.pack)):
         if args.limit is not None and k >= args.limit:
             break
@@ -106,15 +115,11 @@ def main(argv=None) -> int:
             if (name, res) in before:
                 row["before_ms"], row["before_syncs"] = before[(name, res)]["ms"], before[(name, res)]["syncs"]
             rows.append(row)
+            write()
             top = sorted(row["stage_ms"].items(), key=lambda kv: -kv[1])[:3]
             print(f"{name} @{res}: {row['ms']:.1f} ms, {row['syncs']} syncs, {row['nodes'] / max(row['seeds'], 1):.0f} "
                   f"nodes/seed; " + ", ".join(f"{s} {x:.1f}" for s, x in top), file=sys.stderr, flush=True)
-    info = machine_info()
-    payload = {"gpu": info.get("gpu") if device.type == "cuda" else None, "device": device.type,
-               "command": "python -m benchmarks.decode_latency " + " ".join(argv if argv is not None else sys.argv[1:]),
-               "rows": rows, "machine": info}
-    with open(args.out, "w") as fh:
-        json.dump(payload, fh, indent=1)
+    write()
     worst = max(rows, key=lambda r: r["ms"]) if rows else None
     if worst:
         print(f"wrote {args.out}: {len(rows)} rows, slowest {worst['mesh']} @{worst['res']} {worst['ms']:.1f} ms",
