@@ -6,7 +6,9 @@
 # encode-cuda and decode-cuda are shorter CUDA-only variants for short runs; encode-batch (not in the
 # default list) times encode_batch against the per-mesh loop (PACK=<meshpack of corpus train meshes>);
 # trellis (not in the default list either) builds TRELLIS.2's CPU encoder here and times it beside ours;
-# decode-profile times the decode stages of low-poly assets beside a dense scan; conv checks and
+# decode-profile times the decode stages of low-poly assets beside a dense scan; decode-latency writes
+# decode_latency.json (ms and host syncs per mesh, before / after with OLD_TREE) and checks CUDA decodes
+# against the CPU identity hashes (IDENTITY_MESHES: a folder with the six shared meshes); conv checks and
 # measures the fused sparse convolution (DATA: the packs of benchmarks/make_device_data.sh).
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
@@ -49,6 +51,21 @@ for s in $sections; do
     decode-profile)  # per-stage decode time against nodes per vertex: low-poly assets beside Nefertiti
       timeout "${T_DECODE_PROFILE:-200}" python3 -m benchmarks.decode_stage_profile --device cuda --res 512 1024 \
         --out "$out" 2>&1 | tail -8 ;;
+    decode-latency)  # ms and host syncs per decode (bundled + low/mid meshes, 512^3 and 1024^3); OLD_TREE: an
+                     # unpacked `git archive REV bdf_warp kernels benchmarks/common.py benchmarks/__init__.py`
+                     # (its bdf_warp/kernels linked to ../kernels) timed first, as the rows' before_ms / before_syncs
+      before=()
+      if [ -n "${OLD_TREE:-}" ]; then
+        cp benchmarks/decode_latency.py "$OLD_TREE/benchmarks/"
+        (cd "$OLD_TREE" && PYTHONPATH="${SITE:-/tmp/site}:$OLD_TREE" timeout "${T_DECODE_LATENCY:-150}" python3 -m \
+          benchmarks.decode_latency --device cuda ${PACK:+--pack "$PACK"} --out "$out/decode_latency_before.json" 2>&1 | tail -2)
+        before=(--before "$out/decode_latency_before.json")
+      fi
+      timeout "${T_DECODE_LATENCY:-150}" python3 -m benchmarks.decode_latency --device cuda ${PACK:+--pack "$PACK"} \
+        "${before[@]}" --out "$out/decode_latency.json" 2>&1 | tail -2
+      timeout "${T_IDENTITY:-80}" python3 -m benchmarks.decode_identity --device cuda ${IDENTITY_MESHES:+--shared "$IDENTITY_MESHES"} \
+        --check benchmarks/results/decode_identity_cpu.json > "$out/decode_identity_cuda.txt" 2>&1
+      tail -1 "$out/decode_identity_cuda.txt" ;;
     conv)          # the fused convolution: its CUDA tests, the side-by-side benchmark with the tile sweep, the VAE step
       timeout "${T_CONV_TESTS:-110}" python3 -m pytest -p no:cacheprovider -q -k cuda tests/test_sparse.py \
         tests/test_sparse_fused.py tests/test_vae.py 2>&1 | tail -30 > "$out/tests_cuda_conv.txt"; tail -3 "$out/tests_cuda_conv.txt"
