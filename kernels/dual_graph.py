@@ -18,7 +18,7 @@ The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sor
 """
 import warp as wp
 
-from .primitives import LOW32, csr_row_kernel
+from .primitives import LOW32, csr_row_kernel, read_slices
 from .sparse_hash import find_voxel_near, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -293,11 +293,7 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
                                                     pairs, counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         # the edge total and the side statistics in one host read
-        both = wp.empty(2 + STAT_SLOTS, dtype=wp.int32, device=dev)
-        wp.copy(both, offsets, 0, m - 1, 1)
-        wp.copy(both, counts, 1, m - 1, 1)
-        wp.copy(both, stats, 2, 0, STAT_SLOTS)
-        host = both.numpy()
+        host = read_slices((offsets, m - 1, 1), (counts, m - 1, 1), (stats, 0, STAT_SLOTS))
         ne, st = int(host[0]) + int(host[1]), host[2:]
     else:
         st = stats.numpy()

@@ -570,7 +570,7 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
-              min_samples: int, reach: float, fits, ordered=None, fixed=None) -> None:
+              min_samples: int, reach: float, fits, ordered=None, fixed=None, frow=None) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
     over its samples (``place_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
@@ -580,7 +580,8 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     vertices with many nodes set the kernel's time on a GPU: ~1.5k nodes on Nefertiti at 1024^3
     (2.3 ms a round on an H100 when each step also gathered through ncol), and 10^4-10^5 on
     low-poly assets, whose large faces give one vertex a whole corner of samples. fixed: optional
-    (S,) int32, nonzero for vertices whose fits are not needed (``place_vertices``' ``fixed``)."""
+    (S,) int32, nonzero for vertices whose fits are not needed (``place_vertices``' ``fixed``).
+    frow: the row starts of ``faces_by_vertex`` when the caller has them (else rebuilt from fkeys)."""
     dev = x.device
     if fixed is None:
         fixed = wp.zeros(max(x.shape[0], 1), dtype=wp.int32, device=dev)
@@ -591,8 +592,9 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     oface = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
         wp.launch(place_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
-    frow = wp.empty(nrow.shape[0], dtype=wp.int32, device=dev)     # the faces of each vertex
-    wp.launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
+    if frow is None:
+        frow = wp.empty(nrow.shape[0], dtype=wp.int32, device=dev)     # the faces of each vertex
+        wp.launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
     plist, pstart = pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt, fixed, min_f, reach)
     wp.launch(place_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, ncol, plist, pstart, frow, fkeys, fcol, tris,
                                             oface, onormal, float(min_f), int(min_samples), float(reach), fixed,
@@ -723,7 +725,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         for _ in range(iterations):
             sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
-                      reach_voxels * voxel, fits, ordered, fixed=mask)
+                      reach_voxels * voxel, fits, ordered, fixed=mask, frow=frow)
             wp.launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
                                                float(outlier), float(reg), float(radius_voxels * voxel),
                                                float(noise_radius), mask], device=dev)

@@ -27,13 +27,23 @@ def csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=w
     row[u] = wp.int32(lo)
 
 
+def read_slices(*parts):
+    """The entries ``array[start:start + count]`` of every ``(array, start, count)`` of ``parts``
+    (one dtype), concatenated as one numpy array, in one host read: they are copied on the device into one buffer
+    first, since every separate read costs a sync."""
+    first = parts[0][0]
+    buf = wp.empty(sum(c for _, _, c in parts), dtype=first.dtype, device=first.device)
+    at = 0
+    for a, start, count in parts:
+        wp.copy(buf, a, at, start, count)
+        at += count
+    return buf.numpy()
+
+
 def last_sum(offsets: wp.array, counts: wp.array, i: int) -> int:
     """offsets[i] + counts[i] (the total of an exclusive scan when i is the last entry), in one
-    host read: both entries are copied on the device into one pair first (two reads cost two syncs)."""
-    pair = wp.empty(2, dtype=counts.dtype, device=counts.device)
-    wp.copy(pair, offsets, 0, i, 1)
-    wp.copy(pair, counts, 1, i, 1)
-    a, b = pair.numpy()
+    host read (``read_slices``)."""
+    a, b = read_slices((offsets, i, 1), (counts, i, 1))
     return int(a) + int(b)
 
 
