@@ -43,6 +43,7 @@ from .kernels import seeds as K_seeds
 from .kernels import offsurface as K_offsurface
 from .kernels import orient as K_orient
 from .kernels import owners as K_owners
+from .kernels import primitives as K_primitives
 from .kernels import repair as K_repair
 from .kernels import sssp as K_sssp
 
@@ -202,20 +203,20 @@ def _empty_mesh(device, report) -> BDFMesh:
                    torch.zeros((0, 4), dtype=torch.int64, device=device), report)
 
 
-def _quads_and_keys(grid, w, repair: bool = False):
+def _quads_and_keys(grid, w, repair: bool = False, union=None):
     """Sorted voxel keys and the DC quads; ``repair`` first restores dropped crossings
-    (kernels/repair.py), counted in ``q["restored"]``."""
+    (kernels/repair.py), counted in ``q["restored"]``. ``union``: a :class:`_Union` (decode_batch)."""
     keys, unsorted = K_quads.voxel_keys(w["coords"])
     if unsorted:
         raise ValueError(f"grid.coords must be strictly increasing in lexicographic order "
                          f"(found {unsorted} out-of-order or repeated rows)")
-    lo, h = _frame(grid)
+    lo, h, stride = (union.lo, union.h, union.stride) if union is not None else (*_frame(grid), 0)
     intersected, bdf, restored = w["intersected"], w["bdf"], 0
     if repair:
         slots = torch.nonzero(wp.to_torch(intersected).reshape(-1)).reshape(-1)
         intersected, bdf, restored = K_repair.restore_dropped_crossings(
             w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots))
-    q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h)
+    q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h, stride)
     q["restored"] = restored
     return keys, q
 
@@ -284,6 +285,24 @@ def _noise_sigma(fq: torch.Tensor, f_smoothed, nq: int) -> float:
     """
     d = (fq - wp.to_torch(f_smoothed)[:nq]).abs()
     return float(1.4826 * d.median()) / math.sqrt(0.8)
+
+
+def _union_persistence_test(union, f, row, col, nq: int, passes: int, sigmas: float, persistence: float):
+    """``_smoothed_persistence_test`` for each sample of a union: (f_test (Q,), the bar (Q,) float32
+    of each node's sample); a sample below MIN_NOISE_SIGMA keeps f and ``persistence``, as it
+    would alone. Sets ``union.noise_sigma``."""
+    fq = wp.to_torch(f)[:nq]
+    d = (fq - wp.to_torch(K_seeds.smooth(f, row, col, nq, 1))[:nq]).abs()
+    sig = [x / math.sqrt(0.8) for x in (1.4826 * _segment_lower_median(d, union.node_sample, union.count)).tolist()]
+    union.noise_sigma = sig
+    low = torch.tensor([x < MIN_NOISE_SIGMA for x in sig], device=fq.device)
+    bar = torch.tensor([persistence if x < MIN_NOISE_SIGMA else sigmas * x / math.sqrt(1.0 + 4.0 * passes)
+                        for x in sig], dtype=torch.float64, device=fq.device).float()
+    smoothed = wp.to_torch(K_seeds.smooth(f, row, col, nq, passes))[:nq]
+    f_test = torch.where(low[union.node_sample], fq, smoothed).contiguous()
+    bar_of_node = bar[union.node_sample].contiguous()
+    union.keep_alive = (f_test, bar_of_node)
+    return wa(f_test), wa(bar_of_node)
 
 
 def _smoothed_persistence_test(f, f_nms, row, col, nq: int, passes: int, sigmas: float):
@@ -512,12 +531,71 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
     return out
 
 
+@dataclass
+class _Union:
+    """B grids of one resolution and voxel size decoded as one (``decode_batch``): sample b's voxel
+    (i, j, k) sits at (i, j, k) + b * stride of one lattice (kernels/primitives.frame_of_index), so
+    the samples' graphs are disjoint and every stage treats each as if it were alone.
+
+    Attributes: lo, h (B,) wp.vec3 arrays (each sample's origin and voxel size); stride (R + 2);
+    count (B); voxels (B host floats, each sample's ``voxel_size.max()``); node_sample (Q,) int64 (each node's sample, set by
+    the quads stage); device (the grids' torch device); out_of_range, noise_sigma (per-sample lists, set by the stages that
+    measure them)."""
+
+    lo: wp.array
+    h: wp.array
+    stride: int
+    count: int
+    voxels: list
+    device: torch.device
+    node_sample: torch.Tensor | None = None
+    out_of_range: list | None = None
+    noise_sigma: list | None = None
+    keep_alive: tuple = ()
+    _vertex_voxels: object = None
+
+    def vertex_sample(self, out: dict) -> torch.Tensor:
+        """(S,) int32: the sample of each vertex (its seed node's), once the seeds are found."""
+        seed_nodes = wp.to_torch(out["seeds"]["seeds"])[:out["ns"]].long()
+        return self.node_sample[seed_nodes].to(torch.int32).contiguous()
+
+    def sample_voxels(self, out: dict) -> K_primitives.SampleVoxels:
+        """The voxel size that the placement, hole and flip kernels read per vertex."""
+        if self._vertex_voxels is None:
+            vs = self.vertex_sample(out)
+            self.keep_alive += (vs,)
+            self._vertex_voxels = K_primitives.SampleVoxels(self.voxels, wa(vs))
+        return self._vertex_voxels
+
+
+class MixedNoiseVerdicts(Exception):
+    """Raised inside a batched decode whose samples disagree on ``noisy="auto"``: ``decode_batch``
+    then decodes the noisy and the clean samples as two batches. ``verdicts``: one bool a sample."""
+
+    def __init__(self, verdicts):
+        super().__init__("the batch mixes noisy and clean fields")
+        self.verdicts = verdicts
+
+
+def _segment_lower_median(values: torch.Tensor, segment: torch.Tensor, count: int) -> torch.Tensor:
+    """(count,) the lower median of ``values`` in each segment (as ``Tensor.median``; 0 where a
+    segment is empty): a stable sort by value, then by segment, then the middle of each run."""
+    order = torch.sort(values, stable=True).indices
+    order = order[torch.sort(segment[order], stable=True).indices]
+    sizes = torch.bincount(segment, minlength=count)
+    starts = torch.cumsum(sizes, 0) - sizes
+    pick = (starts + (sizes - 1).clamp(min=0) // 2).clamp(max=max(values.numel() - 1, 0))
+    med = values[order[pick]] if values.numel() else torch.zeros(count, dtype=values.dtype, device=values.device)
+    return torch.where(sizes > 0, med, torch.zeros_like(med))
+
+
 class _Decode:
     """What the stages hand on: the grid and options, the report, every intermediate (``out``,
-    returned as :attr:`DecodeStages.raw`), and the few decisions later stages read."""
+    returned as :attr:`DecodeStages.raw`), and the few decisions later stages read. ``union``
+    (a :class:`_Union`) when ``grid`` is the disjoint union of a batch."""
 
-    def __init__(self, grid: BDFGrid, opt: dict, report: dict, out: dict):
-        self.grid, self.opt, self.report, self.out = grid, opt, report, out
+    def __init__(self, grid: BDFGrid, opt: dict, report: dict, out: dict, union: _Union | None = None):
+        self.grid, self.opt, self.report, self.out, self.union = grid, opt, report, out, union
         self.noisy = False
         self.fill = 0                 # the largest hole filled (0: none)
         self.fill4_first = 0          # where the 4-edge holes' triangles start
@@ -526,7 +604,10 @@ class _Decode:
         self.samples = None           # their BDF samples in that order (owners.owner_samples)
 
     @property
-    def voxel(self) -> float:
+    def voxel(self):
+        """The voxel size (world): a float, or per vertex in a union (``primitives.SampleVoxels``)."""
+        if self.union is not None:
+            return self.union.sample_voxels(self.out)
         return float(self.grid.voxel_size.max())
 
     def fit_positions(self, min_samples: int = 6, fixed=None):
@@ -545,9 +626,12 @@ def _stage_quads(d: _Decode) -> bool:
     tensors, w = _views(d.grid)
     d.out["tensors"] = tensors      # keeps the zero-copy views' storage alive
     d.out["views"] = w
-    keys, q = _quads_and_keys(d.grid, w, repair=d.opt["repair_crossings"])
+    keys, q = _quads_and_keys(d.grid, w, repair=d.opt["repair_crossings"], union=d.union)
     nq = q["nq"]
     d.out.update(keys=keys, quads=q, nq=nq)
+    if d.union is not None:      # every node's sample, from its first voxel's lattice block
+        first_voxel = wp.to_torch(q["quad_vox"])[:nq, 0].long()
+        d.union.node_sample = (tensors["coords"][first_voxel, 0] // d.union.stride).long()
     d.report.update(quads=nq, missing_quads=q["missing"], nodes=nq, restored_crossings=q["restored"])
     return nq > 0
 
@@ -558,8 +642,20 @@ def _stage_dual_graph(d: _Decode) -> bool:
     # A ground-truth field lies in [1/3, 1] exactly (the encoder writes max barycentrics);
     # noise (a model's output) puts values outside it. The share outside decides "auto".
     fq = wp.to_torch(q["quad_bdf"])[:nq]
-    out_of_range = float(((fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)).float().mean())
-    d.noisy = out_of_range > NOISY_SHARE if opt["noisy"] == "auto" else bool(opt["noisy"])
+    outside = (fq > 1.0 + 1e-6) | (fq < 1.0 / 3.0 - 1e-6)
+    if d.union is None:
+        out_of_range = int(outside.sum()) / nq
+        d.noisy = out_of_range > NOISY_SHARE if opt["noisy"] == "auto" else bool(opt["noisy"])
+    else:     # the same share and verdict for each sample alone
+        u = d.union
+        per = torch.stack([torch.bincount(u.node_sample[outside], minlength=u.count),
+                           torch.bincount(u.node_sample, minlength=u.count)]).tolist()
+        u.out_of_range = [a / b if b else 0.0 for a, b in zip(*per)]
+        verdicts = {x > NOISY_SHARE for x, b in zip(u.out_of_range, per[1]) if b}
+        if opt["noisy"] == "auto" and len(verdicts) > 1:
+            raise MixedNoiseVerdicts([x > NOISY_SHARE for x in u.out_of_range])
+        d.noisy = verdicts.pop() if opt["noisy"] == "auto" else bool(opt["noisy"])
+        out_of_range = int(outside.sum()) / nq
     d.report.update(out_of_range=out_of_range, noisy=int(d.noisy))
     bend = opt["nonmanifold_bend"]
     if bend == "auto":
@@ -581,12 +677,17 @@ def _stage_seeds(d: _Decode) -> bool:
         protect = math.inf if d.noisy else 1.0
     d.out.update(f_nms=f, f_flood=f)
     if opt["persistence"] > 0:
-        f_test = pers_test = None
-        if d.noisy and opt["persistence_smooth"] > 0:
+        f_test = pers_test = pers_test_of_node = None
+        if d.noisy and opt["persistence_smooth"] > 0 and d.union is None:
             f_test, pers_test, d.report["noise_sigma"] = _smoothed_persistence_test(
                 f, f, g["row"], g["col"], nq, opt["persistence_smooth"], opt["persistence_sigmas"])
+        elif d.noisy and opt["persistence_smooth"] > 0:
+            f_test, pers_test_of_node = _union_persistence_test(d.union, f, g["row"], g["col"], nq,
+                                                                opt["persistence_smooth"], opt["persistence_sigmas"],
+                                                                opt["persistence"])
         s = K_seeds.persistent_seeds(f, g["row"], g["col"], nq, opt["threshold"], opt["persistence"],
-                                     protect=protect, f_test=f_test, persistence_test=pers_test)
+                                     protect=protect, f_test=f_test, persistence_test=pers_test,
+                                     persistence_test_of_node=pers_test_of_node)
         d.report.update(local_maxima=s["local_maxima"], merge_rounds=s["merge_rounds"])
     else:
         s = K_seeds.find_seeds(f, g["row"], g["col"], nq, opt["nms_hops"], opt["threshold"], f_peak=f, climb=0)
@@ -697,10 +798,13 @@ def _stage_cleanup(d: _Decode) -> bool:
     """Clean fields: faces that leave the band of surface voxels dropped."""
     drop, fc = d.opt["drop_off_surface"], d.out["faces"]
     if drop is True or (drop == "auto" and not d.noisy):
-        lo, h = _frame(d.grid)
+        lo, h = _frame(d.grid) if d.union is None else (d.union.lo, d.union.h)
+        vertex_sample, stride = None, 0
+        if d.union is not None:
+            vertex_sample, stride = d.union.sample_voxels(d.out).vertex_sample, d.union.stride
         fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.report["off_surface_faces"] = \
             K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["pos"],
-                                          d.out["keys"], len(d.grid), d.grid.resolution, lo, h)
+                                          d.out["keys"], len(d.grid), d.grid.resolution, lo, h, vertex_sample, stride)
     return True
 
 
@@ -732,12 +836,12 @@ def _new_report(n_voxels: int) -> dict:
                 off_surface_faces=0, times={})
 
 
-def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock) -> dict:
+def _run_stages_timed(grid: BDFGrid, opt: dict, clock: _StageClock, union: _Union | None = None) -> dict:
     report = _new_report(len(grid))
     out = dict(report=report)
     if len(grid) == 0:
         return out
-    d = _Decode(grid, opt, report, out)
+    d = _Decode(grid, opt, report, out, union)
     with on_device(grid.device):
         for name, stage in STAGES:
             t0 = clock.now()

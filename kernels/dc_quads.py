@@ -16,7 +16,7 @@ a heuristic elsewhere (open or self-intersecting surfaces, edges crossed twice).
 """
 import warp as wp
 
-from .primitives import scanned_total
+from .primitives import frame_arrays, frame_of_index, scanned_total
 from .sparse_hash import find_voxel_near, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -107,24 +107,30 @@ def dc_quads_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dty
 
 @wp.func
 def dc_dual_world(coords: wp.array2d(dtype=wp.int32), dual: wp.array2d(dtype=wp.float32), v: int,
-                  lo: wp.vec3, h: wp.vec3) -> wp.vec3:
-    """Dual vertex of voxel ``v`` in world coordinates."""
-    return wp.vec3(lo[0] + (wp.float32(coords[v, 0]) + dual[v, 0]) * h[0],
-                   lo[1] + (wp.float32(coords[v, 1]) + dual[v, 1]) * h[1],
-                   lo[2] + (wp.float32(coords[v, 2]) + dual[v, 2]) * h[2])
+                  lo: wp.vec3, h: wp.vec3, off: wp.int32) -> wp.vec3:
+    """Dual vertex of voxel ``v`` in world coordinates (``off``: its sample's lattice offset)."""
+    return wp.vec3(lo[0] + (wp.float32(coords[v, 0] - off) + dual[v, 0]) * h[0],
+                   lo[1] + (wp.float32(coords[v, 1] - off) + dual[v, 1]) * h[1],
+                   lo[2] + (wp.float32(coords[v, 2] - off) + dual[v, 2]) * h[2])
 
 
 @wp.kernel
 def dc_quads_geometry_kernel(coords: wp.array2d(dtype=wp.int32), dual: wp.array2d(dtype=wp.float32),
                              quad_vox: wp.array2d(dtype=wp.int32), quad_edge: wp.array(dtype=wp.int32),
-                             lo: wp.vec3, h: wp.vec3, center: wp.array(dtype=wp.vec3),
-                             normal: wp.array(dtype=wp.vec3), crossing: wp.array(dtype=wp.vec3)):
-    """Quad centre (mean of its 4 dual vertices), area normal (corner order) and crossing estimate."""
+                             lo_of: wp.array(dtype=wp.vec3), h_of: wp.array(dtype=wp.vec3), stride: int,
+                             center: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3),
+                             crossing: wp.array(dtype=wp.vec3)):
+    """Quad centre (mean of its 4 dual vertices), area normal (corner order) and crossing estimate,
+    in the frame of the quad's sample (primitives.frame_of_index)."""
     q = wp.tid()
-    p0 = dc_dual_world(coords, dual, quad_vox[q, 0], lo, h)
-    p1 = dc_dual_world(coords, dual, quad_vox[q, 1], lo, h)
-    p2 = dc_dual_world(coords, dual, quad_vox[q, 2], lo, h)
-    p3 = dc_dual_world(coords, dual, quad_vox[q, 3], lo, h)
+    b = frame_of_index(coords[quad_vox[q, 0], 0], stride)
+    off = wp.int32(b * stride)
+    lo = lo_of[b]
+    h = h_of[b]
+    p0 = dc_dual_world(coords, dual, quad_vox[q, 0], lo, h, off)
+    p1 = dc_dual_world(coords, dual, quad_vox[q, 1], lo, h, off)
+    p2 = dc_dual_world(coords, dual, quad_vox[q, 2], lo, h, off)
+    p3 = dc_dual_world(coords, dual, quad_vox[q, 3], lo, h, off)
     c = (p0 + p1 + p2 + p3) * 0.25
     n = 0.5 * wp.cross(p2 - p0, p3 - p1)
     center[q] = c
@@ -135,9 +141,9 @@ def dc_quads_geometry_kernel(coords: wp.array2d(dtype=wp.int32), dual: wp.array2
     e = quad_edge[q]
     v = e // 3
     a = e - 3 * v
-    x = wp.vec3(lo[0] + wp.float32(coords[v, 0] + 1) * h[0], lo[1] + wp.float32(coords[v, 1] + 1) * h[1],
-                lo[2] + wp.float32(coords[v, 2] + 1) * h[2])
-    amin = lo[a] + wp.float32(coords[v, a]) * h[a]
+    x = wp.vec3(lo[0] + wp.float32(coords[v, 0] - off + 1) * h[0], lo[1] + wp.float32(coords[v, 1] - off + 1) * h[1],
+                lo[2] + wp.float32(coords[v, 2] - off + 1) * h[2])
+    amin = lo[a] + wp.float32(coords[v, a] - off) * h[a]
     t = c[a]
     if wp.abs(n[a]) > 1.0e-20:
         t = x[a] + wp.dot(n, c - x) / n[a]
@@ -256,7 +262,7 @@ def voxel_keys(coords: wp.array) -> tuple:
     return keys, int(bad.numpy()[0])
 
 
-def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h) -> dict:
+def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, stride: int = 0) -> dict:
     """All DC quads of a sorted sparse grid.
 
     Args:
@@ -266,7 +272,8 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h) ->
         bdf: wp.array2d (N, 3) float32.
         dual: wp.array2d (N, 3) float32, offsets in [0, 1].
         resolution: R.
-        lo, h: wp.vec3 aabb minimum and voxel size.
+        lo, h: wp.vec3 aabb minimum and voxel size; or, for a union of grids (``stride`` > 0,
+            see primitives.frame_of_index), (B,) vec3 arrays of each sample's.
 
     Returns:
         dict with ``quad_vox`` (Q, 4) int32 voxel indices, ``quad_edge`` (Q,) int32 edge ids 3v+a,
@@ -298,8 +305,9 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h) ->
     if nq:
         wp.launch(dc_quads_write_kernel, m, [coords, keys, n, resolution, flags, offsets, bdf,
                                              quad_vox, quad_edge, quad_bdf, quad_of_edge], device=dev)
-        wp.launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo, h, center, normal, crossing],
-                  device=dev)
+        lo_of, h_of = frame_arrays(lo, h, dev)
+        wp.launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo_of, h_of, stride, center, normal,
+                                                 crossing], device=dev)
         line_keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nq, dtype=wp.int32, device=dev)
         wp.launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, line_keys, order], device=dev)

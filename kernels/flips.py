@@ -40,7 +40,7 @@ import warp as wp
 
 from .faces import faces_pair_key
 from .owners import owner_inputs
-from .primitives import exclusive_total
+from .primitives import PerSample, exclusive_total, per_sample, voxel_scaled
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -179,14 +179,15 @@ def flips_chunk_fit_kernel(item: wp.array(dtype=wp.int32), offsets: wp.array(dty
                            owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
                            pos: wp.array(dtype=wp.vec3), ocross: wp.array(dtype=wp.vec3),
                            of: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32), max_dist: float,
-                           partial: wp.array(dtype=wp.vec4)):
-    """partial[i] = the quad fit of chunk i's samples (its quad's samples c FIT_CHUNK .. (c + 1) FIT_CHUNK - 1)."""
+                           scale: PerSample, partial: wp.array(dtype=wp.vec4)):
+    """partial[i] = the quad fit of chunk i's samples (its quad's samples c FIT_CHUNK .. (c + 1) FIT_CHUNK - 1);
+    ``scale`` column 0: max_dist per sample (a batched decode)."""
     i = wp.tid()
     r = item[i]
     lo = (i - offsets[r]) * FIT_CHUNK
     q = corners[r]
-    partial[i] = flips_quad_fit(owners[r], pos[q[0]], pos[q[1]], pos[q[2]], pos[q[3]], ocross, of, orow, max_dist,
-                                lo, lo + FIT_CHUNK)
+    partial[i] = flips_quad_fit(owners[r], pos[q[0]], pos[q[1]], pos[q[2]], pos[q[3]], ocross, of, orow,
+                                per_sample(max_dist, scale, q[0], 0), lo, lo + FIT_CHUNK)
 
 
 @wp.kernel
@@ -203,7 +204,7 @@ def flips_chunk_sum_kernel(chunks: wp.array(dtype=wp.int32), offsets: wp.array(d
     fits[r] = acc
 
 
-def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: float) -> wp.array:
+def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: float, scale=None) -> wp.array:
     """``flips_quad_fit`` of n quads, (n,) vec4: quad r has owner seeds owners[r] and corner vertices
     corners[r] (vec4i), and nsamp[r] samples in its owners' runs (0: skip it, fit zero).
 
@@ -213,8 +214,11 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
     at most FIT_CHUNK samples (count -> scan -> write), and the partial sums are added in order,
     so the result is deterministic and the same on every device. For a quad whose owners hold
     at most FIT_CHUNK samples it is the plain sum; a larger one rounds differently from one
-    running float32 sum (relative 1e-6), which can move a decision at a near-tie."""
+    running float32 sum (relative 1e-6), which can move a decision at a near-tie.
+    scale: a ``PerSample`` with max_dist per sample (column 0) in a batched decode."""
     dev = pos.device
+    if scale is None:
+        _, scale = voxel_scaled(0.0)
     fits = wp.empty(max(n, 1), dtype=wp.vec4, device=dev)
     if n == 0:
         return fits
@@ -227,7 +231,7 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         item = wp.empty(total, dtype=wp.int32, device=dev)
         wp.launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
         wp.launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
-                                                  float(max_dist), partial], device=dev)
+                                                  float(max_dist), scale, partial], device=dev)
     wp.launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
     return fits
 
@@ -263,7 +267,7 @@ def flips_ordered(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3)
 def flips_candidate_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
                            unique: wp.array(dtype=wp.int64), nu: int, tris: wp.array2d(dtype=wp.int32), nt: int,
                            pos: wp.array(dtype=wp.vec3), orow: wp.array(dtype=wp.int32), fold_tol: float,
-                           owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
+                           scale: PerSample, owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
                            nsamp: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32)):
     """status[r] = 1 when interior edge r = (u, v) with opposite vertices x, y is a convex quad
     worth testing (its quad fit then gets owners (u, v, x, y), corners (v, x, u, y) and nsamp
@@ -307,7 +311,7 @@ def flips_candidate_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(d
         el = wp.length(e)
         dx = wp.length(wp.cross(e, px - pu))
         dy = wp.length(wp.cross(e, py - pu))
-        if wp.min(dx, dy) >= fold_tol * el:
+        if wp.min(dx, dy) >= per_sample(fold_tol, scale, u, 1) * el:
             return
     # current: (u, v, x), (v, u, y) = quad (v, x, u, y) split along v-u;
     # alternative: (v, x, y), (x, u, y), the same quad split along x-y
@@ -489,7 +493,8 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         tris: (T', 3) int32 Warp array, the first ``nt`` rows are triangles (rewritten in place).
         quads, nquads: the 4-cycle faces (their edges count for duplicates; they are not flipped).
         pos: (ns,) vec3 vertex positions; crossing, f, owner: per dual node sample position, BDF, owner seed.
-        voxel: voxel size (world); ``max_dist`` is in voxels.
+        voxel: voxel size (world); ``max_dist`` is in voxels. A ``primitives.SampleVoxels`` in a
+            batched decode.
         z: significance of the gain in noise standard deviations. 2 rather than 3 (23 meshes
             at 512): recall 0.837 -> 0.839 on exact fields, 0.565 -> 0.566 at noise 0.05,
             precision up as well; rel_margin 0.1, more rounds or max_dist 3 gained nothing.
@@ -505,6 +510,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     if nt < 2:
         return tris, 0, 0
     orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, ns)
+    (dist_w, fold_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: fold_tol * v)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
     examined = 0
@@ -520,7 +526,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         nsamp = wp.empty(nu, dtype=wp.int32, device=dev)
         status = wp.empty(nu, dtype=wp.int32, device=dev)
         wp.launch(flips_candidate_kernel, nu, [run_start, vals, unique, nu, tris, nt, pos, orow,
-                                               float(fold_tol * voxel), owners, corners, nsamp, status], device=dev)
+                                               fold_w, scale, owners, corners, nsamp, status], device=dev)
         reuse = None
         if prev is not None:
             # only the quads around the last round's flips changed: the others keep their fits
@@ -528,7 +534,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
             reuse = wp.empty(nu, dtype=wp.int32, device=dev)
             wp.launch(flips_reuse_kernel, nu, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
                                                prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
-        fits = quad_fits(owners, corners, nsamp, nu, pos, ocross, of, orow, max_dist * voxel)
+        fits = quad_fits(owners, corners, nsamp, nu, pos, ocross, of, orow, dist_w, scale)
         if reuse is not None:
             wp.launch(flips_reuse_fits_kernel, nu, [reuse, prev["fits"], fits], device=dev)
         gain = wp.empty(nu, dtype=wp.float32, device=dev)

@@ -40,7 +40,7 @@ from .faces import (_boundary, faces_compact_rows_kernel, faces_copy_tris_kernel
                     faces_traverses)
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, flips_run_total, quad_fits
 from .owners import owner_inputs
-from .primitives import LOW32, exclusive_total
+from .primitives import LOW32, PerSample, exclusive_total, per_sample, voxel_scaled
 from .sparse_hash import find_key, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -180,7 +180,8 @@ def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, ho
 def holes_fit_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
                      triples: wp.array(dtype=wp.vec3i), pos: wp.array(dtype=wp.vec3),
                      ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                     orow: wp.array(dtype=wp.int32), max_dist: float, fits: wp.array2d(dtype=wp.vec3)):
+                     orow: wp.array(dtype=wp.int32), max_dist: float, scale: PerSample,
+                     fits: wp.array2d(dtype=wp.vec3)):
     """fits[h, r] = holes_triangle_fit of triangle triples[r] = (i, m, j) of hole h (zero when j
     is past the hole's size). One thread per (hole, triangle): a hole's fits are independent, and
     one thread per hole looping over all of them was latency-bound (99 holes took 8 ms on an
@@ -192,20 +193,21 @@ def holes_fit_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp
         fits[h, r] = wp.vec3(0.0, 0.0, 0.0)
         return
     fits[h, r] = holes_triangle_fit(pos[holes[h, t[0]]], pos[holes[h, t[1]]], pos[holes[h, t[2]]], h, k, holes,
-                                    ocross, of, orow, max_dist)
+                                    ocross, of, orow, per_sample(max_dist, scale, holes[h, 0], 0))
 
 
 @wp.kernel
 def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
                              pos: wp.array(dtype=wp.vec3), fits: wp.array2d(dtype=wp.vec3),
                              triple_rank: wp.array(dtype=wp.int32), edges: wp.array(dtype=wp.int64), ne: int,
-                             max_msr: float, voxel_area: float,
+                             max_msr: float, voxel_area: float, scale: PerSample,
                              out: wp.array3d(dtype=wp.int32), ntri: wp.array(dtype=wp.int32)):
     """out[h, 0..k-3] = the triangles of the best triangulation of hole h; ntri[h] = k - 2, or 0
     when it stays open. fits[h, triple_rank[64 i + 8 m + j]]: holes_fit_kernel's triangle fits."""
     h = wp.tid()
     k = sizes[h]
     ntri[h] = 0
+    voxel_area = per_sample(voxel_area, scale, holes[h, 0], 1)
     inf = float(1.0e30)
     # cost[i, j]: the best objective of polygon i..j, the sum over its triangles of squared
     # residuals minus max_msr per sample covered (a sample that falls in no triangle, outside a
@@ -288,7 +290,8 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
         tris: (T', 3) int32, the first ``nt`` rows are triangles; quads, nquads: (Q', 4) int32.
         nv: vertices; pos: (nv,) vec3 placed vertex positions (world).
         crossing, f, owner: (nq,) sample positions, BDF values and owning vertex of the dual nodes.
-        voxel: voxel size (world); ``max_dist`` is in voxels.
+        voxel: voxel size (world); ``max_dist`` is in voxels (a ``primitives.SampleVoxels`` in a
+            batched decode).
         max_k: the largest hole filled (MIN_K..MAX_K).
         owner_rows: optional owners.owner_csr of ``owner``, when the caller already has it;
             samples: optional owners.owner_samples of it, likewise.
@@ -316,12 +319,13 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, nv)
     triples, triple_rank = _triple_tables(dev)
     fits = wp.empty((nh, len(TRIPLES)), dtype=wp.vec3, device=dev)
+    (dist_w, area_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: v * v)
     wp.launch(holes_fit_kernel, (nh, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
-                                                     float(max_dist * voxel), fits], device=dev)
+                                                     dist_w, scale, fits], device=dev)
     new = wp.empty((nh, MAX_K - 2, 3), dtype=wp.int32, device=dev)
     ntri = wp.empty(nh, dtype=wp.int32, device=dev)
     wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
-                                             float(max_msr), float(voxel * voxel), new, ntri], device=dev)
+                                             float(max_msr), area_w, scale, new, ntri], device=dev)
     toffs = wp.empty(nh, dtype=wp.int32, device=dev)
     added = exclusive_total(ntri, toffs, nh)
     if added == 0:
@@ -689,7 +693,7 @@ def holes_fill_quads_kernel(tris: wp.array2d(dtype=wp.int32), first: int, orow: 
 @wp.kernel
 def holes_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos: wp.array(dtype=wp.vec3),
                                quads: wp.array(dtype=wp.vec4i), fits: wp.array(dtype=wp.vec4),
-                               min_samples: int, max_msr: float, voxel_area: float,
+                               min_samples: int, max_msr: float, voxel_area: float, scale: PerSample,
                                changed: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
     """Filled hole h = (p0, p1, p2), (p0, p2, p3) with its quad fit ``fits[h]``: switch to
     (p1, p2, p3), (p1, p3, p0) when that explains the quad's samples with a smaller sum of squared
@@ -702,6 +706,7 @@ def holes_fill_diagonal_kernel(tris: wp.array2d(dtype=wp.int32), first: int, pos
     keep[r] = 1
     keep[r + 1] = 1
     q = quads[h]
+    voxel_area = per_sample(voxel_area, scale, q[0], 1)
     p0 = q[0]
     p1 = q[1]
     p2 = q[2]
@@ -757,9 +762,10 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     quads = wp.empty(n_holes, dtype=wp.vec4i, device=dev)
     nsamp = wp.empty(n_holes, dtype=wp.int32, device=dev)
     wp.launch(holes_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
-    fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, max_dist * voxel)
+    (dist_w, area_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: v * v)
+    fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, dist_w, scale)
     wp.launch(holes_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
-                                                    float(voxel * voxel), changed, keep], device=dev)
+                                                    area_w, scale, changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
     kept = exclusive_total(keep, offsets, nt)
     switched = int(changed.numpy()[0])

@@ -21,7 +21,7 @@ from __future__ import annotations
 import warp as wp
 
 from .faces import faces_compact_rows_kernel
-from .primitives import exclusive_total
+from .primitives import exclusive_total, frame_arrays
 from .sparse_hash import find_segment, find_voxel
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -32,18 +32,19 @@ MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 10
 
 
 @wp.func
-def near_surface_voxel(keys: wp.array(dtype=wp.int64), n: int, resolution: int, p: wp.vec3) -> wp.vec3i:
-    """A grid voxel among the one holding ``p`` (voxel units) and its 26 neighbours, the holder
-    first; (-2, -2, -2) when there is none (p is off the surface)."""
+def near_surface_voxel(keys: wp.array(dtype=wp.int64), n: int, resolution: int, p: wp.vec3, off: int) -> wp.vec3i:
+    """A grid voxel among the one holding ``p`` (voxel units of its sample, whose lattice block
+    starts at ``off``) and its 26 neighbours, the holder first, in the sample's indices;
+    (-2, -2, -2) when there is none (p is off the surface)."""
     i = int(wp.floor(p[0]))
     j = int(wp.floor(p[1]))
     k = int(wp.floor(p[2]))
-    if find_voxel(keys, n, wp.int32(i), wp.int32(j), wp.int32(k), wp.int32(resolution)) >= 0:
+    if find_voxel(keys, n, wp.int32(i + off), wp.int32(j + off), wp.int32(k + off), wp.int32(resolution)) >= 0:
         return wp.vec3i(i, j, k)
     for di in range(-1, 2):
         for dj in range(-1, 2):
             for dk in range(-1, 2):
-                if find_voxel(keys, n, wp.int32(i + di), wp.int32(j + dj), wp.int32(k + dk),
+                if find_voxel(keys, n, wp.int32(i + di + off), wp.int32(j + dj + off), wp.int32(k + dk + off),
                               wp.int32(resolution)) >= 0:
                     return wp.vec3i(i + di, j + dj, k + dk)
     return wp.vec3i(-2, -2, -2)
@@ -92,9 +93,18 @@ def lattice_corner(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(
 
 
 @wp.func
+def lattice_sample(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), t: int,
+                   vertex_sample: wp.array(dtype=wp.int32), batched: int) -> int:
+    """The sample of lattice triangle t (its first corner's; 0 for a single grid)."""
+    if batched == 0:
+        return 0
+    return vertex_sample[lattice_corner(tris, nt, quads, t, 0)]
+
+
+@wp.func
 def lattice_points(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), t: int,
                    pos: wp.array(dtype=wp.vec3), lo: wp.vec3, h: wp.vec3) -> wp.mat33:
-    """Rows: the three corners of lattice triangle t in voxel units."""
+    """Rows: the three corners of lattice triangle t in voxel units (of the frame lo, h)."""
     a = to_voxels(pos, lattice_corner(tris, nt, quads, t, 0), lo, h)
     b = to_voxels(pos, lattice_corner(tris, nt, quads, t, 1), lo, h)
     c = to_voxels(pos, lattice_corner(tris, nt, quads, t, 2), lo, h)
@@ -103,25 +113,30 @@ def lattice_points(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(
 
 @wp.kernel
 def offsurface_rows_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32),
-                           pos: wp.array(dtype=wp.vec3), lo: wp.vec3, h: wp.vec3, rows: wp.array(dtype=wp.int32)):
+                           pos: wp.array(dtype=wp.vec3), lo_of: wp.array(dtype=wp.vec3), h_of: wp.array(dtype=wp.vec3),
+                           vertex_sample: wp.array(dtype=wp.int32), batched: int, rows: wp.array(dtype=wp.int32)):
     """rows[t] = lattice rows of lattice triangle t (m + 1)."""
     t = wp.tid()
-    p = lattice_points(tris, nt, quads, t, pos, lo, h)
+    b = lattice_sample(tris, nt, quads, t, vertex_sample, batched)
+    p = lattice_points(tris, nt, quads, t, pos, lo_of[b], h_of[b])
     rows[t] = lattice_steps(p[0], p[1], p[2]) + 1
 
 
 @wp.kernel
 def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d(dtype=wp.int32), ntri: int,
-                           row_offsets: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3), lo: wp.vec3,
-                           h: wp.vec3, keys: wp.array(dtype=wp.int64), nkeys: int, resolution: int,
-                           off: wp.array(dtype=wp.int32)):
+                           row_offsets: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3),
+                           lo_of: wp.array(dtype=wp.vec3), h_of: wp.array(dtype=wp.vec3),
+                           vertex_sample: wp.array(dtype=wp.int32), batched: int, stride: int,
+                           keys: wp.array(dtype=wp.int64), nkeys: int, resolution: int, off: wp.array(dtype=wp.int32)):
     """Thread r = lattice row u of lattice triangle t; off[face] = 1 at its first sample off the surface."""
     r = wp.tid()
     t = find_segment(row_offsets, ntri, r)
     fid = lattice_face(nt, t)
     if off[fid] != 0:     # another row already failed (a benign race: it only saves work)
         return
-    p = lattice_points(tris, nt, quads, t, pos, lo, h)
+    sb = lattice_sample(tris, nt, quads, t, vertex_sample, batched)
+    p = lattice_points(tris, nt, quads, t, pos, lo_of[sb], h_of[sb])
+    block = sb * stride
     a = p[0]
     b = p[1]
     c = p[2]
@@ -135,7 +150,7 @@ def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.
         x = a + (b - a) * (float(u) * inv) + (c - a) * (float(v) * inv)
         if found[0] != -2 and beside(x, found) == 1:
             continue
-        found = near_surface_voxel(keys, nkeys, resolution, x)
+        found = near_surface_voxel(keys, nkeys, resolution, x, block)
         if found[0] == -2:
             off[fid] = 1
             return
@@ -147,10 +162,12 @@ def offsurface_keep_kernel(off: wp.array(dtype=wp.int32), keep: wp.array(dtype=w
     keep[i] = 1 - off[i]
 
 
-def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
+def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h,
+                      vertex_sample=None, stride: int = 0):
     """Per output face (triangles, then quads): 1 when a lattice sample has no grid voxel within
     one voxel. ``pos`` (V,) vec3 world; ``keys`` the grid's sorted voxel keys; ``lo``, ``h``
-    (wp.vec3) its origin and voxel size.
+    (wp.vec3) its origin and voxel size. For a union of grids (primitives.frame_of_index):
+    ``lo``, ``h`` (B,) vec3 arrays, ``vertex_sample`` (V,) int32 each vertex's sample, ``stride``.
 
     Returns:
         wp.array (max(nt + nquads, 1),) int32.
@@ -160,17 +177,22 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
     off = wp.zeros(max(nt + nquads, 1), dtype=wp.int32, device=dev)
     if ntri == 0:
         return off
+    lo_of, h_of = frame_arrays(lo, h, dev)
+    batched = int(vertex_sample is not None)
+    if vertex_sample is None:
+        vertex_sample = off     # unread (batched 0): any int32 array
     rows = wp.empty(ntri, dtype=wp.int32, device=dev)
     row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
-    wp.launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo, h, rows], device=dev)
+    wp.launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo_of, h_of, vertex_sample, batched, rows], device=dev)
     total = exclusive_total(rows, row_offsets, ntri)
-    wp.launch(offsurface_test_kernel, total,
-              [tris, nt, quads, ntri, row_offsets, pos, lo, h, keys, nkeys, resolution, off], device=dev)
+    wp.launch(offsurface_test_kernel, total, [tris, nt, quads, ntri, row_offsets, pos, lo_of, h_of, vertex_sample,
+                                              batched, stride, keys, nkeys, resolution, off], device=dev)
     return off
 
 
-def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h):
-    """Remove the off-surface faces (see the module docstring).
+def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h,
+                     vertex_sample=None, stride: int = 0):
+    """Remove the off-surface faces (see the module docstring); arguments as :func:`off_surface_flags`.
 
     Returns:
         (tris (T', 3) int32, T', quads (Q', 4) int32, Q', number of faces dropped).
@@ -179,7 +201,7 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     nf = nt + nquads
     if nf == 0:
         return tris, nt, quads, nquads, 0
-    off = off_surface_flags(tris, nt, quads, nquads, pos, keys, nkeys, resolution, lo, h)
+    off = off_surface_flags(tris, nt, quads, nquads, pos, keys, nkeys, resolution, lo, h, vertex_sample, stride)
     keep = wp.empty(nf, dtype=wp.int32, device=dev)
     offsets = wp.empty(nf, dtype=wp.int32, device=dev)
     wp.launch(offsurface_keep_kernel, nf, [off, keep], device=dev)

@@ -10,7 +10,7 @@ import math
 import warp as wp
 
 from .dual_graph import dual_graph_col_kernel
-from .primitives import csr_row_kernel
+from .primitives import PerSample, csr_row_kernel, per_sample, voxel_scaled
 from .seeds import nms_pack
 from .sparse_hash import sort_pairs
 
@@ -193,9 +193,11 @@ def place_refine_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.
                       nrow: wp.array(dtype=wp.int32), ncol: wp.array(dtype=wp.int32),
                       frow: wp.array(dtype=wp.int32), fcol: wp.array(dtype=wp.int32),
                       tris: wp.array2d(dtype=wp.int32), min_f: wp.float32, min_bary: wp.float32,
-                      reg: wp.float32, radius: wp.float32):
-    """One Jacobi step of the fan least-squares placement of vertex s (see place_vertices)."""
+                      reg: wp.float32, radius: wp.float32, scale: PerSample):
+    """One Jacobi step of the fan least-squares placement of vertex s (see place_vertices); ``scale``
+    column 1: the radius per sample (voxel_scaled)."""
     s = wp.tid()
+    radius = per_sample(radius, scale, s, 1)
     x = x_in[s]
     A = wp.mat33(reg, 0.0, 0.0, 0.0, reg, 0.0, 0.0, 0.0, reg)
     b = reg * x
@@ -387,7 +389,7 @@ def place_sample_pair_kernel(nrow: wp.array(dtype=wp.int32), ns: int, ncol: wp.a
                            opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
                            oface: wp.array(dtype=wp.int32), frow: wp.array(dtype=wp.int32),
                            fcol: wp.array(dtype=wp.int32), fixed: wp.array(dtype=wp.int32),
-                           min_f: wp.float32, reach: wp.float32, none_key: int,
+                           min_f: wp.float32, reach: wp.float32, scale: PerSample, none_key: int,
                            keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
     """keys[i] = the (vertex, face) pair whose fit may use sample i (owner order), none_key when
     no fit can: the sample's face and the tests of place_face_fit that need no face frame (BDF,
@@ -410,7 +412,7 @@ def place_sample_pair_kernel(nrow: wp.array(dtype=wp.int32), ns: int, ncol: wp.a
     if fixed[s] != 0 or of[i] < min_f or ncol[i] == seeds[s]:
         return
     d = opos[i] - x_in[s]
-    if wp.length(d) > reach:
+    if wp.length(d) > per_sample(reach, scale, s, 0):
         return
     j = place_pair_of(frow, fcol, s, t)
     if j >= 0:
@@ -440,7 +442,8 @@ def place_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=w
                         fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
                         tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
                         onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
-                        reach: wp.float32, fixed: wp.array(dtype=wp.int32), fits: wp.array(dtype=vec12)):
+                        reach: wp.float32, scale: PerSample, fixed: wp.array(dtype=wp.int32),
+                        fits: wp.array(dtype=vec12)):
     """fits[j] = the face fit of (vertex, face) pair j of the faces-by-vertex CSR (sorted keys
     vertex << 32 | face); no fit (zeros) for a fixed vertex. One thread per pair, over the pair's
     own samples (``pair_samples``): looping over every node of the vertex made the vertices of
@@ -453,7 +456,7 @@ def place_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=w
     t = fcol[j]
     jf = place_pair_of(frow, fcol, s, t)
     fits[j] = place_face_fit(x_in, seeds, opos, of, plist, pstart[jf], pstart[jf + 1], ncol, tris, oface, onormal,
-                           min_f, min_samples, reach, s, t)
+                           min_f, min_samples, per_sample(reach, scale, s, 0), s, t)
 
 
 @wp.kernel
@@ -462,10 +465,13 @@ def place_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp
                        node_pos: wp.array(dtype=wp.vec3), frow: wp.array(dtype=wp.int32),
                        fits: wp.array(dtype=vec12), plane_sigma: wp.float32, outlier: wp.float32,
                        reg: wp.float32, radius: wp.float32, noise_radius: wp.float32,
-                       fixed: wp.array(dtype=wp.int32)):
+                       fixed: wp.array(dtype=wp.int32), scale: PerSample):
     """One round of the regression placement of vertex s (see place_vertices, mode "regress"),
-    from the face fits of place_pair_fit_kernel; a fixed vertex keeps its position."""
+    from the face fits of place_pair_fit_kernel; a fixed vertex keeps its position. ``scale``
+    columns 1, 2: the radius and plane_sigma per sample (voxel_scaled)."""
     s = wp.tid()
+    radius = per_sample(radius, scale, s, 1)
+    plane_sigma = per_sample(plane_sigma, scale, s, 2)
     x0 = x_in[s]
     if fixed[s] != 0:
         x_out[s] = x0
@@ -570,7 +576,7 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
-              min_samples: int, reach: float, fits, ordered=None, fixed=None, frow=None) -> None:
+              min_samples: int, reach: float, fits, ordered=None, fixed=None, frow=None, scale=None) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
     over its samples (``place_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
@@ -581,8 +587,11 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     (2.3 ms a round on an H100 when each step also gathered through ncol), and 10^4-10^5 on
     low-poly assets, whose large faces give one vertex a whole corner of samples. fixed: optional
     (S,) int32, nonzero for vertices whose fits are not needed (``place_vertices``' ``fixed``).
-    frow: the row starts of ``faces_by_vertex`` when the caller has them (else rebuilt from fkeys)."""
+    frow: the row starts of ``faces_by_vertex`` when the caller has them (else rebuilt from fkeys).
+    scale: a ``PerSample`` whose column 0 is the reach of each sample (a batched decode)."""
     dev = x.device
+    if scale is None:
+        _, scale = voxel_scaled(0.0)
     if fixed is None:
         fixed = wp.zeros(max(x.shape[0], 1), dtype=wp.int32, device=dev)
     nq = face_of.shape[0]     # (Q,), as the nodes
@@ -595,18 +604,22 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     if frow is None:
         frow = wp.empty(nrow.shape[0], dtype=wp.int32, device=dev)     # the faces of each vertex
         wp.launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
-    plist, pstart = pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt, fixed, min_f, reach)
+    plist, pstart = pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt, fixed, min_f, reach, scale)
     wp.launch(place_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, ncol, plist, pstart, frow, fkeys, fcol, tris,
-                                            oface, onormal, float(min_f), int(min_samples), float(reach), fixed,
+                                            oface, onormal, float(min_f), int(min_samples), float(reach), scale, fixed,
                                             fits], device=dev)
 
 
-def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fixed, min_f: float, reach: float):
+def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fixed, min_f: float, reach: float,
+                 scale=None):
     """The candidate samples of every (vertex, face) pair, each pair's in owner order:
     (plist (2 Q,) int32 owner-order sample indices, pstart (3 nt + 1,) int32 run starts by pair).
     A stable sort of the samples by pair (``place_sample_pair_kernel``'s keys) keeps owner order
-    within a pair, so the fits add the same terms in the same order as before, bit for bit."""
+    within a pair, so the fits add the same terms in the same order as before, bit for bit.
+    scale: as :func:`face_fits`."""
     dev = x.device
+    if scale is None:
+        _, scale = voxel_scaled(0.0)
     nq = oface.shape[0]
     ns = nrow.shape[0] - 1
     npairs = 3 * nt
@@ -617,7 +630,7 @@ def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fix
         pstart.zero_()
         return plist, pstart
     wp.launch(place_sample_pair_kernel, nq, [nrow, ns, ncol, seeds, x, opos, of, oface, frow, fcol, fixed,
-                                           float(min_f), float(reach), npairs, keys, plist], device=dev)
+                                           float(min_f), float(reach), scale, npairs, keys, plist], device=dev)
     wp.utils.radix_sort_pairs(keys, plist, nq, 0, max(npairs.bit_length(), 1))
     wp.launch(place_key_starts_kernel, npairs + 1, [keys, nq, pstart], device=dev)
     return plist, pstart
@@ -668,7 +681,8 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         owner: (Q,) int32 seed index per node.
         nq: Q.
         tris: (T, 3) int32 faces over seed indices; nt = T.
-        voxel: voxel size (world units) for the radius.
+        voxel: voxel size (world units) for the radius; a ``primitives.SampleVoxels`` in a batched
+            decode (each vertex's sample's).
         mode: "fit" or "regress"; normal: (Q,) vec3 DC quad normals (needed by "regress").
         start: optional (S,) int32 nodes whose crossings replace the reset target (the radius is
             still measured from the seed's crossing in "regress").
@@ -689,6 +703,9 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     if reach_voxels is None:
         reach_voxels = math.inf
     reach_voxels = min(float(reach_voxels), 1.0e30)     # a float32 kernel argument
+    # the world-unit thresholds: scale columns 0 reach, 1 radius, 2 plane sigma
+    (reach, radius, plane_sigma), scale = voxel_scaled(voxel, lambda v: reach_voxels * v,
+                                                       lambda v: radius_voxels * v, lambda v: 0.1 * v)
     if min_f is None:
         min_f = 0.0 if regress else 0.7
     if min_bary is None:
@@ -725,16 +742,15 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         for _ in range(iterations):
             sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
-                      reach_voxels * voxel, fits, ordered, fixed=mask, frow=frow)
-            wp.launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, float(0.1 * voxel),
-                                               float(outlier), float(reg), float(radius_voxels * voxel),
-                                               float(noise_radius), mask], device=dev)
+                      reach, fits, ordered, fixed=mask, frow=frow, scale=scale)
+            wp.launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, plane_sigma,
+                                               float(outlier), float(reg), radius,
+                                               float(noise_radius), mask, scale], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):
         wp.launch(place_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
-                                          float(min_f), float(min_bary), float(reg),
-                                          float(radius_voxels * voxel)], device=dev)
+                                          float(min_f), float(min_bary), float(reg), radius, scale], device=dev)
         x, y = y, x
     return x
 

@@ -71,3 +71,71 @@ def scan_with_total(counts: wp.array, offsets: wp.array) -> int:
         return 0
     wp.utils.array_scan(counts, offsets[1:], inclusive=True)
     return int(offsets[n:n + 1].numpy()[0])
+
+
+# -- frames: world <-> voxel for one grid or a disjoint union of grids ------------------------------
+# decode_batch lays the B grids of a batch side by side on one lattice: sample b's voxel (i, j, k)
+# sits at (i, j, k) + b * stride, stride = R + 2, so the samples' keys, lines and neighbourhoods
+# never meet. Kernels that turn voxel indices into world coordinates (or back) read each sample's
+# frame from (B,) arrays and work in the sample's own indices, so every float is computed exactly
+# as for the grid alone. A single grid is stride 0 and frame arrays of length 1.
+
+
+@wp.func
+def frame_of_index(i: wp.int32, stride: int) -> int:
+    """The sample whose lattice block holds union index i (0 for a single grid, stride 0)."""
+    if stride == 0:
+        return 0
+    return int(i) // stride
+
+
+def frame_arrays(lo, h, device):
+    """(lo, h) as Warp vec3 arrays: wp.vec3 pairs become length-1 arrays (filled on the device,
+    no host transfer); arrays pass through."""
+    if isinstance(lo, wp.array):
+        return lo, h
+    return (wp.full(1, lo, dtype=wp.vec3, device=device), wp.full(1, h, dtype=wp.vec3, device=device))
+
+
+# -- per-sample scalars: a kernel's world-unit thresholds in a batched decode -------------------------
+@wp.struct
+class PerSample:
+    """A kernel's scalar arguments per sample of a batched decode: ``value[b, k]`` replaces scalar
+    k for the vertices of sample b (``vertex_sample``); ``n == 0`` (a single grid) keeps the scalars."""
+
+    n: int
+    vertex_sample: wp.array(dtype=wp.int32)
+    value: wp.array2d(dtype=wp.float32)
+
+
+@wp.func
+def per_sample(x: float, ps: PerSample, v: int, k: int) -> float:
+    """Scalar k (value ``x`` for a single grid) as vertex v's sample has it."""
+    if ps.n == 0:
+        return x
+    return ps.value[ps.vertex_sample[v], k]
+
+
+class SampleVoxels:
+    """The voxel sizes of a batch's samples (host floats) and each vertex's sample ((S,) int32 on
+    the device): passed where a single decode passes its voxel size."""
+
+    def __init__(self, voxels, vertex_sample: wp.array):
+        self.voxels = [float(v) for v in voxels]
+        self.vertex_sample = vertex_sample
+
+
+def voxel_scaled(voxel, *scales):
+    """The kernel scalars ``scale(voxel)`` for each of ``scales`` (functions of the voxel size,
+    evaluated on the host in double precision): ``(floats, PerSample)``. For a :class:`SampleVoxels`
+    the floats are sample 0's and the PerSample table holds every sample's, computed the same way,
+    so each sample's kernels see the float32 a single decode would pass."""
+    ps = PerSample()
+    if isinstance(voxel, SampleVoxels):
+        table = [[float(s(v)) for s in scales] for v in voxel.voxels]
+        ps.n = len(table)
+        ps.vertex_sample = voxel.vertex_sample
+        ps.value = wp.array(table, dtype=wp.float32, device=voxel.vertex_sample.device)
+        return table[0], ps
+    ps.n = 0
+    return [float(s(voxel)) for s in scales], ps

@@ -149,22 +149,26 @@ def nms_peak_beats(f: wp.array(dtype=wp.float32), f_test: wp.array(dtype=wp.floa
 def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
                       basin: wp.array(dtype=wp.int32), persistence: wp.float32, protect: wp.float32,
                       f_test: wp.array(dtype=wp.float32), persistence_test: wp.float32,
-                      best: wp.array(dtype=wp.int64)):
+                      test_of_node: wp.array(dtype=wp.float32), per_node: int, best: wp.array(dtype=wp.int64)):
     """For every basin P, the highest saddle (min f over a boundary edge) into a basin Q whose peak
     beats P's (on f_test), if P's peak descends less than ``persistence`` to it (and less than
-    ``persistence_test`` on f_test): best[P] = max (saddle, Q). Peaks with f >= protect never merge."""
+    ``persistence_test`` on f_test, or ``test_of_node[P]`` when ``per_node``: a batch of fields,
+    each with its own noise): best[P] = max (saddle, Q). Peaks with f >= protect never merge."""
     u = wp.tid()
     p = basin[u]
     fp = f[p]
     if fp >= protect:
         return
+    pt = persistence_test
+    if per_node != 0:
+        pt = test_of_node[p]
     for e in range(row[u], row[u + 1]):
         v = col[e]
         q = basin[v]
         if q != p:
             if nms_peak_beats(f, f_test, q, p):
                 sdl = wp.min(f[u], f[v])
-                if sdl >= fp - persistence and wp.min(f_test[u], f_test[v]) >= f_test[p] - persistence_test:
+                if sdl >= fp - persistence and wp.min(f_test[u], f_test[v]) >= f_test[p] - pt:
                     wp.atomic_max(best, p, (wp.int64(wp.cast(wp.max(sdl, 0.0), wp.int32)) << wp.int64(32))
                                   | wp.int64(q))
 
@@ -210,7 +214,8 @@ def _jump(ptr, tmp, n: int):
 
 
 def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float, protect: float = math.inf,
-                     max_rounds: int = 32, f_test=None, persistence_test: float | None = None) -> dict:
+                     max_rounds: int = 32, f_test=None, persistence_test: float | None = None,
+                     persistence_test_of_node=None) -> dict:
     """Seeds = peaks of f that survive persistence simplification.
 
     Every node climbs to a local maximum (steepest ascent + pointer jumping): the basins of the
@@ -229,6 +234,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     ``persistence_test`` on ``f_test`` (the field smoothed) between the same nodes. A noise bump
     flattens out under smoothing; a real peak that rises only a little above a ridge beside it
     (a vertex near a long edge) has a broad region and keeps its rise. Default: f, persistence.
+    ``persistence_test_of_node`` (nq,) float32, when given, replaces ``persistence_test`` per
+    peak node (a batch of fields, each with its own noise estimate).
 
     Returns dict like :func:`find_seeds` plus ``merge_rounds``, ``local_maxima``, ``basin`` (Q,)
     int32 (each node's peak node after the merges) and ``basin_seed`` (Q,) int32 (the seed index of
@@ -243,6 +250,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     protect = float(min(protect, 3.0e38))     # a float32 kernel argument: inf -> never reached
     if f_test is None:
         f_test, persistence_test = f, persistence
+    per_node = int(persistence_test_of_node is not None)
+    test_of_node = persistence_test_of_node if per_node else f      # unread when not per_node
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
@@ -259,7 +268,7 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     for rounds in range(1, max_rounds + 1):
         merged.zero_()
         wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
-                                          float(persistence_test), best],
+                                          float(persistence_test or 0.0), test_of_node, per_node, best],
                   device=dev)
         wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
         if int(merged.numpy()[0]) == 0:
