@@ -8,7 +8,8 @@
 # trellis (not in the default list either) builds TRELLIS.2's CPU encoder here and times it beside ours;
 # decode-profile times the decode stages of low-poly assets beside a dense scan; decode-latency writes
 # decode_latency.json (ms and host syncs per mesh, before / after with OLD_TREE) and checks CUDA decodes
-# against the CPU identity hashes (IDENTITY_MESHES: a folder with the six shared meshes); conv checks and
+# against the CPU identity hashes (IDENTITY_MESHES: a folder with the six shared meshes); decode-batch times
+# decode_batch against the per-grid loop (PACK: the low/mid mesh pack); conv checks and
 # measures the fused sparse convolution (DATA: the packs of benchmarks/make_device_data.sh).
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
@@ -66,6 +67,9 @@ for s in $sections; do
       timeout "${T_IDENTITY:-80}" python3 -m benchmarks.decode_identity --device cuda ${IDENTITY_MESHES:+--shared "$IDENTITY_MESHES"} \
         --check benchmarks/results/decode_identity_cpu.json > "$out/decode_identity_cuda.txt" 2>&1
       tail -1 "$out/decode_identity_cuda.txt" ;;
+    decode-batch)  # decode_batch against a loop of decode: 8 and 32 low-poly grids at 512^3, exact and noisy
+      timeout "${T_DECODE_BATCH:-120}" python3 -m benchmarks.decode_batch_throughput --device cuda ${PACK:+--pack "$PACK"} \
+        --res 512 --batches 8 32 --out "$out/decode_batch.json" 2>&1 | tail -4 ;;
     conv)          # the fused convolution: its CUDA tests, the side-by-side benchmark with the tile sweep, the VAE step
       timeout "${T_CONV_TESTS:-110}" python3 -m pytest -p no:cacheprovider -q -k cuda tests/test_sparse.py \
         tests/test_sparse_fused.py tests/test_vae.py 2>&1 | tail -30 > "$out/tests_cuda_conv.txt"; tail -3 "$out/tests_cuda_conv.txt"

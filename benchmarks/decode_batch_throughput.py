@@ -1,0 +1,95 @@
+"""Grids per second of ``decode_batch`` against a loop of ``decode`` over the same grids.
+
+    python -m benchmarks.decode_batch_throughput --device cuda --pack meshes_lowmid.npz --res 512 \
+        --batches 8 32 --out decode_batch_h100.json
+
+The grids are the fewest-face meshes of the pack (the bundled assets without one), cycled to fill
+each batch, exact and with BDF noise (sigma 0.05, decoded with the model options, as a VAE's
+output is). Each row: ``grids_per_s`` (batch) and ``loop_grids_per_s`` (one ``decode`` a grid),
+the median of ``--repeats`` after a warm-up, the host syncs of one call of each, and
+``identical``: the samples whose batched mesh equals ``decode``'s bit for bit.
+Writes ``{"gpu": ..., "rows": [...]}`` after every row.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+
+import bdf_warp
+from bdf_warp.evaluate import add_bdf_noise
+from benchmarks.common import machine_info, sync
+from benchmarks.decode_latency import count_syncs, mesh_sources
+
+MODEL_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
+                 "refit_min_samples": 4}      # models/vae.py MODEL_DECODE_OPTIONS
+
+
+def timed(fn, device, repeats: int) -> float:
+    fn()                                   # warm-up: kernels compiled and loaded
+    times = []
+    for _ in range(repeats):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def same(a, b) -> bool:
+    return torch.equal(a.vertices, b.vertices) and torch.equal(a.triangles, b.triangles) and torch.equal(a.quads, b.quads)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--pack", help="a mesh pack of the low/mid meshes (default: the bundled assets)")
+    ap.add_argument("--res", type=int, default=512)
+    ap.add_argument("--batches", type=int, nargs="+", default=[8, 32])
+    ap.add_argument("--meshes", type=int, default=32, help="distinct meshes, fewest faces first")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    sources = sorted(mesh_sources(args.pack), key=lambda s: s[2].shape[0])
+    if args.pack:
+        sources = [s for s in sources if not s[0].startswith("assets/")] or sources
+    sources = sources[:args.meshes]
+    exact = [bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res)
+             for _, v, f in sources]
+    kinds = {"exact": (exact, None),
+             "noisy0.05_model_options": ([add_bdf_noise(g, 0.05, seed=0).to(device) for g in exact], MODEL_OPTIONS)}
+    rows = []
+    payload = {"gpu": machine_info().get("gpu") if device.type == "cuda" else None, "device": device.type,
+               "command": "python -m benchmarks.decode_batch_throughput " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "meshes": [(n, int(f.shape[0])) for n, _, f in sources], "rows": rows}
+    for kind, (pool, opts) in kinds.items():
+        for B in args.batches:
+            grids = [pool[i % len(pool)] for i in range(B)]
+            t_batch = timed(lambda: bdf_warp.decode_batch(grids, opts), device, args.repeats)
+            t_loop = timed(lambda: [bdf_warp.decode(g, opts) for g in grids], device, args.repeats)
+            batched = bdf_warp.decode_batch(grids, opts)
+            alone = [bdf_warp.decode(g, opts) for g in grids]
+            row = {"kind": kind, "batch": B, "res": args.res, "grids_per_s": B / t_batch, "loop_grids_per_s": B / t_loop,
+                   "speedup": t_loop / t_batch, "ms_batch": 1e3 * t_batch, "ms_loop": 1e3 * t_loop,
+                   "syncs_batch": count_syncs(lambda: bdf_warp.decode_batch(grids, opts), device),
+                   "syncs_loop": count_syncs(lambda: [bdf_warp.decode(g, opts) for g in grids], device),
+                   "passes": batched[0].report["batch"]["passes"],
+                   "identical": sum(same(a, b) for a, b in zip(alone, batched)),
+                   "faces_out": sum(int(m.report["faces"]) for m in batched)}
+            rows.append(row)
+            with open(args.out, "w") as fh:
+                json.dump(payload, fh, indent=1)
+            print(f"{kind} B={B} @{args.res}: {row['grids_per_s']:.1f} grids/s batched, {row['loop_grids_per_s']:.1f} "
+                  f"looped ({row['speedup']:.2f}x), syncs {row['syncs_batch']} vs {row['syncs_loop']}, "
+                  f"identical {row['identical']}/{B}", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
