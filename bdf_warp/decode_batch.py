@@ -31,7 +31,7 @@ import warp as wp
 from ._wp import on_device, warp_device
 from .decode_options import DecodeOptions
 from .decoder import (BDFMesh, MixedNoiseVerdicts, _check_grid, _empty_mesh, _frame, _new_report, _StageClock,
-                      _run_stages_timed, _Union, estimate_decode_bytes)
+                      _run_stages_timed, _Union)
 from .grid import BDFGrid, GridBatch
 from .kernels import dc_quads as K_quads
 
@@ -70,11 +70,7 @@ def decode_batch(grids, options: "DecodeOptions | dict | None" = None, **overrid
     if len(devices) > 1:
         raise ValueError(f"decode_batch: the grids are on several devices ({sorted(map(str, devices))}); "
                          f"move them to one")
-    for i, g in enumerate(grids):
-        try:
-            _check_grid(g)
-        except (TypeError, ValueError) as e:
-            raise type(e)(f"grids[{i}]: {e}") from None
+    intersected = _check_grids(grids)
     device = grids[0].device
     meshes = [None] * len(grids)
     groups = defaultdict(list)       # one pass needs one resolution (one lattice stride)
@@ -86,7 +82,7 @@ def decode_batch(grids, options: "DecodeOptions | dict | None" = None, **overrid
     passes = [0]
     with on_device(device):
         for res, idx in groups.items():
-            for chunk in _chunks(grids, idx, res):
+            for chunk in _chunks(grids, idx, res, intersected):
                 _decode_pass(grids, chunk, res, opt, meshes, passes)
     for m in meshes:
         if "batch" in m.report:
@@ -110,14 +106,45 @@ def _as_grids(grids) -> list:
     return out
 
 
-def _chunks(grids, idx, res):
-    """Runs of ``idx`` that fit one lattice (line keys hold 20 bits an axis) and the free memory."""
+def _check_grids(grids) -> list:
+    """``decode``'s input checks for every grid, with one device read for all (a grid's own
+    checks read its values several times, and each read is a sync on CUDA): the shapes first, then
+    the value checks of all grids at once; the first grid that fails is checked again alone, for
+    ``decode``'s message. Returns each grid's intersected-edge count (the memory estimate's)."""
+    flags = []
+    for i, g in enumerate(grids):
+        try:
+            g.validate(values=False)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"grids[{i}]: {e}") from None
+        if g.resolution > K_quads.MAX_LINE_RES:
+            raise ValueError(f"grids[{i}]: decode supports resolution <= {K_quads.MAX_LINE_RES}, got {g.resolution}")
+        if len(g) == 0:
+            flags.append(torch.zeros(2, dtype=torch.long, device=g.device))
+            continue
+        bad = ((g.coords.min() < 0) | (g.coords.max() >= g.resolution) | (g.split <= 0).any()
+               | ~torch.isfinite(g.bdf).all() | ~torch.isfinite(g.dual).all() | ~torch.isfinite(g.split).all())
+        flags.append(torch.stack([bad.long(), g.intersected.sum()]))
+    bad, intersected = torch.stack(flags).t().tolist()
+    for i, b in enumerate(bad):
+        if b:
+            try:
+                _check_grid(grids[i])
+            except (TypeError, ValueError) as e:
+                raise type(e)(f"grids[{i}]: {e}") from None
+    return intersected
+
+
+def _chunks(grids, idx, res, intersected):
+    """Runs of ``idx`` that fit one lattice (line keys hold 20 bits an axis) and the free memory
+    (``decoder.estimate_decode_bytes`` from the intersected-edge counts)."""
+    from .decoder import DECODE_BYTES_PER_EDGE, DECODE_BYTES_PER_VOXEL
     from .encoder import InsufficientMemoryError, free_bytes_for
     most = max(1, K_quads.MAX_LINE_RES // (res + 2) - 1)
     device = grids[idx[0]].device
     chunk, need = [], 0
     for i in idx:
-        n = estimate_decode_bytes(grids[i])
+        n = intersected[i] * DECODE_BYTES_PER_EDGE + len(grids[i]) * DECODE_BYTES_PER_VOXEL
         if chunk and (len(chunk) == most or need + n > free_bytes_for(device, need + n)):
             yield chunk
             chunk, need = [], 0

@@ -92,8 +92,9 @@ class BDFGrid:
         lo = self.aabb[0].to(self.device)
         return lo + (self.coords.float() + self.dual) * self.voxel_size.to(self.device)
 
-    def validate(self) -> None:
-        """Raise ``ValueError`` if the fields are inconsistent (shapes, dtypes, ranges)."""
+    def validate(self, values: bool = True) -> None:
+        """Raise ``ValueError`` if the fields are inconsistent (shapes, dtypes, ranges); ``values``
+        False checks shapes, dtypes and devices only (no read of the data, no device sync)."""
         n = len(self)
         expect = {"coords": (torch.int32, 3), "dual": (torch.float32, 3),
                   "intersected": (torch.bool, 3), "bdf": (torch.float32, 3), "split": (torch.float32, 1)}
@@ -117,7 +118,7 @@ class BDFGrid:
             raise ValueError(f"BDFGrid.resolution must be a positive int, got {self.resolution!r}")
         if tuple(self.aabb.shape) != (2, 3):
             raise ValueError(f"BDFGrid.aabb must be (2, 3), got {tuple(self.aabb.shape)}")
-        if n and (int(self.coords.min()) < 0 or int(self.coords.max()) >= self.resolution):
+        if values and n and (int(self.coords.min()) < 0 or int(self.coords.max()) >= self.resolution):
             raise ValueError(f"BDFGrid.coords must lie in [0, {self.resolution}), "
                              f"got [{int(self.coords.min())}, {int(self.coords.max())}]")
 
