@@ -25,8 +25,6 @@ from bdf_warp.evaluate import add_bdf_noise
 from benchmarks.common import machine_info, sync
 from benchmarks.decode_latency import count_syncs, mesh_sources
 
-MODEL_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
-                 "refit_min_samples": 4}      # models/vae.py MODEL_DECODE_OPTIONS
 
 
 def timed(fn, device, repeats: int) -> float:
@@ -62,12 +60,15 @@ def main(argv=None) -> int:
     sources = sources[:args.meshes]
     exact = [bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res)
              for _, v, f in sources]
+    from bdf_warp.models.vae import MODEL_DECODE_OPTIONS
     kinds = {"exact": (exact, None),
-             "noisy0.05_model_options": ([add_bdf_noise(g, 0.05, seed=0).to(device) for g in exact], MODEL_OPTIONS)}
+             "noisy0.05_model_options": ([add_bdf_noise(g, 0.05, seed=0).to(device) for g in exact],
+                                         MODEL_DECODE_OPTIONS)}
     rows = []
     payload = {"gpu": machine_info().get("gpu") if device.type == "cuda" else None, "device": device.type,
                "command": "python -m benchmarks.decode_batch_throughput " + " ".join(argv if argv is not None else sys.argv[1:]),
-               "meshes": [(n, int(f.shape[0])) for n, _, f in sources], "rows": rows}
+               "meshes": [(n, int(f.shape[0])) for n, _, f in sources], "model_options": kinds[
+                   "noisy0.05_model_options"][1], "rows": rows}
     for kind, (pool, opts) in kinds.items():
         for B in args.batches:
             grids = [pool[i % len(pool)] for i in range(B)]

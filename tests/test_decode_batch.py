@@ -44,9 +44,9 @@ def grids(request):
     return _grids(request.param)
 
 
-@pytest.mark.parametrize("options", [None, {"noisy": True}, MODEL_OPTIONS, {"placement": "fit"},
-                                     {"persistence": 0, "fill_holes": 4}],
-                         ids=["defaults", "noisy_smoothed_test", "model", "fit", "nms_fill4"])
+@pytest.mark.parametrize("options", [None, {"noisy": True}, MODEL_OPTIONS, dict(MODEL_OPTIONS, drop_off_surface=True),
+                                     {"placement": "fit"}, {"persistence": 0, "fill_holes": 4}],
+                         ids=["defaults", "noisy_smoothed_test", "model", "model_off_surface", "fit", "nms_fill4"])
 def test_decode_batch_is_bit_identical_to_decode(grids, options):
     alone = [bdf_warp.decode(g, options) for g in grids]
     batched = bdf_warp.decode_batch(grids, options)
