@@ -41,15 +41,17 @@ def sources(res: int) -> list[tuple[str, str]]:
     return out
 
 
-def compute(res: int, device: str = "cpu") -> dict:
-    """Hashes of the meshes decoded on ``device`` from grids encoded on the CPU (one grid for both)."""
+def compute(res: int, device: str = "cpu", encode_device: str = "cpu") -> dict:
+    """Hashes of the meshes decoded on ``device`` from grids encoded on ``encode_device`` (the CPU:
+    one grid for both; a machine whose Warp has no CPU compiler encodes on CUDA, and the check then
+    covers the encoder's half too)."""
     import bdf_warp
     from bdf_warp.evaluate import add_bdf_noise
     from bdf_warp.io import load_mesh
     result = {}
     for name, path in sources(res):
         v, f = load_mesh(path)
-        grid = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=res, device="cpu")
+        grid = bdf_warp.encode(torch.from_numpy(v), torch.from_numpy(f), resolution=res, device=encode_device)
         for label, g in (("exact", grid), (f"noise{NOISE}", add_bdf_noise(grid, NOISE, seed=0))):
             m = bdf_warp.decode(g.to(device))
             result[f"{name}@{res}/{label}"] = {"hash": mesh_hash(m), "vertices": int(len(m.vertices)),
@@ -66,12 +68,13 @@ def main(argv=None) -> int:
     g.add_argument("--check")
     ap.add_argument("--device", default="cpu", help="decode here (the grids are encoded on the CPU): "
                     "--device cuda --check the CPU file checks that CUDA decodes the same meshes")
+    ap.add_argument("--encode-device", default="cpu", help="encode here (cuda where Warp has no CPU compiler)")
     ap.add_argument("--shared", help="the folder of ../shared/meshes' files (default: that folder)")
     a = ap.parse_args(argv)
     if a.shared:
         global SHARED
         SHARED = a.shared
-    got = compute(a.res, a.device)
+    got = compute(a.res, a.device, a.encode_device)
     if a.write:
         import warp
         with open(a.write, "w") as fh:

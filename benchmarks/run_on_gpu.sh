@@ -64,7 +64,7 @@ for s in $sections; do
       fi
       timeout "${T_DECODE_LATENCY:-150}" python3 -m benchmarks.decode_latency --device cuda ${PACK:+--pack "$PACK"} \
         "${before[@]}" --out "$out/decode_latency.json" 2>&1 | tail -2
-      timeout "${T_IDENTITY:-80}" python3 -m benchmarks.decode_identity --device cuda ${IDENTITY_MESHES:+--shared "$IDENTITY_MESHES"} \
+      timeout "${T_IDENTITY:-80}" python3 -m benchmarks.decode_identity --device cuda --encode-device cuda ${IDENTITY_MESHES:+--shared "$IDENTITY_MESHES"} \
         --check benchmarks/results/decode_identity_cpu.json > "$out/decode_identity_cuda.txt" 2>&1
       tail -1 "$out/decode_identity_cuda.txt" ;;
     decode-batch)  # decode_batch against a loop of decode: 8 and 32 low-poly grids at 512^3, exact and noisy
