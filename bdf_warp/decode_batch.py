@@ -88,7 +88,7 @@ def decode_batch(grids, options: "DecodeOptions | dict | None" = None, **overrid
         if "batch" in m.report:
             m.report["batch"]["passes"] = passes[0]
     for i, g in enumerate(grids):
-        if g.material is not None and meshes[i].vertices.shape[0]:
+        if g.material is not None:        # as decode: (V, 6), also for an empty mesh
             from .materials import material_at
             meshes[i].vertex_material = material_at(g, meshes[i].vertices)
     return meshes
@@ -208,7 +208,8 @@ def _split_meshes(st, union, voxels, keep_isolated):
     """Cut the union's output apart: one BDFMesh a sample, as ``mesh_from_stages`` builds it alone."""
     B, dev = union.count, union.device
     report = st["report"]
-    nodes = torch.bincount(union.node_sample, minlength=B) if union.node_sample is not None else torch.zeros(B)
+    nodes = (torch.bincount(union.node_sample, minlength=B) if union.node_sample is not None
+             else torch.zeros(B, dtype=torch.long, device=dev))
     empty = "faces" not in st
     if empty:
         seed_sample = torch.zeros(0, dtype=torch.long, device=dev)
@@ -240,7 +241,7 @@ def _split_meshes(st, union, voxels, keep_isolated):
     local = remap - first_used[seed_sample] if ns else remap
     edges = _edge_stats(tris, quads, seed_sample, B)
     counts = torch.stack([torch.bincount(tri_sample, minlength=B), torch.bincount(quad_sample, minlength=B),
-                          used_per, torch.bincount(seed_sample, minlength=B), isolated, nodes.to(dev), *edges]).tolist()
+                          used_per, torch.bincount(seed_sample, minlength=B), isolated, nodes, *edges]).tolist()
     nt_b, nq_b, nv_b, ns_b, iso_b, nodes_b, bnd_b, nm_b = counts
     verts = pos[used]
     tris_sorted, quads_sorted = local[tris[tri_order]], local[quads[quad_order]]
