@@ -6,7 +6,8 @@
 The grids are the fewest-face meshes of the pack (the bundled assets without one), cycled to fill
 each batch, exact and with BDF noise (sigma 0.05, decoded with the model options, as a VAE's
 output is). Each row: ``grids_per_s`` (batch) and ``loop_grids_per_s`` (one ``decode`` a grid),
-the median of ``--repeats`` after a warm-up, the host syncs of one call of each, and
+the median of ``--repeats`` after a warm-up, the host syncs and the ``wp.launch`` kernel launches of
+one call of each, and
 ``identical``: the samples whose batched mesh equals ``decode``'s bit for bit.
 Writes ``{"gpu": ..., "rows": [...]}`` after every row.
 """
@@ -22,7 +23,7 @@ import torch
 
 import bdf_warp
 from bdf_warp.evaluate import add_bdf_noise
-from benchmarks.common import machine_info, sync
+from benchmarks.common import counted, machine_info, sync
 from benchmarks.decode_latency import count_syncs, mesh_sources
 
 
@@ -80,6 +81,8 @@ def main(argv=None) -> int:
                    "speedup": t_loop / t_batch, "ms_batch": 1e3 * t_batch, "ms_loop": 1e3 * t_loop,
                    "syncs_batch": count_syncs(lambda: bdf_warp.decode_batch(grids, opts), device),
                    "syncs_loop": count_syncs(lambda: [bdf_warp.decode(g, opts) for g in grids], device),
+                   "launches_batch": counted(lambda: bdf_warp.decode_batch(grids, opts))["launches"],
+                   "launches_loop": counted(lambda: [bdf_warp.decode(g, opts) for g in grids])["launches"],
                    "passes": batched[0].report["batch"]["passes"],
                    "identical": sum(same(a, b) for a, b in zip(alone, batched)),
                    "faces_out": sum(int(m.report["faces"]) for m in batched)}
@@ -87,7 +90,8 @@ def main(argv=None) -> int:
             with open(args.out, "w") as fh:
                 json.dump(payload, fh, indent=1)
             print(f"{kind} B={B} @{args.res}: {row['grids_per_s']:.1f} grids/s batched, {row['loop_grids_per_s']:.1f} "
-                  f"looped ({row['speedup']:.2f}x), syncs {row['syncs_batch']} vs {row['syncs_loop']}, "
+                  f"looped ({row['speedup']:.2f}x), syncs {row['syncs_batch']} vs {row['syncs_loop']}, launches "
+                  f"{row['launches_batch']} vs {row['launches_loop']}, "
                   f"identical {row['identical']}/{B}", file=sys.stderr, flush=True)
     return 0
 
