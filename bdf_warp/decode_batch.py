@@ -54,8 +54,8 @@ def decode_batch(grids, options: "DecodeOptions | dict | None" = None, **overrid
         (T, 3) int64, ``quads`` (U, 4) int64, bit-identical to ``decode``'s, and ``vertex_material``
         when the grid has materials. ``report`` holds the per-sample counts of
         :data:`SAMPLE_REPORT_KEYS`, ``noise_sigma`` where the smoothed persistence test ran, and
-        ``batch``: the whole pass's report (stage counts and ``times``) with ``samples`` (grids in
-        the pass) and ``passes`` (the passes this call made).
+        ``batch``: the whole pass's report (stage counts and ``times``; no ``holes`` count) with
+        ``samples`` (grids in the pass) and ``passes`` (the passes this call made).
 
     Raises:
         TypeError: not a sequence of BDFGrids / a GridBatch; an unknown option.
@@ -245,7 +245,9 @@ def _split_meshes(st, union, voxels, keep_isolated):
     nt_b, nq_b, nv_b, ns_b, iso_b, nodes_b, bnd_b, nm_b = counts
     verts = pos[used]
     tris_sorted, quads_sorted = local[tris[tri_order]], local[quads[quad_order]]
-    batch_report = dict(report, samples=B)
+    # the pass's edge counts are the samples' (its stats stage leaves them to this split; holes are not counted)
+    batch_report = dict(report, samples=B, boundary_edges=sum(bnd_b), nonmanifold_edges=sum(nm_b))
+    batch_report.pop("holes", None)
     out, t0, q0, v0 = [], 0, 0, 0
     for b in range(B):
         t1, q1, v1 = t0 + nt_b[b], q0 + nq_b[b], v0 + nv_b[b]

@@ -284,25 +284,35 @@ def _noise_sigma(fq: torch.Tensor, f_smoothed, nq: int) -> float:
     under i.i.d. noise, while a clean BDF is piecewise linear and gives ~0 at most nodes.
     """
     d = (fq - wp.to_torch(f_smoothed)[:nq]).abs()
-    return float(1.4826 * d.median()) / math.sqrt(0.8)
+    return _sigma_of_mad(float(1.4826 * d.median()))
+
+
+def _sigma_of_mad(scaled_mad: float) -> float:
+    """The noise sigma from 1.4826 x the median |f - smooth(f)| (see ``_noise_sigma``)."""
+    return scaled_mad / math.sqrt(0.8)
+
+
+def _persistence_bar(sigma: float, sigmas: float, passes: int) -> float:
+    """The smoothed test's bar: ``sigmas`` noise sigmas of the field smoothed ``passes`` times."""
+    return sigmas * sigma / math.sqrt(1.0 + 4.0 * passes)
 
 
 def _union_persistence_test(union, f, row, col, nq: int, passes: int, sigmas: float, persistence: float):
-    """``_smoothed_persistence_test`` for each sample of a union: (f_test (Q,), the bar (Q,) float32
-    of each node's sample); a sample below MIN_NOISE_SIGMA keeps f and ``persistence``, as it
-    would alone. Sets ``union.noise_sigma``."""
+    """``_smoothed_persistence_test`` for each sample of a union: (f_test (Q,), a
+    ``primitives.PerSample`` of each node's bar); a sample below MIN_NOISE_SIGMA keeps f and
+    ``persistence``, as it would alone. Sets ``union.noise_sigma``."""
     fq = wp.to_torch(f)[:nq]
     d = (fq - wp.to_torch(K_seeds.smooth(f, row, col, nq, 1))[:nq]).abs()
-    sig = [x / math.sqrt(0.8) for x in (1.4826 * _segment_lower_median(d, union.node_sample, union.count)).tolist()]
+    sig = [_sigma_of_mad(x) for x in (1.4826 * _segment_lower_median(d, union.node_sample, union.count)).tolist()]
     union.noise_sigma = sig
     low = torch.tensor([x < MIN_NOISE_SIGMA for x in sig], device=fq.device)
-    bar = torch.tensor([persistence if x < MIN_NOISE_SIGMA else sigmas * x / math.sqrt(1.0 + 4.0 * passes)
-                        for x in sig], dtype=torch.float64, device=fq.device).float()
     smoothed = wp.to_torch(K_seeds.smooth(f, row, col, nq, passes))[:nq]
     f_test = torch.where(low[union.node_sample], fq, smoothed).contiguous()
-    bar_of_node = bar[union.node_sample].contiguous()
-    union.keep_alive = (f_test, bar_of_node)
-    return wa(f_test), wa(bar_of_node)
+    node_sample = union.node_sample.to(torch.int32).contiguous()
+    union.keep_alive += (f_test, node_sample)
+    bars = K_primitives.per_sample_table([[persistence if x < MIN_NOISE_SIGMA else _persistence_bar(x, sigmas, passes)]
+                                          for x in sig], wa(node_sample))
+    return wa(f_test), bars
 
 
 def _smoothed_persistence_test(f, f_nms, row, col, nq: int, passes: int, sigmas: float):
@@ -316,7 +326,7 @@ def _smoothed_persistence_test(f, f_nms, row, col, nq: int, passes: int, sigmas:
     sigma = _noise_sigma(fq, K_seeds.smooth(f, row, col, nq, 1), nq)
     if sigma < MIN_NOISE_SIGMA:
         return None, None, sigma
-    return K_seeds.smooth(f_nms, row, col, nq, passes), sigmas * sigma / math.sqrt(1.0 + 4.0 * passes), sigma
+    return K_seeds.smooth(f_nms, row, col, nq, passes), _persistence_bar(sigma, sigmas, passes), sigma
 
 
 def decode(grid: BDFGrid, options: "DecodeOptions | dict | None" = None, **overrides) -> BDFMesh:
@@ -533,7 +543,7 @@ def _run_stages(grid: BDFGrid, opt: dict) -> dict:
 
 @dataclass
 class _Union:
-    """B grids of one resolution and voxel size decoded as one (``decode_batch``): sample b's voxel
+    """B grids of one resolution decoded as one (``decode_batch``): sample b's voxel
     (i, j, k) sits at (i, j, k) + b * stride of one lattice (kernels/primitives.frame_of_index), so
     the samples' graphs are disjoint and every stage treats each as if it were alone.
 
@@ -655,7 +665,7 @@ def _stage_dual_graph(d: _Decode) -> bool:
         if opt["noisy"] == "auto" and len(verdicts) > 1:
             raise MixedNoiseVerdicts([x > NOISY_SHARE for x in u.out_of_range])
         d.noisy = verdicts.pop() if opt["noisy"] == "auto" else bool(opt["noisy"])
-        out_of_range = int(outside.sum()) / nq
+        out_of_range = sum(per[0]) / nq
     d.report.update(out_of_range=out_of_range, noisy=int(d.noisy))
     bend = opt["nonmanifold_bend"]
     if bend == "auto":
@@ -813,7 +823,8 @@ def _stage_stats(d: _Decode) -> bool:
     fc = d.out["faces"]
     for key in ("junction3", "junction4", "junction5", "open3", "k4"):
         d.report[key] = fc[key]
-    d.report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["ns"]))
+    if d.union is None:     # a batch counts its edges per sample (decode_batch._edge_stats)
+        d.report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["ns"]))
     return True
 
 

@@ -40,7 +40,7 @@ import warp as wp
 
 from .faces import faces_pair_key
 from .owners import owner_inputs
-from .primitives import PerSample, exclusive_total, per_sample, voxel_scaled
+from .primitives import PerSample, exclusive_total, no_per_sample, per_sample, voxel_scaled
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -218,7 +218,7 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
     scale: a ``PerSample`` with max_dist per sample (column 0) in a batched decode."""
     dev = pos.device
     if scale is None:
-        _, scale = voxel_scaled(0.0)
+        scale = no_per_sample()
     fits = wp.empty(max(n, 1), dtype=wp.vec4, device=dev)
     if n == 0:
         return fits

@@ -10,7 +10,7 @@ import math
 import warp as wp
 
 from .dual_graph import dual_graph_col_kernel
-from .primitives import PerSample, csr_row_kernel, per_sample, voxel_scaled
+from .primitives import PerSample, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
 from .seeds import nms_pack
 from .sparse_hash import sort_pairs
 
@@ -591,7 +591,7 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     scale: a ``PerSample`` whose column 0 is the reach of each sample (a batched decode)."""
     dev = x.device
     if scale is None:
-        _, scale = voxel_scaled(0.0)
+        scale = no_per_sample()
     if fixed is None:
         fixed = wp.zeros(max(x.shape[0], 1), dtype=wp.int32, device=dev)
     nq = face_of.shape[0]     # (Q,), as the nodes
@@ -619,7 +619,7 @@ def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fix
     scale: as :func:`face_fits`."""
     dev = x.device
     if scale is None:
-        _, scale = voxel_scaled(0.0)
+        scale = no_per_sample()
     nq = oface.shape[0]
     ns = nrow.shape[0] - 1
     npairs = 3 * nt

@@ -125,17 +125,29 @@ class SampleVoxels:
         self.vertex_sample = vertex_sample
 
 
+def no_per_sample() -> PerSample:
+    """The PerSample of a single grid: no table, every kernel scalar stands."""
+    ps = PerSample()
+    ps.n = 0
+    return ps
+
+
+def per_sample_table(table, sample: wp.array) -> PerSample:
+    """A PerSample of ``table`` (B rows of floats, converted to float32 once) over ``sample``
+    ((V,) int32, the row of each thread's vertex or node)."""
+    ps = PerSample()
+    ps.n = len(table)
+    ps.vertex_sample = sample
+    ps.value = wp.array(table, dtype=wp.float32, device=sample.device)
+    return ps
+
+
 def voxel_scaled(voxel, *scales):
     """The kernel scalars ``scale(voxel)`` for each of ``scales`` (functions of the voxel size,
     evaluated on the host in double precision): ``(floats, PerSample)``. For a :class:`SampleVoxels`
     the floats are sample 0's and the PerSample table holds every sample's, computed the same way,
     so each sample's kernels see the float32 a single decode would pass."""
-    ps = PerSample()
     if isinstance(voxel, SampleVoxels):
         table = [[float(s(v)) for s in scales] for v in voxel.voxels]
-        ps.n = len(table)
-        ps.vertex_sample = voxel.vertex_sample
-        ps.value = wp.array(table, dtype=wp.float32, device=voxel.vertex_sample.device)
-        return table[0], ps
-    ps.n = 0
-    return [float(s(voxel)) for s in scales], ps
+        return table[0], per_sample_table(table, voxel.vertex_sample)
+    return [float(s(voxel)) for s in scales], no_per_sample()

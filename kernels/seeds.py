@@ -13,7 +13,7 @@ import math
 
 import warp as wp
 
-from .primitives import LOW32, last_sum
+from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -149,19 +149,17 @@ def nms_peak_beats(f: wp.array(dtype=wp.float32), f_test: wp.array(dtype=wp.floa
 def nms_saddle_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32), f: wp.array(dtype=wp.float32),
                       basin: wp.array(dtype=wp.int32), persistence: wp.float32, protect: wp.float32,
                       f_test: wp.array(dtype=wp.float32), persistence_test: wp.float32,
-                      test_of_node: wp.array(dtype=wp.float32), per_node: int, best: wp.array(dtype=wp.int64)):
+                      test_of_node: PerSample, best: wp.array(dtype=wp.int64)):
     """For every basin P, the highest saddle (min f over a boundary edge) into a basin Q whose peak
     beats P's (on f_test), if P's peak descends less than ``persistence`` to it (and less than
-    ``persistence_test`` on f_test, or ``test_of_node[P]`` when ``per_node``: a batch of fields,
+    ``persistence_test`` on f_test, or P's sample's bar of ``test_of_node`` in a batch of fields,
     each with its own noise): best[P] = max (saddle, Q). Peaks with f >= protect never merge."""
     u = wp.tid()
     p = basin[u]
     fp = f[p]
     if fp >= protect:
         return
-    pt = persistence_test
-    if per_node != 0:
-        pt = test_of_node[p]
+    pt = per_sample(persistence_test, test_of_node, p, 0)
     for e in range(row[u], row[u + 1]):
         v = col[e]
         q = basin[v]
@@ -234,8 +232,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     ``persistence_test`` on ``f_test`` (the field smoothed) between the same nodes. A noise bump
     flattens out under smoothing; a real peak that rises only a little above a ridge beside it
     (a vertex near a long edge) has a broad region and keeps its rise. Default: f, persistence.
-    ``persistence_test_of_node`` (nq,) float32, when given, replaces ``persistence_test`` per
-    peak node (a batch of fields, each with its own noise estimate).
+    ``persistence_test_of_node`` (a ``primitives.PerSample`` over the nodes), when given, replaces
+    ``persistence_test`` by the peak node's sample's (a batch of fields, each with its own noise).
 
     Returns dict like :func:`find_seeds` plus ``merge_rounds``, ``local_maxima``, ``basin`` (Q,)
     int32 (each node's peak node after the merges) and ``basin_seed`` (Q,) int32 (the seed index of
@@ -250,8 +248,9 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     protect = float(min(protect, 3.0e38))     # a float32 kernel argument: inf -> never reached
     if f_test is None:
         f_test, persistence_test = f, persistence
-    per_node = int(persistence_test_of_node is not None)
-    test_of_node = persistence_test_of_node if per_node else f      # unread when not per_node
+    test_of_node = persistence_test_of_node
+    if test_of_node is None:
+        test_of_node = no_per_sample()
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
@@ -268,7 +267,7 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     for rounds in range(1, max_rounds + 1):
         merged.zero_()
         wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
-                                          float(persistence_test or 0.0), test_of_node, per_node, best],
+                                          float(persistence_test or 0.0), test_of_node, best],
                   device=dev)
         wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
         if int(merged.numpy()[0]) == 0:
