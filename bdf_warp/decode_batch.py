@@ -38,7 +38,7 @@ from .kernels import dc_quads as K_quads
 #: The counts a sample's report gets from a batched decode (the rest of ``decode``'s report, the
 #: stage counts of the whole pass, is under ``report["batch"]``).
 SAMPLE_REPORT_KEYS = ("voxels", "quads", "nodes", "seeds", "out_of_range", "noisy", "faces", "triangles",
-                      "quads_out", "vertices", "isolated_seeds", "boundary_edges", "nonmanifold_edges")
+                      "quads_out", "vertices", "isolated_seeds", "boundary_edges", "nonmanifold_edges", "holes")
 
 
 def decode_batch(grids, options: "DecodeOptions | dict | None" = None, **overrides) -> list:
@@ -54,7 +54,7 @@ def decode_batch(grids, options: "DecodeOptions | dict | None" = None, **overrid
         (T, 3) int64, ``quads`` (U, 4) int64, bit-identical to ``decode``'s, and ``vertex_material``
         when the grid has materials. ``report`` holds the per-sample counts of
         :data:`SAMPLE_REPORT_KEYS`, ``noise_sigma`` where the smoothed persistence test ran, and
-        ``batch``: the whole pass's report (stage counts and ``times``; no ``holes`` count) with
+        ``batch``: the whole pass's report (stage counts summed over its samples, and ``times``) with
         ``samples`` (grids in the pass) and ``passes`` (the passes this call made).
 
     Raises:
@@ -239,15 +239,15 @@ def _split_meshes(st, union, voxels, keep_isolated):
     used_per = torch.bincount(used_sample, minlength=B)
     first_used = torch.cumsum(used_per, 0) - used_per
     local = remap - first_used[seed_sample] if ns else remap
-    edges = _edge_stats(tris, quads, seed_sample, B)
     counts = torch.stack([torch.bincount(tri_sample, minlength=B), torch.bincount(quad_sample, minlength=B),
-                          used_per, torch.bincount(seed_sample, minlength=B), isolated, nodes, *edges]).tolist()
-    nt_b, nq_b, nv_b, ns_b, iso_b, nodes_b, bnd_b, nm_b = counts
+                          used_per, torch.bincount(seed_sample, minlength=B), isolated, nodes]).tolist()
+    nt_b, nq_b, nv_b, ns_b, iso_b, nodes_b = counts
+    # the stats stage counted the edges per sample (faces.face_edge_stats with vertex_sample)
+    bnd_b, nm_b, holes_b = (report[k] if isinstance(report.get(k), list) else [0] * B
+                            for k in ("boundary_edges", "nonmanifold_edges", "holes"))
     verts = pos[used]
     tris_sorted, quads_sorted = local[tris[tri_order]], local[quads[quad_order]]
-    # the pass's edge counts are the samples' (its stats stage leaves them to this split; holes are not counted)
-    batch_report = dict(report, samples=B, boundary_edges=sum(bnd_b), nonmanifold_edges=sum(nm_b))
-    batch_report.pop("holes", None)
+    batch_report = dict(report, samples=B, boundary_edges=sum(bnd_b), nonmanifold_edges=sum(nm_b), holes=sum(holes_b))
     out, t0, q0, v0 = [], 0, 0, 0
     for b in range(B):
         t1, q1, v1 = t0 + nt_b[b], q0 + nq_b[b], v0 + nv_b[b]
@@ -255,24 +255,10 @@ def _split_meshes(st, union, voxels, keep_isolated):
                    out_of_range=union.out_of_range[b] if union.out_of_range else 0.0,
                    noisy=report["noisy"] if nodes_b[b] else 0, faces=nt_b[b] + nq_b[b], triangles=nt_b[b],
                    quads_out=nq_b[b], vertices=nv_b[b], isolated_seeds=iso_b[b], boundary_edges=bnd_b[b],
-                   nonmanifold_edges=nm_b[b], batch=batch_report)
+                   nonmanifold_edges=nm_b[b], holes=holes_b[b], batch=batch_report)
         if union.noise_sigma is not None and nodes_b[b]:
             rep["noise_sigma"] = union.noise_sigma[b]
         out.append(BDFMesh(verts[v0:v1].contiguous(), tris_sorted[t0:t1].contiguous(),
                            quads_sorted[q0:q1].contiguous(), rep))
         t0, q0, v0 = t1, q1, v1
     return out
-
-
-def _edge_stats(tris, quads, seed_sample, B):
-    """Per sample: boundary edges (one face) and non-manifold edges (more than two), as
-    ``faces.face_edge_stats`` counts them over a sample's faces."""
-    e = torch.cat([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]],
-                   quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]], quads[:, [3, 0]]])
-    if e.shape[0] == 0:
-        z = torch.zeros(B, dtype=torch.long, device=tris.device)
-        return z, z
-    lo, hi = e.min(1).values, e.max(1).values
-    keys, uses = torch.unique(lo * (int(seed_sample.shape[0]) + 1) + hi, return_counts=True)
-    sample = seed_sample[keys // (int(seed_sample.shape[0]) + 1)]
-    return torch.bincount(sample[uses == 1], minlength=B), torch.bincount(sample[uses > 2], minlength=B)

@@ -823,8 +823,10 @@ def _stage_stats(d: _Decode) -> bool:
     fc = d.out["faces"]
     for key in ("junction3", "junction4", "junction5", "open3", "k4"):
         d.report[key] = fc[key]
-    if d.union is None:     # a batch counts its edges per sample (decode_batch._edge_stats)
-        d.report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["ns"]))
+    per_sample = {}
+    if d.union is not None:     # a batch's counts are lists, one a sample (decode_batch splits them)
+        per_sample = dict(vertex_sample=d.union.sample_voxels(d.out).vertex_sample, samples=d.union.count)
+    d.report.update(K_faces.face_edge_stats(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["ns"], **per_sample))
     return True
 
 

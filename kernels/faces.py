@@ -374,14 +374,20 @@ def faces_face_edges_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp
 
 
 @wp.kernel
-def faces_edge_use_stats_kernel(run_start: wp.array(dtype=wp.int32), stats: wp.array(dtype=wp.int32)):
-    """stats[0] += boundary edges (1 face), stats[1] += non-manifold edges (> 2 faces)."""
+def faces_edge_use_stats_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
+                                vertex_sample: wp.array(dtype=wp.int32), per_sample: int,
+                                stats: wp.array(dtype=wp.int32)):
+    """stats[2 s] += boundary edges (1 face), stats[2 s + 1] += non-manifold edges (> 2 faces), s the
+    sample of the edge's first vertex (0 without ``per_sample``: a single mesh)."""
     r = wp.tid()
     m = run_start[r + 1] - run_start[r]
+    s = 0
+    if per_sample != 0:
+        s = vertex_sample[int(keys[run_start[r]] >> wp.int64(32))]
     if m == 1:
-        wp.atomic_add(stats, 0, 1)
+        wp.atomic_add(stats, 2 * s, 1)
     elif m > 2:
-        wp.atomic_add(stats, 1, 1)
+        wp.atomic_add(stats, 2 * s + 1, 1)
 
 
 def _unique(keys: wp.array, count: int):
@@ -497,23 +503,37 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
                 junction5=int(st[STAT_JUNCTION5]), open3=int(st[STAT_OPEN3]), k4=int(st[STAT_K4]))
 
 
-def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int) -> dict:
+def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=None, samples: int = 1) -> dict:
     """Boundary (1 face) and non-manifold (> 2 faces) edge counts of the output faces, and holes:
-    the connected components of the boundary edges (boundary loops; nv = vertex count)."""
+    the connected components of the boundary edges (boundary loops; nv = vertex count).
+
+    With ``vertex_sample`` ((nv,) int32 wp.array, each vertex's sample of a batched decode, whose
+    samples share no vertex) the three counts are lists of ``samples`` ints, one a sample, each
+    what this function gives for that sample's faces alone. An edge's sample is its first vertex's."""
     dev = tris.device
+    per = 0 if vertex_sample is None else 1
+    B = samples if per else 1
     m = 3 * nt + 4 * nquads
-    stats = wp.zeros(2, dtype=wp.int32, device=dev)
+    stats = wp.zeros(2 * B, dtype=wp.int32, device=dev)
+    vs = vertex_sample if per else stats        # not read for a single mesh
+
+    def result(st, holes):
+        if per:
+            return dict(boundary_edges=[int(x) for x in st[0::2]], nonmanifold_edges=[int(x) for x in st[1::2]],
+                        holes=[int(x) for x in holes])
+        return dict(boundary_edges=int(st[0]), nonmanifold_edges=int(st[1]), holes=int(holes[0]))
+
     if m == 0:
-        return dict(boundary_edges=0, nonmanifold_edges=0, holes=0)
+        return result([0] * (2 * B), [0] * B)
     keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
     wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
     _, run_start, nu = unique_sorted(keys, m)
-    wp.launch(faces_edge_use_stats_kernel, nu, [run_start, stats], device=dev)
+    wp.launch(faces_edge_use_stats_kernel, nu, [keys, run_start, vs, per, stats], device=dev)
     st = stats.numpy()
-    nb = int(st[0])
-    holes = 0
+    nb = int(st[0::2].sum())
+    holes = [0] * B
     if nb:
         flags = wp.empty(nu, dtype=wp.int32, device=dev)
         offs = wp.empty(nu, dtype=wp.int32, device=dev)
@@ -531,10 +551,10 @@ def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int) -> dict:
                 wp.launch(faces_loop_jump_kernel, nv, [label], device=dev)
             if int(changed.numpy()[0]) == 0:
                 break
-        count = wp.zeros(1, dtype=wp.int32, device=dev)
-        wp.launch(faces_loop_count_kernel, nv, [label, count], device=dev)
-        holes = int(count.numpy()[0])
-    return dict(boundary_edges=nb, nonmanifold_edges=int(st[1]), holes=holes)
+        count = wp.zeros(B, dtype=wp.int32, device=dev)
+        wp.launch(faces_loop_count_kernel, nv, [label, vs, per, count], device=dev)
+        holes = count.numpy()
+    return result(st, holes)
 
 
 @wp.kernel
@@ -589,11 +609,15 @@ def faces_loop_jump_kernel(label: wp.array(dtype=wp.int32)):
 
 
 @wp.kernel
-def faces_loop_count_kernel(label: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32)):
-    """count[0] += 1 per component root."""
+def faces_loop_count_kernel(label: wp.array(dtype=wp.int32), vertex_sample: wp.array(dtype=wp.int32), per_sample: int,
+                            count: wp.array(dtype=wp.int32)):
+    """count[s] += 1 per component root, s its sample (0 without ``per_sample``)."""
     v = wp.tid()
     if label[v] == v:
-        wp.atomic_add(count, 0, 1)
+        s = 0
+        if per_sample != 0:
+            s = vertex_sample[v]
+        wp.atomic_add(count, s, 1)
 
 
 @wp.func

@@ -110,3 +110,53 @@ def test_decode_batch_vertex_materials():
     for m in batched:
         assert torch.equal(m.vertex_material, alone.vertex_material)
     assert np.isfinite(batched[0].vertex_material.numpy()).all()
+
+
+def _naive_edge_stats(tris, quads):
+    """Boundary / non-manifold edges and boundary loops (components of the boundary edges), in Python."""
+    uses = {}
+    for face in [*tris, *quads]:
+        for a, b in zip(face, [*face[1:], face[0]]):
+            e = (min(a, b), max(a, b))
+            uses[e] = uses.get(e, 0) + 1
+    boundary = [e for e, n in uses.items() if n == 1]
+    parent = {}
+
+    def root(x):
+        while parent.setdefault(x, x) != x:
+            x = parent[x]
+        return x
+    for a, b in boundary:
+        parent[root(a)] = root(b)
+    return len(boundary), sum(n > 2 for n in uses.values()), len({root(v) for e in boundary for v in e})
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_face_edge_stats_per_sample(device):
+    """face_edge_stats with vertex_sample: each sample's counts as its faces give alone (naive reference)."""
+    import warp as wp
+    from bdf_warp.kernels import faces as K_faces
+    rng = np.random.default_rng(3)
+    samples = []          # per sample: triangles, quads (local vertex ids), vertex count
+    for b in range(4):
+        v, f = load_bundled(("fox", "flag", "block_coin", "spaceship_bob")[b])
+        keep = rng.random(len(f)) > 0.2 * b             # sample 0 closed-ish, the others with holes punched
+        f = f[keep]
+        quads = np.zeros((0, 4), np.int64) if b % 2 == 0 else np.array([[0, 1, 2, 3], [3, 2, 1, 0], [0, 1, 2, 3]])
+        samples.append((f, quads, len(v)))
+    offs = np.cumsum([0] + [n for _, _, n in samples])
+    tris = np.concatenate([f + o for (f, _, _), o in zip(samples, offs)]).astype(np.int32)
+    quads = np.concatenate([q + o for (_, q, _), o in zip(samples, offs)]).astype(np.int32)
+    vs = np.concatenate([np.full(n, b) for b, (_, _, n) in enumerate(samples)]).astype(np.int32)
+    w = lambda a, t: wp.array(a, dtype=t, device=device)
+    got = K_faces.face_edge_stats(w(tris, wp.int32), len(tris), w(quads, wp.int32), len(quads), int(offs[-1]),
+                                  vertex_sample=w(vs, wp.int32), samples=len(samples))
+    want = [_naive_edge_stats(f.tolist(), q.tolist()) for f, q, _ in samples]
+    assert [w_[0] for w_ in want] == got["boundary_edges"]
+    assert [w_[1] for w_ in want] == got["nonmanifold_edges"]
+    assert [w_[2] for w_ in want] == got["holes"]
+    assert sum(w_[2] for w_ in want) > 0 and sum(w_[1] for w_ in want) > 0     # the case has both to count
+    for b, (f, q, n) in enumerate(samples):           # and the single-mesh call agrees with the reference
+        one = K_faces.face_edge_stats(w(f.astype(np.int32), wp.int32), len(f), w(q.astype(np.int32), wp.int32),
+                                      len(q), n)
+        assert (one["boundary_edges"], one["nonmanifold_edges"], one["holes"]) == want[b]
