@@ -16,7 +16,7 @@ a heuristic elsewhere (open or self-intersecting surfaces, edges crossed twice).
 """
 import warp as wp
 
-from .primitives import frame_arrays, frame_of_index, scanned_total
+from .primitives import exclusive_totals, frame_arrays, frame_of_index
 from .sparse_hash import find_voxel_near, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -290,11 +290,9 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
     offsets = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
     missing = wp.zeros(1, dtype=wp.int32, device=dev)
     quad_of_edge = wp.full(max(m, 1), -1, dtype=wp.int32, device=dev)
-    nq = 0
     if m:
         wp.launch(dc_quads_count_kernel, m, [coords, keys, n, resolution, intersected, flags, missing], device=dev)
-        wp.utils.array_scan(flags[:m], offsets[:m], inclusive=False)
-        nq = scanned_total(flags[:m], offsets[:m])
+    (nq,), (n_missing,) = exclusive_totals((flags, offsets, m), extra=[(missing, 0, 1)])   # one read
     quad_vox = wp.empty((max(nq, 1), 4), dtype=wp.int32, device=dev)
     quad_edge = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     quad_bdf = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
@@ -314,7 +312,7 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
         sort_pairs(line_keys, order, nq, key_bits=62)
         wp.launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, quad_edge, normal, sign], device=dev)
     return dict(quad_vox=quad_vox, quad_edge=quad_edge, quad_bdf=quad_bdf, quad_of_edge=quad_of_edge,
-                center=center, normal=normal, crossing=crossing, sign=sign, missing=int(missing.numpy()[0]), nq=nq)
+                center=center, normal=normal, crossing=crossing, sign=sign, missing=int(n_missing), nq=nq)
 
 
 def triangulate(quad_vox, split, sign, nq: int):

@@ -19,7 +19,7 @@ Ids. Triangle keys pack three sorted seed ids in 21 bits each (seeds < 2^21); qu
 """
 import warp as wp
 
-from .primitives import LOW32, csr_row_kernel, exclusive_total
+from .primitives import LOW32, csr_row_kernel, exclusive_total, exclusive_totals
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -454,12 +454,12 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
     quad_counts = wp.zeros(n, dtype=wp.int32, device=dev)
     tri_offsets = wp.empty(n, dtype=wp.int32, device=dev)
     quad_offsets = wp.empty(n, dtype=wp.int32, device=dev)
-    ntc = nqc = 0
     if nq:
         wp.launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, ne, tri_counts, quad_counts,
                                                      stats], device=dev)
-        ntc = exclusive_total(tri_counts, tri_offsets, nq)
-        nqc = exclusive_total(quad_counts, quad_offsets, nq)
+    # both totals and the junction statistics (final after the count kernel) in one read
+    (ntc, nqc), st = exclusive_totals((tri_counts, tri_offsets, nq), (quad_counts, quad_offsets, nq),
+                                      extra=[(stats, 0, STAT_SLOTS)])
     tri_keys = wp.empty(max(2 * ntc, 1), dtype=wp.int64, device=dev)
     tri_votes = wp.empty(max(ntc, 1), dtype=wp.int32, device=dev)
     quad_hi = wp.empty(max(2 * nqc, 1), dtype=wp.int64, device=dev)
@@ -497,7 +497,6 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
         wp.launch(faces_pair_compact_kernel, nqc, [flags, offs, rs], device=dev)
         quads = wp.empty((nquads, 4), dtype=wp.int32, device=dev)
         wp.launch(faces_quad_emit_kernel, nquads, [perm, rs, quad_cycle, quad_votes, quads], device=dev)
-    st = stats.numpy()
     return dict(tris=tris, support=support, nt=nt, quads=quads, nquads=nquads,
                 junction3=int(st[STAT_JUNCTION3]), junction4=int(st[STAT_JUNCTION4]),
                 junction5=int(st[STAT_JUNCTION5]), open3=int(st[STAT_OPEN3]), k4=int(st[STAT_K4]))

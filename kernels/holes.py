@@ -40,7 +40,7 @@ from .faces import (_boundary, faces_compact_rows_kernel, faces_copy_tris_kernel
                     faces_traverses)
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, flips_run_total, quad_fits
 from .owners import owner_inputs
-from .primitives import LOW32, PerSample, exclusive_total, per_sample, voxel_scaled
+from .primitives import LOW32, PerSample, exclusive_total, exclusive_totals, per_sample, voxel_scaled
 from .sparse_hash import find_key, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -767,8 +767,8 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     wp.launch(holes_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
                                                     area_w, scale, changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
-    kept = exclusive_total(keep, offsets, nt)
-    switched = int(changed.numpy()[0])
+    (kept,), (switched,) = exclusive_totals((keep, offsets, nt), extra=[(changed, 0, 1)])   # one read
+    switched = int(switched)
     if kept == nt:
         return tris, nt, switched, 0
     out = wp.empty((max(kept, 1), 3), dtype=wp.int32, device=dev)

@@ -55,6 +55,25 @@ def exclusive_total(counts: wp.array, offsets: wp.array, n: int) -> int:
     return last_sum(offsets, counts, n - 1)
 
 
+def exclusive_totals(*scans, extra=()):
+    """Exclusive scans of each ``(counts, offsets, n)`` of ``scans``, and their totals read in one
+    host sync together with the int32 slices ``extra`` (``(array, start, count)``, final by now).
+
+    Returns ``(totals, values)``: a list of ints (0 for n == 0) and the numpy int32 of ``extra``."""
+    parts = []
+    for counts, offsets, n in scans:
+        if n:
+            wp.utils.array_scan(counts[:n], offsets[:n], inclusive=False)
+            parts += [(offsets, n - 1, 1), (counts, n - 1, 1)]
+    parts += [p for p in extra if p[2]]
+    vals = read_slices(*parts) if parts else []
+    totals, at = [], 0
+    for _, _, n in scans:
+        totals.append(int(vals[at]) + int(vals[at + 1]) if n else 0)
+        at += 2 if n else 0
+    return totals, vals[at:]
+
+
 def scanned_total(counts: wp.array, offsets: wp.array) -> int:
     """The total of an exclusive scan already written into ``offsets`` (one host sync)."""
     n = counts.shape[0]

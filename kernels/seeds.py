@@ -13,7 +13,7 @@ import math
 
 import warp as wp
 
-from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample
+from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample, read_slices
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -259,7 +259,10 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)
     wp.launch(nms_root_count_kernel, nq, [f, basin, -1.0e30, flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    local_maxima = last_sum(offsets, flags, nq - 1)
+    # the local maxima's count is read with the seeds' below (flags and offsets are reused first)
+    maxima = wp.empty(2, dtype=wp.int32, device=dev)
+    wp.copy(maxima, offsets, 0, nq - 1, 1)
+    wp.copy(maxima, flags, 1, nq - 1, 1)
     best = wp.full(nq, -1, dtype=wp.int64, device=dev)
     parent = wp.empty(nq, dtype=wp.int32, device=dev)
     merged = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -277,7 +280,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
         wp.launch(nms_relabel_kernel, nq, [basin, root], device=dev)
     wp.launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    ns = last_sum(offsets, flags, nq - 1)
+    a, b, c, d = (int(x) for x in read_slices((offsets, nq - 1, 1), (flags, nq - 1, 1), (maxima, 0, 2)))
+    ns, local_maxima = a + b, c + d
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
     wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     basin_seed = wp.empty(nq, dtype=wp.int32, device=dev)
