@@ -188,6 +188,37 @@ def render_remesh(in_vertices, in_faces, mesh, path: str, title: str = "", windo
     return _finish(p, path, title)
 
 
+def render_remesh_rows(rows, path: str, title: str = "", panel=(520, 440)) -> str:
+    """One row a mesh, three wireframes: the dense input, the remeshed output and the original.
+
+    Args:
+        rows: sequence of ``(name, (input_vertices, input_faces), mesh, (vertices, faces))``, the
+            arrays numpy (V, 3) float / (F, 3) int, ``mesh`` a BDFMesh; all in one frame.
+    Writes a PNG and returns its path."""
+    pv = _pyvista()
+    p = pv.Plotter(shape=(len(rows), 3), off_screen=True, window_size=(3 * panel[0], len(rows) * panel[1]),
+                   border=False)
+    for r, (name, (iv, if_), mesh, (ov, of)) in enumerate(rows):
+        p.subplot(r, 0)
+        _add_wire(p, iv, [if_], "#e6d3a8", "#5c4a1b", f"{name}: dense input, {len(if_)} faces")
+        p.subplot(r, 1)
+        _add_mesh(p, mesh, "remeshed")
+        p.subplot(r, 2)
+        _add_wire(p, ov, [of], "#d8d8d8", "#303030", f"original: {len(of)} faces")
+    for r in range(len(rows)):          # one camera a row: the meshes differ in size and shape
+        p.link_views([3 * r, 3 * r + 1, 3 * r + 2])
+        p.subplot(r, 0)
+        p.view_isometric()
+        p.reset_camera()
+    if title:
+        p.subplot(len(rows) - 1, 0)
+        p.add_text(title, position="lower_left", font_size=9)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    p.screenshot(path)
+    p.close()
+    return path
+
+
 def _add_textured(p, vertices, faces, uvs, image, color=None, label=""):
     """A mesh with a texture (uint8 (H, W, 3|4), row 0 at v = 1) or a flat colour."""
     pv = _pyvista()
