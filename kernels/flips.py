@@ -40,7 +40,7 @@ import warp as wp
 
 from .faces import faces_pair_key
 from .owners import owner_inputs
-from .primitives import PerSample, exclusive_total, no_per_sample, per_sample, voxel_scaled
+from .primitives import PerSample, exclusive_total, no_per_sample, per_sample, read_slices, voxel_scaled
 from .sparse_hash import find_key, sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -513,7 +513,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     (dist_w, fold_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: fold_tol * v)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
-    examined = 0
+    examined, n_flipped = 0, None
     prev = None     # the previous round's edges, quads and fits
     for rnd in range(rounds):
         keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
@@ -542,10 +542,11 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
                                           int(min_samples), gain], device=dev)
         stats = wp.zeros(2, dtype=wp.int32, device=dev)
         wp.launch(flips_status_count_kernel, (nu + STATUS_SPAN - 1) // STATUS_SPAN, [status, nu, stats], device=dev)
-        st = stats.numpy()
+        st = read_slices((stats, 0, 2), (flipped, 0, 1))    # the flips so far too: final when none is left
         if rnd == 0:
             examined = int(st[0])
         if int(st[1]) == 0:
+            n_flipped = int(st[2])
             break
         prev = dict(unique=unique, nu=nu, status=status, owners=owners, corners=corners, fits=fits)
         new_keys = wp.empty(2 * nu, dtype=wp.int64, device=dev)
@@ -553,7 +554,9 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         wp.launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
         sort_pairs(new_keys, order, nu, key_bits=63)
         wp.launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, pos, flipped], device=dev)
-    return tris, int(flipped.numpy()[0]), examined
+    if n_flipped is None:      # the rounds ran out with candidates left
+        n_flipped = int(flipped.numpy()[0])
+    return tris, n_flipped, examined
 
 
 @wp.kernel
