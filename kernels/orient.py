@@ -40,6 +40,7 @@ import warp as wp
 
 from .device_loop import run_while
 from .flips import flips_half_edges_kernel
+from .primitives import read_slices
 from .sparse_hash import sort_pairs, unique_sorted
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -271,7 +272,7 @@ def orient_loop_kernel(changed: wp.array(dtype=wp.int32), rounds: wp.array(dtype
 
 
 def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: int,
-                  max_rounds: int = 256, use_graph: bool = True) -> int:
+                  max_rounds: int = 256, use_graph: bool = True) -> wp.array:
     """Orient each patch (faces joined by two-face edges) one way, toggling ``parity`` in place.
 
     Roots by min-label hooking with pointer jumping (a patch's root is its smallest face id), each
@@ -280,7 +281,8 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     joined by the DC surface, a non-orientable join) no orientation fits all its edges, and the
     parities depend on the order of the hooks; such a patch keeps the majority rule's result
     unless its inconsistent edges fall. The hooking rounds and the final jumps run as device loops
-    (``device_loop.run_while``: a CUDA graph each, captured per call, no host read per round). Returns the number of faces reversed."""
+    (``device_loop.run_while``: a CUDA graph each, captured per call, no host read per round). Returns the number of faces reversed as a (1,) int32 device array,
+    read by the caller with its own counts (one host read)."""
     dev = parity.device
     label = wp.empty(nf, dtype=wp.int32, device=dev)
     wp.launch(orient_iota_kernel, nf, [label], device=dev)
@@ -335,7 +337,7 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     bad_after = wp.zeros(nf, dtype=wp.int32, device=dev)
     wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_after], device=dev)
     wp.launch(orient_undo_kernel, nf, [label, bad_before, bad_after, flipped, parity, n_flipped], device=dev)
-    return int(n_flipped.numpy()[0])
+    return n_flipped
 
 
 def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify: bool = True,
@@ -392,12 +394,12 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
         wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, counts], device=dev)
         done += 1
     if now and unify:
-        n_unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf, use_graph=use_graph)
+        unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf, use_graph=use_graph)
         counts.zero_()
         agree.zero_()
         disagree.zero_()
         wp.launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
-        now = int(counts.numpy()[0])
+        now, n_unified = (int(x) for x in read_slices((counts, 0, 1), (unified, 0, 1)))   # one read
     else:
         n_unified = 0
     wp.launch(orient_rewrite_kernel, nf, [tris, nt, quads, parity], device=dev)
