@@ -31,7 +31,7 @@ import warp as wp
 from ._wp import on_device, warp_device
 from .decode_options import DecodeOptions
 from .decoder import (BDFMesh, MixedNoiseVerdicts, _check_grid, _empty_mesh, _frame, _new_report, _StageClock,
-                      _run_stages_timed, _Union)
+                      _run_stages_timed, _Union, estimate_decode_bytes)
 from .grid import BDFGrid, GridBatch
 from .kernels import dc_quads as K_quads
 
@@ -138,13 +138,12 @@ def _check_grids(grids) -> list:
 def _chunks(grids, idx, res, intersected):
     """Runs of ``idx`` that fit one lattice (line keys hold 20 bits an axis) and the free memory
     (``decoder.estimate_decode_bytes`` from the intersected-edge counts)."""
-    from .decoder import DECODE_BYTES_PER_EDGE, DECODE_BYTES_PER_VOXEL
     from .encoder import InsufficientMemoryError, free_bytes_for
     most = max(1, K_quads.MAX_LINE_RES // (res + 2) - 1)
     device = grids[idx[0]].device
     chunk, need = [], 0
     for i in idx:
-        n = intersected[i] * DECODE_BYTES_PER_EDGE + len(grids[i]) * DECODE_BYTES_PER_VOXEL
+        n = estimate_decode_bytes(grids[i], intersected[i])
         if chunk and (len(chunk) == most or need + n > free_bytes_for(device, need + n)):
             yield chunk
             chunk, need = [], 0

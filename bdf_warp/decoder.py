@@ -227,9 +227,11 @@ DECODE_BYTES_PER_EDGE = 420
 DECODE_BYTES_PER_VOXEL = 48
 
 
-def estimate_decode_bytes(grid: BDFGrid) -> int:
-    """Peak bytes ``decode(grid)`` allocates on the grid's device (an upper estimate)."""
-    n_edges = int(grid.intersected.sum()) if len(grid) else 0
+def estimate_decode_bytes(grid: BDFGrid, n_edges: int | None = None) -> int:
+    """Peak bytes ``decode(grid)`` allocates on the grid's device (an upper estimate); ``n_edges``:
+    the grid's intersected-edge count when the caller has read it already (no device read)."""
+    if n_edges is None:
+        n_edges = int(grid.intersected.sum()) if len(grid) else 0
     return n_edges * DECODE_BYTES_PER_EDGE + len(grid) * DECODE_BYTES_PER_VOXEL
 
 

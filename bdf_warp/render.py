@@ -59,6 +59,11 @@ def _finish(p, path: str, title: str) -> str:
     if title:
         p.subplot(0, 0)
         p.add_text(title, position="lower_left", font_size=9)
+    return _save(p, path)
+
+
+def _save(p, path: str) -> str:
+    """The PNG (its folder made), and the plotter closed."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     p.screenshot(path)
     p.close()
@@ -213,10 +218,7 @@ def render_remesh_rows(rows, path: str, title: str = "", panel=(520, 440)) -> st
     if title:
         p.subplot(len(rows) - 1, 0)
         p.add_text(title, position="lower_left", font_size=9)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    p.screenshot(path)
-    p.close()
-    return path
+    return _save(p, path)
 
 
 def _add_textured(p, vertices, faces, uvs, image, color=None, label=""):

@@ -49,10 +49,8 @@ def last_sum(offsets: wp.array, counts: wp.array, i: int) -> int:
 
 def exclusive_total(counts: wp.array, offsets: wp.array, n: int) -> int:
     """Exclusive scan of counts[0:n] into offsets; returns the total (one host sync)."""
-    if n == 0:
-        return 0
-    wp.utils.array_scan(counts[:n], offsets[:n], inclusive=False)
-    return last_sum(offsets, counts, n - 1)
+    (total,), _ = exclusive_totals((counts, offsets, n))
+    return total
 
 
 def exclusive_totals(*scans, extra=()):
@@ -72,14 +70,6 @@ def exclusive_totals(*scans, extra=()):
         totals.append(int(vals[at]) + int(vals[at + 1]) if n else 0)
         at += 2 if n else 0
     return totals, vals[at:]
-
-
-def scanned_total(counts: wp.array, offsets: wp.array) -> int:
-    """The total of an exclusive scan already written into ``offsets`` (one host sync)."""
-    n = counts.shape[0]
-    if n == 0:
-        return 0
-    return last_sum(offsets, counts, n - 1)
 
 
 def scan_with_total(counts: wp.array, offsets: wp.array) -> int:
