@@ -72,7 +72,7 @@ def cmd_vae(args) -> int:
                 w.add(f"exact/{set_name}/{name}", m.vertices, m.triangles, m.quads, encode_s=t_enc, decode_s=t_dec,
                       voxels=len(grid))
                 for label, vae in vaes:
-                    rec, t_vae = _timed(dev, lambda: reconstruct(vae, [grid])[0])
+                    rec, t_vae = _timed(dev, lambda: reconstruct(vae, [grid], symmetries=args.symmetries)[0])
                     m, t_dec = _timed(dev, lambda: bdf_warp.decode(rec, MODEL_DECODE_OPTIONS))
                     w.add(f"{label}/{set_name}/{name}", m.vertices, m.triangles, m.quads, vae_s=t_vae, decode_s=t_dec,
                           voxels=len(grid))
@@ -239,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("vae", help="exact and VAE round trips of every mesh (GPU)")
     a.add_argument("--checkpoint", action="append", required=True, help="label=path or label=path:raw (raw weights, not the EMA); repeatable")
+    a.add_argument("--symmetries", default="none",
+                   help="test-time symmetrisation of the VAE pass: none, perm (6 passes), flip (8) or all (48)")
     b = sub.add_parser("remesh", help="remesh the dense DC mesh of every mesh (GPU)")
     b.add_argument("--vae", required=True)
     b.add_argument("--flow", required=True)

@@ -45,7 +45,7 @@ def cmd_predict(args) -> int:
             grid = bdf_warp.encode(torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev), resolution=args.res,
                                    aabb=TRELLIS_BOX)
             with torch.no_grad():
-                rec = reconstruct(vae, [grid])[0]
+                rec = reconstruct(vae, [grid], symmetries=args.symmetries)[0]
             stem = os.path.join(args.out, name, f"{i:04d}")
             rec.to("cpu").save(stem + ".npz")
             np.savez(stem + "_mesh.npz", vertices=v, faces=f, name=pack.names[i])
@@ -111,6 +111,7 @@ def main(argv=None) -> int:
     p.add_argument("--res", type=int, default=512)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", required=True)
+    p.add_argument("--symmetries", default="none", help="test-time symmetrisation: none, perm, flip or all")
     p.set_defaults(func=cmd_predict)
     s = sub.add_parser("sweep")
     s.add_argument("--pred", required=True)

@@ -244,7 +244,7 @@ MODEL_DECODE_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth"
 
 @torch.no_grad()
 def reconstruct(vae: BDFVAE, grids: list, *, sample: bool = False, amp: bool = True,
-                return_latents: bool = False):
+                return_latents: bool = False, symmetries: str | int = "none"):
     """The VAE round trip of grids: each grid's BDF replaced by the decoded field.
 
     Args:
@@ -253,6 +253,10 @@ def reconstruct(vae: BDFVAE, grids: list, *, sample: bool = False, amp: bool = T
         sample: decode a sample of the posterior instead of its mean.
         amp: bf16 autocast on CUDA.
         return_latents: also return the latent SparseTensor (mean or sample).
+        symmetries: test-time symmetrisation (``models.symmetry.symmetry_set``): ``"none"``, or
+            ``"perm"`` / ``"flip"`` / ``"all"`` (6 / 8 / 48 cube symmetries). The grids are moved
+            by each symmetry, reconstructed, and the logits moved back and averaged: one VAE pass
+            per symmetry. The latents returned are the identity's.
 
     Returns:
         list of BDFGrid (coords, dual, intersected, split shared with the inputs; bdf (N, 3)
@@ -260,14 +264,24 @@ def reconstruct(vae: BDFVAE, grids: list, *, sample: bool = False, amp: bool = T
     """
     from ..data import collate
     from ..grid import BDFGrid
+    from .symmetry import apply_symmetry, symmetry_set
     vae.eval()
     batch = collate(grids)
-    x = SparseTensor.from_batch(batch)
     ctx = torch.autocast("cuda", dtype=torch.bfloat16) if (amp and batch.device.type == "cuda") \
         else contextlib.nullcontext()
     with ctx:
-        out = vae(x, sample=sample)
-    prob = torch.sigmoid(out.logits.float())
+        out = vae(SparseTensor.from_batch(batch), sample=sample)
+    logits, syms = out.logits.float(), symmetry_set(symmetries)
+    for sym in syms[1:]:                       # the identity is done
+        moved = [apply_symmetry(g, sym) for g in grids]
+        with ctx:
+            lm = vae(SparseTensor.from_batch(collate([t.grid for t in moved])), sample=sample).logits.float()
+        a = 0
+        for t in moved:                        # rows of one grid stay together: a symmetry keeps N
+            n = len(t.grid)
+            logits[a:a + n] += t.edges_back(lm[a:a + n])
+            a += n
+    prob = torch.sigmoid(logits / len(syms))
     result, a = [], 0
     for g in grids:
         n = len(g)
