@@ -66,8 +66,23 @@ def _hops(mask: torch.Tensor, row, col, n: int) -> torch.Tensor:
     return d
 
 
-def field_stats(t: torch.Tensor, p: torch.Tensor, row, col) -> dict:
-    """The figures of one field ``p`` against the exact ``t`` (both (Q,) on the dual graph)."""
+SHARE_BINS = [(1, 1), (2, 2), (3, 4), (5, 8), (9, 10 ** 9)]
+
+
+def latent_share(crossing: torch.Tensor, true_v: torch.Tensor, res: int, stride: int) -> torch.Tensor:
+    """Per node: how many true vertex nodes lie in its latent voxel (a ``stride``^3 block of fine
+    voxels: 16 for 4 stride-2 levels, 8 for 3). ``crossing`` (Q, 3) world points in TRELLIS_BOX."""
+    cell = ((crossing.double() + 0.5) * res).floor().long().clamp(0, res - 1) // stride
+    n = res // stride
+    key = (cell[:, 0] * n + cell[:, 1]) * n + cell[:, 2]
+    uniq, inv = torch.unique(key, return_inverse=True)
+    counts = torch.zeros(len(uniq), dtype=torch.long, device=key.device).index_add_(0, inv, true_v.long())
+    return counts[inv]
+
+
+def field_stats(t: torch.Tensor, p: torch.Tensor, row, col, share: torch.Tensor | None = None) -> dict:
+    """The figures of one field ``p`` against the exact ``t`` (both (Q,) on the dual graph);
+    with ``share`` (Q,) (``latent_share``), also peak-recall counts by vertices per latent voxel."""
     out = {"nodes": int(t.numel())}
     err = p - t
     for name, sel in BINS.items():
@@ -89,6 +104,12 @@ def field_stats(t: torch.Tensor, p: torch.Tensor, row, col) -> dict:
     out["peak precision"] = float((strong & true_v).sum()) / max(int(strong.sum()), 1)
     out["peak precision 1 hop"] = float((strong & near_true).sum()) / max(int(strong.sum()), 1)
     out["peak height at true vertices"] = float(p[true_v].mean()) if nv else None
+    if share is not None:                    # counts, pooled over meshes in the tables
+        for a, b in SHARE_BINS:
+            m = true_v & (share >= a) & (share <= b)
+            out[f"share {a}-{b} vertices n"] = int(m.sum())
+            out[f"share {a}-{b} peak n"] = int((m & peaks).sum())
+            out[f"share {a}-{b} 1 hop n"] = int((m & near_peak).sum())
     d = _hops(true_v, row, col, HOPS)
     for k in range(HOPS):
         m = d == k
@@ -110,7 +131,7 @@ def run(args) -> dict:
     vae = load_vae(args.checkpoint, dev) if args.checkpoint else None
     gen = torch.Generator(device=dev).manual_seed(0)
     res = {"checkpoint": args.checkpoint, "step": getattr(vae, "checkpoint_step", None), "resolution": args.res,
-           "sets": {}}
+           "latent_levels": args.latent_levels, "sets": {}}
     for spec in args.pack:
         set_name, _, path = spec.partition("=")
         pack = MeshPack(path)
@@ -131,8 +152,13 @@ def run(args) -> dict:
                 noisy = (t + s * torch.randn(t.shape, device=dev, generator=gen)).clamp(1 / 3, 1.0)
                 fields[f"noise {s}"] = noisy
             row_ = {"mesh": pack.names[i], "faces": int(len(f)), "kind": _kind(pack.names[i])}
+            true_v = t >= 0.999
+            share = latent_share(st.quads.crossing, true_v, args.res, 2 ** args.latent_levels)
             for name, p in fields.items():
-                row_[name] = field_stats(t, p, row, col)
+                row_[name] = field_stats(t, p, row, col, share)
+            for levels in (3, 4):                 # how many vertices share a latent voxel, per compression
+                sh = latent_share(st.quads.crossing, true_v, args.res, 2 ** levels)[true_v]
+                row_[f"share hist {levels}"] = [int(((sh >= a) & (sh <= b)).sum()) for a, b in SHARE_BINS]
             row_["nodes per vertex"] = row_[next(iter(fields))]["nodes"] / max(row_[next(iter(fields))]["true vertices"], 1)
             per_mesh.append(row_)
             print(f"{set_name} {len(per_mesh)}/{len(idx)} {pack.names[i]}", file=sys.stderr, flush=True)
@@ -172,6 +198,24 @@ def markdown(res: dict) -> str:
                              f"{np.mean([r['nodes per vertex'] for r in sel]):.0f} | "
                              f"{_fmt(_mean(sel, main, 'vertex (t>=0.999) mae'))} | {_fmt(_mean(sel, main, 'peak recall'))} | "
                              f"{_fmt(_mean(sel, main, 'peak recall 1 hop'))} | {_fmt(_mean(sel, main, 'peak precision 1 hop'))} |")
+        if f"share 1-1 vertices n" in rows[0][main]:
+            lines += ["", "By true vertices per latent voxel (each true vertex node counted with the others in its "
+                      f"{2 ** res.get('latent_levels', 4)}^3 latent voxel; pooled over the meshes' vertices):", "",
+                      "| vertices per latent voxel | share of vertices (3 levels: 8^3) | share (4 levels: 16^3) | "
+                      + " | ".join(f"peak recall `{fl}` | 1 hop `{fl}`" for fl in fields) + " |",
+                      "|---|---|---|" + "---|---|" * len(fields)]
+            h3 = np.sum([r["share hist 3"] for r in rows], axis=0)
+            h4 = np.sum([r["share hist 4"] for r in rows], axis=0)
+            for j, (a, b) in enumerate(SHARE_BINS):
+                label = f"{a}" if a == b else (f"{a}-{b}" if b < 10 ** 9 else f"{a}+")
+                cells = []
+                for fl in fields:
+                    n = sum(r[fl][f"share {a}-{b} vertices n"] for r in rows)
+                    pk = sum(r[fl][f"share {a}-{b} peak n"] for r in rows)
+                    hop = sum(r[fl][f"share {a}-{b} 1 hop n"] for r in rows)
+                    cells += [_fmt(pk / n) if n else "—", _fmt(hop / n) if n else "—"]
+                lines.append(f"| {label} | {h3[j] / max(h3.sum(), 1):.3f} | {h4[j] / max(h4.sum(), 1):.3f} | "
+                             + " | ".join(cells) + " |")
         kinds = defaultdict(list)
         for r in rows:
             kinds[r["kind"]].append(r)
@@ -192,6 +236,7 @@ def main(argv=None) -> int:
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--noise", type=float, nargs="*", default=[0.02, 0.05, 0.1])
     ap.add_argument("--limit", type=int, help="first N meshes of each pack")
+    ap.add_argument("--latent-levels", type=int, default=4, help="stride-2 levels of the VAE (latent voxel 2^L)")
     ap.add_argument("--device")
     ap.add_argument("--out-md")
     ap.add_argument("--out-json")
