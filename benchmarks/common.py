@@ -79,23 +79,23 @@ def write_results(name: str, payload: dict, markdown: str, out_dir: Path | None 
 
 
 def counted(fn) -> dict:
-    """Warp kernel launches and Warp host reads (``wp.array.numpy``) of one ``fn()``;
-    torch's own size reads (``int(tensor)``, ``.tolist()``) are not counted."""
+    """Warp kernel launches, filled allocations (``wp.zeros`` / ``wp.full``: a memset launch each
+    on CUDA) and Warp host reads (``wp.array.numpy``) of one ``fn()``; torch's own size reads
+    (``int(tensor)``, ``.tolist()``) and Warp's library calls (radix sort, scan) are not counted."""
     import warp as wp
-    counts = {"launches": 0, "host_reads": 0}
-    launch, numpy = wp.launch, wp.array.numpy
+    counts = {"launches": 0, "fills": 0, "host_reads": 0}
+    launch, numpy, zeros, full = wp.launch, wp.array.numpy, wp.zeros, wp.full
 
-    def counted_launch(*a, **k):
-        counts["launches"] += 1
-        return launch(*a, **k)
+    def counting(fn_, key):
+        def wrapped(*a, **k):
+            counts[key] += 1
+            return fn_(*a, **k)
+        return wrapped
 
-    def counted_numpy(self):
-        counts["host_reads"] += 1
-        return numpy(self)
-
-    wp.launch, wp.array.numpy = counted_launch, counted_numpy
+    wp.launch, wp.array.numpy = counting(launch, "launches"), counting(numpy, "host_reads")
+    wp.zeros, wp.full = counting(zeros, "fills"), counting(full, "fills")
     try:
         fn()
     finally:
-        wp.launch, wp.array.numpy = launch, numpy
+        wp.launch, wp.array.numpy, wp.zeros, wp.full = launch, numpy, zeros, full
     return counts

@@ -23,7 +23,7 @@ import torch
 
 import bdf_warp
 from bdf_warp.evaluate import add_bdf_noise
-from benchmarks.common import counted, machine_info, sync
+from benchmarks.common import machine_info, sync
 from benchmarks.decode_latency import count_syncs, mesh_sources
 
 
@@ -79,10 +79,9 @@ def main(argv=None) -> int:
             alone = [bdf_warp.decode(g, opts) for g in grids]
             row = {"kind": kind, "batch": B, "res": args.res, "grids_per_s": B / t_batch, "loop_grids_per_s": B / t_loop,
                    "speedup": t_loop / t_batch, "ms_batch": 1e3 * t_batch, "ms_loop": 1e3 * t_loop,
-                   "syncs_batch": count_syncs(lambda: bdf_warp.decode_batch(grids, opts), device),
-                   "syncs_loop": count_syncs(lambda: [bdf_warp.decode(g, opts) for g in grids], device),
-                   "launches_batch": counted(lambda: bdf_warp.decode_batch(grids, opts))["launches"],
-                   "launches_loop": counted(lambda: [bdf_warp.decode(g, opts) for g in grids])["launches"],
+                   **{f"{k}_batch": n for k, n in count_syncs(lambda: bdf_warp.decode_batch(grids, opts), device).items()},
+                   **{f"{k}_loop": n for k, n in count_syncs(lambda: [bdf_warp.decode(g, opts) for g in grids],
+                                                             device).items()},
                    "passes": batched[0].report["batch"]["passes"],
                    "identical": sum(same(a, b) for a, b in zip(alone, batched)),
                    "faces_out": sum(int(m.report["faces"]) for m in batched)}

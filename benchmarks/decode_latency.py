@@ -6,9 +6,10 @@ low/mid meshes of ``../shared/meshes`` (or a mesh pack of them), at 512^3 and 10
 
 ``ms`` is the median wall time of ``bdf_warp.decode`` (host clock, the device synchronised before and
 after: what a caller waits for) after one warm-up decode. ``syncs`` counts the host reads one decode
-makes: Warp's ``array.numpy`` plus, on CUDA, the syncs torch reports (``set_sync_debug_mode``).
-``--before`` puts an earlier file's ``ms`` / ``syncs`` beside each row (``before_ms``,
-``before_syncs``). Writes ``{"gpu": ..., "rows": [{"mesh", "faces", "res", "ms", "syncs", ...}]}``.
+makes: Warp's ``array.numpy`` plus, on CUDA, the syncs torch reports (``set_sync_debug_mode``);
+``launches`` counts Warp's kernel launches and filled allocations (a memset each on CUDA).
+``--before`` puts an earlier file's ``ms`` / ``syncs`` / ``launches`` beside each row (``before_ms``,
+``before_syncs``, ``before_launches``). Writes ``{"gpu": ..., "rows": [{"mesh", "faces", "res", "ms", "syncs", ...}]}``.
 """
 from __future__ import annotations
 
@@ -52,10 +53,12 @@ def mesh_sources(pack: str | None):
             yield cols[0], v, f
 
 
-def count_syncs(fn, device: torch.device) -> int:
-    """Host reads of one ``fn()``: Warp's array.numpy, plus torch's syncs on CUDA."""
+def count_syncs(fn, device: torch.device) -> dict:
+    """Of one ``fn()``: ``syncs``, the host reads (Warp's array.numpy, plus torch's syncs on
+    CUDA), and ``launches``, Warp's kernel launches plus its filled allocations (``counted``)."""
     if device.type != "cuda":
-        return counted(fn)["host_reads"]
+        c = counted(fn)
+        return {"syncs": c["host_reads"], "launches": c["launches"] + c["fills"]}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         torch.cuda.set_sync_debug_mode("warn")
@@ -64,7 +67,7 @@ def count_syncs(fn, device: torch.device) -> int:
         finally:
             torch.cuda.set_sync_debug_mode(0)
     torch_syncs = sum("synchroniz" in str(w.message) for w in caught)
-    return c["host_reads"] + torch_syncs
+    return {"syncs": c["host_reads"] + torch_syncs, "launches": c["launches"] + c["fills"]}
 
 
 def main(argv=None) -> int:
@@ -108,16 +111,19 @@ def main(argv=None) -> int:
                 times.append(time.perf_counter() - t0)
             rep = mesh.report
             row = {"mesh": name, "faces": int(f.shape[0]), "res": res, "ms": 1e3 * statistics.median(times),
-                   "syncs": count_syncs(lambda: bdf_warp.decode(grid), device),
+                   **count_syncs(lambda: bdf_warp.decode(grid), device),
                    "min_ms": 1e3 * min(times), "voxels": len(grid), "nodes": int(rep["nodes"]),
                    "seeds": int(rep["seeds"]), "faces_out": int(rep["faces"]),
                    "stage_ms": {s: 1e3 * float(x) for s, x in rep["times"].items()}}
             if (name, res) in before:
-                row["before_ms"], row["before_syncs"] = before[(name, res)]["ms"], before[(name, res)]["syncs"]
+                b = before[(name, res)]
+                row["before_ms"], row["before_syncs"] = b["ms"], b["syncs"]
+                if "launches" in b:
+                    row["before_launches"] = b["launches"]
             rows.append(row)
             write()
             top = sorted(row["stage_ms"].items(), key=lambda kv: -kv[1])[:3]
-            print(f"{name} @{res}: {row['ms']:.1f} ms, {row['syncs']} syncs, {row['nodes'] / max(row['seeds'], 1):.0f} "
+            print(f"{name} @{res}: {row['ms']:.1f} ms, {row['syncs']} syncs, {row['launches']} launches, {row['nodes'] / max(row['seeds'], 1):.0f} "
                   f"nodes/seed; " + ", ".join(f"{s} {x:.1f}" for s, x in top), file=sys.stderr, flush=True)
     write()
     worst = max(rows, key=lambda r: r["ms"]) if rows else None

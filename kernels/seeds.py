@@ -127,10 +127,28 @@ def nms_ascend_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int3
 
 
 @wp.kernel
-def nms_jump_kernel(ptr_in: wp.array(dtype=wp.int32), ptr_out: wp.array(dtype=wp.int32)):
-    """Pointer jumping: ptr_out[u] = ptr_in[ptr_in[u]]."""
+def nms_halve_kernel(ptr: wp.array(dtype=wp.int32)):
+    """Path halving in place: along u's path to its root every visited node's pointer moves to its
+    grandparent. Racing writes on a GPU are safe: each stores an ancestor of its node, so pointers
+    stay on the path and paths only shorten."""
     u = wp.tid()
-    ptr_out[u] = ptr_in[ptr_in[u]]
+    x = u
+    p = ptr[x]
+    while p != x:
+        g = ptr[p]
+        ptr[x] = g
+        x = g
+        p = ptr[x]
+
+
+@wp.kernel
+def nms_root_kernel(ptr: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
+    """root[u] = the root of u's path (read only, after ``nms_halve_kernel`` has shortened it)."""
+    u = wp.tid()
+    x = ptr[u]
+    while ptr[x] != x:
+        x = ptr[x]
+    root[u] = x
 
 
 @wp.func
@@ -203,12 +221,13 @@ def nms_root_count_kernel(f: wp.array(dtype=wp.float32), basin: wp.array(dtype=w
 
 
 def _jump(ptr, tmp, n: int):
-    """Pointer jumping to the roots of ``ptr`` (acyclic up to self loops): ceil(log2 n) + 1 rounds."""
-    rounds = max(1, int(n).bit_length()) + 1
-    for _ in range(rounds):
-        wp.launch(nms_jump_kernel, n, [ptr, tmp], device=ptr.device)
-        ptr, tmp = tmp, ptr
-    return ptr, tmp
+    """The roots of the forest ``ptr`` (acyclic up to self loops) in two launches: path halving in
+    place, then each node's (now short) climb to its root, written to ``tmp``. Returns
+    ``(roots, scratch)``: ``tmp`` holds the roots, ``ptr`` is left halved (scratch). The roots are
+    unique, so the result does not depend on how the halving raced."""
+    wp.launch(nms_halve_kernel, n, [ptr], device=ptr.device)
+    wp.launch(nms_root_kernel, n, [ptr, tmp], device=ptr.device)
+    return tmp, ptr
 
 
 def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float, protect: float = math.inf,

@@ -163,9 +163,11 @@ def sparse_run_start_kernel(keys: wp.array(dtype=wp.int64), flags: wp.array(dtyp
 @wp.kernel
 def sparse_compact_runs_kernel(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32),
                                offsets: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64),
-                               run_start: wp.array(dtype=wp.int32)):
-    """Write each run's key and its first position (exclusive-scan offsets)."""
+                               run_start: wp.array(dtype=wp.int32), n_unique: int, count: int):
+    """Write each run's key and its first position (exclusive-scan offsets); run_start[n_unique] = count."""
     t = wp.tid()
+    if t == 0:
+        run_start[n_unique] = count
     if flags[t] == 1:
         o = offsets[t]
         unique[o] = keys[t]
@@ -194,6 +196,7 @@ def unique_sorted(keys: wp.array, count: int):
     wp.utils.array_scan(flags, offsets, inclusive=False)
     n_unique = last_sum(offsets, flags, count - 1)
     unique = wp.empty(n_unique, dtype=wp.int64, device=device)
-    run_start = wp.full(n_unique + 1, count, dtype=wp.int32, device=device)
-    wp.launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start], device=device)
+    run_start = wp.empty(n_unique + 1, dtype=wp.int32, device=device)
+    wp.launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
+              device=device)
     return unique, run_start, n_unique

@@ -143,6 +143,42 @@ def test_find_key_near_matches_searchsorted(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_forest_roots_match_naive(device):
+    """``seeds._jump`` (path halving, then a read-only climb) against walking each pointer chain:
+    random forests with long chains, stars, self-loop roots only, and a single node."""
+    import warp as wp
+    from bdf_warp.kernels.seeds import _jump
+
+    rng = np.random.default_rng(3)
+    cases = []
+    n = 4000
+    order = rng.permutation(n)                      # a forest: each node points to an earlier one in order
+    parent = np.arange(n)
+    for i in range(1, n):
+        if rng.random() > 0.01:
+            parent[order[i]] = order[rng.integers(max(0, i - 3), i)]   # mostly long chains
+    cases.append(parent)
+    cases.append(np.r_[0, np.zeros(999, dtype=np.int64)])             # a star
+    cases.append(np.arange(50))                                          # roots only
+    cases.append(np.array([0]))
+    chain = np.r_[0, np.arange(0, 2999)]                                 # one chain of 3000
+    cases.append(chain)
+    for parent in cases:
+        want = parent.copy()
+        for u in range(len(parent)):
+            x = u
+            while parent[x] != x:
+                x = parent[x]
+            want[u] = x
+        with wp.ScopedDevice(device):
+            ptr = wp.array(parent.astype(np.int32))
+            tmp = wp.empty(len(parent), dtype=wp.int32)
+            roots, scratch = _jump(ptr, tmp, len(parent))
+            got = roots.numpy()
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", ["fox", "flag"])
 def test_quads_and_dual_graph_match_naive(name, device):
     _, _, g = grid_of(name, 40, device)
