@@ -265,13 +265,14 @@ def reconstruct(vae: BDFVAE, grids: list, *, sample: bool = False, amp: bool = T
     from ..data import collate
     from ..grid import BDFGrid
     from .symmetry import apply_symmetry, symmetry_set
+    syms = symmetry_set(symmetries)            # a bad name fails before any VAE pass
     vae.eval()
     batch = collate(grids)
     ctx = torch.autocast("cuda", dtype=torch.bfloat16) if (amp and batch.device.type == "cuda") \
         else contextlib.nullcontext()
     with ctx:
         out = vae(SparseTensor.from_batch(batch), sample=sample)
-    logits, syms = out.logits.float(), symmetry_set(symmetries)
+    logits = out.logits.float()
     for sym in syms[1:]:                       # the identity is done
         moved = [apply_symmetry(g, sym) for g in grids]
         with ctx:

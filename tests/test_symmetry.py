@@ -81,3 +81,5 @@ def test_symmetrised_reconstruction_is_the_mean_of_its_passes(device):
         assert torch.allclose(s.bdf[m], want[m], atol=2e-3)
         assert torch.equal(s.coords, g.coords) and (s.bdf[~m] == 0).all()
         assert not torch.allclose(s.bdf[m], p.bdf[m])          # an untrained VAE is not symmetric
+    with pytest.raises(ValueError, match="unknown symmetry set"):
+        reconstruct(vae, grids, symmetries="rotations")
