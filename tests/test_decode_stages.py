@@ -144,8 +144,9 @@ def test_find_key_near_matches_searchsorted(device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_forest_roots_match_naive(device):
-    """``seeds._jump`` (path halving, then a read-only climb) against walking each pointer chain:
-    random forests with long chains, stars, self-loop roots only, and a single node."""
+    """``seeds._jump`` (asynchronous jumping on a GPU; path halving, then a read-only climb on the
+    CPU) against walking each pointer chain: random forests with long chains, stars, self-loop
+    roots only, and a single node. Both CPU kernels are also run on a GPU when there is one."""
     import warp as wp
     from bdf_warp.kernels.seeds import _jump
 
@@ -175,7 +176,13 @@ def test_forest_roots_match_naive(device):
             tmp = wp.empty(len(parent), dtype=wp.int32)
             roots, scratch = _jump(ptr, tmp, len(parent))
             got = roots.numpy()
-        np.testing.assert_array_equal(got, want)
+            np.testing.assert_array_equal(got, want)
+            if device != "cpu":                          # the CPU's two kernels, run on the GPU too
+                from bdf_warp.kernels.seeds import nms_halve_kernel, nms_root_kernel
+                ptr = wp.array(parent.astype(np.int32))
+                wp.launch(nms_halve_kernel, len(parent), [ptr])
+                wp.launch(nms_root_kernel, len(parent), [ptr, tmp])
+                np.testing.assert_array_equal(tmp.numpy(), want)
 
 
 @pytest.mark.parametrize("device", DEVICES)
