@@ -181,9 +181,13 @@ RELAX_SUM_SPAN = wp.constant(1024)
 
 @wp.kernel
 def sssp_relax_count_kernel(row: wp.array(dtype=wp.int32), visits: wp.array(dtype=wp.int32), n: int,
-                            relaxations: wp.array(dtype=wp.int64)):
-    """relaxations[0] += sum over nodes of visits x out-degree, one atomic per RELAX_SUM_SPAN nodes."""
+                            ctrl: wp.array(dtype=wp.int32), relaxations: wp.array(dtype=wp.int64)):
+    """relaxations[0] += sum over nodes of visits x out-degree, one atomic per RELAX_SUM_SPAN nodes;
+    relaxations[1], [2] = the loop's iterations and capped flag (so one host read gets all three)."""
     c = wp.tid()
+    if c == 0:
+        relaxations[1] = wp.int64(ctrl[CTRL_ITERS])
+        relaxations[2] = wp.int64(ctrl[CTRL_CAPPED])
     total = wp.int64(0)
     for v in range(c * RELAX_SUM_SPAN, wp.min(n, (c + 1) * RELAX_SUM_SPAN)):
         total += wp.int64(visits[v]) * wp.int64(row[v + 1] - row[v])
@@ -263,7 +267,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
     pb = wp.empty(n, dtype=wp.int32, device=dev)
     ctrl = wp.zeros(CTRL_SLOTS, dtype=wp.int32, device=dev)
     cond = wp.zeros(1, dtype=wp.int32, device=dev)
-    relax = wp.zeros(1, dtype=wp.int64, device=dev)
+    relax = wp.zeros(3, dtype=wp.int64, device=dev)     # relaxations, iterations, capped
     visits = wp.empty(n, dtype=wp.int32, device=dev)
     dist = wp.empty(n, dtype=wp.float32, device=dev)
     owner = wp.empty(n, dtype=wp.int32, device=dev)
@@ -304,8 +308,8 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
 
             ran_graph = run_while(cond, body, dev, [sys.modules[__name__]], "flood fill", use_graph, reset)
         wp.launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
-        wp.launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN, [row, visits, nq, relax],
-                  device=dev)
-    c = ctrl.numpy()
-    return dict(label=label, dist=dist, owner=owner, iterations=int(c[CTRL_ITERS]),
-                relaxations=int(relax.numpy()[0]), capped=int(c[CTRL_CAPPED]), graph=ran_graph)
+        wp.launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN,
+                  [row, visits, nq, ctrl, relax], device=dev)
+    r = relax.numpy()
+    return dict(label=label, dist=dist, owner=owner, iterations=int(r[1]), relaxations=int(r[0]),
+                capped=int(r[2]), graph=ran_graph)
