@@ -114,26 +114,27 @@ def apply_symmetry(grid, sym: Symmetry) -> TransformedGrid:
     dual = torch.where(flip, 1.0 - dual, dual)[order].contiguous()
     # edge axis b of every voxel: its max corner, moved; the owner is the moved corner minus one
     corner = (c + 1)[:, perm]
-    inverse_perm = torch.argsort(perm)                    # the new axis of old axis b
-    index = torch.empty((len(c), 3), dtype=torch.long, device=dev)
+    new_axis = [sym.perm.index(b) for b in range(3)]      # the new axis of old axis b (host ints)
+    n = len(c)
+    index = torch.empty((n, 3), dtype=torch.long, device=dev)
     for b in range(3):
-        own_axis = torch.arange(3, device=dev) == inverse_perm[b]
-        owner = torch.where(flip, r - corner + own_axis.long(), corner) - 1
+        own_axis = (torch.arange(3, device=dev) == new_axis[b]).long()
+        owner = torch.where(flip, r - corner + own_axis, corner) - 1
         k = _keys(owner, r)
-        pos = torch.searchsorted(keys_sorted, k).clamp_max(max(len(c) - 1, 0))
+        pos = torch.searchsorted(keys_sorted, k).clamp_max(max(n - 1, 0))
         inside = (owner >= 0).all(1) & (owner < r).all(1)
-        hit = inside & (keys_sorted[pos] == k) if len(c) else inside
+        hit = inside & (keys_sorted[pos] == k) if n else inside
         index[:, b] = torch.where(hit, pos, torch.full_like(pos, -1))
-    inter = torch.zeros_like(grid.intersected)
-    bdf = torch.zeros_like(grid.bdf)
+    if bool((grid.intersected & (index < 0)).any()):     # the one host read
+        raise ValueError("an intersected edge's owner is missing from the grid: the grid does not hold the "
+                         "four voxels around every intersected edge")
+    dest = torch.where(index >= 0, index, torch.full_like(index, n))   # ownerless (empty) edges: a spare row
+    inter = torch.zeros((n + 1, 3), dtype=grid.intersected.dtype, device=dev)
+    bdf = torch.zeros((n + 1, 3), dtype=grid.bdf.dtype, device=dev)
     for b in range(3):
-        ok = index[:, b] >= 0
-        a = int(inverse_perm[b])
-        if bool((grid.intersected[:, b] & ~ok).any()):
-            raise ValueError("an intersected edge's owner is missing from the grid: the grid does not hold the "
-                             "four voxels around every intersected edge")
-        inter[index[ok, b], a] = grid.intersected[ok, b]
-        bdf[index[ok, b], a] = grid.bdf[ok, b]
+        inter[dest[:, b], new_axis[b]] = grid.intersected[:, b]
+        bdf[dest[:, b], new_axis[b]] = grid.bdf[:, b]
+    inter, bdf = inter[:n].contiguous(), bdf[:n].contiguous()
     moved_grid = BDFGrid(moved[order].to(grid.coords.dtype).contiguous(), dual, inter, bdf, grid.split[order],
                          r, grid.aabb.clone(), dict(grid.report))
-    return TransformedGrid(moved_grid, index, inverse_perm)
+    return TransformedGrid(moved_grid, index, torch.tensor(new_axis, device=dev))
