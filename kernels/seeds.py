@@ -142,20 +142,6 @@ def nms_halve_kernel(ptr: wp.array(dtype=wp.int32)):
 
 
 @wp.kernel
-def nms_jump_loop_kernel(ptr: wp.array(dtype=wp.int32)):
-    """Asynchronous pointer jumping in place: ptr[u] = ptr[ptr[u]] until ptr[u] is a root. With
-    the threads running together (a GPU) each read sees its parent's jumps, so the span doubles:
-    O(log depth) steps. Only u writes ptr[u], and every value read is an ancestor."""
-    u = wp.tid()
-    p = ptr[u]
-    g = ptr[p]
-    while g != p:
-        ptr[u] = g
-        p = g
-        g = ptr[p]
-
-
-@wp.kernel
 def nms_root_kernel(ptr: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
     """root[u] = the root of u's path (read only, after ``nms_halve_kernel`` has shortened it)."""
     u = wp.tid()
@@ -235,16 +221,11 @@ def nms_root_count_kernel(f: wp.array(dtype=wp.float32), basin: wp.array(dtype=w
 
 
 def _jump(ptr, tmp, n: int):
-    """The roots of the forest ``ptr`` (acyclic up to self loops), as ``(roots, scratch)``.
-
-    On a GPU one launch of asynchronous pointer jumping, in place (``roots`` is ``ptr``). On the
-    CPU, whose threads run one after another, jumping would climb one step at a time; there path
-    halving (which shortens the paths of the threads still to come) and a read-only climb into
-    ``tmp`` take two launches. The roots are unique, so the result does not depend on how the
-    threads raced, nor on the device (was: ceil(log2 n) + 1 launches of synchronous jumping)."""
-    if ptr.device.is_cuda:
-        wp.launch(nms_jump_loop_kernel, n, [ptr], device=ptr.device)
-        return ptr, tmp
+    """The roots of the forest ``ptr`` (acyclic up to self loops) in two launches, as
+    ``(roots, scratch)``: path halving in place (on the CPU, whose threads run one after another,
+    it shortens the paths of the threads still to come), then a read-only climb into ``tmp``. The
+    roots are unique, so the result does not depend on how the halving raced on a GPU, nor on the
+    device (was: ceil(log2 n) + 1 launches of synchronous pointer jumping)."""
     wp.launch(nms_halve_kernel, n, [ptr], device=ptr.device)
     wp.launch(nms_root_kernel, n, [ptr, tmp], device=ptr.device)
     return tmp, ptr

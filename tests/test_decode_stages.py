@@ -144,9 +144,9 @@ def test_find_key_near_matches_searchsorted(device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_forest_roots_match_naive(device):
-    """``seeds._jump`` (asynchronous jumping on a GPU; path halving, then a read-only climb on the
-    CPU) against walking each pointer chain: random forests with long chains, stars, self-loop
-    roots only, and a single node. Both CPU kernels are also run on a GPU when there is one."""
+    """``seeds._jump`` (path halving, then a read-only climb) against walking each pointer chain:
+    random forests with long chains, stars, self-loop roots only, and a single node; on a GPU the
+    two kernels are also launched directly."""
     import warp as wp
     from bdf_warp.kernels.seeds import _jump
 
@@ -177,7 +177,7 @@ def test_forest_roots_match_naive(device):
             roots, scratch = _jump(ptr, tmp, len(parent))
             got = roots.numpy()
             np.testing.assert_array_equal(got, want)
-            if device != "cpu":                          # the CPU's two kernels, run on the GPU too
+            if device != "cpu":                          # the two kernels launched directly
                 from bdf_warp.kernels.seeds import nms_halve_kernel, nms_root_kernel
                 ptr = wp.array(parent.astype(np.int32))
                 wp.launch(nms_halve_kernel, len(parent), [ptr])
