@@ -153,11 +153,12 @@ def run(args) -> dict:
                 fields[f"noise {s}"] = noisy
             row_ = {"mesh": pack.names[i], "faces": int(len(f)), "kind": _kind(pack.names[i])}
             true_v = t >= 0.999
-            share = latent_share(st.quads.crossing, true_v, args.res, 2 ** args.latent_levels)
+            shares = {lv: latent_share(st.quads.crossing, true_v, args.res, 2 ** lv)
+                      for lv in sorted({3, 4, args.latent_levels})}
             for name, p in fields.items():
-                row_[name] = field_stats(t, p, row, col, share)
+                row_[name] = field_stats(t, p, row, col, shares[args.latent_levels])
             for levels in (3, 4):                 # how many vertices share a latent voxel, per compression
-                sh = latent_share(st.quads.crossing, true_v, args.res, 2 ** levels)[true_v]
+                sh = shares[levels][true_v]
                 row_[f"share hist {levels}"] = [int(((sh >= a) & (sh <= b)).sum()) for a, b in SHARE_BINS]
             row_["nodes per vertex"] = row_[next(iter(fields))]["nodes"] / max(row_[next(iter(fields))]["true vertices"], 1)
             per_mesh.append(row_)
