@@ -37,5 +37,10 @@ for spec in "$@"; do
 done
 wait
 for n in "${names[@]}"; do cp "$RUNS/$n/release.safetensors" "$OUT/$n.safetensors" 2>/dev/null; done
+# a run brings back files of at most 16 MiB: larger releases (a flow carries its VAE) come in parts,
+# joined here with `cat NAME.safetensors.part.* > NAME.safetensors`
+for f in "$OUT"/*.safetensors; do
+  [ -f "$f" ] && [ "$(stat -c %s "$f")" -gt 15728640 ] && split -b 15M "$f" "$f.part." && rm "$f"
+done
 (cd "$RUNS" && tar -czf "$OUT/logs.tgz" *.txt */log.jsonl)
 for n in "${names[@]}"; do echo "== $n"; grep -E "resumed|stopped|Error|error" "$RUNS/$n.txt" | tail -n 3; done
