@@ -237,7 +237,8 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 #: (``refit_min_samples``; noisy default: no refit). Chosen on 20 training-split meshes with the
 #: step-6422 VAE (``benchmarks/results/models/vae_decode_sweep_tune_step6422.md``, then
 #: ``vae_decode_sweep_tune_step6422_radius.md``: F@1V 0.414 ({"persistence": 0.125} alone) ->
-#: 0.631 (noisy, no smoothed test) -> 0.698 (these)).
+#: 0.631 (noisy, no smoothed test) -> 0.698 (these)). Checked again for the step-13401 VAE
+#: (``vae_decode_sweep_tune_step13401.md``): 0.743, persistence 0.2 0.744, so unchanged.
 MODEL_DECODE_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
                         "refit_min_samples": 4}
 
