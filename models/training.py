@@ -109,6 +109,8 @@ class OptimConfig:
         betas: AdamW's. grad_clip: max gradient norm (0: off). ema_decay: EMA of the weights.
         warmup_steps: linear warm-up from 0 (also after a resume from a release checkpoint).
         min_lr_ratio: cosine decay to ``lr * min_lr_ratio`` at ``train.steps`` (1: constant).
+        decay_start: the step the cosine starts from (0: the run's start). A warm start from a
+            release at step W with ``decay_start=W`` decays over its own steps W..``train.steps``.
     """
 
     lr: float = 1e-4
@@ -118,12 +120,13 @@ class OptimConfig:
     ema_decay: float = 0.999
     warmup_steps: int = 200
     min_lr_ratio: float = 1.0
+    decay_start: int = 0
 
     def lr_at(self, step: int, total: int, warm_from: int = 0) -> float:
         warm = min(1.0, (step - warm_from + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
-        if self.min_lr_ratio >= 1.0 or total <= 0:
+        if self.min_lr_ratio >= 1.0 or total <= self.decay_start:
             return self.lr * warm
-        t = min(1.0, step / total)
+        t = min(1.0, max(0, step - self.decay_start) / (total - self.decay_start))
         return self.lr * warm * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
 
 

@@ -203,6 +203,23 @@ def test_ema_warms_up_instead_of_keeping_the_initial_weights():
     assert ema.current_decay() == 0.999
 
 
+def test_lr_schedule_matches_naive_cosine_and_decay_start():
+    import math
+    from bdf_warp.models.training import OptimConfig
+    const = OptimConfig(lr=1e-3, warmup_steps=10)
+    assert const.lr_at(4, 1000) == pytest.approx(1e-3 * 5 / 10) and const.lr_at(500, 1000) == 1e-3
+    cos = OptimConfig(lr=1e-3, warmup_steps=0, min_lr_ratio=0.1)
+    for step in (0, 250, 500, 1000, 2000):
+        t = min(1.0, step / 1000)
+        assert cos.lr_at(step, 1000) == pytest.approx(1e-4 + 9e-4 * 0.5 * (1 + math.cos(math.pi * t)))
+    # a warm start at step 600 that decays over its own steps 600..1000, after its own warm-up
+    warm = OptimConfig(lr=1e-3, warmup_steps=50, min_lr_ratio=0.1, decay_start=600)
+    assert warm.lr_at(600, 1000, warm_from=600) == pytest.approx(1e-3 / 50)
+    assert warm.lr_at(700, 1000, warm_from=600) == pytest.approx(1e-4 + 9e-4 * 0.5 * (1 + math.cos(math.pi * 0.25)))
+    assert warm.lr_at(1000, 1000, warm_from=600) == pytest.approx(1e-4)
+    assert warm.lr_at(100, 1000) == pytest.approx(1e-3)         # before decay_start: the peak
+
+
 def test_out_of_memory_batch_is_skipped_counted_and_logged(tmp_path):
     cfg = tiny_config(steps=3, ckpt_every=0, val_every=0, log_every=1)
     t = _trainer(cfg, tmp_path)
