@@ -3,7 +3,7 @@
     # 1. on the GPU machine: decode every mesh exactly, through the VAE(s), and through remesh
     python -m benchmarks.model_eval vae --checkpoint bce=runs/vae/release.safetensors \
         --pack val=.device_data/val.npz --pack meshes=.device_data/shared_lowmid.npz --out vae_eval.npz
-    python -m benchmarks.model_eval remesh --vae V --flow F --pack ... --out remesh_eval.npz
+    python -m benchmarks.model_eval remesh --flow F --pack ... --out remesh_eval.npz   # [--vae V]: not the carried VAE
     # 2. here: metrics (CD, HD, |NC|, F-scores, face recall, topology) and the decimation baseline
     python -m benchmarks.model_eval score --bundle vae_eval.npz --bundle remesh_eval.npz --pack ... \
         --out benchmarks/results/models_512.md
@@ -242,7 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--symmetries", default="none",
                    help="test-time symmetrisation of the VAE pass: none, perm (6 passes), flip (8) or all (48)")
     b = sub.add_parser("remesh", help="remesh the dense DC mesh of every mesh (GPU)")
-    b.add_argument("--vae", required=True)
+    b.add_argument("--vae", default=None,
+                   help="a VAE checkpoint to pair with the flow instead of the one it carries (default: that one)")
     b.add_argument("--flow", required=True)
     b.add_argument("--steps", type=int, default=25)
     b.add_argument("--sampler", default="euler")

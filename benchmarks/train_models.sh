@@ -92,7 +92,7 @@ eval)
   timeout 90 python3 -m benchmarks.bench_sparse_conv --pack "$DATA/val.npz" --res "$RES" --out "$OUT/sparse_conv.json" > /dev/null
   timeout 90 python3 -m benchmarks.bench_models --vae "$V" --flow "$F" --pack "$DATA/val16.npz" --meshes 6 \
     --res "$RES" --out "$OUT/model_speed.json" > /dev/null
-  timeout 280 python3 -m benchmarks.model_eval remesh --vae "$V" --flow "$F" --pack "val=$DATA/val.npz" \
+  timeout 280 python3 -m benchmarks.model_eval remesh --flow "$F" --pack "val=$DATA/val.npz" \
     --pack "meshes=$DATA/meshes_lowmid.npz" --res "$RES" --out "$OUT/remesh_eval.npz" > "$RUNS/remesh_eval.txt" 2>&1
   tail -n 2 "$RUNS/remesh_eval.txt" ;;
 *) echo "usage: $0 vae|flow|vae-eval|eval"; exit 2 ;;

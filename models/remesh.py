@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -164,6 +165,11 @@ class RemeshPipeline:
         ck = load_checkpoint(flow or default_checkpoint("flow"), "flow", hint=HOW_TO_GET)
         f, mu, sd = _flow_from_checkpoint(ck, dev)
         v = load_vae(vae, dev) if vae is not None else (bundled_vae(ck, dev) or load_vae(None, dev))
+        trained_on = ck.config.get("vae", {}).get("step")
+        if vae is not None and trained_on is not None and v.checkpoint_step != trained_on:
+            # the flow's latents are its VAE's: another VAE decodes them into noise-like fields
+            warnings.warn(f"{ck.path} was trained on the latents of a step-{trained_on} VAE, but {vae} is step "
+                          f"{v.checkpoint_step}; leave the VAE out to use the one the flow carries", stacklevel=2)
         return cls(v, f, mu, sd)
 
     @property

@@ -219,6 +219,19 @@ def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
     assert torch.equal(again.vertices, mesh.vertices) and torch.equal(again.triangles, mesh.triangles)
 
 
+def test_pairing_the_flow_with_another_vae_warns(tiny_checkpoints, tmp_path):
+    import warnings
+    vae, flow, root, data = tiny_checkpoints
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        RemeshPipeline.from_checkpoints(None, flow, "cpu")          # the carried VAE: silent
+        RemeshPipeline.from_checkpoints(vae, flow, "cpu")           # the VAE it was trained on: silent
+    assert train_vae.main(["--config", "vae_tiny", "--out", str(tmp_path / "other"), "--device", "cpu",
+                           "--no-progress", "--steps", "2"] + data) == 0
+    with pytest.warns(UserWarning, match="trained on the latents of a step-6 VAE"):
+        RemeshPipeline.from_checkpoints(str(tmp_path / "other" / "release.safetensors"), flow, "cpu")
+
+
 def test_remesh_refuses_bad_input(tiny_checkpoints):
     vae, flow = tiny_checkpoints[:2]
     pipe = RemeshPipeline(load_vae(vae, "cpu"), *load_flow(flow, "cpu")[:3])
