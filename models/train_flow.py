@@ -75,9 +75,10 @@ def flow_loss_fn(vae: BDFVAE, mean: torch.Tensor, std: torch.Tensor, drop_prob: 
 
 class FlowValidator:
     """Validation on fixed val meshes: the flow loss at fixed timesteps and noise (comparable from
-    one validation to the next), and for the first ``val_decode`` meshes a generated mesh (decoded
-    with ``MODEL_DECODE_OPTIONS``, as ``remesh`` does; the logs up to ``flow_512_vae6422_steps0-2571`` used the defaults):
-    its Hausdorff distance, |normal consistency|, face count ratio and boundary-edge share."""
+    one validation to the next), and for the first ``val_decode`` meshes a generated mesh's
+    Hausdorff distance, |normal consistency|, face count ratio and boundary-edge share. The mesh is
+    decoded with ``MODEL_DECODE_OPTIONS``, as ``remesh`` does (the logs up to
+    ``flow_512_vae6422_steps0-2571`` used the codec's defaults)."""
 
     TIMES = (0.1, 0.3, 0.5, 0.7, 0.9)
 

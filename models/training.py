@@ -122,6 +122,10 @@ class OptimConfig:
     min_lr_ratio: float = 1.0
     decay_start: int = 0
 
+    def __post_init__(self):
+        if self.decay_start < 0:
+            raise ValueError(f"optim.decay_start must be >= 0, got {self.decay_start}")
+
     def lr_at(self, step: int, total: int, warm_from: int = 0) -> float:
         warm = min(1.0, (step - warm_from + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
         if self.min_lr_ratio >= 1.0 or total <= self.decay_start:

@@ -218,6 +218,8 @@ def test_lr_schedule_matches_naive_cosine_and_decay_start():
     assert warm.lr_at(700, 1000, warm_from=600) == pytest.approx(1e-4 + 9e-4 * 0.5 * (1 + math.cos(math.pi * 0.25)))
     assert warm.lr_at(1000, 1000, warm_from=600) == pytest.approx(1e-4)
     assert warm.lr_at(100, 1000) == pytest.approx(1e-3)         # before decay_start: the peak
+    with pytest.raises(ValueError, match="decay_start"):
+        OptimConfig(decay_start=-1)
 
 
 def test_out_of_memory_batch_is_skipped_counted_and_logged(tmp_path):
