@@ -164,12 +164,21 @@ class RemeshPipeline:
         dev = _device(device)
         ck = load_checkpoint(flow or default_checkpoint("flow"), "flow", hint=HOW_TO_GET)
         f, mu, sd = _flow_from_checkpoint(ck, dev)
-        v = load_vae(vae, dev) if vae is not None else (bundled_vae(ck, dev) or load_vae(None, dev))
-        trained_on = ck.config.get("vae", {}).get("step")
-        if vae is not None and trained_on is not None and v.checkpoint_step != trained_on:
-            # the flow's latents are its VAE's: another VAE decodes them into noise-like fields
-            warnings.warn(f"{ck.path} was trained on the latents of a step-{trained_on} VAE, but {vae} is step "
-                          f"{v.checkpoint_step}; leave the VAE out to use the one the flow carries", stacklevel=2)
+        carried = bundled_vae(ck, dev)
+        if vae is None:
+            return cls(carried or load_vae(None, dev), f, mu, sd)
+        v = load_vae(vae, dev)
+        # the flow's latents are its VAE's: another VAE decodes them into noise-like fields. The
+        # carried weights say which VAE that was; a flow without them has only its VAE's step
+        if carried is not None:
+            mine, theirs = v.state_dict(), carried.state_dict()
+            other = set(mine) != set(theirs) or any(not torch.equal(mine[k], theirs[k]) for k in mine)
+        else:
+            other = ck.config.get("vae", {}).get("step") not in (None, v.checkpoint_step)
+        if other:
+            warnings.warn(f"{ck.path} was trained on the latents of a step-{ck.config.get('vae', {}).get('step')} "
+                          f"VAE, and {vae} (step {v.checkpoint_step}) is another one; leave the VAE out to use the "
+                          f"one the flow carries", stacklevel=2)
         return cls(v, f, mu, sd)
 
     @property

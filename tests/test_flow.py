@@ -230,6 +230,12 @@ def test_pairing_the_flow_with_another_vae_warns(tiny_checkpoints, tmp_path):
                            "--no-progress", "--steps", "2"] + data) == 0
     with pytest.warns(UserWarning, match="trained on the latents of a step-6 VAE"):
         RemeshPipeline.from_checkpoints(str(tmp_path / "other" / "release.safetensors"), flow, "cpu")
+    # the same step count, other weights (another seed): told apart by the carried weights, not the step
+    assert train_vae.main(["--config", "vae_tiny", "--out", str(tmp_path / "twin"), "--device", "cpu",
+                           "--no-progress", "--set", "train.seed=7"] + data) == 0
+    assert load_checkpoint(tmp_path / "twin" / "release.safetensors", "vae").step == 6
+    with pytest.warns(UserWarning, match="is another one"):
+        RemeshPipeline.from_checkpoints(str(tmp_path / "twin" / "release.safetensors"), flow, "cpu")
 
 
 def test_remesh_refuses_bad_input(tiny_checkpoints):
