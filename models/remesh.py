@@ -83,6 +83,12 @@ def vae_bundle_tensors(vae: BDFVAE) -> dict:
     return out
 
 
+def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    """Whether two modules hold the same parameter and buffer names with equal values."""
+    mine, theirs = a.state_dict(), b.state_dict()
+    return set(mine) == set(theirs) and all(torch.equal(mine[k], theirs[k].to(mine[k].device)) for k in mine)
+
+
 def bundled_vae(ck, device: Any = None) -> BDFVAE | None:
     """The VAE a flow checkpoint (a loaded ``Checkpoint``) carries, or None for one without."""
     from .checkpoint import CheckpointError
@@ -171,8 +177,7 @@ class RemeshPipeline:
         # the flow's latents are its VAE's: another VAE decodes them into noise-like fields. The
         # carried weights say which VAE that was; a flow without them has only its VAE's step
         if carried is not None:
-            mine, theirs = v.state_dict(), carried.state_dict()
-            other = set(mine) != set(theirs) or any(not torch.equal(mine[k], theirs[k]) for k in mine)
+            other = not same_weights(v, carried)
         else:
             other = ck.config.get("vae", {}).get("step") not in (None, v.checkpoint_step)
         if other:

@@ -22,7 +22,7 @@ from ..data import MeshDataset, collate
 from ..meshpack import mesh_source_names
 from .data_sources import TrainBatch, build_batches, open_source
 from .flow import BDFFlow, FlowConfig, flow_loss
-from .remesh import RemeshPipeline, bundled_vae, load_vae, vae_bundle_tensors
+from .remesh import RemeshPipeline, bundled_vae, load_vae, same_weights, vae_bundle_tensors
 from .sparse import SparseTensor
 from .training import Trainer, add_time_arguments, apply_overrides, distributed_setup, load_config, run_training
 from .vae import MODEL_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE
@@ -178,7 +178,13 @@ def main(argv=None) -> int:
     model = BDFFlow(model_cfg).to(device)
     torch.manual_seed(seed + rank)
     batches = build_batches(cfg, device, rank, world)
-    if resumed is not None:
+    # a flow warm-started onto another VAE keeps its weights but normalises by the new VAE's latents
+    carried = bundled_vae(resumed, device) if resumed is not None and args.vae else None
+    new_vae = carried is not None and not same_weights(vae, carried)
+    if new_vae:
+        print(f"flow: {args.resume} carries another VAE than {args.vae}; its latent statistics are recomputed",
+              flush=True)
+    if resumed is not None and not new_vae:
         mean, std = resumed.extra["latent_mean"].to(device), resumed.extra["latent_std"].to(device)
     else:
         mean, std = latent_statistics(vae, batches, int(cfg.get("latent_stats_batches", 16)), device)

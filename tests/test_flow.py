@@ -203,6 +203,28 @@ def test_a_flow_checkpoint_carries_the_vae_it_was_trained_on(tiny_checkpoints, t
     assert _same_weights(resumed, vae)
 
 
+def test_a_flow_warm_started_onto_another_vae_renormalises_its_latents(tiny_checkpoints, tmp_path):
+    vae_path, flow, root, data = tiny_checkpoints
+    # another VAE: the tiny one, one step further
+    vck = load_checkpoint(vae_path, "vae")
+    assert train_vae.main(["--config", "vae_tiny", "--out", str(tmp_path / "vae2"), "--device", "cpu", "--no-progress",
+                           "--resume", vae_path, "--steps", str(vck.step + 1)] + data) == 0
+    vae2 = str(tmp_path / "vae2" / "release.safetensors")
+    assert not _same_weights(load_vae(vae2, "cpu"), load_vae(vae_path, "cpu"))
+    ck = load_checkpoint(flow, "flow")
+    assert train_flow.main(["--config", "flow_tiny", "--vae", vae2, "--device", "cpu", "--no-progress",
+                            "--out", str(tmp_path / "moved"), "--steps", str(ck.step + 1), "--resume", flow] + data) == 0
+    moved = load_checkpoint(tmp_path / "moved" / "release.safetensors", "flow")
+    assert _same_weights(bundled_vae(moved, "cpu"), load_vae(vae2, "cpu"))
+    # the old VAE's statistics would normalise the new latents wrongly: they are recomputed
+    assert not torch.equal(moved.extra["latent_mean"], ck.extra["latent_mean"])
+    # the same VAE named again keeps the statistics the flow was trained with
+    assert train_flow.main(["--config", "flow_tiny", "--vae", vae_path, "--device", "cpu", "--no-progress",
+                            "--out", str(tmp_path / "kept"), "--steps", str(ck.step + 1), "--resume", flow] + data) == 0
+    kept = load_checkpoint(tmp_path / "kept" / "release.safetensors", "flow")
+    assert torch.equal(kept.extra["latent_mean"], ck.extra["latent_mean"])
+
+
 def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
     vae, flow = tiny_checkpoints[:2]
     v, f = load_bundled("fox")
