@@ -129,6 +129,31 @@ def test_vae_decode_sweep_predicts_and_scores(tmp_path):
     assert all(0.0 <= r["f@1v"] <= 1.0 for r in rows)
 
 
+def test_model_eval_stops_at_a_mesh_boundary_on_its_time_limit(tmp_path, capsys):
+    """model_eval's mesh loop under --time-limit (a fake clock: 1 s a mesh), then `model_eval vae` with
+    the shipped VAE at 32^3 end to end: a limit already passed saves an empty bundle and says so; no
+    limit generates every mesh."""
+    import argparse
+    from bdf_warp import assets
+    from bdf_warp.meshpack import pack_meshes
+    from benchmarks import model_eval
+    from benchmarks.mesh_bundle import read_bundle
+    pack = tmp_path / "p.npz"
+    pack_meshes([assets.path(n) for n in ("flag", "fox", "block_coin")], pack)
+    ticks = iter(range(100))
+    args = argparse.Namespace(pack=[f"s={pack}"], time_limit=2.5)
+    names = [name for _, _, _, name in model_eval._meshes(args, clock=lambda: next(ticks))]
+    assert names == ["flag.ply", "fox.ply"]                  # from t0 = 0: 1 and 2 pass, 3 > 2.5 stops
+    assert "1 of 3 meshes left out" in capsys.readouterr().err
+    common = ["vae", "--checkpoint", "v=" + str(ROOT / "checkpoints" / "vae_512.safetensors"), "--pack", f"s={pack}",
+              "--res", "32", "--device", "cpu"]
+    assert model_eval.main(common + ["--time-limit", "1e-9", "--out", str(tmp_path / "cut.npz")]) == 0
+    assert len(read_bundle(str(tmp_path / "cut.npz"))) == 0
+    assert model_eval.main(common + ["--out", str(tmp_path / "all.npz")]) == 0
+    assert sorted(read_bundle(str(tmp_path / "all.npz"))) == sorted(
+        f"{v}/s/{n}.ply" for v in ("exact", "v") for n in ("flag", "fox", "block_coin"))
+
+
 def test_conv_kernel_bench_table_matches_the_kernel_maps():
     """bench_conv_kernels builds its neighbour table in torch (no Warp on the GPU image); it must
     be the kernel maps' table, tap order included (the input gradient relies on o <-> 26 - o)."""
