@@ -238,7 +238,8 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 #: step-6422 VAE (``benchmarks/results/models/vae_decode_sweep_tune_step6422.md``, then
 #: ``vae_decode_sweep_tune_step6422_radius.md``: F@1V 0.414 ({"persistence": 0.125} alone) ->
 #: 0.631 (noisy, no smoothed test) -> 0.698 (these)). Checked again for the step-13401 VAE
-#: (``vae_decode_sweep_tune_step13401.md``): 0.743, persistence 0.2 0.744, so unchanged.
+#: (``vae_decode_sweep_tune_step13401.md``): 0.743, persistence 0.2 0.744, so unchanged; and for
+#: step 18401 (``vae_decode_sweep_tune_step18401.md``): 0.761, persistence 0.2 0.767, not yet checked on val16.
 MODEL_DECODE_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
                         "refit_min_samples": 4}
 
