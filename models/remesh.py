@@ -89,6 +89,15 @@ def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     return set(mine) == set(theirs) and all(torch.equal(mine[k], theirs[k].to(mine[k].device)) for k in mine)
 
 
+def trained_on_another_vae(ck, vae: BDFVAE) -> bool:
+    """Whether the flow checkpoint ``ck`` (a loaded ``Checkpoint``) learnt other latents than ``vae``'s: told
+    by the VAE weights it carries, or, for a flow that carries none, by its VAE's step."""
+    carried = bundled_vae(ck, next(vae.parameters()).device)
+    if carried is not None:
+        return not same_weights(vae, carried)
+    return ck.config.get("vae", {}).get("step") not in (None, vae.checkpoint_step)
+
+
 def bundled_vae(ck, device: Any = None) -> BDFVAE | None:
     """The VAE a flow checkpoint (a loaded ``Checkpoint``) carries, or None for one without."""
     from .checkpoint import CheckpointError
@@ -170,17 +179,11 @@ class RemeshPipeline:
         dev = _device(device)
         ck = load_checkpoint(flow or default_checkpoint("flow"), "flow", hint=HOW_TO_GET)
         f, mu, sd = _flow_from_checkpoint(ck, dev)
-        carried = bundled_vae(ck, dev)
         if vae is None:
-            return cls(carried or load_vae(None, dev), f, mu, sd)
+            return cls(bundled_vae(ck, dev) or load_vae(None, dev), f, mu, sd)
         v = load_vae(vae, dev)
-        # the flow's latents are its VAE's: another VAE decodes them into noise-like fields. The
-        # carried weights say which VAE that was; a flow without them has only its VAE's step
-        if carried is not None:
-            other = not same_weights(v, carried)
-        else:
-            other = ck.config.get("vae", {}).get("step") not in (None, v.checkpoint_step)
-        if other:
+        # the flow's latents are its VAE's: another VAE decodes them into noise-like fields
+        if trained_on_another_vae(ck, v):
             warnings.warn(f"{ck.path} was trained on the latents of a step-{ck.config.get('vae', {}).get('step')} "
                           f"VAE, and {vae} (step {v.checkpoint_step}) is another one; leave the VAE out to use the "
                           f"one the flow carries", stacklevel=2)

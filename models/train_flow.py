@@ -22,7 +22,7 @@ from ..data import MeshDataset, collate
 from ..meshpack import mesh_source_names
 from .data_sources import TrainBatch, build_batches, open_source
 from .flow import BDFFlow, FlowConfig, flow_loss
-from .remesh import RemeshPipeline, bundled_vae, load_vae, same_weights, vae_bundle_tensors
+from .remesh import RemeshPipeline, bundled_vae, load_vae, trained_on_another_vae, vae_bundle_tensors
 from .sparse import SparseTensor
 from .training import Trainer, add_time_arguments, apply_overrides, distributed_setup, load_config, run_training
 from .vae import MODEL_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE
@@ -179,8 +179,7 @@ def main(argv=None) -> int:
     torch.manual_seed(seed + rank)
     batches = build_batches(cfg, device, rank, world)
     # a flow warm-started onto another VAE keeps its weights but normalises by the new VAE's latents
-    carried = bundled_vae(resumed, device) if resumed is not None and args.vae else None
-    new_vae = carried is not None and not same_weights(vae, carried)
+    new_vae = resumed is not None and bool(args.vae) and trained_on_another_vae(resumed, vae)
     if new_vae:
         print(f"flow: {args.resume} carries another VAE than {args.vae}; its latent statistics are recomputed",
               flush=True)

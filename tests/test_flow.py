@@ -223,6 +223,17 @@ def test_a_flow_warm_started_onto_another_vae_renormalises_its_latents(tiny_chec
                             "--out", str(tmp_path / "kept"), "--steps", str(ck.step + 1), "--resume", flow] + data) == 0
     kept = load_checkpoint(tmp_path / "kept" / "release.safetensors", "flow")
     assert torch.equal(kept.extra["latent_mean"], ck.extra["latent_mean"])
+    # a flow written before flows carried their VAE: told apart by its VAE's step, as remesh does
+    model, _, _, cfg = load_flow(flow, "cpu")
+    plain = tmp_path / "plain.safetensors"
+    save_checkpoint(plain, kind="flow", config=dict(cfg, vae={"checkpoint": vae_path, "step": vck.step}), model=model,
+                    step=ck.step, precision="bf16",
+                    extra_tensors={k: v for k, v in ck.extra.items() if not k.startswith(BUNDLED_VAE)})
+    assert train_flow.main(["--config", "flow_tiny", "--vae", vae2, "--device", "cpu", "--no-progress",
+                            "--out", str(tmp_path / "plain_moved"), "--steps", str(ck.step + 1), "--resume", str(plain)]
+                           + data) == 0
+    plain_moved = load_checkpoint(tmp_path / "plain_moved" / "release.safetensors", "flow")
+    assert not torch.equal(plain_moved.extra["latent_mean"], ck.extra["latent_mean"])
 
 
 def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
