@@ -64,6 +64,23 @@ def _meshes(args, clock=time.perf_counter):
         print(f"{set_name} {i + 1}/{len(pack)} {pack.names[i]}", file=sys.stderr, flush=True)
 
 
+def _decode_option_sets(specs) -> list:
+    """``name=JSON`` specs -> [(name, dict)], with a clear error for a bad one."""
+    sets = []
+    for spec in specs or []:
+        name, sep, raw = spec.partition("=")
+        if not sep or not name or "/" in name or "." in name:
+            raise ValueError(f"--decode-options wants name=JSON with a name free of '/' and '.', got {spec!r}")
+        try:
+            opt = json.loads(raw)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--decode-options {name}: not JSON ({e})") from None
+        if not isinstance(opt, dict):
+            raise ValueError(f"--decode-options {name}: wants a JSON object, got {raw!r}")
+        sets.append((name, opt))
+    return sets
+
+
 def cmd_vae(args) -> int:
     import bdf_warp
     from bdf_warp.models.remesh import load_vae
@@ -74,6 +91,10 @@ def cmd_vae(args) -> int:
         label, _, path = spec.partition("=")
         raw = path.endswith(":raw")            # label=path:raw decodes with the raw (non-EMA) weights
         vaes.append((label, load_vae(path[:-4] if raw else path, dev, use_ema=not raw)))
+    # each round trip decoded with MODEL_DECODE_OPTIONS (rows "label"), and once more per extra option set
+    # (rows "label.name", the set merged over MODEL_DECODE_OPTIONS): the VAE runs once for all of them
+    decodings = [("", MODEL_DECODE_OPTIONS)] + [(f".{n}", {**MODEL_DECODE_OPTIONS, **o})
+                                                for n, o in _decode_option_sets(args.decode_options)]
     w = MeshBundleWriter()
     for set_name, pack, i, name in _meshes(args):
         v, f = pack.mesh(i)
@@ -85,9 +106,10 @@ def cmd_vae(args) -> int:
                   voxels=len(grid))
             for label, vae in vaes:
                 rec, t_vae = _timed(dev, lambda: reconstruct(vae, [grid], symmetries=args.symmetries)[0])
-                m, t_dec = _timed(dev, lambda: bdf_warp.decode(rec, MODEL_DECODE_OPTIONS))
-                w.add(f"{label}/{set_name}/{name}", m.vertices, m.triangles, m.quads, vae_s=t_vae, decode_s=t_dec,
-                      voxels=len(grid))
+                for suffix, opt in decodings:
+                    m, t_dec = _timed(dev, lambda: bdf_warp.decode(rec, opt))
+                    w.add(f"{label}{suffix}/{set_name}/{name}", m.vertices, m.triangles, m.quads, vae_s=t_vae,
+                          decode_s=t_dec, voxels=len(grid))
         except Exception as e:                     # a failing mesh is a row with its error
             w.add(f"error/{set_name}/{name}", np.zeros((0, 3)), np.zeros((0, 3)), error=str(e)[:300])
     w.save(args.out)
@@ -249,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--checkpoint", action="append", required=True, help="label=path or label=path:raw (raw weights, not the EMA); repeatable")
     a.add_argument("--symmetries", default="none",
                    help="test-time symmetrisation of the VAE pass: none, perm (6 passes), flip (8) or all (48)")
+    a.add_argument("--decode-options", action="append", metavar="NAME=JSON",
+                   help="also decode each round trip with these options over MODEL_DECODE_OPTIONS (rows LABEL.NAME); repeatable")
     b = sub.add_parser("remesh", help="remesh the dense DC mesh of every mesh (GPU)")
     b.add_argument("--vae", default=None,
                    help="a VAE checkpoint to pair with the flow instead of the one it carries (default: that one)")

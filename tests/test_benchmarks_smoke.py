@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -152,6 +154,14 @@ def test_model_eval_stops_at_a_mesh_boundary_on_its_time_limit(tmp_path, capsys)
     assert model_eval.main(common + ["--out", str(tmp_path / "all.npz")]) == 0
     assert sorted(read_bundle(str(tmp_path / "all.npz"))) == sorted(
         f"{v}/s/{n}.ply" for v in ("exact", "v") for n in ("flag", "fox", "block_coin"))
+    # an extra decoding of the same round trips: rows v.p2, decoded with persistence 0.2 over the model options
+    assert model_eval.main(common + ["--decode-options", 'p2={"persistence": 0.2}',
+                                     "--out", str(tmp_path / "opts.npz")]) == 0
+    got = read_bundle(str(tmp_path / "opts.npz"))
+    assert sorted(got) == sorted(f"{v}/s/{n}.ply" for v in ("exact", "v", "v.p2") for n in ("flag", "fox", "block_coin"))
+    for bad in ("p2", "a.b={}", 'p2=[1]', "p2={"):
+        with pytest.raises(ValueError, match="--decode-options"):
+            model_eval._decode_option_sets([bad])
 
 
 def test_conv_kernel_bench_table_matches_the_kernel_maps():
