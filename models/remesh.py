@@ -26,7 +26,7 @@ import torch
 from .checkpoint import load_checkpoint
 from .flow import BDFFlow, FlowConfig, sample
 from .sparse import SparseTensor
-from .vae import MODEL_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE, VAEConfig, estimate_vae_bytes
+from .vae import REMESH_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE, VAEConfig, estimate_vae_bytes
 
 HOW_TO_GET = ("the shipped checkpoints live in the repository's checkpoints/ folder (a clone of the "
               "repository has them; a wheel does not): set BDF_WARP_CHECKPOINTS to that folder, or train "
@@ -258,7 +258,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         device: torch device (default: CUDA when present).
         vae_checkpoint, flow_checkpoint: checkpoint files (default: the shipped ones).
         pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
-        decode_options: options for ``bdf_warp.decode``, over ``vae.MODEL_DECODE_OPTIONS``.
+        decode_options: options for ``bdf_warp.decode``, over ``vae.REMESH_DECODE_OPTIONS``.
 
     Returns:
         bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s) and
@@ -298,7 +298,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     gen, tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed, faces_target=faces_target,
                                     guidance=guidance, times=times)
     t0 = time.perf_counter()
-    mesh = bdf_warp.decode(gen, {**MODEL_DECODE_OPTIONS, **(decode_options or {})})
+    mesh = bdf_warp.decode(gen, {**REMESH_DECODE_OPTIONS, **(decode_options or {})})
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     times["decode"] = time.perf_counter() - t0

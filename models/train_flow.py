@@ -25,7 +25,7 @@ from .flow import BDFFlow, FlowConfig, flow_loss
 from .remesh import RemeshPipeline, bundled_vae, load_vae, trained_on_another_vae, vae_bundle_tensors
 from .sparse import SparseTensor
 from .training import Trainer, add_time_arguments, apply_overrides, distributed_setup, load_config, run_training
-from .vae import MODEL_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE
+from .vae import REMESH_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE
 
 
 def _autocast(device):
@@ -77,7 +77,7 @@ class FlowValidator:
     """Validation on fixed val meshes: the flow loss at fixed timesteps and noise (comparable from
     one validation to the next), and for the first ``val_decode`` meshes a generated mesh's
     Hausdorff distance, |normal consistency|, face count ratio and boundary-edge share. The mesh is
-    decoded with ``MODEL_DECODE_OPTIONS``, as ``remesh`` does (the logs up to
+    decoded with ``REMESH_DECODE_OPTIONS``, as ``remesh`` does (the logs up to
     ``flow_512_vae6422_steps0-2571`` used the codec's defaults)."""
 
     TIMES = (0.1, 0.3, 0.5, 0.7, 0.9)
@@ -115,7 +115,7 @@ class FlowValidator:
         for grid, (v, f) in list(zip(self.grids, self.meshes))[:self.n_decode]:
             try:
                 gen, _ = pipe.generate(grid, steps=self.steps, seed=0)
-                m = decode(gen, MODEL_DECODE_OPTIONS)      # as remesh decodes (a model's field)
+                m = decode(gen, REMESH_DECODE_OPTIONS)      # as remesh decodes (a model's field)
                 c = metrics.compare(v, f, m.vertices, m.triangles, m.quads, voxel_size=float(grid.voxel_size.max()),
                                     n_points=10000)
                 edges = 1.5 * max(c["faces_out"], 1)

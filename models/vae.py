@@ -239,9 +239,14 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 #: ``vae_decode_sweep_tune_step6422_radius.md``: F@1V 0.414 ({"persistence": 0.125} alone) ->
 #: 0.631 (noisy, no smoothed test) -> 0.698 (these)). Checked again for the step-13401 VAE
 #: (``vae_decode_sweep_tune_step13401.md``): 0.743, persistence 0.2 0.744, so unchanged; and for
-#: step 18401 (``vae_decode_sweep_tune_step18401.md``): 0.761, persistence 0.2 0.767, not yet checked on val16.
-MODEL_DECODE_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
+#: step 18401 (``vae_decode_sweep_tune_step18401.md``): 0.761, persistence 0.2 0.767. Persistence 0.2 was
+#: then checked once on the held-out meshes: val16 F@1V 0.797 -> 0.808 (``vae_decode_sweep_val16_step18401.md``),
+#: val109 0.731 -> 0.741 (``vae_512_val109_step20906.md``), so it is the persistence from step 18401 on.
+MODEL_DECODE_OPTIONS = {"persistence": 0.2, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
                         "refit_min_samples": 4}
+#: ``remesh`` decodes the flow's fields with the earlier persistence (0.15): 0.2 was checked on VAE round trips
+#: only, and the shipped flow's figures (``remesh.md``) were measured with 0.15.
+REMESH_DECODE_OPTIONS = {**MODEL_DECODE_OPTIONS, "persistence": 0.15}
 
 
 @torch.no_grad()

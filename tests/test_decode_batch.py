@@ -12,7 +12,7 @@ from bdf_warp.testing import devices, load_bundled
 DEVICES = devices()
 RES = 96
 # the model options (models/vae.py MODEL_DECODE_OPTIONS), written out so the test does not import torch models
-MODEL_OPTIONS = {"persistence": 0.15, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
+MODEL_OPTIONS = {"persistence": 0.2, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
                  "refit_min_samples": 4}
 
 
