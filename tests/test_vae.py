@@ -401,3 +401,13 @@ def test_peak_loss_matches_naive_and_is_off_by_default():
     assert torch.allclose(on["loss"], base["loss"] + 0.5 * on["peak"])
     with pytest.raises(ValueError, match="neighbour table"):
         vae_loss(logits.detach(), mean, mean, target, inter, LossConfig(lambda_peak=0.5))
+
+
+def test_decode_option_sets_stay_in_step():
+    """The decode-batch tests write the model options out (they avoid importing the models); they must be
+    the VAE's, and remesh's may differ from them only in the persistence it was measured with."""
+    from bdf_warp.models.vae import MODEL_DECODE_OPTIONS, REMESH_DECODE_OPTIONS
+    from tests.test_decode_batch import MODEL_OPTIONS
+    assert MODEL_OPTIONS == MODEL_DECODE_OPTIONS
+    assert {k: v for k, v in REMESH_DECODE_OPTIONS.items() if k != "persistence"} == \
+        {k: v for k, v in MODEL_DECODE_OPTIONS.items() if k != "persistence"}
