@@ -411,3 +411,18 @@ def test_decode_option_sets_stay_in_step():
     assert MODEL_OPTIONS == MODEL_DECODE_OPTIONS
     assert {k: v for k, v in REMESH_DECODE_OPTIONS.items() if k != "persistence"} == \
         {k: v for k, v in MODEL_DECODE_OPTIONS.items() if k != "persistence"}
+
+
+@pytest.mark.parametrize("name, params", [("vae_512", 2.65e6), ("vae_512_big", 10.56e6)])
+def test_shipped_512_configs_build_and_run(name, params):
+    """The 512³ configs (the recipe and the capacity arm) build the model they describe and run a forward
+    pass on a small grid on the CPU; the latent is 2^4 coarser (four stride-2 levels)."""
+    from bdf_warp.models.vae import parameter_count
+    cfg = load_config(name)
+    vae = BDFVAE(VAEConfig.from_dict(cfg["model"]))
+    assert abs(parameter_count(vae) - params) < 0.01e6
+    x = SparseTensor.from_batch(collate(grids("cpu")))
+    with torch.no_grad():
+        out = vae(x, sample=False)
+    assert out.logits.shape == (x.feats.shape[0], 3) and torch.isfinite(out.logits).all()
+    assert out.latent.structure.resolution == 2
