@@ -7,7 +7,8 @@
 #     "vae w_base warm=checkpoints/vae_512.safetensors optim.lr=5e-4" \
 #     "vae s_wide model.enc_channels=[32,64,64,96,96] optim.lr=1e-3" \
 #     "flow flow vae=checkpoints/vae_512.safetensors"
-# A spec: KIND NAME [warm=CHECKPOINT] [vae=CHECKPOINT] [SECTION.KEY=VALUE ...]; KIND is vae or flow.
+# A spec: KIND NAME [config=NAME] [warm=CHECKPOINT] [vae=CHECKPOINT] [SECTION.KEY=VALUE ...]; KIND is vae or flow;
+# config= picks a shipped config (models/configs/) for this run, e.g. config=vae_512_big.
 set -u
 DATA=${DATA:-.device_data}; RUNS=${RUNS:-/tmp/runs}; OUT=${OUT:-/tmp/out}; WALL=${WALL:-540}
 mkdir -p "$RUNS" "$OUT"
@@ -19,17 +20,18 @@ names=()
 for spec in "$@"; do
   read -ra w <<< "$spec"; kind=${w[0]}; name=${w[1]}; names+=("$name")
   args=(--set train.ckpt_every=${CKPT_EVERY:-400}); vae=()
-  state="$RUNS/$name/state.safetensors"; resume=()
+  state="$RUNS/$name/state.safetensors"; resume=(); own_cfg=
   for s in "${w[@]:2}"; do
-    case $s in warm=*) resume=(--resume "${s#warm=}") ;; vae=*) vae=(--vae "${s#vae=}") ;; *) args+=(--set "$s") ;; esac
+    case $s in warm=*) resume=(--resume "${s#warm=}") ;; vae=*) vae=(--vae "${s#vae=}") ;; config=*) own_cfg=${s#config=} ;;
+      *) args+=(--set "$s") ;; esac
   done
   [ -f "$state" ] && resume=(--resume "$state")      # an exact resume beats the warm start
   if [ "$kind" = vae ]; then
     args+=(--set data.max_voxels=${MAX_VOXELS:-1500000} --set train.val_every=0)
-    mod=bdf_warp.models.train_vae; cfg=${VAE_CONFIG:-vae_512}; vae=()
+    mod=bdf_warp.models.train_vae; cfg=${own_cfg:-${VAE_CONFIG:-vae_512}}; vae=()
   else
     args+=(--set data.max_voxels=${FLOW_MAX_VOXELS:-2000000})
-    mod=bdf_warp.models.train_flow; cfg=${FLOW_CONFIG:-flow_512}
+    mod=bdf_warp.models.train_flow; cfg=${own_cfg:-${FLOW_CONFIG:-flow_512}}
   fi
   python3 -m $mod --config "$cfg" --out "$RUNS/$name" --train-pack "$DATA/train.npz" --val-pack "$DATA/val16.npz" \
     --time-limit 100000 --wall-limit "$WALL" --wall-reserve "${WALL_RESERVE:-45}" --no-progress "${vae[@]}" "${args[@]}" "${resume[@]}" \
