@@ -99,3 +99,33 @@ def counted(fn) -> dict:
     finally:
         wp.launch, wp.array.numpy, wp.zeros, wp.full = launch, numpy, zeros, full
     return counts
+
+
+def host_read_sites(fn, helpers=("primitives.py", "sparse_hash.py")) -> dict:
+    """Where one ``fn()`` reads Warp arrays back to the host: ``{"file.py:line function": reads}``, most first.
+    Each read (``wp.array.numpy``) is put on the innermost caller in ``bdf_warp`` or ``kernels`` that is not
+    in one of ``helpers`` (the read and hashing helpers, whose own line says little); the total equals
+    ``counted(fn)["host_reads"]``. On CUDA each read is a sync, so this is the map of what to cut."""
+    import collections
+    import traceback
+    import warp as wp
+    sites = collections.Counter()
+    numpy = wp.array.numpy
+
+    def site() -> str:
+        for fr in reversed(traceback.extract_stack()[:-2]):
+            name = Path(fr.filename).name
+            if ("bdf_warp" in fr.filename or "kernels" in fr.filename) and name not in helpers:
+                return f"{name}:{fr.lineno} {fr.name}"
+        return "elsewhere"
+
+    def reading(self, *a, **k):
+        sites[site()] += 1
+        return numpy(self, *a, **k)
+
+    wp.array.numpy = reading
+    try:
+        fn()
+    finally:
+        wp.array.numpy = numpy
+    return dict(sites.most_common())

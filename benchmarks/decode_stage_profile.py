@@ -19,7 +19,7 @@ import time
 import torch
 
 import bdf_warp
-from benchmarks.common import MESHES, counted, load_mesh, machine_info, sync, write_results
+from benchmarks.common import MESHES, counted, host_read_sites, load_mesh, machine_info, sync, write_results
 
 DEFAULT_MESHES = ["quat_spaceship_Challenger.glb", "quat_spaceship_Bob.glb", "c3d_nefertiti.obj"]
 
@@ -49,13 +49,14 @@ def main(argv=None) -> int:
             sync(device)
             wall = time.perf_counter() - t0
             c = counted(lambda: bdf_warp.decode(grid))
+            sites = host_read_sites(lambda: bdf_warp.decode(grid))
             rep = mesh.report
             times = rep["times"]
             row = {"mesh": name, "faces": int(f.shape[0]), "res": res, "voxels": len(grid), "nodes": rep["nodes"],
                    "seeds": rep["seeds"], "nodes_per_seed": rep["nodes"] / max(rep["seeds"], 1),
                    "flood_rounds": rep["iterations"], "relaxations": rep["relaxations"], "wall_s": wall,
                    "launches": c["launches"], "host_reads": c["host_reads"],
-                   "times_s": {k: float(x) for k, x in times.items()}}
+                   "times_s": {k: float(x) for k, x in times.items()}, "host_read_sites": sites}
             rows.append(row)
             top = sorted(times.items(), key=lambda kv: -kv[1])[:3]
             print(f"{name} @{res}: {wall * 1e3:.0f} ms, {row['nodes']} nodes, {row['nodes_per_seed']:.0f} nodes/seed, "
@@ -74,6 +75,11 @@ def main(argv=None) -> int:
         md.append(f"| {r['mesh']} | {r['faces']} | {r['res']} | {r['nodes']:,} | {r['nodes_per_seed']:.0f} | "
                   f"{r['flood_rounds']} | {r['launches']} | {r['host_reads']} | {r['wall_s'] * 1e3:.0f} | "
                   + " | ".join(f"{r['times_s'].get(s, 0.0) * 1e3:.0f}" for s in stages) + " |")
+    if rows:      # where one decode reads back to the host (each read a sync on CUDA), for the first row
+        r = rows[0]
+        md += ["", f"Where the host reads of {r['mesh']} @{r['res']} are (`benchmarks.common.host_read_sites`; "
+               "every row's are in the JSON):", "", "| reads | where |", "|---|---|"]
+        md += [f"| {n} | `{k}` |" for k, n in r["host_read_sites"].items()]
     payload = {"benchmark": "decode_stage_profile", "device": device.type, "rows": rows, "machine": info}
     path = write_results(f"decode_stage_profile_{device.type}", payload, "\n".join(md) + "\n", args.out)
     print(f"wrote {path}", file=sys.stderr)

@@ -212,3 +212,19 @@ def test_vae_ablation_table_reads_run_logs(tmp_path):
     text = out.read_text()
     assert "| a | (base) |" in text and "`loss.lambda_point=30.0`" in text and "| 0.350 |" in text
     assert "100–120 | 0.5 | 2.0M" in text
+
+
+def test_host_read_sites_account_for_every_host_read():
+    """host_read_sites puts each of a decode's host reads on a decoder call site: its total is counted()'s,
+    and no read is left unplaced or on the read helper itself."""
+    import torch
+    import bdf_warp
+    from bdf_warp.testing import load_bundled
+    from benchmarks.common import counted, host_read_sites
+    v, f = load_bundled("fox")
+    grid = bdf_warp.encode(torch.from_numpy(bdf_warp.normalize(v)), torch.from_numpy(f), resolution=48,
+                           aabb=[[-0.5] * 3, [0.5] * 3])
+    sites = host_read_sites(lambda: bdf_warp.decode(grid))
+    assert sum(sites.values()) == counted(lambda: bdf_warp.decode(grid))["host_reads"] > 0
+    assert "elsewhere" not in sites and not any(k.startswith(("primitives.py", "sparse_hash.py")) for k in sites)
+    assert list(sites.values()) == sorted(sites.values(), reverse=True)
