@@ -64,6 +64,17 @@ def _meshes(args, clock=time.perf_counter):
         print(f"{set_name} {i + 1}/{len(pack)} {pack.names[i]}", file=sys.stderr, flush=True)
 
 
+def _json_object(raw: str, what: str = "--decode-options") -> dict:
+    """A JSON object from the command line, with a clear error for anything else."""
+    try:
+        opt = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{what}: not JSON ({e})") from None
+    if not isinstance(opt, dict):
+        raise ValueError(f"{what}: wants a JSON object, got {raw!r}")
+    return opt
+
+
 def _decode_option_sets(specs) -> list:
     """``name=JSON`` specs -> [(name, dict)], with a clear error for a bad one."""
     sets = []
@@ -71,13 +82,7 @@ def _decode_option_sets(specs) -> list:
         name, sep, raw = spec.partition("=")
         if not sep or not name or "/" in name or "." in name:
             raise ValueError(f"--decode-options wants name=JSON with a name free of '/' and '.', got {spec!r}")
-        try:
-            opt = json.loads(raw)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"--decode-options {name}: not JSON ({e})") from None
-        if not isinstance(opt, dict):
-            raise ValueError(f"--decode-options {name}: wants a JSON object, got {raw!r}")
-        sets.append((name, opt))
+        sets.append((name, _json_object(raw, f"--decode-options {name}")))
     return sets
 
 
@@ -138,7 +143,8 @@ def cmd_remesh(args) -> int:
                            pipeline=pipe, device=dev)
                 out, t = _timed(dev, lambda: remesh(dense.vertices, dense.triangles, resolution=args.res,
                                                     steps=args.steps, seed=args.seed, faces_target=target,
-                                                    sampler=args.sampler, pipeline=pipe, device=dev))
+                                                    sampler=args.sampler, pipeline=pipe, device=dev,
+                                                    decode_options=args.decode_options))
                 rep = out.report["remesh"]
                 w.add(f"{label}/{set_name}/{name}", out.vertices, out.triangles, out.quads, total_s=t,
                       times=rep["times"], faces_target=target, dense_faces=int(dense.triangles.shape[0]),
@@ -282,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--density-meshes", type=int, default=12, help="meshes of each set also run with faces_target")
     b.add_argument("--density-ratios", type=float, nargs="+", default=[0.5, 2.0])
+    b.add_argument("--decode-options", type=_json_object, default=None, metavar="JSON",
+                   help="decoder options over REMESH_DECODE_OPTIONS, e.g. '{\"persistence\": 0.2}'")
     for p in (a, b):
         p.add_argument("--pack", action="append", required=True, help="set=meshpack.npz (repeatable)")
         p.add_argument("--res", type=int, default=512)

@@ -162,6 +162,12 @@ def test_model_eval_stops_at_a_mesh_boundary_on_its_time_limit(tmp_path, capsys)
     for bad in ("p2", "a.b={}", 'p2=[1]', "p2={"):
         with pytest.raises(ValueError, match="--decode-options"):
             model_eval._decode_option_sets([bad])
+    # remesh takes one JSON object (over REMESH_DECODE_OPTIONS)
+    assert model_eval.build_parser().parse_args(["remesh", "--flow", "F", "--pack", "s=p", "--out", "o",
+                                                 "--decode-options", '{"persistence": 0.2}']).decode_options == {"persistence": 0.2}
+    for bad in ("[1]", "{"):
+        with pytest.raises(ValueError, match="--decode-options"):
+            model_eval._json_object(bad)
 
 
 def test_conv_kernel_bench_table_matches_the_kernel_maps():
