@@ -244,8 +244,8 @@ def estimate_vae_bytes(cfg: VAEConfig, voxels: int, training: bool = False, dtyp
 #: val109 0.731 -> 0.741 (``vae_512_val109_step20906.md``), so it is the persistence from step 18401 on.
 MODEL_DECODE_OPTIONS = {"persistence": 0.2, "noisy": True, "persistence_smooth": 0, "fit_noise_radius": 24.0,
                         "refit_min_samples": 4}
-#: ``remesh`` decodes the flow's fields with the earlier persistence (0.15): 0.2 was checked on VAE round trips
-#: only, and the shipped flow's figures (``remesh.md``) were measured with 0.15.
+#: ``remesh`` decodes the flow's fields with the earlier persistence (0.15): on 20 training-split meshes with the
+#: step-5644 flow, 0.2 gives HD 0.106 -> 0.132 and lowers |NC| on all 19 that ran (``remesh.md``).
 REMESH_DECODE_OPTIONS = {**MODEL_DECODE_OPTIONS, "persistence": 0.15}
 
 
