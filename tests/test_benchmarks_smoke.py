@@ -234,3 +234,20 @@ def test_host_read_sites_account_for_every_host_read():
     assert sum(sites.values()) == counted(lambda: bdf_warp.decode(grid))["host_reads"] > 0
     assert "elsewhere" not in sites and not any(k.startswith(("primitives.py", "sparse_hash.py")) for k in sites)
     assert list(sites.values()) == sorted(sites.values(), reverse=True)
+
+
+def test_decode_stage_profile_reads_meshes_from_a_pack(tmp_path):
+    """decode_stage_profile --pack takes the named meshes from a pack and the bundled assets, skips the rest,
+    and refuses --kernels off CUDA."""
+    from bdf_warp import assets
+    from bdf_warp.meshpack import pack_meshes
+    from benchmarks import decode_stage_profile
+    pack = tmp_path / "p.npz"
+    pack_meshes([assets.path("flag")], pack, names=["flag.glb"])
+    assert decode_stage_profile.main(["--pack", str(pack), "--meshes", "flag.glb", "assets/fox", "absent.glb",
+                                      "--res", "32", "--device", "cpu", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "decode_stage_profile_cpu.json").read_text())["rows"]
+    assert [r["mesh"] for r in rows] == ["flag.glb", "assets/fox"]
+    assert all(r["host_reads"] == sum(r["host_read_sites"].values()) > 0 for r in rows)
+    with pytest.raises(ValueError, match="--kernels"):
+        decode_stage_profile.main(["--kernels", "5", "--device", "cpu", "--out", str(tmp_path)])
