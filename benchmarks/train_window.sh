@@ -38,7 +38,8 @@ for spec in "$@"; do
     >> "$RUNS/$name.txt" 2>&1 &
 done
 wait
-for n in "${names[@]}"; do cp "$RUNS/$n/release.safetensors" "$OUT/$n.safetensors" 2>/dev/null; done
+# RETURN="NAME ...": only these runs' releases come back (a call brings back at most 64 MiB in all)
+for n in ${RETURN:-${names[@]}}; do cp "$RUNS/$n/release.safetensors" "$OUT/$n.safetensors" 2>/dev/null; done
 # a run brings back files of at most 16 MiB: larger releases (a flow carries its VAE) come in parts,
 # joined here with `cat NAME.safetensors.part.* > NAME.safetensors`
 for f in "$OUT"/*.safetensors; do
