@@ -69,7 +69,7 @@ def baked_at(baked, points: np.ndarray) -> np.ndarray:
     return np.column_stack([base[:, :3], mr[:, 2], mr[:, 1], base[:, 3]])
 
 
-def run(path: str, res: int, n_points: int, size: int, device: str) -> dict:
+def run(path: str, res: int, n_points: int, size: int, device: str, root: str = SHARED) -> dict:
     import bdf_warp
     from bdf_warp._naive_materials import attributes_at
     from bdf_warp.io import load_mesh
@@ -92,7 +92,7 @@ def run(path: str, res: int, n_points: int, size: int, device: str) -> dict:
     sync()
     t_bake = time.perf_counter() - t0
     rt = baked_at(baked, pts)
-    row = {"mesh": os.path.relpath(path, SHARED), "res": res, "voxels": len(grid), "faces_in": int(len(src.faces)),
+    row = {"mesh": os.path.relpath(path, root), "res": res, "voxels": len(grid), "faces_in": int(len(src.faces)),
            "faces_out": int(len(baked.faces)), "encode_materials_s": t_enc, "bake_s": t_bake,
            "texture": size, "coverage": baked.coverage, "filled": grid.report.get("material_filled"),
            "fallbacks": {k: v for k, v in src.report.items()}}
@@ -119,13 +119,18 @@ def main(argv=None) -> int:
         rows = list(csv.DictReader(open(index), delimiter="\t"))
         paths = [os.path.join(SHARED, r["file"]) for r in rows
                  if r["has_texture_uv"].startswith("texture") and not r["category"].startswith("bad")]
+    # rows name meshes by their path under ../shared/meshes, or under the folder the given ones share
+    absp = [os.path.abspath(p) for p in paths]
+    shared = os.path.abspath(SHARED)
+    root = shared if all(p.startswith(shared + os.sep) for p in absp) else os.path.commonpath(
+        [os.path.dirname(p) for p in absp])
     out = []
     for res in a.res:
         for i, p in enumerate(paths):
             try:
-                r = run(p, res, a.points, a.texture, a.device)
+                r = run(p, res, a.points, a.texture, a.device, root)
             except Exception as e:          # a failure is a row, not a silent gap
-                r = {"mesh": os.path.relpath(p, SHARED), "res": res, "error": f"{type(e).__name__}: {e}"}
+                r = {"mesh": os.path.relpath(p, root), "res": res, "error": f"{type(e).__name__}: {e}"}
             out.append(r)
             print(f"{res}^3 {i + 1}/{len(paths)} {r['mesh']}: " +
                   (f"grid {r['grid_psnr']:.2f} dB, round trip {r['roundtrip_psnr']:.2f} dB" if "error" not in r
