@@ -206,18 +206,18 @@ def _empty_mesh(device, report) -> BDFMesh:
 def _quads_and_keys(grid, w, repair: bool = False, union=None):
     """Sorted voxel keys and the DC quads; ``repair`` first restores dropped crossings
     (kernels/repair.py), counted in ``q["restored"]``. ``union``: a :class:`_Union` (decode_batch)."""
-    keys, unsorted = K_quads.voxel_keys(w["coords"])
-    if unsorted:
-        raise ValueError(f"grid.coords must be strictly increasing in lexicographic order "
-                         f"(found {unsorted} out-of-order or repeated rows)")
+    keys, unsorted = K_quads.voxel_keys(w["coords"], read=False)     # read with the quad count
     lo, h, stride = (union.lo, union.h, union.stride) if union is not None else (*_frame(grid), 0)
     intersected, bdf, restored = w["intersected"], w["bdf"], 0
     if repair:
         slots = torch.nonzero(wp.to_torch(intersected).reshape(-1)).reshape(-1)
         intersected, bdf, restored = K_repair.restore_dropped_crossings(
-            w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots))
-    q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h, stride)
-    q["restored"] = restored
+            w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots), read=False)
+    q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h, stride,
+                            unsorted=unsorted, restored=restored)    # both counts read with the quads'
+    if q["unsorted"]:
+        raise ValueError(f"grid.coords must be strictly increasing in lexicographic order "
+                         f"(found {q['unsorted']} out-of-order or repeated rows)")
     return keys, q
 
 
@@ -727,19 +727,23 @@ def _stage_regions(d: _Decode) -> bool:
 def _stage_faces(d: _Decode) -> bool:
     """Mesh edges where regions meet, faces from their 3- and 4-cycles, 3-/4-edge holes filled."""
     g, q, nq, ns, ff = d.out["graph"], d.out["quads"], d.out["nq"], d.out["ns"], d.out["flood"]
-    e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq)
+    e = K_faces.mesh_edges(g["row"], g["col"], ff["owner"], nq, read_count=False)   # extract_faces reads it
+    fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["count"], q["normal"], q["sign"],
+                               d.out["pos"], nq)
+    e["ne"] = fc["ne"]
     d.out["edges"] = e
     d.report["edges"] = e["ne"]
-    fc = K_faces.extract_faces(g["row"], g["col"], ff["owner"], e["keys"], e["ne"], q["normal"], q["sign"],
-                               d.out["pos"], nq)
     d.fill = K_holes.MAX_K if d.opt["fill_holes"] is True else int(d.opt["fill_holes"])   # largest hole filled
-    if d.fill >= 3:
-        fc["tris"], fc["nt"], d.report["filled_holes"] = K_holes.fill_holes3(fc["tris"], fc["nt"], fc["quads"],
-                                                                              fc["nquads"], ns)
+    boundary = None
+    if d.fill >= 3:     # the boundary left by the 3-edge fills is the 4-edge fills' (no sort, no read)
+        fc["tris"], fc["nt"], d.report["filled_holes"], *rest = K_holes.fill_holes3(
+            fc["tris"], fc["nt"], fc["quads"], fc["nquads"], ns, next_boundary=d.fill >= 4)
+        boundary = rest[0] if rest else None
     if d.fill >= 4:
         d.fill4_first = fc["nt"]      # the 4-edge holes' triangles follow, two per hole
         fc["tris"], fc["nt"], d.report["filled_holes4"] = K_holes.fill_holes4(fc["tris"], fc["nt"], fc["quads"],
-                                                                               fc["nquads"], ns, d.out["pos"])
+                                                                               fc["nquads"], ns, d.out["pos"],
+                                                                               boundary=boundary)
     d.out["faces"] = fc
     return True
 

@@ -246,11 +246,13 @@ def dc_quads_keys_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtyp
             wp.atomic_add(bad, 0, 1)
 
 
-def voxel_keys(coords: wp.array) -> tuple:
+def voxel_keys(coords: wp.array, read: bool = True) -> tuple:
     """Sorted 64-bit voxel keys of ``coords`` (N, 3) int32.
 
     Returns ``(keys, unsorted)``: ``unsorted`` is the number of places where ``coords`` is not in
-    strictly increasing lexicographic order (0 for a valid grid; callers reject the rest).
+    strictly increasing lexicographic order (0 for a valid grid; callers reject the rest); without
+    ``read``, a (1,) int32 device array of it, for the caller to read with other counts (the
+    binary searches of the stages before stay in range on any keys).
     """
     n = coords.shape[0]
     dev = coords.device
@@ -259,10 +261,11 @@ def voxel_keys(coords: wp.array) -> tuple:
     bad = wp.zeros(1, dtype=wp.int32, device=dev)
     if n:
         wp.launch(dc_quads_keys_kernel, n, [coords, keys, order, bad], device=dev)
-    return keys, int(bad.numpy()[0])
+    return keys, (int(bad.numpy()[0]) if read else bad)
 
 
-def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, stride: int = 0) -> dict:
+def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, stride: int = 0,
+                unsorted=None, restored=None) -> dict:
     """All DC quads of a sorted sparse grid.
 
     Args:
@@ -281,7 +284,9 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
         ``center`` (Q,) vec3 world, ``normal`` (Q,) vec3 (area normal, corner order),
         ``crossing`` (Q,) vec3 world (estimated crossing point on the edge),
         ``sign`` (Q,) int32 parity orientation, ``missing`` (host int: intersected edges lacking
-        one of their four voxels), ``nq`` (host int).
+        one of their four voxels), ``nq`` (host int), and ``unsorted`` / ``restored`` (host ints):
+        the device counts of ``voxel_keys`` / ``repair.restore_dropped_crossings`` given as these
+        arguments (a host int passes through), read here with the quad count (0 when not given).
     """
     n = coords.shape[0]
     dev = coords.device
@@ -292,7 +297,13 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
     quad_of_edge = wp.full(max(m, 1), -1, dtype=wp.int32, device=dev)
     if m:
         wp.launch(dc_quads_count_kernel, m, [coords, keys, n, resolution, intersected, flags, missing], device=dev)
-    (nq,), (n_missing,) = exclusive_totals((flags, offsets, m), extra=[(missing, 0, 1)])   # one read
+    later = [a for a in (unsorted, restored) if isinstance(a, wp.array)]
+    (nq,), (n_missing, *rest) = exclusive_totals((flags, offsets, m), extra=[(missing, 0, 1)] +
+                                                 [(a, 0, 1) for a in later])   # one read
+    n_unsorted, n_restored = (int(rest.pop(0)) if isinstance(a, wp.array) else int(a or 0)
+                              for a in (unsorted, restored))
+    if n_unsorted:
+        return dict(unsorted=n_unsorted)      # the caller rejects the grid: nothing more to build
     quad_vox = wp.empty((max(nq, 1), 4), dtype=wp.int32, device=dev)
     quad_edge = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     quad_bdf = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
@@ -312,7 +323,8 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
         sort_pairs(line_keys, order, nq, key_bits=62)
         wp.launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, quad_edge, normal, sign], device=dev)
     return dict(quad_vox=quad_vox, quad_edge=quad_edge, quad_bdf=quad_bdf, quad_of_edge=quad_of_edge,
-                center=center, normal=normal, crossing=crossing, sign=sign, missing=int(n_missing), nq=nq)
+                center=center, normal=normal, crossing=crossing, sign=sign, missing=int(n_missing), nq=nq,
+                unsorted=0, restored=n_restored)
 
 
 def triangulate(quad_vox, split, sign, nq: int):

@@ -11,9 +11,22 @@ a graph replays the captured launches with the same arrays every iteration.
 """
 from __future__ import annotations
 
+import sys
 import warnings
 
 import warp as wp
+
+@wp.kernel
+def loop_round_kernel(changed: wp.array(dtype=wp.int32), rounds: wp.array(dtype=wp.int32), max_rounds: int,
+                      cond: wp.array(dtype=wp.int32)):
+    """One thread, at the end of a loop body: count the round; go on (cond[0] = 1) while the round
+    changed something and fewer than max_rounds ran; clear ``changed`` for the next round."""
+    rounds[0] = rounds[0] + 1
+    cond[0] = 0
+    if changed[0] != 0 and rounds[0] < max_rounds:
+        cond[0] = 1
+    changed[0] = 0
+
 
 _CAPTURE_STREAMS = {}
 _WARNED = set()
@@ -44,7 +57,7 @@ def run_while(cond, body, dev, modules, what: str, use_graph: bool = True, reset
     host loop runs instead. Returns whether a graph ran."""
     if dev.is_cuda and use_graph and wp.is_conditional_graph_supported():
         try:
-            for m in modules:
+            for m in [*modules, sys.modules[__name__]]:     # loop_round_kernel's too
                 wp.load_module(module=m, device=dev)
             # capture on a stream of our own: torch's default (legacy NULL) stream, which the
             # caller's stream usually is, cannot be captured; it waits for ours on exit

@@ -17,10 +17,13 @@ area normal times the parity sign); each face takes the sign of its votes' sum.
 Ids. Triangle keys pack three sorted seed ids in 21 bits each (seeds < 2^21); quads use a pair
 (smallest id, the other three packed) sorted lexicographically by two stable radix passes.
 """
+import sys
+
 import warp as wp
 
+from .device_loop import loop_round_kernel, run_while
 from .primitives import LOW32, csr_row_kernel, exclusive_total, exclusive_totals
-from .sparse_hash import find_key, sort_pairs, unique_sorted
+from .sparse_hash import find_key, sort_pairs, unique_sorted, unique_sorted_on_device
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -95,10 +98,12 @@ def faces_edge_write_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=w
 
 
 @wp.kernel
-def faces_run_length_kernel(run_start: wp.array(dtype=wp.int32), lengths: wp.array(dtype=wp.int32)):
-    """lengths[r] = run_start[r+1] - run_start[r]."""
+def faces_run_length_kernel(run_start: wp.array(dtype=wp.int32), n_runs: wp.array(dtype=wp.int32),
+                            lengths: wp.array(dtype=wp.int32)):
+    """lengths[r] = run_start[r+1] - run_start[r] for the runs r < n_runs[0] (launched for a bound)."""
     r = wp.tid()
-    lengths[r] = run_start[r + 1] - run_start[r]
+    if r < n_runs[0]:
+        lengths[r] = run_start[r + 1] - run_start[r]
 
 
 @wp.func
@@ -196,10 +201,12 @@ def faces_sorted3(a: int, b: int, c: int) -> wp.vec3i:
 @wp.kernel
 def faces_candidate_count_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
                                  owner: wp.array(dtype=wp.int32), edge_keys: wp.array(dtype=wp.int64),
-                                 ne: int, tri_counts: wp.array(dtype=wp.int32),
+                                 n_edges: wp.array(dtype=wp.int32), tri_counts: wp.array(dtype=wp.int32),
                                  quad_counts: wp.array(dtype=wp.int32), stats: wp.array(dtype=wp.int32)):
-    """Triangle and quad candidates each node's owner junction yields (0-2 and 0-1)."""
+    """Triangle and quad candidates each node's owner junction yields (0-2 and 0-1); n_edges[0]:
+    the mesh edges in edge_keys."""
     u = wp.tid()
+    ne = n_edges[0]
     tri_counts[u] = 0
     quad_counts[u] = 0
     s = faces_gather_owners(row, col, owner, u)
@@ -231,8 +238,8 @@ def faces_candidate_count_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dt
 @wp.kernel
 def faces_candidate_write_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32),
                                  owner: wp.array(dtype=wp.int32), edge_keys: wp.array(dtype=wp.int64),
-                                 ne: int, normal: wp.array(dtype=wp.vec3), sign: wp.array(dtype=wp.int32),
-                                 pos: wp.array(dtype=wp.vec3),
+                                 n_edges: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
+                                 sign: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3),
                                  tri_counts: wp.array(dtype=wp.int32), tri_offsets: wp.array(dtype=wp.int32),
                                  quad_counts: wp.array(dtype=wp.int32), quad_offsets: wp.array(dtype=wp.int32),
                                  tri_keys: wp.array(dtype=wp.int64), tri_votes: wp.array(dtype=wp.int32),
@@ -240,6 +247,7 @@ def faces_candidate_write_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dt
                                  quad_cycle: wp.array(dtype=wp.vec4i), quad_votes: wp.array(dtype=wp.int32)):
     """Write each node's candidates: sorted-id keys plus an orientation vote from its DC normal."""
     u = wp.tid()
+    ne = n_edges[0]
     nt = tri_counts[u]
     nqd = quad_counts[u]
     if nt == 0 and nqd == 0:
@@ -374,29 +382,39 @@ def faces_face_edges_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp
 
 
 @wp.kernel
-def faces_edge_use_stats_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
-                                vertex_sample: wp.array(dtype=wp.int32), per_sample: int,
-                                stats: wp.array(dtype=wp.int32)):
-    """stats[2 s] += boundary edges (1 face), stats[2 s + 1] += non-manifold edges (> 2 faces), s the
-    sample of the edge's first vertex (0 without ``per_sample``: a single mesh)."""
-    r = wp.tid()
-    m = run_start[r + 1] - run_start[r]
+def faces_edge_use_stats_kernel(keys: wp.array(dtype=wp.int64), m: int, vertex_sample: wp.array(dtype=wp.int32),
+                                per_sample: int, stats: wp.array(dtype=wp.int32), boundary: wp.array(dtype=wp.int32)):
+    """Over the m sorted edge keys: stats[2 s] += boundary edges (1 face), stats[2 s + 1] +=
+    non-manifold edges (> 2 faces), s the sample of the edge's first vertex (0 without
+    ``per_sample``: a single mesh); boundary[i] = 1 where a boundary edge's run starts."""
+    i = wp.tid()
+    n = faces_run_length(keys, m, i)
+    boundary[i] = 0
+    if n == 0:
+        return
     s = 0
     if per_sample != 0:
-        s = vertex_sample[int(keys[run_start[r]] >> wp.int64(32))]
-    if m == 1:
+        s = vertex_sample[int(keys[i] >> wp.int64(32))]
+    if n == 1:
+        boundary[i] = 1
         wp.atomic_add(stats, 2 * s, 1)
-    elif m > 2:
+    elif n > 2:
         wp.atomic_add(stats, 2 * s + 1, 1)
 
 
-def _unique(keys: wp.array, count: int):
-    """Sort keys[0:count] (buffer of 2*count) and find runs: (perm, unique, run_start, n_unique)."""
+def _sort(keys: wp.array, count: int):
+    """Sort keys[0:count] (buffer of 2*count); returns the permutation (2*count,) int32."""
     dev = keys.device
     perm = wp.empty(max(2 * count, 1), dtype=wp.int32, device=dev)
     if count:
         wp.launch(faces_iota_kernel, count, [perm], device=dev)
         sort_pairs(keys, perm, count, key_bits=63)
+    return perm
+
+
+def _unique(keys: wp.array, count: int):
+    """Sort keys[0:count] (buffer of 2*count) and find runs: (perm, unique, run_start, n_unique)."""
+    perm = _sort(keys, count)
     unique, run_start, nu = unique_sorted(keys, count)
     return perm, unique, run_start, nu
 
@@ -408,11 +426,13 @@ def faces_iota_kernel(a: wp.array(dtype=wp.int32)):
     a[i] = i
 
 
-def mesh_edges(row, col, owner, nq: int) -> dict:
+def mesh_edges(row, col, owner, nq: int, read_count: bool = True) -> dict:
     """Unique owner pairs across the fronts.
 
     Returns dict with ``keys`` (M,) int64 sorted (a << 32 | b, a < b), ``mult`` (M,) int32
-    front lengths (dual edges per mesh edge) and ``ne`` (host int M).
+    front lengths (dual edges per mesh edge), ``count`` (1,) int32 device array M and ``ne``
+    (host int M; None with ``read_count`` False: ``extract_faces`` reads it with its own totals,
+    and ``keys`` / ``mult`` are then laid out for the front edges, M or more).
     """
     dev = owner.device
     counts = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
@@ -422,32 +442,37 @@ def mesh_edges(row, col, owner, nq: int) -> dict:
         wp.launch(faces_edge_count_kernel, nq, [row, col, owner, counts], device=dev)
         total = exclusive_total(counts, offsets, nq)
     keys = wp.empty(max(2 * total, 1), dtype=wp.int64, device=dev)
-    if total:
-        wp.launch(faces_edge_write_kernel, nq, [row, col, owner, offsets, keys], device=dev)
-    _, unique, run_start, ne = _unique(keys, total)
-    mult = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
-    if ne:
-        wp.launch(faces_run_length_kernel, ne, [run_start, mult], device=dev)
-    return dict(keys=unique, mult=mult, ne=ne)
+    if total == 0:
+        return dict(keys=wp.empty(0, dtype=wp.int64, device=dev), mult=wp.empty(1, dtype=wp.int32, device=dev),
+                    count=wp.zeros(1, dtype=wp.int32, device=dev), ne=0 if read_count else None)
+    wp.launch(faces_edge_write_kernel, nq, [row, col, owner, offsets, keys], device=dev)
+    _sort(keys, total)
+    # the unique count stays on the device: the runs are laid out for the front edges
+    unique, run_start, count = unique_sorted_on_device(keys, total)
+    mult = wp.empty(total, dtype=wp.int32, device=dev)
+    wp.launch(faces_run_length_kernel, total, [run_start, count, mult], device=dev)
+    return dict(keys=unique, mult=mult, count=count, ne=int(count.numpy()[0]) if read_count else None)
 
 
-def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: int) -> dict:
+def extract_faces(row, col, owner, edge_keys, ne, normal, sign, pos, nq: int) -> dict:
     """Faces from owner junctions.
 
     Args:
         row, col: dual graph CSR.
         owner: (Q,) int32 seed index per node (-1 unreached).
-        edge_keys: (M,) int64 sorted mesh edge keys; ne = M.
+        edge_keys: (M,) int64 sorted mesh edge keys; ne = M, a host int or a (1,) int32 device
+            array (``mesh_edges`` ``count``, read here with the candidate totals).
         normal: (Q,) vec3 DC quad area normals; sign: (Q,) int32 parity orientation.
         pos: (S,) vec3 vertex positions.
         nq: Q.
 
     Returns:
         dict with ``tris`` (T, 3) int32, ``support`` (T,) int32 junction nodes per triangle,
-        ``quads`` (U, 4) int32, host ints ``nt``, ``nquads`` and the junction statistics
+        ``quads`` (U, 4) int32, host ints ``nt``, ``nquads``, ``ne`` (M) and the junction statistics
         ``junction3``, ``junction4``, ``junction5``, ``open3``, ``k4``.
     """
     dev = owner.device
+    n_edges = ne if isinstance(ne, wp.array) else wp.full(1, int(ne), dtype=wp.int32, device=dev)
     stats = wp.zeros(STAT_SLOTS, dtype=wp.int32, device=dev)
     n = max(nq, 1)
     tri_counts = wp.zeros(n, dtype=wp.int32, device=dev)
@@ -455,11 +480,11 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
     tri_offsets = wp.empty(n, dtype=wp.int32, device=dev)
     quad_offsets = wp.empty(n, dtype=wp.int32, device=dev)
     if nq:
-        wp.launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, ne, tri_counts, quad_counts,
+        wp.launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, n_edges, tri_counts, quad_counts,
                                                      stats], device=dev)
-    # both totals and the junction statistics (final after the count kernel) in one read
+    # both totals, the junction statistics (final after the count kernel) and the edge count in one read
     (ntc, nqc), st = exclusive_totals((tri_counts, tri_offsets, nq), (quad_counts, quad_offsets, nq),
-                                      extra=[(stats, 0, STAT_SLOTS)])
+                                      extra=[(stats, 0, STAT_SLOTS), (n_edges, 0, 1)])
     tri_keys = wp.empty(max(2 * ntc, 1), dtype=wp.int64, device=dev)
     tri_votes = wp.empty(max(ntc, 1), dtype=wp.int32, device=dev)
     quad_hi = wp.empty(max(2 * nqc, 1), dtype=wp.int64, device=dev)
@@ -468,7 +493,7 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
     quad_votes = wp.empty(max(nqc, 1), dtype=wp.int32, device=dev)
     if ntc or nqc:
         wp.launch(faces_candidate_write_kernel, nq,
-                  [row, col, owner, edge_keys, ne, normal, sign, pos, tri_counts, tri_offsets, quad_counts,
+                  [row, col, owner, edge_keys, n_edges, normal, sign, pos, tri_counts, tri_offsets, quad_counts,
                    quad_offsets, tri_keys, tri_votes, quad_hi, quad_lo, quad_cycle, quad_votes], device=dev)
     # triangles: dedup by key, orientation by vote sum
     perm, unique, run_start, nt = _unique(tri_keys, ntc)
@@ -497,18 +522,21 @@ def extract_faces(row, col, owner, edge_keys, ne: int, normal, sign, pos, nq: in
         wp.launch(faces_pair_compact_kernel, nqc, [flags, offs, rs], device=dev)
         quads = wp.empty((nquads, 4), dtype=wp.int32, device=dev)
         wp.launch(faces_quad_emit_kernel, nquads, [perm, rs, quad_cycle, quad_votes, quads], device=dev)
-    return dict(tris=tris, support=support, nt=nt, quads=quads, nquads=nquads,
+    return dict(tris=tris, support=support, nt=nt, quads=quads, nquads=nquads, ne=int(st[STAT_SLOTS]),
                 junction3=int(st[STAT_JUNCTION3]), junction4=int(st[STAT_JUNCTION4]),
                 junction5=int(st[STAT_JUNCTION5]), open3=int(st[STAT_OPEN3]), k4=int(st[STAT_K4]))
 
 
-def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=None, samples: int = 1) -> dict:
+def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=None, samples: int = 1,
+                    use_graph: bool = True) -> dict:
     """Boundary (1 face) and non-manifold (> 2 faces) edge counts of the output faces, and holes:
     the connected components of the boundary edges (boundary loops; nv = vertex count).
 
     With ``vertex_sample`` ((nv,) int32 wp.array, each vertex's sample of a batched decode, whose
     samples share no vertex) the three counts are lists of ``samples`` ints, one a sample, each
-    what this function gives for that sample's faces alone. An edge's sample is its first vertex's."""
+    what this function gives for that sample's faces alone. An edge's sample is its first vertex's.
+    Host reads: the edge counts, then (only with boundary edges) the loop count; the labelling
+    rounds run as a device loop (``device_loop.run_while``)."""
     dev = tris.device
     per = 0 if vertex_sample is None else 1
     B = samples if per else 1
@@ -528,59 +556,80 @@ def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=No
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
     wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
-    _, run_start, nu = unique_sorted(keys, m)
-    wp.launch(faces_edge_use_stats_kernel, nu, [keys, run_start, vs, per, stats], device=dev)
+    # runs measured on the sorted keys themselves: no unique count to read first
+    flags = wp.empty(m, dtype=wp.int32, device=dev)
+    wp.launch(faces_edge_use_stats_kernel, m, [keys, m, vs, per, stats, flags], device=dev)
     st = stats.numpy()
     nb = int(st[0::2].sum())
     holes = [0] * B
     if nb:
-        flags = wp.empty(nu, dtype=wp.int32, device=dev)
-        offs = wp.empty(nu, dtype=wp.int32, device=dev)
-        wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
+        offs = wp.empty(m, dtype=wp.int32, device=dev)
         wp.utils.array_scan(flags, offs, inclusive=False)
         ea = wp.empty(nb, dtype=wp.int32, device=dev)
         eb = wp.empty(nb, dtype=wp.int32, device=dev)
-        label = wp.full(nv, -1, dtype=wp.int32, device=dev)
-        wp.launch(faces_boundary_write_kernel, nu, [keys, run_start, ea, eb, label, offs], device=dev)
+        label = wp.empty(nv, dtype=wp.int32, device=dev)
+
+        def start():
+            label.fill_(-1)
+            wp.launch(faces_boundary_write_kernel, m, [keys, flags, offs, ea, eb, label], device=dev)
+
+        start()
         changed = wp.zeros(1, dtype=wp.int32, device=dev)
-        for _ in range(4 * nb + 4):     # hooking + jumping converges in O(log) rounds in practice
-            changed.zero_()
+        rounds = wp.zeros(1, dtype=wp.int32, device=dev)
+        cond = wp.ones(1, dtype=wp.int32, device=dev)
+        max_rounds = 4 * nb + 4     # hooking + jumping converges in O(log) rounds in practice
+
+        def hook_round():
             wp.launch(faces_loop_hook_kernel, nb, [ea, eb, label, changed], device=dev)
             for _ in range(2):
                 wp.launch(faces_loop_jump_kernel, nv, [label], device=dev)
-            if int(changed.numpy()[0]) == 0:
-                break
+            wp.launch(loop_round_kernel, 1, [changed, rounds, max_rounds, cond], device=dev)
+
+        def reset():
+            start()
+            changed.zero_()
+            rounds.zero_()
+            cond.fill_(1)
+
+        run_while(cond, hook_round, dev, [sys.modules[__name__]], "boundary loops", use_graph, reset)
         count = wp.zeros(B, dtype=wp.int32, device=dev)
         wp.launch(faces_loop_count_kernel, nv, [label, vs, per, count], device=dev)
         holes = count.numpy()
     return result(st, holes)
 
 
+@wp.func
+def faces_run_length(keys: wp.array(dtype=wp.int64), m: int, i: int) -> int:
+    """Length of the run of equal sorted keys[0:m] that starts at i; 0 when none starts there."""
+    k = keys[i]
+    if i > 0:
+        if keys[i - 1] == k:
+            return 0
+    j = i + 1
+    while j < m:
+        if keys[j] != k:
+            break
+        j += 1
+    return j - i
+
+
 @wp.kernel
-def faces_boundary_write_kernel(keys: wp.array(dtype=wp.int64), run_start: wp.array(dtype=wp.int32),
-                                a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
-                                label: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32)):
-    """Endpoints of the boundary edges (used by exactly one face); their vertices get own labels."""
-    r = wp.tid()
-    if run_start[r + 1] - run_start[r] != 1:
+def faces_boundary_write_kernel(keys: wp.array(dtype=wp.int64), boundary: wp.array(dtype=wp.int32),
+                                offsets: wp.array(dtype=wp.int32), a: wp.array(dtype=wp.int32),
+                                b: wp.array(dtype=wp.int32), label: wp.array(dtype=wp.int32)):
+    """Endpoints of the boundary edges (sorted key i with boundary[i] = 1, at offsets[i], its
+    exclusive scan); their vertices get own labels."""
+    i = wp.tid()
+    if boundary[i] == 0:
         return
-    k = keys[run_start[r]]
-    o = offsets[r]
+    k = keys[i]
+    o = offsets[i]
     u = int(k >> wp.int64(32))
     v = int(k & LOW32)
     a[o] = u
     b[o] = v
     label[u] = u
     label[v] = v
-
-
-@wp.kernel
-def faces_boundary_flag_kernel(run_start: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
-    """flags[r] = 1 for edges used by exactly one face."""
-    r = wp.tid()
-    flags[r] = 0
-    if run_start[r + 1] - run_start[r] == 1:
-        flags[r] = 1
 
 
 @wp.kernel
@@ -642,19 +691,35 @@ def faces_traverses(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.array2d
 
 
 @wp.kernel
+def faces_edge_runs_kernel(keys: wp.array(dtype=wp.int64), m: int, starts: wp.array(dtype=wp.int32),
+                           boundary: wp.array(dtype=wp.int32)):
+    """Over the m sorted edge keys: starts[i] = 1 where a run of equal keys (an edge) starts,
+    boundary[i] = 1 where that run is one face's alone."""
+    i = wp.tid()
+    n = faces_run_length(keys, m, i)
+    starts[i] = wp.where(n > 0, 1, 0)
+    boundary[i] = wp.where(n == 1, 1, 0)
+
+
+@wp.kernel
 def faces_boundary_compact_kernel(keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
-                                  run_start: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
-                                  bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32),
-                                  vkeys: wp.array(dtype=wp.int64), vvals: wp.array(dtype=wp.int32)):
-    """Boundary edges (one face) in key order, their face, and (vertex << 32 | edge) keys of both
+                                  starts: wp.array(dtype=wp.int32), soffs: wp.array(dtype=wp.int32),
+                                  boundary: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+                                  edges: wp.array(dtype=wp.int64), bkeys: wp.array(dtype=wp.int64),
+                                  bface: wp.array(dtype=wp.int32), vkeys: wp.array(dtype=wp.int64),
+                                  vvals: wp.array(dtype=wp.int32)):
+    """Over the m sorted edge keys: the unique keys (``starts`` and its scan ``soffs``), and the
+    boundary edges (one face) in key order, their face, and (vertex << 32 | edge) keys of both
     endpoints for a CSR of boundary edges by vertex."""
-    r = wp.tid()
-    if run_start[r + 1] - run_start[r] != 1:
+    i = wp.tid()
+    k = keys[i]
+    if starts[i] == 1:
+        edges[soffs[i]] = k
+    if boundary[i] == 0:
         return
-    o = offsets[r]
-    k = keys[run_start[r]]
+    o = offsets[i]
     bkeys[o] = k
-    bface[o] = vals[run_start[r]]
+    bface[o] = vals[i]
     u = k >> wp.int64(32)
     v = k & LOW32
     vkeys[2 * o] = (u << wp.int64(32)) | wp.int64(o)
@@ -699,19 +764,22 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
     wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
-    edges, run_start, nu = unique_sorted(keys, m)
-    flags = wp.empty(nu, dtype=wp.int32, device=dev)
-    offs = wp.empty(nu, dtype=wp.int32, device=dev)
-    wp.launch(faces_boundary_flag_kernel, nu, [run_start, flags], device=dev)
-    nb = exclusive_total(flags, offs, nu)
+    # the edge and boundary edge counts in one read, from flags on the sorted keys
+    starts = wp.empty(m, dtype=wp.int32, device=dev)
+    soffs = wp.empty(m, dtype=wp.int32, device=dev)
+    flags = wp.empty(m, dtype=wp.int32, device=dev)
+    offs = wp.empty(m, dtype=wp.int32, device=dev)
+    wp.launch(faces_edge_runs_kernel, m, [keys, m, starts, flags], device=dev)
+    (nu, nb), _ = exclusive_totals((starts, soffs, m), (flags, offs, m))
     if nb < 3:
         return None
+    edges = wp.empty(nu, dtype=wp.int64, device=dev)
     bkeys = wp.empty(nb, dtype=wp.int64, device=dev)
     bface = wp.empty(nb, dtype=wp.int32, device=dev)
     vkeys = wp.empty(4 * nb, dtype=wp.int64, device=dev)
     vvals = wp.empty(4 * nb, dtype=wp.int32, device=dev)
-    wp.launch(faces_boundary_compact_kernel, nu, [keys, vals, run_start, offs, bkeys, bface, vkeys, vvals],
-              device=dev)
+    wp.launch(faces_boundary_compact_kernel, m, [keys, vals, starts, soffs, flags, offs, edges, bkeys, bface, vkeys,
+                                                 vvals], device=dev)
     sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
     vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
     vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)

@@ -40,8 +40,8 @@ import warp as wp
 
 from .faces import faces_pair_key
 from .owners import owner_inputs
-from .primitives import PerSample, exclusive_total, no_per_sample, per_sample, read_slices, voxel_scaled
-from .sparse_hash import find_key, sort_pairs, unique_sorted
+from .primitives import PerSample, exclusive_totals, no_per_sample, per_sample, read_slices, voxel_scaled
+from .sparse_hash import find_key, sort_pairs, unique_sorted_on_device
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -204,7 +204,8 @@ def flips_chunk_sum_kernel(chunks: wp.array(dtype=wp.int32), offsets: wp.array(d
     fits[r] = acc
 
 
-def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: float, scale=None) -> wp.array:
+def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: float, scale=None,
+              extra=None) -> wp.array:
     """``flips_quad_fit`` of n quads, (n,) vec4: quad r has owner seeds owners[r] and corner vertices
     corners[r] (vec4i), and nsamp[r] samples in its owners' runs (0: skip it, fit zero).
 
@@ -215,17 +216,19 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
     so the result is deterministic and the same on every device. For a quad whose owners hold
     at most FIT_CHUNK samples it is the plain sum; a larger one rounds differently from one
     running float32 sum (relative 1e-6), which can move a decision at a near-tie.
-    scale: a ``PerSample`` with max_dist per sample (column 0) in a batched decode."""
+    scale: a ``PerSample`` with max_dist per sample (column 0) in a batched decode.
+    extra: optional int32 slices ``(array, start, count)`` read with the chunk total (its one host
+    read); then returns ``(fits, their values)``."""
     dev = pos.device
     if scale is None:
         scale = no_per_sample()
     fits = wp.empty(max(n, 1), dtype=wp.vec4, device=dev)
     if n == 0:
-        return fits
+        return fits if extra is None else (fits, read_slices(*extra))
     chunks = wp.empty(n, dtype=wp.int32, device=dev)
     offsets = wp.empty(n, dtype=wp.int32, device=dev)
     wp.launch(flips_chunk_count_kernel, n, [nsamp, chunks], device=dev)
-    total = exclusive_total(chunks, offsets, n)
+    (total,), vals = exclusive_totals((chunks, offsets, n), extra=extra or ())
     partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
     if total:
         item = wp.empty(total, dtype=wp.int32, device=dev)
@@ -233,7 +236,7 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         wp.launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
                                                   float(max_dist), scale, partial], device=dev)
     wp.launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
-    return fits
+    return fits if extra is None else (fits, vals)
 
 
 @wp.func
@@ -265,16 +268,20 @@ def flips_ordered(tris: wp.array2d(dtype=wp.int32), pos: wp.array(dtype=wp.vec3)
 
 @wp.kernel
 def flips_candidate_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32),
-                           unique: wp.array(dtype=wp.int64), nu: int, tris: wp.array2d(dtype=wp.int32), nt: int,
-                           pos: wp.array(dtype=wp.vec3), orow: wp.array(dtype=wp.int32), fold_tol: float,
-                           scale: PerSample, owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
+                           unique: wp.array(dtype=wp.int64), n_unique: wp.array(dtype=wp.int32),
+                           tris: wp.array2d(dtype=wp.int32), nt: int, pos: wp.array(dtype=wp.vec3),
+                           orow: wp.array(dtype=wp.int32), fold_tol: float, scale: PerSample,
+                           owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
                            nsamp: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32)):
     """status[r] = 1 when interior edge r = (u, v) with opposite vertices x, y is a convex quad
     worth testing (its quad fit then gets owners (u, v, x, y), corners (v, x, u, y) and nsamp
-    samples), else 0."""
+    samples), else 0. Launched for a bound on the edge count n_unique[0] (threads past it: 0)."""
     r = wp.tid()
     status[r] = 0
     nsamp[r] = 0
+    nu = n_unique[0]
+    if r >= nu:
+        return
     s0 = run_start[r]
     if run_start[r + 1] - s0 != 2:
         return
@@ -513,28 +520,32 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     (dist_w, fold_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: fold_tol * v)
     m = 3 * nt + 4 * nquads
     flipped = wp.zeros(1, dtype=wp.int32, device=dev)
-    examined, n_flipped = 0, None
+    examined, n_flipped = 0, 0
     prev = None     # the previous round's edges, quads and fits
     for rnd in range(rounds):
         keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
         vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
         wp.launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
         sort_pairs(keys, vals, m, key_bits=63)
-        unique, run_start, nu = unique_sorted(keys, m)
-        owners = wp.empty(nu, dtype=wp.vec4i, device=dev)
-        corners = wp.empty(nu, dtype=wp.vec4i, device=dev)
-        nsamp = wp.empty(nu, dtype=wp.int32, device=dev)
-        status = wp.empty(nu, dtype=wp.int32, device=dev)
-        wp.launch(flips_candidate_kernel, nu, [run_start, vals, unique, nu, tris, nt, pos, orow,
-                                               fold_w, scale, owners, corners, nsamp, status], device=dev)
+        # the edge count stays on the device until the fits read their chunk total: the candidate
+        # arrays are laid out for the m half-edges, and the count comes back with that total
+        unique, run_start, n_unique = unique_sorted_on_device(keys, m)
+        owners = wp.empty(m, dtype=wp.vec4i, device=dev)
+        corners = wp.empty(m, dtype=wp.vec4i, device=dev)
+        nsamp = wp.empty(m, dtype=wp.int32, device=dev)
+        status = wp.empty(m, dtype=wp.int32, device=dev)
+        wp.launch(flips_candidate_kernel, m, [run_start, vals, unique, n_unique, tris, nt, pos, orow,
+                                              fold_w, scale, owners, corners, nsamp, status], device=dev)
         reuse = None
         if prev is not None:
             # only the quads around the last round's flips changed: the others keep their fits
             # (same values, so the same decisions; the fits are most of the stage's time)
-            reuse = wp.empty(nu, dtype=wp.int32, device=dev)
-            wp.launch(flips_reuse_kernel, nu, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
-                                               prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
-        fits = quad_fits(owners, corners, nsamp, nu, pos, ocross, of, orow, dist_w, scale)
+            reuse = wp.empty(m, dtype=wp.int32, device=dev)
+            wp.launch(flips_reuse_kernel, m, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
+                                              prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
+        fits, (nu,) = quad_fits(owners, corners, nsamp, m, pos, ocross, of, orow, dist_w, scale,
+                                extra=[(n_unique, 0, 1)])
+        nu = int(nu)
         if reuse is not None:
             wp.launch(flips_reuse_fits_kernel, nu, [reuse, prev["fits"], fits], device=dev)
         gain = wp.empty(nu, dtype=wp.float32, device=dev)
@@ -542,20 +553,20 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
                                           int(min_samples), gain], device=dev)
         stats = wp.zeros(2, dtype=wp.int32, device=dev)
         wp.launch(flips_status_count_kernel, (nu + STATUS_SPAN - 1) // STATUS_SPAN, [status, nu, stats], device=dev)
-        st = read_slices((stats, 0, 2), (flipped, 0, 1))    # the flips so far too: final when none is left
-        if rnd == 0:
-            examined = int(st[0])
-        if int(st[1]) == 0:
-            n_flipped = int(st[2])
-            break
-        prev = dict(unique=unique, nu=nu, status=status, owners=owners, corners=corners, fits=fits)
+        # flip before reading whether there is any candidate (without one, no edge wins and nothing
+        # flips): the read then has this round's flips too, and no read is left after the last round
         new_keys = wp.empty(2 * nu, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nu, dtype=wp.int32, device=dev)
         wp.launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
         sort_pairs(new_keys, order, nu, key_bits=63)
         wp.launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, pos, flipped], device=dev)
-    if n_flipped is None:      # the rounds ran out with candidates left
-        n_flipped = int(flipped.numpy()[0])
+        st = read_slices((stats, 0, 2), (flipped, 0, 1))
+        if rnd == 0:
+            examined = int(st[0])
+        n_flipped = int(st[2])
+        if int(st[1]) == 0:
+            break
+        prev = dict(unique=unique, nu=nu, status=status, owners=owners, corners=corners, fits=fits)
     return tris, n_flipped, examined
 
 

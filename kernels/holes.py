@@ -40,7 +40,7 @@ from .faces import (_boundary, faces_compact_rows_kernel, faces_copy_tris_kernel
                     faces_traverses)
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, flips_run_total, quad_fits
 from .owners import owner_inputs
-from .primitives import LOW32, PerSample, exclusive_total, exclusive_totals, per_sample, voxel_scaled
+from .primitives import LOW32, PerSample, exclusive_totals, per_sample, voxel_scaled
 from .sparse_hash import find_key, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -49,6 +49,7 @@ wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 MAX_K = 8
 MIN_K = 5
+PAD_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))   # above every (a << 32 | b) key, a < 2^31 - 1
 vec8i = wp.types.vector(length=MAX_K, dtype=wp.int32)
 mat88 = wp.types.matrix(shape=(MAX_K, MAX_K), dtype=wp.float32)
 # the C(MAX_K, 3) = 56 triangles (i < m < j) a hole's triangulations draw from, and their rank
@@ -207,6 +208,8 @@ def holes_triangulate_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(
     h = wp.tid()
     k = sizes[h]
     ntri[h] = 0
+    if k == 0:
+        return      # a row past the hole count (fill_holes_k lays them out for every boundary edge)
     voxel_area = per_sample(voxel_area, scale, holes[h, 0], 1)
     inf = float(1.0e30)
     # cost[i, j]: the best objective of polygon i..j, the sum over its triangles of squared
@@ -309,33 +312,43 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
     hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(holes_count_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), counts], device=dev)
-    nh = exclusive_total(counts, hoffs, nb)
-    if nh == 0:
-        return tris, nt, 0, 0
-    holes = wp.empty((nh, MAX_K), dtype=wp.int32, device=dev)
-    sizes = wp.empty(nh, dtype=wp.int32, device=dev)
+    wp.utils.array_scan(counts, hoffs, inclusive=False)
+    # at most one hole an edge: the holes are laid out for nb, and the rows past the hole count
+    # keep size 0 (no fit, no triangle), so the count is read once, with the added triangles
+    holes = wp.empty((nb, MAX_K), dtype=wp.int32, device=dev)
+    sizes = wp.zeros(nb, dtype=wp.int32, device=dev)
     wp.launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
               device=dev)
     orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, nv)
     triples, triple_rank = _triple_tables(dev)
-    fits = wp.empty((nh, len(TRIPLES)), dtype=wp.vec3, device=dev)
+    fits = wp.empty((nb, len(TRIPLES)), dtype=wp.vec3, device=dev)
     (dist_w, area_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: v * v)
-    wp.launch(holes_fit_kernel, (nh, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
+    wp.launch(holes_fit_kernel, (nb, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
                                                      dist_w, scale, fits], device=dev)
-    new = wp.empty((nh, MAX_K - 2, 3), dtype=wp.int32, device=dev)
-    ntri = wp.empty(nh, dtype=wp.int32, device=dev)
-    wp.launch(holes_triangulate_kernel, nh, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
+    new = wp.empty((nb, MAX_K - 2, 3), dtype=wp.int32, device=dev)
+    ntri = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_triangulate_kernel, nb, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
                                              float(max_msr), area_w, scale, new, ntri], device=dev)
-    toffs = wp.empty(nh, dtype=wp.int32, device=dev)
-    added = exclusive_total(ntri, toffs, nh)
+    filled = wp.zeros(1, dtype=wp.int32, device=dev)
+    wp.launch(holes_filled_kernel, nb, [ntri, filled], device=dev)
+    toffs = wp.empty(nb, dtype=wp.int32, device=dev)
+    (added,), st = exclusive_totals((ntri, toffs, nb), extra=[(hoffs, nb - 1, 1), (counts, nb - 1, 1), (filled, 0, 1)])
+    nh = int(st[0]) + int(st[1])
     if added == 0:
         return tris, nt, 0, nh
     out = wp.empty((nt + added, 3), dtype=wp.int32, device=dev)
     if nt:
         wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
-    wp.launch(holes_append_kernel, nh, [new, ntri, toffs, nt, out], device=dev)
-    filled = int((ntri.numpy() > 0).sum())
-    return out, nt + added, filled, nh
+    wp.launch(holes_append_kernel, nb, [new, ntri, toffs, nt, out], device=dev)
+    return out, nt + added, int(st[2]), nh
+
+
+@wp.kernel
+def holes_filled_kernel(ntri: wp.array(dtype=wp.int32), filled: wp.array(dtype=wp.int32)):
+    """filled[0] += 1 for every hole that got triangles."""
+    h = wp.tid()
+    if ntri[h] > 0:
+        wp.atomic_add(filled, 0, 1)
 
 
 # -- 3- and 4-edge holes (filled before the placement) --------------------------------------------
@@ -384,12 +397,15 @@ def holes_hole3_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
                              offsets: wp.array(dtype=wp.int32), holes: wp.array2d(dtype=wp.int32),
                              hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32)):
     """Write each 3-edge hole as a triangle that walks edge (a, b) against the face beside it, its
-    three boundary edges, and count per boundary edge the holes that would close it."""
+    three boundary edges, and count per boundary edge the holes that would close it (nothing at
+    rows past those of ``holes``: the caller lays them out again)."""
     i = wp.tid()
     k = bkeys[i]
     a = int(k >> wp.int64(32))
     b = int(k & LOW32)
     o = offsets[i]
+    if o >= holes.shape[0]:
+        return
     for t in range(vrow[a], vrow[a + 1]):
         j = vcol[t]
         c = holes_hole3(bkeys, bface, nb, vrow, vcol, i, j)
@@ -413,10 +429,13 @@ def holes_hole3_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
 
 @wp.kernel
 def holes_hole_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.array(dtype=wp.int32),
-                           keep: wp.array(dtype=wp.int32)):
+                           n_holes: wp.array(dtype=wp.int32), at: int, keep: wp.array(dtype=wp.int32)):
     """keep[h] = 1 when none of hole h's edges closes another hole too (filling both would give
-    that edge three faces)."""
+    that edge three faces); 0 for rows past the hole count n_holes[at]."""
     h = wp.tid()
+    keep[h] = 0
+    if h >= n_holes[at]:
+        return
     k = int(1)
     for c in range(hole_edges.shape[1]):
         if edge_use[hole_edges[h, c]] != 1:
@@ -424,29 +443,128 @@ def holes_hole_keep_kernel(hole_edges: wp.array2d(dtype=wp.int32), edge_use: wp.
     keep[h] = k
 
 
-def _hole_keep(hole_edges, edge_use, nh: int):
-    """(nh,) int32 keep flags: 1 when none of the hole's boundary edges closes another hole too."""
-    keep = wp.empty(nh, dtype=wp.int32, device=hole_edges.device)
-    wp.launch(holes_hole_keep_kernel, nh, [hole_edges, edge_use, keep], device=hole_edges.device)
-    return keep
+def _hole_rows(counts, nb: int):
+    """Each boundary edge's first hole row: (nb + 1,) int32, the exclusive scan of ``counts`` (nb)
+    followed by their total, the hole count, left on the device."""
+    hoffs = wp.zeros(nb + 1, dtype=wp.int32, device=counts.device)
+    wp.utils.array_scan(counts, hoffs[1:], inclusive=True)
+    return hoffs
 
 
-def _append_kept(tris, nt: int, keep, nh: int, per_hole: int, emit):
-    """tris followed by ``per_hole`` triangles for each kept hole, which ``emit(koffs, out)`` writes
-    at rows nt + per_hole * koffs[h] of ``out``; returns (tris, T', kept)."""
+def _append_kept(tris, nt: int, nb: int, per_hole: int, write):
+    """tris followed by ``per_hole`` triangles for each kept candidate hole.
+
+    The hole count stays on the device (``_hole_rows``, its ``hoffs[nb]``): the candidates are laid
+    out for ``nb`` rows (in practice a boundary edge starts at most one), ``write(cap)`` writes
+    them and returns ``(keep, emit, parts)``: (cap,) int32 flags (0 past the count), the emitter
+    and the int32 slices to read with the kept total, the hole count's first; only if that count
+    exceeds ``nb`` are they written again at that size. ``emit(koffs, out)`` writes the kept
+    holes' triangles at rows nt + per_hole * koffs[h] of ``out``. Returns (tris, T', kept, the
+    values of ``parts`` after the hole count)."""
     dev = tris.device
-    koffs = wp.empty(nh, dtype=wp.int32, device=dev)
-    nk = exclusive_total(keep, koffs, nh)
+    cap = nb
+    while True:
+        keep, emit, parts = write(cap)
+        koffs = wp.empty(cap, dtype=wp.int32, device=dev)
+        (nk,), vals = exclusive_totals((keep, koffs, cap), extra=parts)
+        if int(vals[0]) <= cap:
+            break
+        cap = int(vals[0])
     if nk == 0:
-        return tris, nt, 0
+        return tris, nt, 0, vals[1:]
     out = wp.empty((nt + per_hole * nk, 3), dtype=wp.int32, device=dev)
     if nt:
         wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
     emit(koffs, out)
-    return out, nt + per_hole * nk, nk
+    return out, nt + per_hole * nk, nk, vals[1:]
 
 
-def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
+@wp.kernel
+def holes_close_edges_kernel(hole_edges: wp.array2d(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+                             alive: wp.array(dtype=wp.int32)):
+    """alive[e] = 0 for the boundary edges of every kept hole (its new face makes them interior)."""
+    h = wp.tid()
+    if keep[h] == 1:
+        for c in range(hole_edges.shape[1]):
+            alive[hole_edges[h, c]] = 0
+
+
+@wp.kernel
+def holes_entry_alive_kernel(vcol: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp.int32),
+                             entry: wp.array(dtype=wp.int32)):
+    """entry[t] = alive[vcol[t]]: the boundary CSR entries that stay."""
+    t = wp.tid()
+    entry[t] = alive[vcol[t]]
+
+
+@wp.kernel
+def holes_boundary_shrink_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp.int32),
+                                 alive: wp.array(dtype=wp.int32), aoffs: wp.array(dtype=wp.int32), nt: int,
+                                 shift: int, bkeys2: wp.array(dtype=wp.int64), bface2: wp.array(dtype=wp.int32)):
+    """The boundary edges that stay, in order; a quad's face id moves up by the ``shift`` triangles
+    added before the quads (ids: triangles first)."""
+    i = wp.tid()
+    if alive[i] == 0:
+        return
+    o = aoffs[i]
+    bkeys2[o] = bkeys[i]
+    f = bface[i]
+    if f >= nt:
+        f += shift
+    bface2[o] = f
+
+
+@wp.kernel
+def holes_csr_shrink_kernel(vcol: wp.array(dtype=wp.int32), entry: wp.array(dtype=wp.int32),
+                            eoffs: wp.array(dtype=wp.int32), aoffs: wp.array(dtype=wp.int32),
+                            vcol2: wp.array(dtype=wp.int32)):
+    """The CSR entries that stay, renumbered (the renumbering keeps each row's order)."""
+    t = wp.tid()
+    if entry[t] == 1:
+        vcol2[eoffs[t]] = aoffs[vcol[t]]
+
+
+@wp.kernel
+def holes_row_shrink_kernel(vrow: wp.array(dtype=wp.int32), eoffs: wp.array(dtype=wp.int32),
+                            vrow2: wp.array(dtype=wp.int32)):
+    """vrow2[v] = the entries that stay before row v."""
+    v = wp.tid()
+    vrow2[v] = eoffs[vrow[v]]
+
+
+def _closed_boundary(bd: dict, hole_edges, keep, cap: int):
+    """The boundary left once the kept holes are filled: their edges become interior and no edge
+    joins (a hole's new triangle has exactly its boundary edges), so it is ``bd`` less those edges,
+    without sorting the faces' edges again. Returns ``(finish, part)``: ``part`` is the int32 slice
+    of the count that stays, read with the caller's counts, and ``finish(nb2, nt, shift)`` the
+    boundary of the new faces in ``_boundary``'s form (triangles nt .. nt + shift - 1 added;
+    ``dict(nb=nb2)`` when fewer than 3 stay, as ``_boundary`` returns None)."""
+    dev = keep.device
+    nb, nv = bd["nb"], bd["vrow"].shape[0] - 1
+    alive = wp.ones(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_close_edges_kernel, cap, [hole_edges, keep, alive], device=dev)
+    aoffs = _hole_rows(alive, nb)
+
+    def finish(nb2: int, nt: int, shift: int) -> dict:
+        if nb2 < 3:
+            return dict(nb=nb2)
+        entry = wp.empty(2 * nb, dtype=wp.int32, device=dev)
+        wp.launch(holes_entry_alive_kernel, 2 * nb, [bd["vcol"], alive, entry], device=dev)
+        eoffs = _hole_rows(entry, 2 * nb)
+        bkeys = wp.empty(nb2, dtype=wp.int64, device=dev)
+        bface = wp.empty(nb2, dtype=wp.int32, device=dev)
+        wp.launch(holes_boundary_shrink_kernel, nb, [bd["bkeys"], bd["bface"], alive, aoffs, nt, shift, bkeys,
+                                                     bface], device=dev)
+        vcol = wp.empty(2 * nb2, dtype=wp.int32, device=dev)
+        wp.launch(holes_csr_shrink_kernel, 2 * nb, [bd["vcol"], entry, eoffs, aoffs, vcol], device=dev)
+        vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
+        wp.launch(holes_row_shrink_kernel, nv + 1, [bd["vrow"], eoffs, vrow], device=dev)
+        return dict(bkeys=bkeys, bface=bface, nb=nb2, vrow=vrow, vcol=vcol, edges=bd["edges"], ne=bd["ne"])
+
+    return finish, (aoffs, nb, 1)
+
+
+def fill_holes3(tris, nt: int, quads, nquads: int, nv: int, next_boundary: bool = False):
     """Close every hole bounded by exactly 3 boundary edges with a triangle.
 
     Why: the three vertex regions of a small or thin triangle can miss a common junction node
@@ -458,30 +576,42 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int):
     a boundary edge are both left open: filling both would make that edge non-manifold.
 
     Returns:
-        (tris (T + H, 3) int32, T + H, H).
+        (tris (T + H, 3) int32, T + H, H), and with ``next_boundary`` a fourth: the boundary of the
+        new faces for ``fill_holes4`` (its ``boundary``), derived here without a sort or a read of
+        its own.
     """
     dev = tris.device
     bd = _boundary(tris, nt, quads, nquads, nv)
     if bd is None:
-        return tris, nt, 0
+        return (tris, nt, 0, dict(nb=0)) if next_boundary else (tris, nt, 0)
     bkeys, bface, nb, vrow, vcol = bd["bkeys"], bd["bface"], bd["nb"], bd["vrow"], bd["vcol"]
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
-    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(holes_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
-    nh = exclusive_total(counts, hoffs, nb)
-    if nh == 0:
-        return tris, nt, 0
-    holes = wp.empty((nh, 3), dtype=wp.int32, device=dev)
-    hole_edges = wp.empty((nh, 3), dtype=wp.int32, device=dev)
-    edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_hole3_write_kernel, nb,
-              [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
-    keep = _hole_keep(hole_edges, edge_use, nh)
+    hoffs = _hole_rows(counts, nb)
 
-    def emit(koffs, out):
-        wp.launch(faces_compact_rows_kernel, nh, [holes, keep, koffs, 0, nt, out], device=dev)
+    def write(cap):
+        holes = wp.empty((cap, 3), dtype=wp.int32, device=dev)
+        hole_edges = wp.empty((cap, 3), dtype=wp.int32, device=dev)
+        edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
+        wp.launch(holes_hole3_write_kernel, nb,
+                  [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
+        keep = wp.empty(cap, dtype=wp.int32, device=dev)
+        wp.launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
+        parts = [(hoffs, nb, 1)]
+        if next_boundary:
+            finish[0], part = _closed_boundary(bd, hole_edges, keep, cap)
+            parts.append(part)
 
-    return _append_kept(tris, nt, keep, nh, 1, emit)
+        def emit(koffs, out):
+            wp.launch(faces_compact_rows_kernel, cap, [holes, keep, koffs, 0, nt, out], device=dev)
+
+        return keep, emit, parts
+
+    finish = [None]
+    out, nt2, nk, vals = _append_kept(tris, nt, nb, 1, write)
+    if not next_boundary:
+        return out, nt2, nk
+    return out, nt2, nk, (finish[0](int(vals[0]), nt, nk) if nk else bd)
 
 
 @wp.func
@@ -547,7 +677,8 @@ def holes_hole4_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
                              holes: wp.array2d(dtype=wp.int32), hole_edges: wp.array2d(dtype=wp.int32),
                              edge_use: wp.array(dtype=wp.int32)):
     """Write each 4-edge hole as a polygon that walks edge (a, b) against the face beside it, its
-    four boundary edges, and count per boundary edge the holes that would close it."""
+    four boundary edges, and count per boundary edge the holes that would close it (nothing at
+    rows past those of ``holes``: the caller lays them out again)."""
     i = wp.tid()
     k = bkeys[i]
     a = int(k >> wp.int64(32))
@@ -558,7 +689,7 @@ def holes_hole4_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
             j = vcol[t]
             l = vcol[u]
             r = holes_hole4(bkeys, bface, nb, edges, ne, i, j, l)
-            if r[0] >= 0:
+            if r[0] >= 0 and o < holes.shape[0]:
                 if faces_traverses(tris, nt, quads, bface[i], a, b) == 1:
                     holes[o, 0] = b
                     holes[o, 1] = a
@@ -581,14 +712,19 @@ def holes_hole4_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dt
 
 
 @wp.kernel
-def holes_hole4_diagonal_keys_kernel(holes: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
-                                     vals: wp.array(dtype=wp.int32)):
-    """Both diagonal keys of every candidate hole."""
+def holes_hole4_diagonal_keys_kernel(holes: wp.array2d(dtype=wp.int32), n_holes: wp.array(dtype=wp.int32),
+                                     at: int, keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32)):
+    """Both diagonal keys of every candidate hole (h < n_holes[at]); past the count, distinct keys
+    above any diagonal's."""
     h = wp.tid()
-    keys[2 * h] = faces_pair_key(holes[h, 0], holes[h, 2])
-    keys[2 * h + 1] = faces_pair_key(holes[h, 1], holes[h, 3])
     vals[2 * h] = h
     vals[2 * h + 1] = h
+    if h >= n_holes[at]:
+        keys[2 * h] = PAD_KEY - wp.int64(2 * h)
+        keys[2 * h + 1] = PAD_KEY - wp.int64(2 * h + 1)
+        return
+    keys[2 * h] = faces_pair_key(holes[h, 0], holes[h, 2])
+    keys[2 * h + 1] = faces_pair_key(holes[h, 1], holes[h, 3])
 
 
 @wp.kernel
@@ -627,7 +763,7 @@ def holes_hole4_emit_kernel(holes: wp.array2d(dtype=wp.int32), keep: wp.array(dt
     out[r + 1, 2] = p3
 
 
-def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
+def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos, boundary=None):
     """Close every hole bounded by exactly 4 boundary edges with two triangles.
 
     Why: like a 3-edge hole (fill_holes3), the four regions of two thin triangles that share an
@@ -638,39 +774,44 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos):
     positions); the edge flips re-decide the diagonal from the BDF. Candidates that share a
     boundary edge or a diagonal (the same two opposite corners) stay open.
 
+    boundary: the boundary of these faces, when the caller has it (``fill_holes3``'s
+    ``next_boundary``); else found here.
+
     Returns:
         (tris (T + 2H, 3) int32, T + 2H, H).
     """
     dev = tris.device
-    bd = _boundary(tris, nt, quads, nquads, nv)
+    bd = _boundary(tris, nt, quads, nquads, nv) if boundary is None else boundary
     if bd is None or bd["nb"] < 4:
         return tris, nt, 0
     bkeys, bface, nb, vrow, vcol, edges, ne = (bd[k] for k in ("bkeys", "bface", "nb", "vrow", "vcol", "edges",
                                                                "ne"))
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
-    hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(holes_hole4_count_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, counts], device=dev)
-    nh = exclusive_total(counts, hoffs, nb)
-    if nh == 0:
-        return tris, nt, 0
-    holes = wp.empty((nh, 4), dtype=wp.int32, device=dev)
-    hole_edges = wp.empty((nh, 4), dtype=wp.int32, device=dev)
-    edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs, holes,
-                                             hole_edges, edge_use], device=dev)
+    hoffs = _hole_rows(counts, nb)
 
-    keep = _hole_keep(hole_edges, edge_use, nh)
-    # and none of its diagonals is another candidate's (both would add that diagonal)
-    dkeys = wp.empty(4 * nh, dtype=wp.int64, device=dev)
-    dvals = wp.empty(4 * nh, dtype=wp.int32, device=dev)
-    wp.launch(holes_hole4_diagonal_keys_kernel, nh, [holes, dkeys, dvals], device=dev)
-    sort_pairs(dkeys, dvals, 2 * nh, key_bits=63)
-    wp.launch(holes_hole4_shared_diagonal_kernel, 2 * nh, [dkeys, dvals, 2 * nh, keep], device=dev)
+    def write(cap):
+        holes = wp.empty((cap, 4), dtype=wp.int32, device=dev)
+        hole_edges = wp.empty((cap, 4), dtype=wp.int32, device=dev)
+        edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
+        wp.launch(holes_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs,
+                                                 holes, hole_edges, edge_use], device=dev)
+        keep = wp.empty(cap, dtype=wp.int32, device=dev)
+        wp.launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
+        # and none of its diagonals is another candidate's (both would add that diagonal); the rows
+        # past the count get distinct keys above every diagonal's, so they sort last and meet none
+        dkeys = wp.empty(4 * cap, dtype=wp.int64, device=dev)
+        dvals = wp.empty(4 * cap, dtype=wp.int32, device=dev)
+        wp.launch(holes_hole4_diagonal_keys_kernel, cap, [holes, hoffs, nb, dkeys, dvals], device=dev)
+        sort_pairs(dkeys, dvals, 2 * cap, key_bits=63)
+        wp.launch(holes_hole4_shared_diagonal_kernel, 2 * cap, [dkeys, dvals, 2 * cap, keep], device=dev)
 
-    def emit(koffs, out):
-        wp.launch(holes_hole4_emit_kernel, nh, [holes, keep, koffs, nt, pos, out], device=dev)
+        def emit(koffs, out):
+            wp.launch(holes_hole4_emit_kernel, cap, [holes, keep, koffs, nt, pos, out], device=dev)
 
-    return _append_kept(tris, nt, keep, nh, 2, emit)
+        return keep, emit, [(hoffs, nb, 1)]
+
+    return _append_kept(tris, nt, nb, 2, write)[:3]
 
 
 # -- the 4-edge holes' diagonals (chosen after the placement) ---------------------------------------

@@ -21,7 +21,7 @@ from __future__ import annotations
 import warp as wp
 
 from .faces import faces_compact_rows_kernel
-from .primitives import exclusive_total, frame_arrays
+from .primitives import exclusive_total, exclusive_totals, frame_arrays
 from .sparse_hash import find_segment, find_voxel
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -205,10 +205,11 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     keep = wp.empty(nf, dtype=wp.int32, device=dev)
     offsets = wp.empty(nf, dtype=wp.int32, device=dev)
     wp.launch(offsurface_keep_kernel, nf, [off, keep], device=dev)
-    total = exclusive_total(keep, offsets, nf)
+    # the kept total and the kept triangles (the scan at the first quad) in one read
+    (total,), at_quads = exclusive_totals((keep, offsets, nf), extra=[(offsets, nt, 1)] if nquads else ())
     if total == nf:
         return tris, nt, quads, nquads, 0
-    nt2 = int(offsets[nt:nt + 1].numpy()[0]) if nquads else total
+    nt2 = int(at_quads[0]) if nquads else total
     nq2 = total - nt2
     out_t = wp.empty((max(nt2, 1), 3), dtype=wp.int32, device=dev)
     out_q = wp.empty((max(nq2, 1), 4), dtype=wp.int32, device=dev)

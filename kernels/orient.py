@@ -38,10 +38,10 @@ import sys
 
 import warp as wp
 
-from .device_loop import run_while
+from .device_loop import loop_round_kernel, run_while
 from .flips import flips_half_edges_kernel
 from .primitives import read_slices
-from .sparse_hash import sort_pairs, unique_sorted
+from .sparse_hash import sort_pairs, unique_sorted_on_device
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -107,6 +107,45 @@ def orient_vote_kernel(run_start: wp.array(dtype=wp.int32), vals: wp.array(dtype
     elif e[2] == 0:
         wp.atomic_add(agree, e[0], 1)
         wp.atomic_add(agree, e[1], 1)
+
+
+# orient_round_kernel's ctrl slots
+CTRL_GO = 0             # 1 while another majority round is due
+CTRL_DONE = 1           # rounds done
+CTRL_REVERSED = 2       # faces reversed by the rounds, in all
+CTRL_BEFORE = 3         # the first vote's inconsistent edges (-1 before it)
+CTRL_NOW = 4            # the last vote's
+CTRL_SLOTS = 5
+
+
+@wp.kernel
+def orient_ctrl_init_kernel(ctrl: wp.array(dtype=wp.int32)):
+    """The majority rounds' state before the first vote."""
+    ctrl[CTRL_GO] = 0
+    ctrl[CTRL_DONE] = 0
+    ctrl[CTRL_REVERSED] = 0
+    ctrl[CTRL_BEFORE] = -1
+    ctrl[CTRL_NOW] = 0
+
+
+@wp.kernel
+def orient_round_kernel(counts: wp.array(dtype=wp.int32), step: int, rounds: int, ctrl: wp.array(dtype=wp.int32)):
+    """One thread, after a vote (``step`` 1 after a majority round, 0 for the first): add the last
+    toggle's reversals, keep the inconsistent edge counts, and go on unless none is left, the
+    rounds ran out or the last round reversed nothing; clear counts for the next round."""
+    done = ctrl[CTRL_DONE] + step
+    now = counts[0]
+    k = counts[1]
+    ctrl[CTRL_DONE] = done
+    ctrl[CTRL_REVERSED] = ctrl[CTRL_REVERSED] + k
+    if ctrl[CTRL_BEFORE] < 0:
+        ctrl[CTRL_BEFORE] = now
+    ctrl[CTRL_NOW] = now
+    ctrl[CTRL_GO] = 1
+    if now == 0 or done == rounds or (done > 0 and k == 0):
+        ctrl[CTRL_GO] = 0
+    counts[0] = 0
+    counts[1] = 0
 
 
 @wp.kernel
@@ -259,18 +298,6 @@ def orient_undo_kernel(label: wp.array(dtype=wp.int32), bad_before: wp.array(dty
         wp.atomic_add(n_flipped, 0, -1)
 
 
-@wp.kernel
-def orient_loop_kernel(changed: wp.array(dtype=wp.int32), rounds: wp.array(dtype=wp.int32), max_rounds: int,
-                       cond: wp.array(dtype=wp.int32)):
-    """One thread: count the round; go on while a label moved and fewer than max_rounds ran; clear
-    the flag for the next round."""
-    rounds[0] = rounds[0] + 1
-    cond[0] = 0
-    if changed[0] != 0 and rounds[0] < max_rounds:
-        cond[0] = 1
-    changed[0] = 0
-
-
 def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: int,
                   max_rounds: int = 256, use_graph: bool = True) -> wp.array:
     """Orient each patch (faces joined by two-face edges) one way, toggling ``parity`` in place.
@@ -307,11 +334,11 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
         wp.launch(orient_hook_kernel, nu, edge_args + [rel, best], device=dev)
         wp.launch(orient_adopt_kernel, nf, [best, label, rel, changed], device=dev)
         jump_twice()
-        wp.launch(orient_loop_kernel, 1, [changed, rounds, int(max_rounds), cond], device=dev)
+        wp.launch(loop_round_kernel, 1, [changed, rounds, int(max_rounds), cond], device=dev)
 
     def finish_round():     # finish the jumps: every face points at its root
         jump_twice()
-        wp.launch(orient_loop_kernel, 1, [changed, rounds, 2147483647, cond], device=dev)
+        wp.launch(loop_round_kernel, 1, [changed, rounds, 2147483647, cond], device=dev)
 
     def reset():
         wp.launch(orient_iota_kernel, nf, [label], device=dev)
@@ -365,34 +392,46 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
     wp.launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
-    _, run_start, nu = unique_sorted(keys, m)
+    # the edge count is never read: the edge kernels run for all m runs, the empty ones past the
+    # count skipped (``orient_edge_pair`` takes runs of two faces only)
+    _, run_start, _ = unique_sorted_on_device(keys, m)
+    nu = m
     nf = nt + nquads
     agree = wp.empty(nf, dtype=wp.int32, device=dev)
     disagree = wp.empty(nf, dtype=wp.int32, device=dev)
     blocked = wp.empty(nf, dtype=wp.int32, device=dev)
     parity = wp.zeros(nf, dtype=wp.int32, device=dev)
     # counts[0]: edges walked the same way (the vote), counts[1]: faces the last toggle reversed;
-    # both are read together, one host read per round
+    # orient_round_kernel folds them into ctrl after each vote, and the rounds run as a device loop
     counts = wp.zeros(2, dtype=wp.int32, device=dev)
-    total_reversed = 0
+    ctrl = wp.empty(CTRL_SLOTS, dtype=wp.int32, device=dev)
     edge_args = [run_start, vals, tris, nt, quads, parity, agree, disagree]
-    before = None
-    done = 0
-    while True:
+
+    def vote(step: int):
         agree.zero_()
         disagree.zero_()
         wp.launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
-        now, k = (int(c) for c in counts.numpy())
-        total_reversed += k
-        if before is None:
-            before = now
-        if now == 0 or done == rounds or (done and k == 0):
-            break
-        counts.zero_()
+        wp.launch(orient_round_kernel, 1, [counts, step, int(rounds), ctrl], device=dev)
+
+    def start():
+        wp.launch(orient_ctrl_init_kernel, 1, [ctrl], device=dev)
+        vote(0)
+
+    def majority_round():
         blocked.zero_()
         wp.launch(orient_block_kernel, nu, edge_args + [blocked], device=dev)
         wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, counts], device=dev)
-        done += 1
+        vote(1)
+
+    def reset():
+        parity.zero_()
+        counts.zero_()
+        start()
+
+    start()
+    run_while(ctrl[CTRL_GO:CTRL_GO + 1], majority_round, dev, [sys.modules[__name__]], "orientation rounds",
+              use_graph, reset)
+    total_reversed, before, now = (int(x) for x in read_slices((ctrl, CTRL_REVERSED, 3)))   # one read
     if now and unify:
         unified = unify_patches(run_start, vals, nu, tris, nt, quads, parity, nf, use_graph=use_graph)
         counts.zero_()

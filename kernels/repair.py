@@ -19,7 +19,7 @@ its first face), so the writes need no atomics and the result is deterministic.
 import warp as wp
 
 from .primitives import exclusive_total
-from .sparse_hash import find_key, find_voxel, sort_pairs, unique_sorted
+from .sparse_hash import find_key, find_voxel, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -100,16 +100,27 @@ def repair_face_keys_kernel(coords: wp.array2d(dtype=wp.int32), slots: wp.array(
 
 
 @wp.kernel
-def repair_odd_flags_kernel(run_start: wp.array(dtype=wp.int32), odd: wp.array(dtype=wp.int32)):
-    """1 for a face whose run of edges has odd length."""
-    u = wp.tid()
-    odd[u] = (run_start[u + 1] - run_start[u]) % 2
+def repair_odd_runs_kernel(keys: wp.array(dtype=wp.int64), n: int, odd: wp.array(dtype=wp.int32)):
+    """Over the n sorted face keys: odd[i] = 1 where the run of a face whose edges are odd in
+    number starts (runs measured on the keys: no unique count to read first)."""
+    i = wp.tid()
+    odd[i] = 0
+    k = keys[i]
+    if i > 0:
+        if keys[i - 1] == k:
+            return
+    j = i + 1
+    while j < n:
+        if keys[j] != k:
+            break
+        j += 1
+    odd[i] = (j - i) % 2
 
 
 @wp.kernel
 def repair_odd_write_kernel(faces: wp.array(dtype=wp.int64), odd: wp.array(dtype=wp.int32),
                             offsets: wp.array(dtype=wp.int32), odd_faces: wp.array(dtype=wp.int64)):
-    """Compact the odd faces (sorted order kept)."""
+    """Compact the odd faces (sorted order kept; ``odd``: flags on the sorted keys ``faces``)."""
     u = wp.tid()
     if odd[u] == 1:
         odd_faces[offsets[u]] = faces[u]
@@ -184,7 +195,7 @@ def repair_restore_kernel(odd_faces: wp.array(dtype=wp.int64), n_odd: int, keys:
         wp.atomic_add(restored, 0, 1)
 
 
-def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolution: int, slots):
+def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolution: int, slots, read: bool = True):
     """Restore intersected edges whose 4 lattice faces are odd (module docstring).
 
     Args:
@@ -194,7 +205,10 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
 
     Returns:
         ``(intersected, bdf, restored)``: new (N, 3) arrays with the restored edges set (the inputs
-        themselves when nothing was restored) and the host count of restored edges.
+        themselves when nothing was restored) and the host count of restored edges. Without
+        ``read``, where an odd face was found, the count stays a (1,) int32 device array (for the
+        caller to read with its own counts) and the arrays are the new ones even if none was
+        restored (the same values).
     """
     device = coords.device
     ne = int(slots.shape[0])
@@ -205,20 +219,21 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
     wp.launch(repair_face_keys_kernel, ne, [coords, slots, m, fkeys], device=device)
     vals = wp.empty(8 * ne, dtype=wp.int32, device=device)
     sort_pairs(fkeys, vals, 4 * ne, int(3 * m ** 3 - 1).bit_length())
-    faces, run_start, n_faces = unique_sorted(fkeys, 4 * ne)
-    odd = wp.empty(n_faces, dtype=wp.int32, device=device)
-    wp.launch(repair_odd_flags_kernel, n_faces, [run_start, odd], device=device)
-    offsets = wp.empty(n_faces, dtype=wp.int32, device=device)
-    n_odd = exclusive_total(odd, offsets, n_faces)
+    odd = wp.empty(4 * ne, dtype=wp.int32, device=device)
+    wp.launch(repair_odd_runs_kernel, 4 * ne, [fkeys, 4 * ne, odd], device=device)
+    offsets = wp.empty(4 * ne, dtype=wp.int32, device=device)
+    n_odd = exclusive_total(odd, offsets, 4 * ne)
     if n_odd == 0:
         return intersected, bdf, 0
     odd_faces = wp.empty(n_odd, dtype=wp.int64, device=device)
-    wp.launch(repair_odd_write_kernel, n_faces, [faces, odd, offsets, odd_faces], device=device)
+    wp.launch(repair_odd_write_kernel, 4 * ne, [fkeys, odd, offsets, odd_faces], device=device)
     out_i = wp.clone(intersected)
     out_b = wp.clone(bdf)
     restored = wp.zeros(1, dtype=wp.int32, device=device)
     wp.launch(repair_restore_kernel, n_odd,
               [odd_faces, n_odd, keys, n_vox, resolution, intersected, bdf, out_i, out_b, restored], device=device)
+    if not read:
+        return out_i, out_b, restored
     count = int(restored.numpy()[0])
     if count == 0:
         return intersected, bdf, 0

@@ -10,9 +10,11 @@ equal BDF values are ordered by node id (smaller id wins): the result is determi
 k-hop maximum is k rounds of a 1-hop max dilation, which costs O(k * E) and handles any k.
 """
 import math
+import sys
 
 import warp as wp
 
+from .device_loop import loop_round_kernel, run_while
 from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample, read_slices
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
@@ -233,7 +235,7 @@ def _jump(ptr, tmp, n: int):
 
 def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float, protect: float = math.inf,
                      max_rounds: int = 32, f_test=None, persistence_test: float | None = None,
-                     persistence_test_of_node=None) -> dict:
+                     persistence_test_of_node=None, use_graph: bool = True) -> dict:
     """Seeds = peaks of f that survive persistence simplification.
 
     Every node climbs to a local maximum (steepest ascent + pointer jumping): the basins of the
@@ -286,22 +288,34 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     best = wp.full(nq, -1, dtype=wp.int64, device=dev)
     parent = wp.empty(nq, dtype=wp.int32, device=dev)
     merged = wp.zeros(1, dtype=wp.int32, device=dev)
-    rounds = 0
-    for rounds in range(1, max_rounds + 1):
-        merged.zero_()
+    rounds = wp.zeros(1, dtype=wp.int32, device=dev)
+    cond = wp.full(1, 1 if max_rounds > 0 else 0, dtype=wp.int32, device=dev)   # no round when max_rounds <= 0
+
+    def merge_round():
+        # a round without merges leaves every peak its own parent, so its jump and relabelling
+        # change nothing: the body needs no branch, and the merges run as a device loop
         wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
                                           float(persistence_test or 0.0), test_of_node, best],
                   device=dev)
         wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
-        if int(merged.numpy()[0]) == 0:
-            break
-        root, tmp = _jump(parent, tmp, nq)
-        parent = root
-        wp.launch(nms_relabel_kernel, nq, [basin, root], device=dev)
+        _jump(parent, tmp, nq)      # roots into tmp: the same arrays every round (a graph replays them)
+        wp.launch(nms_relabel_kernel, nq, [basin, tmp], device=dev)
+        wp.launch(loop_round_kernel, 1, [merged, rounds, int(max_rounds), cond], device=dev)
+
+    def reset():
+        wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, tmp], device=dev)
+        _jump(tmp, basin, nq)
+        best.fill_(-1)
+        merged.zero_()
+        rounds.zero_()
+        cond.fill_(1 if max_rounds > 0 else 0)
+
+    run_while(cond, merge_round, dev, [sys.modules[__name__]], "seed merges", use_graph, reset)
     wp.launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
-    a, b, c, d = (int(x) for x in read_slices((offsets, nq - 1, 1), (flags, nq - 1, 1), (maxima, 0, 2)))
-    ns, local_maxima = a + b, c + d
+    a, b, c, d, r = (int(x) for x in read_slices((offsets, nq - 1, 1), (flags, nq - 1, 1), (maxima, 0, 2),
+                                                 (rounds, 0, 1)))
+    ns, local_maxima, rounds = a + b, c + d, r
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
     wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     basin_seed = wp.empty(nq, dtype=wp.int32, device=dev)

@@ -174,6 +174,24 @@ def sparse_compact_runs_kernel(keys: wp.array(dtype=wp.int64), flags: wp.array(d
         run_start[o] = t
 
 
+@wp.kernel
+def sparse_compact_runs_count_kernel(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32),
+                                     offsets: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64),
+                                     run_start: wp.array(dtype=wp.int32), n_unique: wp.array(dtype=wp.int32),
+                                     count: int):
+    """``sparse_compact_runs_kernel`` with the run count left on the device: n_unique[0] = runs,
+    run_start[n_unique[0]] = count."""
+    t = wp.tid()
+    if t == count - 1:
+        n = offsets[t] + flags[t]
+        n_unique[0] = n
+        run_start[n] = count
+    if flags[t] == 1:
+        o = offsets[t]
+        unique[o] = keys[t]
+        run_start[o] = t
+
+
 def sort_pairs(keys: wp.array, values: wp.array, count: int, key_bits: int = KEY_BITS) -> None:
     """Stable radix sort of ``(keys, values)[0:count]``; both need room for ``2 * count``."""
     if count > 0:
@@ -198,5 +216,24 @@ def unique_sorted(keys: wp.array, count: int):
     unique = wp.empty(n_unique, dtype=wp.int64, device=device)
     run_start = wp.empty(n_unique + 1, dtype=wp.int32, device=device)
     wp.launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
+              device=device)
+    return unique, run_start, n_unique
+
+
+def unique_sorted_on_device(keys: wp.array, count: int):
+    """``unique_sorted`` without its host read (count > 0): ``(unique_keys, run_start, n_unique)``
+    with ``unique_keys`` / ``run_start`` laid out for ``count`` / ``count + 1`` and ``n_unique`` a
+    (1,) int32 device array, for a caller that reads it later together with other counts, or never:
+    the rows past ``n_unique`` are empty runs (``run_start`` = count there), so a kernel that skips
+    empty runs can be launched for all ``count``."""
+    device = keys.device
+    flags = wp.empty(count, dtype=wp.int32, device=device)
+    offsets = wp.empty(count, dtype=wp.int32, device=device)
+    wp.launch(sparse_run_start_kernel, count, [keys, flags], device=device)
+    wp.utils.array_scan(flags, offsets, inclusive=False)
+    unique = wp.empty(count, dtype=wp.int64, device=device)
+    run_start = wp.full(count + 1, count, dtype=wp.int32, device=device)
+    n_unique = wp.empty(1, dtype=wp.int32, device=device)
+    wp.launch(sparse_compact_runs_count_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
               device=device)
     return unique, run_start, n_unique

@@ -807,6 +807,40 @@ def test_fill_holes4_matches_naive_on_decoded_faces(device, name, res, noise):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_fill_holes3_next_boundary_is_the_boundary_of_its_faces(device):
+    """fill_holes3's ``next_boundary`` (the boundary less the filled holes' edges, no sort) equals
+    the boundary found from its output faces, with quads beside the holes (their face ids move)."""
+    import warp as wp
+    from bdf_warp.kernels import faces as K_faces
+    from bdf_warp.kernels import holes as K_holes
+    _, _, g = grid_of("fox", 128, device)
+    st = decode_stages(g, DEFAULTS)
+    T = st["faces"]["tris"].numpy()[:st["faces"]["nt"]]
+    edge = {(t[k], t[(k + 1) % 3]): i for i, t in enumerate(T) for k in range(3)}
+    rng = np.random.default_rng(0)
+    quads, used = [], set()
+    for i in rng.permutation(len(T))[:60]:      # pairs of triangles merged into quads
+        a, b, c = T[i]
+        j = edge.get((b, a))
+        if i in used or j is None or j in used:
+            continue
+        d = T[j][(list(T[j]).index(b) + 2) % 3]
+        quads.append((a, d, b, c))
+        used |= {i, j}
+    drop = {int(i) for i in rng.permutation(len(T))[:60]} - used     # 3-edge holes, some beside a quad
+    drop |= {edge[(d, a)] for a, d, b, c in quads if (d, a) in edge} - used
+    keep = [i for i in range(len(T)) if i not in used and i not in drop]
+    tris = wp.array(T[keep].astype(np.int32), dtype=wp.int32, device=device)
+    qw = wp.array(np.array(quads, np.int32), dtype=wp.int32, device=device)
+    out, nt, nh, bd = K_holes.fill_holes3(tris, len(keep), qw, len(quads), st["ns"], next_boundary=True)
+    ref = K_faces._boundary(out, nt, qw, len(quads), st["ns"])
+    assert nh > 10 and ref is not None and bd["nb"] == ref["nb"] and bd["ne"] == ref["ne"]
+    assert (ref["bface"].numpy() >= nt).any()       # a boundary edge of a quad, whose id moved
+    for k in ("bkeys", "bface", "vrow", "vcol", "edges"):
+        assert np.array_equal(bd[k].numpy(), ref[k].numpy()), k
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_choose_fill_diagonals_follows_the_samples(device):
     """A filled 4-edge hole starts on the shorter diagonal; when the BDF samples were drawn from
     the other triangulation it switches (no significance margin), it stays when they agree, and
