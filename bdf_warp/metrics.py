@@ -270,20 +270,12 @@ def dominant_vertices(vertices: Any, faces: Any, points: Any, device: str | torc
     from ._wp import warp_device
     from .kernels.proximity import proximity_dominant_vertex_kernel
 
-    v = _np(vertices, np.float32).reshape(-1, 3)
-    f = _np(faces, np.int64).reshape(-1, 3)
-    p = _np(points, np.float32).reshape(-1, 3)
-    if len(f) == 0:
-        raise ValueError("dominant_vertices needs at least one face")
-    if f.min() < 0 or f.max() >= len(v):
-        bad = int(np.nonzero((f < 0) | (f >= len(v)))[0][0])
-        raise ValueError(f"faces[{bad}] references a vertex outside 0..{len(v) - 1}")
+    v, f, p = _checked_query(vertices, faces, points, "dominant_vertices")
     out = np.zeros(len(p), np.int64)
     if len(p) == 0:
         return out
     device = warp_device(torch.device(device))
-    mesh = wp.Mesh(points=wp.array(v, dtype=wp.vec3, device=device),
-                   indices=wp.array(f.reshape(-1).astype(np.int32), dtype=wp.int32, device=device))
+    mesh = _warp_mesh(v, f, device)
     tri = wp.array(f.astype(np.int32), dtype=wp.int32, device=device)
     for lo in range(0, len(p), _QUERY_BATCH):
         pts = wp.array(p[lo:lo + _QUERY_BATCH], dtype=wp.vec3, device=device)
@@ -291,6 +283,60 @@ def dominant_vertices(vertices: Any, faces: Any, points: Any, device: str | torc
         wp.launch(proximity_dominant_vertex_kernel, len(pts), [mesh.id, tri, pts, dom], device=device)
         out[lo:lo + len(pts)] = dom.numpy()
     return out
+
+
+def closest_points(vertices: Any, faces: Any, points: Any, max_distance: float = float("inf"),
+                   device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Each point's nearest point on a triangle mesh (Warp BVH, ``proximity_closest_point_kernel``).
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int (F >= 1); points: (P, 3) float;
+        max_distance: points farther than this from the mesh are left where they are;
+        device: where the queries run ("cpu", "cuda", a torch.device).
+
+    Returns:
+        closest (P, 3) float32 and distance (P,) float32 (-1 where none lies within max_distance).
+    """
+    import warp as wp
+
+    from ._wp import warp_device
+    from .kernels.proximity import proximity_closest_point_kernel
+
+    v, f, p = _checked_query(vertices, faces, points, "closest_points")
+    if not max_distance > 0:
+        raise ValueError(f"max_distance must be positive, got {max_distance}")
+    closest, dist = p.copy(), np.full(len(p), -1.0, np.float32)
+    if len(p) == 0:
+        return closest, dist
+    device = warp_device(torch.device(device))
+    mesh = _warp_mesh(v, f, device)
+    reach = float(min(max_distance, 1.0e30))
+    for lo in range(0, len(p), _QUERY_BATCH):
+        pts = wp.array(p[lo:lo + _QUERY_BATCH], dtype=wp.vec3, device=device)
+        c = wp.empty(len(pts), dtype=wp.vec3, device=device)
+        d = wp.empty(len(pts), dtype=float, device=device)
+        wp.launch(proximity_closest_point_kernel, len(pts), [mesh.id, pts, reach, c, d], device=device)
+        closest[lo:lo + len(pts)], dist[lo:lo + len(pts)] = c.numpy(), d.numpy()
+    return closest, dist
+
+
+def _checked_query(vertices, faces, points, what):
+    """(V,3) float32, (F,3) int64, (P,3) float32 with the mesh's faces checked."""
+    v = _np(vertices, np.float32).reshape(-1, 3)
+    f = _np(faces, np.int64).reshape(-1, 3)
+    p = _np(points, np.float32).reshape(-1, 3)
+    if len(f) == 0:
+        raise ValueError(f"{what} needs at least one face")
+    if f.min() < 0 or f.max() >= len(v):
+        bad = int(np.nonzero((f < 0) | (f >= len(v)))[0][0])
+        raise ValueError(f"faces[{bad}] references a vertex outside 0..{len(v) - 1}")
+    return v, f, p
+
+
+def _warp_mesh(v, f, device):
+    import warp as wp
+    return wp.Mesh(points=wp.array(v, dtype=wp.vec3, device=device),
+                   indices=wp.array(f.reshape(-1).astype(np.int32), dtype=wp.int32, device=device))
 
 
 def topology_metrics(vertices: np.ndarray, triangles: np.ndarray) -> dict:

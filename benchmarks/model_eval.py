@@ -4,6 +4,7 @@
     python -m benchmarks.model_eval vae --checkpoint bce=runs/vae/release.safetensors \
         --pack val=.device_data/val.npz --pack meshes=.device_data/shared_lowmid.npz --out vae_eval.npz
     python -m benchmarks.model_eval remesh --flow F --pack ... --out remesh_eval.npz   # [--vae V]: not the carried VAE
+    # [--raw]: also each output before remesh's refinement; `refine` refines an older run's bundle the same way
     # 2. here: metrics (CD, HD, |NC|, F-scores, face recall, topology) and the decimation baseline
     python -m benchmarks.model_eval score --bundle vae_eval.npz --bundle remesh_eval.npz --pack ... \
         --out benchmarks/results/models_512.md
@@ -123,7 +124,7 @@ def cmd_vae(args) -> int:
 
 def cmd_remesh(args) -> int:
     import bdf_warp
-    from bdf_warp.models.remesh import RemeshPipeline, remesh
+    from bdf_warp.models.remesh import RemeshPipeline, refine_output, remesh
     dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     pipe = RemeshPipeline.from_checkpoints(args.vae, args.flow, dev)
     w = MeshBundleWriter()
@@ -144,13 +145,60 @@ def cmd_remesh(args) -> int:
                 out, t = _timed(dev, lambda: remesh(dense.vertices, dense.triangles, resolution=args.res,
                                                     steps=args.steps, seed=args.seed, faces_target=target,
                                                     sampler=args.sampler, pipeline=pipe, device=dev,
-                                                    decode_options=args.decode_options))
+                                                    decode_options=args.decode_options,
+                                                    refine=not args.raw))
                 rep = out.report["remesh"]
+                info = dict(faces_target=target, dense_faces=int(dense.triangles.shape[0]),
+                            latent_tokens=rep["latent_tokens"])
+                if args.raw:        # the decoded mesh as it came, then refined as remesh() refines it
+                    w.add(f"{label}_raw/{set_name}/{name}", out.vertices, out.triangles, out.quads, total_s=t,
+                          times=rep["times"], **info)
+                    times = dict(rep["times"])
+                    refined, times["refine"] = _timed(
+                        dev, lambda: refine_output(out, dense.vertices, dense.triangles, args.res))
+                    t += times["refine"]
+                    info["refine"] = refined
+                    rep = {"times": times}
                 w.add(f"{label}/{set_name}/{name}", out.vertices, out.triangles, out.quads, total_s=t,
-                      times=rep["times"], faces_target=target, dense_faces=int(dense.triangles.shape[0]),
-                      latent_tokens=rep["latent_tokens"])
+                      times=rep["times"], **info)
         except Exception as e:
             w.add(f"error/{set_name}/{name}", np.zeros((0, 3)), np.zeros((0, 3)), error=str(e)[:300])
+    w.save(args.out)
+    return 0
+
+
+def cmd_refine(args) -> int:
+    """Refine the unrefined outputs of a ``remesh --raw`` run or of a run before the refinement existed:
+    each ``remesh*`` entry becomes ``<variant>_raw`` and its refined mesh ``<variant>``, the refinement
+    reading the same dense input the run remeshed (``refine_output``, as ``remesh`` refines)."""
+    import bdf_warp
+    from bdf_warp.models.remesh import refine_output
+    from bdf_warp.decoder import BDFMesh
+    dev = torch.device(args.device or "cpu")
+    packs = dict(_packs(args.pack))
+    entries = read_bundle(args.bundle)
+    w = MeshBundleWriter()
+    dense_of = {}
+    for n, (key, e) in enumerate(sorted(entries.items())):
+        var, set_name, name = key.split("/", 2)
+        if not var.startswith("remesh") or var.endswith("_raw") or f"{var}_raw/{set_name}/{name}" in entries:
+            w.add(key, e["vertices"], e["triangles"], e["quads"], **e["info"])
+            continue
+        if (set_name, name) not in dense_of:
+            pack = packs[set_name]
+            v, f = pack.mesh(pack.names.index(name))
+            grid = bdf_warp.encode(torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev), resolution=args.res,
+                                   aabb=TRELLIS_BOX)
+            dense_of = {(set_name, name): bdf_warp.decode_dc(grid)}      # one mesh's variants are adjacent
+        dense = dense_of[(set_name, name)]
+        w.add(f"{var}_raw/{set_name}/{name}", e["vertices"], e["triangles"], e["quads"], **e["info"])
+        mesh = BDFMesh(torch.from_numpy(e["vertices"]).to(dev), torch.from_numpy(e["triangles"]).to(dev),
+                       torch.from_numpy(e["quads"]).to(dev), {})
+        rep, t = _timed(dev, lambda: refine_output(mesh, dense.vertices, dense.triangles, args.res))
+        info = dict(e["info"], refine=rep, times={**e["info"].get("times", {}), "refine": t},
+                    total_s=e["info"].get("total_s", 0.0) + t)
+        w.add(key, mesh.vertices, mesh.triangles, mesh.quads, **info)
+        print(f"refined {n + 1}/{len(entries)} {key}", file=sys.stderr, flush=True)
     w.save(args.out)
     return 0
 
@@ -288,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--density-meshes", type=int, default=12, help="meshes of each set also run with faces_target")
     b.add_argument("--density-ratios", type=float, nargs="+", default=[0.5, 2.0])
+    b.add_argument("--raw", action="store_true",
+                   help="also keep each output before remesh's refinement (variants <label>_raw)")
     b.add_argument("--decode-options", type=_json_object, default=None, metavar="JSON",
                    help="decoder options over REMESH_DECODE_OPTIONS, e.g. '{\"persistence\": 0.2}'")
     for p in (a, b):
@@ -297,6 +347,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--out", required=True)
         p.add_argument("--time-limit", type=float, default=0,
                        help="stop after this many seconds (at a mesh boundary) and save what was generated")
+    r = sub.add_parser("refine", help="refine the unrefined remesh outputs of a bundle, as remesh does (CPU or GPU)")
+    r.add_argument("--bundle", required=True)
+    r.add_argument("--pack", action="append", required=True, help="set=meshpack.npz: the packs the run read")
+    r.add_argument("--res", type=int, default=512)
+    r.add_argument("--device")
+    r.add_argument("--out", required=True)
     c = sub.add_parser("score", help="metrics tables from bundles (CPU)")
     c.add_argument("--bundle", action="append", required=True)
     c.add_argument("--pack", action="append", required=True)
@@ -309,7 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return {"vae": cmd_vae, "remesh": cmd_remesh, "score": cmd_score}[args.cmd](args)
+    return {"vae": cmd_vae, "remesh": cmd_remesh, "refine": cmd_refine, "score": cmd_score}[args.cmd](args)
 
 
 if __name__ == "__main__":

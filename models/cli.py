@@ -108,13 +108,18 @@ def cmd_remesh(args) -> int:
     v, f = load_mesh(args.mesh)
     bar.update(1, f"{len(f)} faces read")
     mesh = remesh(v, f, resolution=args.res, steps=args.steps, seed=args.seed, faces_target=args.faces,
-                  sampler=args.sampler, guidance=args.guidance, pipeline=pipe, device=device)
+                  sampler=args.sampler, guidance=args.guidance, pipeline=pipe, device=device,
+                  refine=not args.no_refine)
     bar.update(1, "done")
     bar.close()
     rep = mesh.report["remesh"]
     rows = {"faces in": rep["faces_in"], "faces out": rep["faces_out"], "voxels": rep["voxels"],
             "latent tokens": rep["latent_tokens"], **{f"{k} s": t for k, t in rep["times"].items()},
             "total s": rep["total_s"]}
+    if rep["refine"]:
+        r = rep["refine"]
+        rows.update({"vertices projected": r["moved_vertices"], "fins removed": r["removed_fins"],
+                     "holes filled": r["filled_holes"], "boundary edges left open": r["left_open"]["open_edges"]})
     _print_table(rows)
     save_mesh(mesh, args.output)
     print(f"wrote {args.output}")
@@ -174,6 +179,8 @@ def add_model_commands(sub) -> None:
     m.add_argument("--res", type=int, default=512)
     m.add_argument("--vae", help="VAE checkpoint (default: the shipped one)")
     m.add_argument("--flow", help="flow checkpoint (default: the shipped one)")
+    m.add_argument("--no-refine", action="store_true",
+                   help="keep the decoded mesh as it is (no projection onto the input, fin removal, hole filling)")
     m.add_argument("--png", help="side-by-side picture of input and output (wireframes)")
     m.add_argument("--device", default="auto")
     m.set_defaults(func=cmd_remesh)

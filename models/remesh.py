@@ -7,7 +7,7 @@
 Stages: normalise into TRELLIS.2's cube -> ``bdf_warp.encode`` (the input's shape: its voxels, dual
 vertices and intersection flags; its own BDF is ignored) -> the flow's shape encoder -> sample a
 BDF latent (rectified flow, Euler/Heun, seeded) -> the VAE decoder on the input's voxels ->
-``bdf_warp.decode`` -> back to the input's frame.
+``bdf_warp.decode`` -> refined against the input (``models.refine``) -> back to the input's frame.
 
 Checkpoints default to the shipped ``checkpoints/vae_512.safetensors`` and
 ``checkpoints/flow_512.safetensors`` (``BDF_WARP_CHECKPOINTS`` names another folder).
@@ -25,6 +25,7 @@ import torch
 
 from .checkpoint import load_checkpoint
 from .flow import BDFFlow, FlowConfig, sample
+from .refine import refine_to_surface
 from .sparse import SparseTensor
 from .vae import REMESH_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE, VAEConfig, estimate_vae_bytes
 
@@ -243,10 +244,25 @@ class RemeshPipeline:
                        grid.aabb.clone(), dict(grid.report)), len(cond.structure)
 
 
+def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution: int) -> dict:
+    """``remesh``'s refinement of its decoded mesh (in the input's frame) against the input, in place:
+    also what refines an output made with ``refine=False`` into the one ``remesh`` would return.
+
+    Args:
+        mesh: bdf_warp.BDFMesh in the input's frame; vertices: Tensor (V, 3) float, faces: (F, 3) int,
+        the input mesh; resolution: the grid resolution the output was made at.
+    Returns:
+        the refinement's report (``RefineReport.as_dict()``).
+    """
+    v = vertices.float()
+    extent = float((v.max(0).values - v.min(0).values).max())
+    return refine_to_surface(mesh, v, faces, extent / (0.99999 * resolution)).as_dict()
+
+
 def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25, seed: int = 0,
            faces_target: float | None = None, sampler: str = "euler", guidance: float = 1.0, device: Any = None,
            vae_checkpoint: str | None = None, flow_checkpoint: str | None = None,
-           pipeline: RemeshPipeline | None = None, decode_options: dict | None = None):
+           pipeline: RemeshPipeline | None = None, decode_options: dict | None = None, refine: bool = True):
     """Remesh any mesh into an artist-style native mesh.
 
     Args:
@@ -259,10 +275,12 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         vae_checkpoint, flow_checkpoint: checkpoint files (default: the shipped ones).
         pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
         decode_options: options for ``bdf_warp.decode``, over ``vae.REMESH_DECODE_OPTIONS``.
+        refine: refine the decoded mesh against the input (``models.refine.refine_to_surface``:
+            vertices projected onto it, fins removed, holes of up to 8 edges filled).
 
     Returns:
-        bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s) and
-        counts (voxels, latent tokens, input and output faces).
+        bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s), counts
+        (voxels, latent tokens, input and output faces) and ``refine`` (what the refinement did).
 
     Raises:
         ValueError / TypeError: bad mesh (empty, NaN, out-of-range faces), bad options.
@@ -304,8 +322,14 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     times["decode"] = time.perf_counter() - t0
     scale = 0.99999 / extent
     mesh.vertices = mesh.vertices / scale + centre.to(mesh.vertices.device)
+    refined = None
+    if refine:
+        t0 = time.perf_counter()
+        refined = refine_output(mesh, v, f, resolution)
+        times["refine"] = time.perf_counter() - t0
     mesh.report["remesh"] = {"times": times, "total_s": sum(times.values()), "voxels": len(grid),
                              "latent_tokens": tokens, "faces_in": int(f.shape[0]),
                              "faces_out": int(mesh.triangles.shape[0] + mesh.quads.shape[0]),
-                             "steps": steps, "sampler": sampler, "seed": seed, "faces_target": faces_target}
+                             "steps": steps, "sampler": sampler, "seed": seed, "faces_target": faces_target,
+                             "refine": refined}
     return mesh

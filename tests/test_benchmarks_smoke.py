@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -168,6 +169,35 @@ def test_model_eval_stops_at_a_mesh_boundary_on_its_time_limit(tmp_path, capsys)
     for bad in ("[1]", "{"):
         with pytest.raises(ValueError, match="--decode-options"):
             model_eval._json_object(bad)
+
+
+def test_model_eval_refine_gives_what_remesh_gives(tmp_path):
+    """`model_eval remesh --raw` keeps each output before and after remesh's refinement; `model_eval
+    refine` of the unrefined outputs alone gives the same refined meshes (shipped models, 32^3, CPU)."""
+    from bdf_warp import assets
+    from bdf_warp.meshpack import pack_meshes
+    from benchmarks import model_eval
+    from benchmarks.mesh_bundle import MeshBundleWriter, read_bundle
+    pack = tmp_path / "p.npz"
+    pack_meshes([assets.path(n) for n in ("flag", "fox")], pack)
+    common = ["--pack", f"s={pack}", "--res", "32", "--device", "cpu"]
+    assert model_eval.main(["remesh", "--flow", str(ROOT / "checkpoints" / "flow_512.safetensors"), "--raw",
+                            "--density-meshes", "0", "--steps", "2", "--out", str(tmp_path / "r.npz")] + common) == 0
+    got = read_bundle(str(tmp_path / "r.npz"))
+    assert sorted(got) == sorted(f"{v}/s/{n}.ply" for v in ("remesh", "remesh_raw") for n in ("flag", "fox"))
+    w = MeshBundleWriter()
+    for key, e in got.items():
+        if key.startswith("remesh_raw/"):
+            w.add(key.replace("remesh_raw/", "remesh/"), e["vertices"], e["triangles"], e["quads"], **e["info"])
+    w.save(str(tmp_path / "raw.npz"))
+    assert model_eval.main(["refine", "--bundle", str(tmp_path / "raw.npz"), "--out", str(tmp_path / "x.npz")]
+                           + common) == 0
+    again = read_bundle(str(tmp_path / "x.npz"))
+    assert sorted(again) == sorted(got)
+    for key, e in got.items():
+        for part in ("vertices", "triangles", "quads"):
+            assert np.array_equal(again[key][part], e[part]), (key, part)
+    assert again["remesh/s/fox.ply"]["info"]["refine"]["moved_vertices"] >= 0
 
 
 def test_conv_kernel_bench_table_matches_the_kernel_maps():
