@@ -285,6 +285,40 @@ def dominant_vertices(vertices: Any, faces: Any, points: Any, device: str | torc
     return out
 
 
+class SurfaceIndex:
+    """A triangle mesh's BVH (Warp ``wp.Mesh``), built once for many nearest-point queries.
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int (F >= 1); device: where the BVH lives and the
+            queries run ("cpu", "cuda", a torch.device).
+    """
+
+    def __init__(self, vertices: Any, faces: Any, device: str | torch.device = "cpu"):
+        from ._wp import warp_device
+        v, f, _ = _checked_query(vertices, faces, np.zeros((0, 3)), "closest_points")
+        self.device = warp_device(torch.device(device))
+        self._mesh = _warp_mesh(v, f, self.device)
+
+    def closest(self, points: Any, max_distance: float = float("inf")) -> tuple[np.ndarray, np.ndarray]:
+        """Each point's nearest surface point: closest (P, 3) float32 and distance (P,) float32; a point
+        with none within ``max_distance`` keeps its place, with distance -1."""
+        import warp as wp
+
+        from .kernels.proximity import proximity_closest_point_kernel
+        if not max_distance > 0:
+            raise ValueError(f"max_distance must be positive, got {max_distance}")
+        p = _np(points, np.float32).reshape(-1, 3)
+        closest, dist = p.copy(), np.full(len(p), -1.0, np.float32)
+        reach = float(min(max_distance, 1.0e30))
+        for lo in range(0, len(p), _QUERY_BATCH):
+            pts = wp.array(p[lo:lo + _QUERY_BATCH], dtype=wp.vec3, device=self.device)
+            c = wp.empty(len(pts), dtype=wp.vec3, device=self.device)
+            d = wp.empty(len(pts), dtype=float, device=self.device)
+            wp.launch(proximity_closest_point_kernel, len(pts), [self._mesh.id, pts, reach, c, d], device=self.device)
+            closest[lo:lo + len(pts)], dist[lo:lo + len(pts)] = c.numpy(), d.numpy()
+        return closest, dist
+
+
 def closest_points(vertices: Any, faces: Any, points: Any, max_distance: float = float("inf"),
                    device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Each point's nearest point on a triangle mesh (Warp BVH, ``proximity_closest_point_kernel``).
@@ -296,28 +330,11 @@ def closest_points(vertices: Any, faces: Any, points: Any, max_distance: float =
 
     Returns:
         closest (P, 3) float32 and distance (P,) float32 (-1 where none lies within max_distance).
+        For many queries on one mesh, build a ``SurfaceIndex`` once.
     """
-    import warp as wp
-
-    from ._wp import warp_device
-    from .kernels.proximity import proximity_closest_point_kernel
-
-    v, f, p = _checked_query(vertices, faces, points, "closest_points")
     if not max_distance > 0:
         raise ValueError(f"max_distance must be positive, got {max_distance}")
-    closest, dist = p.copy(), np.full(len(p), -1.0, np.float32)
-    if len(p) == 0:
-        return closest, dist
-    device = warp_device(torch.device(device))
-    mesh = _warp_mesh(v, f, device)
-    reach = float(min(max_distance, 1.0e30))
-    for lo in range(0, len(p), _QUERY_BATCH):
-        pts = wp.array(p[lo:lo + _QUERY_BATCH], dtype=wp.vec3, device=device)
-        c = wp.empty(len(pts), dtype=wp.vec3, device=device)
-        d = wp.empty(len(pts), dtype=float, device=device)
-        wp.launch(proximity_closest_point_kernel, len(pts), [mesh.id, pts, reach, c, d], device=device)
-        closest[lo:lo + len(pts)], dist[lo:lo + len(pts)] = c.numpy(), d.numpy()
-    return closest, dist
+    return SurfaceIndex(vertices, faces, device).closest(points, max_distance)
 
 
 def _checked_query(vertices, faces, points, what):

@@ -11,10 +11,12 @@ input surface, so here, in this order:
 - ``remove_fins``: fins go where the rest of the mesh covers the surface they span;
 - ``fill_holes``: every boundary loop of at most ``max_edges`` edges (the shortest first where
   boundaries meet at a vertex) is closed by ear clipping (the smallest ear first), oriented
-  against its neighbours, never adding an edge the mesh already has.
+  against its neighbours, never adding an edge the mesh already has;
+- ``flip_to_surface``: a pair of triangles whose shared diagonal cuts across the surface (more
+  than a voxel off it) takes the other diagonal when that at least halves the distance.
 
 On the 15 val16 meshes the step-7754 flow remeshes on the CPU (``benchmarks/results/models/remesh.md``):
-HD 0.081 -> 0.054, |NC| 0.870 -> 0.882, boundary edges 10.4 % -> 3.2 %, non-manifold edges 56 -> 24 a
+HD 0.081 -> 0.052, |NC| 0.870 -> 0.891, boundary edges 10.4 % -> 3.2 %, non-manifold edges 56 -> 24 a
 mesh. No vertex is added or removed; ``RefineReport`` counts what moved, what went and what was
 filled, and the boundary edges left in no short loop.
 """
@@ -29,32 +31,31 @@ import torch
 @dataclass
 class RefineReport:
     """What ``refine_to_surface`` did: vertices moved (and the largest move, in the mesh's units), fins
-    removed, holes filled and triangles added, and what stayed open (boundary edges in no short loop,
-    loops with no ear to cut)."""
+    removed, holes filled and triangles added, what stayed open (boundary edges in no short loop,
+    loops with no ear to cut), and diagonals flipped."""
     moved_vertices: int = 0
     max_move: float = 0.0
     removed_fins: int = 0
     filled_holes: int = 0
     added_triangles: int = 0
+    flipped_edges: int = 0
     left_open: dict = field(default_factory=lambda: {"open_edges": 0, "no_ear": 0})
 
     def as_dict(self) -> dict:
         return {"moved_vertices": self.moved_vertices, "max_move": self.max_move, "removed_fins": self.removed_fins,
-                "filled_holes": self.filled_holes,
+                "filled_holes": self.filled_holes, "flipped_edges": self.flipped_edges,
                 "added_triangles": self.added_triangles, "left_open": dict(self.left_open)}
 
 
-def project_vertices(vertices: np.ndarray, surface_vertices: np.ndarray, surface_faces: np.ndarray,
-                     device="cpu") -> tuple[np.ndarray, np.ndarray]:
+def project_vertices(vertices: np.ndarray, surface) -> tuple[np.ndarray, np.ndarray]:
     """Each vertex moved to its nearest point of the surface.
 
     Args:
-        vertices: (V, 3) float; surface_vertices: (S, 3) float; surface_faces: (F, 3) int.
+        vertices: (V, 3) float; surface: ``bdf_warp.metrics.SurfaceIndex`` of the input.
     Returns:
         (V, 3) float32 projected vertices and (V,) float32 distances moved.
     """
-    from bdf_warp.metrics import closest_points
-    closest, dist = closest_points(surface_vertices, surface_faces, vertices, device=device)
+    closest, dist = surface.closest(vertices)
     return closest, np.maximum(dist, 0.0)
 
 
@@ -221,10 +222,80 @@ def remove_fins(vertices: np.ndarray, triangles: np.ndarray, quads: np.ndarray, 
     return triangles, quads, removed
 
 
+def flip_to_surface(vertices: np.ndarray, triangles: np.ndarray, surface, min_distance: float,
+                    quads: np.ndarray | None = None, max_rounds: int = 4):
+    """Flip the diagonal of triangle pairs that cut across the surface when the other diagonal follows it.
+
+    For each edge a-b of exactly two triangles (a, b, c) and (b, a, d), walked both ways: the surface
+    distance at the edge's midpoint and the two centroids, against the same for (c, a, d), (d, b, c).
+    A pair is flipped when its worst distance is over ``min_distance`` and the flip at least halves
+    it, never onto an edge the mesh already has; the largest gains first, each triangle once a round.
+
+    Args:
+        vertices: (V, 3) float; triangles: (T, 3) int; surface: ``bdf_warp.metrics.SurfaceIndex``;
+        quads: (Q, 4) int, never flipped, their edges counted.
+    Returns:
+        the triangles (T, 3) int64 after the flips, and the number of flips.
+    """
+    t = np.asarray(triangles, np.int64).copy()
+    flips = 0
+    for _ in range(max_rounds):
+        if len(t) < 2:
+            break
+        he = np.stack([t, np.roll(t, -1, 1)], -1).reshape(-1, 2)        # half-edge 3i+k: t[i,k] -> t[i,k+1]
+        if quads is not None and len(quads):
+            he = np.concatenate([he, _polygon_edges(np.zeros((0, 3), np.int64), np.asarray(quads, np.int64))])
+        key = np.sort(he, 1)
+        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        order = np.argsort(inv, kind="stable")
+        two = np.nonzero(cnt == 2)[0]
+        starts = np.searchsorted(inv[order], two)
+        h1, h2 = order[starts], order[starts + 1]
+        ok = (he[h1, 0] == he[h2, 1]) & (he[h1, 1] == he[h2, 0]) & (h2 < 3 * len(t))  # both ways, two triangles
+        h1, h2 = h1[ok], h2[ok]
+        f1, f2 = h1 // 3, h2 // 3
+        a, b = he[h1, 0], he[h1, 1]
+        c = t[f1, (h1 % 3 + 2) % 3]
+        d = t[f2, (h2 % 3 + 2) % 3]
+        keep = (c != d) & (f1 != f2)
+        if not keep.any():
+            break
+        a, b, c, d, f1, f2 = a[keep], b[keep], c[keep], d[keep], f1[keep], f2[keep]
+        edges = {tuple(e) for e in key[cnt[inv] > 0].tolist()}
+        p = vertices
+        now = np.concatenate([(p[a] + p[b]) / 2, (p[a] + p[b] + p[c]) / 3, (p[b] + p[a] + p[d]) / 3])
+        new = np.concatenate([(p[c] + p[d]) / 2, (p[c] + p[a] + p[d]) / 3, (p[d] + p[b] + p[c]) / 3])
+        _, dn = surface.closest(np.concatenate([now, new]))
+        m = len(a)
+        d_now = dn[:3 * m].reshape(3, m).max(0)
+        d_new = dn[3 * m:].reshape(3, m).max(0)
+        cand = np.nonzero((d_now > min_distance) & (d_new <= 0.5 * d_now))[0]
+        if len(cand) == 0:
+            break
+        cand = cand[np.argsort(d_new[cand] - d_now[cand], kind="stable")]
+        touched, done = set(), 0
+        for k in cand.tolist():
+            e = (min(c[k], d[k]), max(c[k], d[k]))
+            if f1[k] in touched or f2[k] in touched or e in edges:
+                continue
+            t[f1[k]] = (c[k], a[k], d[k])
+            t[f2[k]] = (d[k], b[k], c[k])
+            touched.update((f1[k], f2[k]))
+            edges.add(e)
+            done += 1
+        flips += done
+        if done == 0:
+            break
+    return t, flips
+
+
 def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch.Tensor, voxel: float, *,
-                      project: bool = True, fin_cover_voxels: float = 4.0, max_hole_edges: int = 8) -> RefineReport:
+                      project: bool = True, fin_cover_voxels: float = 4.0, max_hole_edges: int = 8,
+                      flip_voxels: float = 1.0) -> RefineReport:
     """Refine a decoded mesh in place against the surface it was generated from: project its
-    vertices, remove its fins, fill its small holes (in that order; each step reads the last).
+    vertices, remove its fins, fill its small holes, flip the diagonals that cut across the surface
+    (in that order; each step reads the last).
 
     Args:
         mesh: bdf_warp.BDFMesh (vertices (V, 3) float32, triangles (T, 3) int64, quads (Q, 4) int64),
@@ -233,7 +304,8 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
         voxel: the grid's voxel size in the mesh's units.
         project: move every vertex to its nearest surface point.
         fin_cover_voxels: remove fins the rest of the mesh passes within this many voxels of (0: none).
-        max_hole_edges: close simple boundary loops of up to this many edges (below 3: none).
+        max_hole_edges: close boundary loops of up to this many edges (below 3: none).
+        flip_voxels: flip triangle pairs more than this many voxels off the surface (0: none).
     Returns:
         RefineReport (the caller puts ``as_dict()`` in ``mesh.report``).
     """
@@ -246,10 +318,10 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
     v = mesh.vertices.detach().cpu().numpy().astype(np.float32)
     t = mesh.triangles.detach().cpu().numpy().astype(np.int64).reshape(-1, 3)
     q = mesh.quads.detach().cpu().numpy().astype(np.int64).reshape(-1, 4)
+    from bdf_warp.metrics import SurfaceIndex
+    surface = SurfaceIndex(surface_vertices.detach().cpu().numpy(), surface_faces.detach().cpu().numpy(), dev)
     if project:
-        sv = surface_vertices.detach().cpu().numpy()
-        sf = surface_faces.detach().cpu().numpy()
-        v, moved = project_vertices(v, sv, sf, device=dev)
+        v, moved = project_vertices(v, surface)
         rep.moved_vertices = int((moved > 0).sum())
         rep.max_move = float(moved.max())
     if fin_cover_voxels > 0:
@@ -258,6 +330,8 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
         n_before = len(t)
         t, rep.filled_holes, rep.left_open = fill_holes(v, t, q, max_hole_edges)
         rep.added_triangles = len(t) - n_before
+    if flip_voxels > 0:
+        t, rep.flipped_edges = flip_to_surface(v, t, surface, flip_voxels * voxel, quads=q)
     mesh.vertices = torch.from_numpy(np.ascontiguousarray(v, np.float32)).to(dev)
     mesh.triangles = torch.from_numpy(np.ascontiguousarray(t)).to(dev)
     mesh.quads = torch.from_numpy(np.ascontiguousarray(q)).to(dev)

@@ -119,9 +119,29 @@ def test_refine_to_surface_projects_removes_and_fills(device):
     rep = refine_to_surface(mesh, torch.from_numpy(CUBE_V), torch.from_numpy(CUBE_F), voxel=0.05)
     assert mesh.vertices.device == mesh.triangles.device == torch.device(device)
     _, d = metrics.closest_points(CUBE_V, CUBE_F, mesh.vertices.cpu().numpy())
-    assert d.max() < 1e-5 and rep.moved_vertices == 9 and rep.max_move > 0
+    assert d.max() < 1e-5 and rep.moved_vertices == 9 and rep.max_move > 0 and rep.flipped_edges >= 0
     assert rep.removed_fins == 1 and rep.filled_holes == 1 and rep.added_triangles == 1
     top = _topology(mesh.vertices.cpu().numpy(), mesh.triangles.cpu().numpy())
     assert top["boundary_edges"] == 0 and top["nonmanifold_edges"] == 0 and top["inconsistent_edges"] == 0
     with pytest.raises(ValueError, match="voxel"):
         refine_to_surface(mesh, torch.from_numpy(CUBE_V), torch.from_numpy(CUBE_F), voxel=0.0)
+
+
+def test_flip_to_surface_takes_the_diagonal_the_surface_has(device):
+    """A folded square: the surface folds along 1-3, the mesh's diagonal is 0-2 (0.35 off the fold's
+    ridge at its midpoint): one flip, onto the surface's own triangles, oriented as before."""
+    from bdf_warp.metrics import SurfaceIndex
+    from bdf_warp.models.refine import flip_to_surface
+    v = np.array([[0, 0, -0.5], [1, 0, 0], [1, 1, -0.5], [0, 1, 0]], np.float32)
+    surface = SurfaceIndex(v, np.array([[0, 1, 3], [1, 2, 3]]), device)
+    t = np.array([[0, 1, 2], [0, 2, 3]])
+    out, flips = flip_to_surface(v, t, surface, min_distance=0.01)
+    assert flips == 1 and {tuple(sorted(x)) for x in out.tolist()} == {(0, 1, 3), (1, 2, 3)}
+    n_before = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]).sum(0)
+    n_after = np.cross(v[out[:, 1]] - v[out[:, 0]], v[out[:, 2]] - v[out[:, 0]])
+    assert (n_after @ n_before > 0).all()
+    again, flips = flip_to_surface(v, out, surface, min_distance=0.01)
+    assert flips == 0 and np.array_equal(again, out)
+    # an edge a quad also has is never flipped
+    _, flips = flip_to_surface(v, t, surface, min_distance=0.01, quads=np.array([[0, 2, 5, 4]]))
+    assert flips == 0
