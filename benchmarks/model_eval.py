@@ -144,7 +144,7 @@ def cmd_remesh(args) -> int:
                            pipeline=pipe, device=dev)
                 out, t = _timed(dev, lambda: remesh(dense.vertices, dense.triangles, resolution=args.res,
                                                     steps=args.steps, seed=args.seed, faces_target=target,
-                                                    sampler=args.sampler, pipeline=pipe, device=dev,
+                                                    sampler=args.sampler, shift=args.shift, pipeline=pipe, device=dev,
                                                     decode_options=args.decode_options,
                                                     refine=not args.raw))
                 rep = out.report["remesh"]
@@ -333,6 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--flow", required=True)
     b.add_argument("--steps", type=int, default=25)
     b.add_argument("--sampler", default="euler")
+    b.add_argument("--shift", type=float, default=1.0, help="the sampler's timestep shift (1: uniform)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--density-meshes", type=int, default=12, help="meshes of each set also run with faces_target")
     b.add_argument("--density-ratios", type=float, nargs="+", default=[0.5, 2.0])

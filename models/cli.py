@@ -108,7 +108,7 @@ def cmd_remesh(args) -> int:
     v, f = load_mesh(args.mesh)
     bar.update(1, f"{len(f)} faces read")
     mesh = remesh(v, f, resolution=args.res, steps=args.steps, seed=args.seed, faces_target=args.faces,
-                  sampler=args.sampler, guidance=args.guidance, pipeline=pipe, device=device,
+                  sampler=args.sampler, guidance=args.guidance, shift=args.shift, pipeline=pipe, device=device,
                   refine=not args.no_refine)
     bar.update(1, "done")
     bar.close()
@@ -176,6 +176,7 @@ def add_model_commands(sub) -> None:
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--sampler", choices=["euler", "heun"], default="euler")
     m.add_argument("--guidance", type=float, default=1.0, help="guidance scale on --faces (1: none)")
+    m.add_argument("--shift", type=float, default=1.0, help="sampler timestep shift (1: uniform steps)")
     m.add_argument("--res", type=int, default=512)
     m.add_argument("--vae", help="VAE checkpoint (default: the shipped one)")
     m.add_argument("--flow", help="flow checkpoint (default: the shipped one)")

@@ -201,12 +201,14 @@ class RemeshPipeline:
 
     @torch.no_grad()
     def generate(self, grid, *, steps: int = 25, sampler: str = "euler", seed: int = 0,
-                 faces_target: float | None = None, guidance: float = 1.0, times: dict | None = None):
+                 faces_target: float | None = None, guidance: float = 1.0, shift: float = 1.0,
+                 times: dict | None = None):
         """A generated BDF on a shape's grid: the grid with its BDF replaced (bdf (N, 3) float32).
 
         Args:
             grid: BDFGrid on the pipeline's device (its ``bdf`` is not read).
             faces_target: desired face count (the density condition), or None.
+            shift: the sampler's timestep shift (``models.flow.sample``; 1: a uniform grid).
             times: optional dict that receives the stage times in seconds.
         """
         from ..data import collate
@@ -229,7 +231,7 @@ class RemeshPipeline:
         t0 = time.perf_counter()
         with self._autocast():
             z = sample(self.flow, cond.structure, cond, steps=steps, sampler=sampler, guidance=guidance,
-                       density=density, seed=seed)
+                       density=density, seed=seed, shift=shift)
         z = z * self.latent_std + self.latent_mean
         sync()
         times["sample"] = time.perf_counter() - t0
@@ -260,7 +262,8 @@ def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution:
 
 
 def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25, seed: int = 0,
-           faces_target: float | None = None, sampler: str = "euler", guidance: float = 1.0, device: Any = None,
+           faces_target: float | None = None, sampler: str = "euler", guidance: float = 1.0, shift: float = 1.0,
+           device: Any = None,
            vae_checkpoint: str | None = None, flow_checkpoint: str | None = None,
            pipeline: RemeshPipeline | None = None, decode_options: dict | None = None, refine: bool = True):
     """Remesh any mesh into an artist-style native mesh.
@@ -271,6 +274,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         steps: flow integration steps. seed: the latent noise's seed (same seed, same mesh).
         faces_target: ask for about this many faces (the density condition), or None.
         sampler: "euler" or "heun". guidance: CFG scale on the density (1: none).
+        shift: timestep shift of the sampler (1: uniform steps; above 1: more of them near the noise).
         device: torch device (default: CUDA when present).
         vae_checkpoint, flow_checkpoint: checkpoint files (default: the shipped ones).
         pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
@@ -313,8 +317,10 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         raise InsufficientMemoryError(f"remeshing {len(grid)} voxels at resolution {resolution} needs about "
                                       f"{need / 2**30:.2f} GiB on {dev} but {have / 2**30:.2f} GiB is free; "
                                       f"lower the resolution")
+    if not (np.isfinite(shift) and shift > 0):
+        raise ValueError(f"shift must be a positive number, got {shift!r}")
     gen, tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed, faces_target=faces_target,
-                                    guidance=guidance, times=times)
+                                    guidance=guidance, shift=shift, times=times)
     t0 = time.perf_counter()
     mesh = bdf_warp.decode(gen, {**REMESH_DECODE_OPTIONS, **(decode_options or {})})
     if dev.type == "cuda":
@@ -330,6 +336,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     mesh.report["remesh"] = {"times": times, "total_s": sum(times.values()), "voxels": len(grid),
                              "latent_tokens": tokens, "faces_in": int(f.shape[0]),
                              "faces_out": int(mesh.triangles.shape[0] + mesh.quads.shape[0]),
-                             "steps": steps, "sampler": sampler, "seed": seed, "faces_target": faces_target,
+                             "steps": steps, "sampler": sampler, "shift": shift, "seed": seed,
+                             "faces_target": faces_target,
                              "refine": refined}
     return mesh

@@ -294,3 +294,5 @@ def test_remesh_refuses_bad_input(tiny_checkpoints):
         remesh(v, f, resolution=32, vae_checkpoint="missing.safetensors", flow_checkpoint=flow, device="cpu")
     with pytest.raises(ValueError, match="faces_target"):
         remesh(v, f, resolution=32, pipeline=pipe, device="cpu", faces_target=-3)
+    with pytest.raises(ValueError, match="shift"):
+        remesh(v, f, resolution=32, pipeline=pipe, device="cpu", shift=0.0)
