@@ -298,25 +298,31 @@ class SurfaceIndex:
         v, f, _ = _checked_query(vertices, faces, np.zeros((0, 3)), "closest_points")
         self.device = warp_device(torch.device(device))
         self._mesh = _warp_mesh(v, f, self.device)
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]).astype(np.float64)
+        #: (F, 3) float64 unit face normals (zero for degenerate faces)
+        self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
-    def closest(self, points: Any, max_distance: float = float("inf")) -> tuple[np.ndarray, np.ndarray]:
-        """Each point's nearest surface point: closest (P, 3) float32 and distance (P,) float32; a point
-        with none within ``max_distance`` keeps its place, with distance -1."""
+    def closest(self, points: Any, max_distance: float = float("inf"), return_faces: bool = False):
+        """Each point's nearest surface point: closest (P, 3) float32 and distance (P,) float32, and with
+        ``return_faces`` the face it lies on (P,) int32; a point with none within ``max_distance`` keeps
+        its place, with distance -1 (face -1)."""
         import warp as wp
 
         from .kernels.proximity import proximity_closest_point_kernel
         if not max_distance > 0:
             raise ValueError(f"max_distance must be positive, got {max_distance}")
         p = _np(points, np.float32).reshape(-1, 3)
-        closest, dist = p.copy(), np.full(len(p), -1.0, np.float32)
+        closest, dist, face = p.copy(), np.full(len(p), -1.0, np.float32), np.full(len(p), -1, np.int32)
         reach = float(min(max_distance, 1.0e30))
         for lo in range(0, len(p), _QUERY_BATCH):
-            pts = wp.array(p[lo:lo + _QUERY_BATCH], dtype=wp.vec3, device=self.device)
-            c = wp.empty(len(pts), dtype=wp.vec3, device=self.device)
-            d = wp.empty(len(pts), dtype=float, device=self.device)
-            wp.launch(proximity_closest_point_kernel, len(pts), [self._mesh.id, pts, reach, c, d], device=self.device)
-            closest[lo:lo + len(pts)], dist[lo:lo + len(pts)] = c.numpy(), d.numpy()
-        return closest, dist
+            n = len(p[lo:lo + _QUERY_BATCH])
+            pts = wp.array(p[lo:lo + n], dtype=wp.vec3, device=self.device)
+            c = wp.empty(n, dtype=wp.vec3, device=self.device)
+            d = wp.empty(n, dtype=float, device=self.device)
+            fi = wp.empty(n, dtype=wp.int32, device=self.device)
+            wp.launch(proximity_closest_point_kernel, n, [self._mesh.id, pts, reach, c, d, fi], device=self.device)
+            closest[lo:lo + n], dist[lo:lo + n], face[lo:lo + n] = c.numpy(), d.numpy(), fi.numpy()
+        return (closest, dist, face) if return_faces else (closest, dist)
 
 
 def closest_points(vertices: Any, faces: Any, points: Any, max_distance: float = float("inf"),

@@ -9,7 +9,8 @@
 # decode-profile times the decode stages of low-poly assets beside a dense scan; decode-latency writes
 # decode_latency.json (ms and host syncs per mesh, before / after with OLD_TREE) and checks CUDA decodes
 # against the CPU identity hashes (IDENTITY_MESHES: a folder with the six shared meshes); decode-batch times
-# decode_batch against the per-grid loop (PACK: the low/mid mesh pack); conv checks and
+# decode_batch against the per-grid loop (PACK: the low/mid mesh pack); remesh-time times remesh on CUDA
+# before and after its refinement (DATA: the packs of benchmarks/make_device_data.sh); conv checks and
 # measures the fused sparse convolution (DATA: the packs of benchmarks/make_device_data.sh).
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
 # The device tool returns at most 8 files: RESULTS_DIR=/tmp/res BUNDLE_TO=$OUT/results.tgz writes the
@@ -70,6 +71,11 @@ for s in $sections; do
     decode-batch)  # decode_batch against a loop of decode: 8 and 32 low-poly grids at 512^3, exact and noisy
       timeout "${T_DECODE_BATCH:-120}" python3 -m benchmarks.decode_batch_throughput --device cuda ${PACK:+--pack "$PACK"} \
         --res 512 --batches 8 32 --out "$out/decode_batch.json" 2>&1 | tail -4 ;;
+    remesh-time)   # remesh per mesh on CUDA, unrefined and refined rows (--raw): the low/mid meshes, the shipped flow;
+                   # score the bundle on the CPU (model_eval score --decimate); stage times are in its rows
+      timeout "${T_REMESH_TIME:-240}" python3 -m benchmarks.model_eval remesh --flow checkpoints/flow_512.safetensors \
+        --pack "meshes=${DATA:-.device_data}/meshes_lowmid.npz" --density-meshes 3 --res 512 --device cuda --raw \
+        --time-limit "${REMESH_TIME_LIMIT:-200}" --out "$out/remesh_lowmid_cuda.npz" 2>&1 | tail -3 ;;
     conv)          # the fused convolution: its CUDA tests, the side-by-side benchmark with the tile sweep, the VAE step
       timeout "${T_CONV_TESTS:-110}" python3 -m pytest -p no:cacheprovider -q -k cuda tests/test_sparse.py \
         tests/test_sparse_fused.py tests/test_vae.py 2>&1 | tail -30 > "$out/tests_cuda_conv.txt"; tail -3 "$out/tests_cuda_conv.txt"

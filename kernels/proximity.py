@@ -95,15 +95,18 @@ def proximity_dominant_vertex_kernel(mesh: wp.uint64, faces: wp.array2d(dtype=wp
 
 @wp.kernel
 def proximity_closest_point_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: float,
-                                   closest: wp.array(dtype=wp.vec3), dist: wp.array(dtype=float)):
-    """closest[i] = the mesh's surface point nearest to points[i] and dist[i] its distance, when one lies
-    within max_dist; else closest[i] = points[i] and dist[i] = -1."""
+                                   closest: wp.array(dtype=wp.vec3), dist: wp.array(dtype=float),
+                                   face: wp.array(dtype=wp.int32)):
+    """closest[i] = the mesh's surface point nearest to points[i], dist[i] its distance and face[i] its
+    face, when one lies within max_dist; else closest[i] = points[i], dist[i] = -1 and face[i] = -1."""
     i = wp.tid()
     p = points[i]
     q = wp.mesh_query_point_no_sign(mesh, p, max_dist)
     closest[i] = p
     dist[i] = -1.0
+    face[i] = -1
     if q.result:
         c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         closest[i] = c
         dist[i] = wp.length(c - p)
+        face[i] = q.face

@@ -96,21 +96,20 @@ def cmd_vae_roundtrip(args) -> int:
 
 def cmd_remesh(args) -> int:
     from bdf_warp.progress import ProgressBar
-    from .remesh import RemeshPipeline, remesh
+    from .remesh import RemeshPipeline, remesh, remesh_units
     _check_input(args.mesh)
     _check_output(args.output, OUT_MESH_SUFFIXES)
     if args.png:
         _check_output(args.png, (".png",))
     device = _device(args.device)
-    bar = ProgressBar(3, "remesh", unit="stage")
+    bar = ProgressBar(2 + remesh_units(args.steps, not args.no_refine), "remesh", unit="stage")
     pipe = RemeshPipeline.from_checkpoints(args.vae, args.flow, device)
     bar.update(1, "models loaded")
     v, f = load_mesh(args.mesh)
     bar.update(1, f"{len(f)} faces read")
     mesh = remesh(v, f, resolution=args.res, steps=args.steps, seed=args.seed, faces_target=args.faces,
                   sampler=args.sampler, guidance=args.guidance, shift=args.shift, pipeline=pipe, device=device,
-                  refine=not args.no_refine)
-    bar.update(1, "done")
+                  refine=not args.no_refine, progress=bar)
     bar.close()
     rep = mesh.report["remesh"]
     rows = {"faces in": rep["faces_in"], "faces out": rep["faces_out"], "voxels": rep["voxels"],

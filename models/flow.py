@@ -356,7 +356,8 @@ def flow_loss(model: BDFFlow, x0: SparseTensor, shape_cond: SparseTensor | None,
 @torch.no_grad()
 def sample(model: BDFFlow, structure: SparseStructure, shape_cond: SparseTensor, *, steps: int = 25,
            sampler: str = "euler", guidance: float = 1.0, density: torch.Tensor | None = None,
-           seed: int = 0, context=None, context_counts=None, shift: float = 1.0) -> torch.Tensor:
+           seed: int = 0, context=None, context_counts=None, shift: float = 1.0,
+           on_step=None) -> torch.Tensor:
     """Integrate the flow from noise (t = 1) to a latent (t = 0).
 
     Args:
@@ -368,6 +369,7 @@ def sample(model: BDFFlow, structure: SparseStructure, shape_cond: SparseTensor,
         density: Tensor (B,) of log target face counts, or None (unconditional).
         seed: the noise's seed (CPU generator, so a seed gives the same latent on every device).
         shift: timestep shift (t' = shift t / (1 + (shift - 1) t)); 1 keeps a uniform grid.
+        on_step: optional callable ``on_step(done, steps)`` after each step (a progress bar).
 
     Returns:
         Tensor (M, latent) float32: the sampled normalised latent.
@@ -404,4 +406,6 @@ def sample(model: BDFFlow, structure: SparseStructure, shape_cond: SparseTensor,
             v1 = velocity(x_next, t1)
             x_next = x + (t1 - t0) * 0.5 * (v0 + v1)
         x = x_next
+        if on_step is not None:
+            on_step(i + 1, steps)
     return x

@@ -13,10 +13,11 @@ input surface, so here, in this order:
   boundaries meet at a vertex) is closed by ear clipping (the smallest ear first), oriented
   against its neighbours, never adding an edge the mesh already has;
 - ``flip_to_surface``: a pair of triangles whose shared diagonal cuts across the surface (more
-  than a voxel off it) takes the other diagonal when that at least halves the distance.
+  than a voxel off it) takes the other diagonal when that at least halves the distance; then
+  where the other diagonal's triangles follow the surface's normals better (mean |cos| up by 0.05).
 
 On the 15 val16 meshes the step-7754 flow remeshes on the CPU (``benchmarks/results/models/remesh.md``):
-HD 0.081 -> 0.052, |NC| 0.870 -> 0.891, boundary edges 10.4 % -> 3.2 %, non-manifold edges 56 -> 24 a
+HD 0.081 -> 0.051, |NC| 0.870 -> 0.901, boundary edges 10.4 % -> 3.2 %, non-manifold edges 56 -> 24 a
 mesh. No vertex is added or removed; ``RefineReport`` counts what moved, what went and what was
 filled, and the boundary edges left in no short loop.
 """
@@ -222,14 +223,63 @@ def remove_fins(vertices: np.ndarray, triangles: np.ndarray, quads: np.ndarray, 
     return triangles, quads, removed
 
 
-def flip_to_surface(vertices: np.ndarray, triangles: np.ndarray, surface, min_distance: float,
-                    quads: np.ndarray | None = None, max_rounds: int = 4):
-    """Flip the diagonal of triangle pairs that cut across the surface when the other diagonal follows it.
+def _unit(n: np.ndarray) -> np.ndarray:
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
 
-    For each edge a-b of exactly two triangles (a, b, c) and (b, a, d), walked both ways: the surface
-    distance at the edge's midpoint and the two centroids, against the same for (c, a, d), (d, b, c).
-    A pair is flipped when its worst distance is over ``min_distance`` and the flip at least halves
-    it, never onto an edge the mesh already has; the largest gains first, each triangle once a round.
+
+def _flip_pairs(t: np.ndarray, quads: np.ndarray | None):
+    """The flippable pairs of ``t``: for each edge a-b of exactly two triangles (a, b, c) and (b, a, d),
+    walked both ways, with c != d: arrays a, b, c, d, the two triangles' rows f1, f2, and the set of the
+    mesh's edges (quads' too)."""
+    he = np.stack([t, np.roll(t, -1, 1)], -1).reshape(-1, 2)        # half-edge 3i+k: t[i,k] -> t[i,k+1]
+    if quads is not None and len(quads):
+        he = np.concatenate([he, _polygon_edges(np.zeros((0, 3), np.int64), np.asarray(quads, np.int64))])
+    key = np.sort(he, 1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    two = np.nonzero(cnt == 2)[0]
+    starts = np.searchsorted(inv[order], two)
+    h1, h2 = order[starts], order[starts + 1]
+    ok = (he[h1, 0] == he[h2, 1]) & (he[h1, 1] == he[h2, 0]) & (h2 < 3 * len(t))  # both ways, two triangles
+    h1, h2 = h1[ok], h2[ok]
+    f1, f2 = h1 // 3, h2 // 3
+    a, b = he[h1, 0], he[h1, 1]
+    c, d = t[f1, (h1 % 3 + 2) % 3], t[f2, (h2 % 3 + 2) % 3]
+    k = (c != d) & (f1 != f2)
+    return a[k], b[k], c[k], d[k], f1[k], f2[k], {tuple(e) for e in key.tolist()}
+
+
+def _surface_fit(p: np.ndarray, tris: list, surface) -> tuple[np.ndarray, np.ndarray]:
+    """For triangle pairs given as two (x, y, z) index-array triples: the mean |cos| between each
+    triangle's normal and the surface's at 4 points of it (centroid and 3 inner points), and the largest
+    surface distance at those points, per pair."""
+    agree, far = [], []
+    for x, y, z in tris:
+        n = _unit(np.cross(p[y] - p[x], p[z] - p[x]))
+        pts = np.concatenate([(p[x] + p[y] + p[z]) / 3, (2 * p[x] + p[y] + p[z]) / 4,
+                              (p[x] + 2 * p[y] + p[z]) / 4, (p[x] + p[y] + 2 * p[z]) / 4])
+        _, dist, face = surface.closest(pts, return_faces=True)
+        sn = surface.face_normals[np.maximum(face, 0)].reshape(4, -1, 3)
+        agree.append(np.abs((sn * n[None]).sum(-1)).mean(0))
+        far.append(dist.reshape(4, -1).max(0))
+    return np.mean(agree, 0), np.max(far, 0)
+
+
+def flip_to_surface(vertices: np.ndarray, triangles: np.ndarray, surface, min_distance: float,
+                    quads: np.ndarray | None = None, normal_gain: float = 0.05, max_rounds: int = 4):
+    """Flip the diagonal of triangle pairs that follow the surface worse than the other diagonal would.
+
+    For each edge a-b of exactly two triangles (a, b, c) and (b, a, d), walked both ways, against the
+    flipped pair (c, a, d), (d, b, c), in two passes of up to ``max_rounds`` rounds:
+
+    1. distance: the surface distance at the edge's midpoint and the two centroids; a pair whose worst
+       is over ``min_distance`` flips when the flip at least halves it;
+    2. normals: the mean |cos| between the triangles' normals and the surface's (``_surface_fit``);
+       a pair flips when that rises by more than ``normal_gain`` and its worst distance grows by at
+       most ``min_distance`` (0: no such pass).
+
+    Never onto an edge the mesh already has; the largest gains first, each triangle once a round.
 
     Args:
         vertices: (V, 3) float; triangles: (T, 3) int; surface: ``bdf_warp.metrics.SurfaceIndex``;
@@ -237,56 +287,46 @@ def flip_to_surface(vertices: np.ndarray, triangles: np.ndarray, surface, min_di
     Returns:
         the triangles (T, 3) int64 after the flips, and the number of flips.
     """
+    p = np.asarray(vertices, np.float64)
     t = np.asarray(triangles, np.int64).copy()
     flips = 0
-    for _ in range(max_rounds):
-        if len(t) < 2:
+    for by_normal in (False, True):
+        if by_normal and not normal_gain > 0:
             break
-        he = np.stack([t, np.roll(t, -1, 1)], -1).reshape(-1, 2)        # half-edge 3i+k: t[i,k] -> t[i,k+1]
-        if quads is not None and len(quads):
-            he = np.concatenate([he, _polygon_edges(np.zeros((0, 3), np.int64), np.asarray(quads, np.int64))])
-        key = np.sort(he, 1)
-        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        inv = inv.reshape(-1)
-        order = np.argsort(inv, kind="stable")
-        two = np.nonzero(cnt == 2)[0]
-        starts = np.searchsorted(inv[order], two)
-        h1, h2 = order[starts], order[starts + 1]
-        ok = (he[h1, 0] == he[h2, 1]) & (he[h1, 1] == he[h2, 0]) & (h2 < 3 * len(t))  # both ways, two triangles
-        h1, h2 = h1[ok], h2[ok]
-        f1, f2 = h1 // 3, h2 // 3
-        a, b = he[h1, 0], he[h1, 1]
-        c = t[f1, (h1 % 3 + 2) % 3]
-        d = t[f2, (h2 % 3 + 2) % 3]
-        keep = (c != d) & (f1 != f2)
-        if not keep.any():
-            break
-        a, b, c, d, f1, f2 = a[keep], b[keep], c[keep], d[keep], f1[keep], f2[keep]
-        edges = {tuple(e) for e in key[cnt[inv] > 0].tolist()}
-        p = vertices
-        now = np.concatenate([(p[a] + p[b]) / 2, (p[a] + p[b] + p[c]) / 3, (p[b] + p[a] + p[d]) / 3])
-        new = np.concatenate([(p[c] + p[d]) / 2, (p[c] + p[a] + p[d]) / 3, (p[d] + p[b] + p[c]) / 3])
-        _, dn = surface.closest(np.concatenate([now, new]))
-        m = len(a)
-        d_now = dn[:3 * m].reshape(3, m).max(0)
-        d_new = dn[3 * m:].reshape(3, m).max(0)
-        cand = np.nonzero((d_now > min_distance) & (d_new <= 0.5 * d_now))[0]
-        if len(cand) == 0:
-            break
-        cand = cand[np.argsort(d_new[cand] - d_now[cand], kind="stable")]
-        touched, done = set(), 0
-        for k in cand.tolist():
-            e = (min(c[k], d[k]), max(c[k], d[k]))
-            if f1[k] in touched or f2[k] in touched or e in edges:
-                continue
-            t[f1[k]] = (c[k], a[k], d[k])
-            t[f2[k]] = (d[k], b[k], c[k])
-            touched.update((f1[k], f2[k]))
-            edges.add(e)
-            done += 1
-        flips += done
-        if done == 0:
-            break
+        for _ in range(max_rounds):
+            if len(t) < 2:
+                break
+            a, b, c, d, f1, f2, edges = _flip_pairs(t, quads)
+            if len(a) == 0:
+                break
+            if by_normal:
+                s_now, d_now = _surface_fit(p, [(a, b, c), (b, a, d)], surface)
+                s_new, d_new = _surface_fit(p, [(c, a, d), (d, b, c)], surface)
+                gain = s_new - s_now
+                cand = np.nonzero((gain > normal_gain) & (d_new <= d_now + min_distance))[0]
+            else:
+                m = len(a)
+                now = np.concatenate([(p[a] + p[b]) / 2, (p[a] + p[b] + p[c]) / 3, (p[b] + p[a] + p[d]) / 3])
+                new = np.concatenate([(p[c] + p[d]) / 2, (p[c] + p[a] + p[d]) / 3, (p[d] + p[b] + p[c]) / 3])
+                _, dn = surface.closest(np.concatenate([now, new]))
+                d_now, d_new = dn[:3 * m].reshape(3, m).max(0), dn[3 * m:].reshape(3, m).max(0)
+                gain = d_now - d_new
+                cand = np.nonzero((d_now > min_distance) & (d_new <= 0.5 * d_now))[0]
+            if len(cand) == 0:
+                break
+            touched, done = set(), 0
+            for k in cand[np.argsort(-gain[cand], kind="stable")].tolist():
+                e = (min(c[k], d[k]), max(c[k], d[k]))
+                if f1[k] in touched or f2[k] in touched or e in edges:
+                    continue
+                t[f1[k]] = (c[k], a[k], d[k])
+                t[f2[k]] = (d[k], b[k], c[k])
+                touched.update((f1[k], f2[k]))
+                edges.add(e)
+                done += 1
+            flips += done
+            if done == 0:
+                break
     return t, flips
 
 

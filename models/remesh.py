@@ -202,7 +202,7 @@ class RemeshPipeline:
     @torch.no_grad()
     def generate(self, grid, *, steps: int = 25, sampler: str = "euler", seed: int = 0,
                  faces_target: float | None = None, guidance: float = 1.0, shift: float = 1.0,
-                 times: dict | None = None):
+                 times: dict | None = None, on_step=None):
         """A generated BDF on a shape's grid: the grid with its BDF replaced (bdf (N, 3) float32).
 
         Args:
@@ -210,6 +210,7 @@ class RemeshPipeline:
             faces_target: desired face count (the density condition), or None.
             shift: the sampler's timestep shift (``models.flow.sample``; 1: a uniform grid).
             times: optional dict that receives the stage times in seconds.
+            on_step: optional ``on_step(done, steps)`` after each sampler step.
         """
         from ..data import collate
         from ..grid import BDFGrid
@@ -231,7 +232,7 @@ class RemeshPipeline:
         t0 = time.perf_counter()
         with self._autocast():
             z = sample(self.flow, cond.structure, cond, steps=steps, sampler=sampler, guidance=guidance,
-                       density=density, seed=seed, shift=shift)
+                       density=density, seed=seed, shift=shift, on_step=on_step)
         z = z * self.latent_std + self.latent_mean
         sync()
         times["sample"] = time.perf_counter() - t0
@@ -244,6 +245,11 @@ class RemeshPipeline:
         times["vae_decoder"] = time.perf_counter() - t0
         return BDFGrid(grid.coords, grid.dual, grid.intersected, bdf, grid.split, grid.resolution,
                        grid.aabb.clone(), dict(grid.report)), len(cond.structure)
+
+
+def remesh_units(steps: int, refine: bool = True) -> int:
+    """How many times ``remesh`` advances its ``progress`` bar: encode, each sampler step, decode, refine."""
+    return 2 + int(steps) + int(bool(refine))
 
 
 def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution: int) -> dict:
@@ -265,7 +271,8 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
            faces_target: float | None = None, sampler: str = "euler", guidance: float = 1.0, shift: float = 1.0,
            device: Any = None,
            vae_checkpoint: str | None = None, flow_checkpoint: str | None = None,
-           pipeline: RemeshPipeline | None = None, decode_options: dict | None = None, refine: bool = True):
+           pipeline: RemeshPipeline | None = None, decode_options: dict | None = None, refine: bool = True,
+           progress=None):
     """Remesh any mesh into an artist-style native mesh.
 
     Args:
@@ -280,7 +287,9 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
         decode_options: options for ``bdf_warp.decode``, over ``vae.REMESH_DECODE_OPTIONS``.
         refine: refine the decoded mesh against the input (``models.refine.refine_to_surface``:
-            vertices projected onto it, fins removed, holes of up to 8 edges filled).
+            vertices projected onto it, fins removed, holes of up to 8 edges filled, diagonals flipped).
+        progress: optional bar (``bdf_warp.progress.ProgressBar``: ``update(n, note)``), advanced
+            ``remesh_units(steps, refine)`` times: once a stage, once a sampler step.
 
     Returns:
         bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s), counts
@@ -311,6 +320,8 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     t0 = time.perf_counter()
     grid = bdf_warp.encode(vn, f, resolution=resolution, aabb=[[-0.5] * 3, [0.5] * 3], device=dev)
     times["encode"] = time.perf_counter() - t0
+    tick = progress.update if progress is not None else (lambda n, note="": None)
+    tick(1, "encoded")
     need = estimate_vae_bytes(pipeline.vae.config, len(grid), dtype_bytes=2 if dev.type == "cuda" else 4)
     have = free_bytes_for(dev, need)
     if need > have:
@@ -320,12 +331,14 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     if not (np.isfinite(shift) and shift > 0):
         raise ValueError(f"shift must be a positive number, got {shift!r}")
     gen, tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed, faces_target=faces_target,
-                                    guidance=guidance, shift=shift, times=times)
+                                    guidance=guidance, shift=shift, times=times,
+                                    on_step=lambda i, n: tick(1, f"sampled {i}/{n}"))
     t0 = time.perf_counter()
     mesh = bdf_warp.decode(gen, {**REMESH_DECODE_OPTIONS, **(decode_options or {})})
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     times["decode"] = time.perf_counter() - t0
+    tick(1, "decoded")
     scale = 0.99999 / extent
     mesh.vertices = mesh.vertices / scale + centre.to(mesh.vertices.device)
     refined = None
@@ -333,6 +346,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         t0 = time.perf_counter()
         refined = refine_output(mesh, v, f, resolution)
         times["refine"] = time.perf_counter() - t0
+        tick(1, "refined")
     mesh.report["remesh"] = {"times": times, "total_s": sum(times.values()), "voxels": len(grid),
                              "latent_tokens": tokens, "faces_in": int(f.shape[0]),
                              "faces_out": int(mesh.triangles.shape[0] + mesh.quads.shape[0]),

@@ -14,7 +14,7 @@ from bdf_warp.models.checkpoint import load_checkpoint, save_checkpoint
 from bdf_warp.models.flow import (BDFFlow, FlowConfig, apply_rope, flow_loss, rope_tables, sample,
                                   varlen_attention)
 from bdf_warp.models.remesh import (BUNDLED_VAE, RemeshPipeline, attach_vae, bundled_vae, load_flow, load_vae,
-                                   refine_output, remesh)
+                                   refine_output, remesh, remesh_units)
 from bdf_warp.models.sparse import SparseTensor
 from bdf_warp.testing import load_bundled
 
@@ -252,7 +252,15 @@ def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
     assert torch.equal(again.vertices, mesh.vertices) and torch.equal(again.triangles, mesh.triangles)
     # refined by default; the raw output, refined afterwards the same way, is the same mesh
     assert "refine" in rep["times"] and set(rep["refine"]) >= {"moved_vertices", "removed_fins", "filled_holes"}
-    raw = remesh(v * 3.0 + 1.0, f, resolution=32, steps=3, seed=1, pipeline=pipe, device="cpu", refine=False)
+    class Bar:                                      # what remesh reports to a progress bar
+        notes = []
+
+        def update(self, n, note=""):
+            self.notes += [note] * n
+    bar = Bar()
+    raw = remesh(v * 3.0 + 1.0, f, resolution=32, steps=3, seed=1, pipeline=pipe, device="cpu", refine=False,
+                 progress=bar)
+    assert len(bar.notes) == remesh_units(3, refine=False) and bar.notes[1] == "sampled 1/3"
     assert raw.report["remesh"]["refine"] is None and "refine" not in raw.report["remesh"]["times"]
     if len(raw.vertices):
         refine_output(raw, torch.from_numpy(v * 3.0 + 1.0), torch.from_numpy(f), 32)

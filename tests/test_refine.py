@@ -145,3 +145,18 @@ def test_flip_to_surface_takes_the_diagonal_the_surface_has(device):
     # an edge a quad also has is never flipped
     _, flips = flip_to_surface(v, t, surface, min_distance=0.01, quads=np.array([[0, 2, 5, 4]]))
     assert flips == 0
+
+
+def test_flip_to_surface_follows_the_surface_normals(device):
+    """The same fold with a distance threshold it does not pass: only the normal pass flips it."""
+    from bdf_warp.metrics import SurfaceIndex
+    from bdf_warp.models.refine import flip_to_surface
+    v = np.array([[0, 0, -0.5], [1, 0, 0], [1, 1, -0.5], [0, 1, 0]], np.float32)
+    surface = SurfaceIndex(v, np.array([[0, 1, 3], [1, 2, 3]]), device)
+    t = np.array([[0, 1, 2], [0, 2, 3]])
+    out, flips = flip_to_surface(v, t, surface, min_distance=1.0, normal_gain=0.0)
+    assert flips == 0 and np.array_equal(out, t)
+    out, flips = flip_to_surface(v, t, surface, min_distance=1.0)
+    assert flips == 1 and {tuple(sorted(x)) for x in out.tolist()} == {(0, 1, 3), (1, 2, 3)}
+    _, d, face = surface.closest(v.mean(0, keepdims=True), return_faces=True)
+    assert face.shape == (1,) and 0 <= face[0] < 2 and d[0] >= 0
