@@ -23,7 +23,7 @@ filled, and the boundary edges left in no short loop.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -43,9 +43,7 @@ class RefineReport:
     left_open: dict = field(default_factory=lambda: {"open_edges": 0, "no_ear": 0})
 
     def as_dict(self) -> dict:
-        return {"moved_vertices": self.moved_vertices, "max_move": self.max_move, "removed_fins": self.removed_fins,
-                "filled_holes": self.filled_holes, "flipped_edges": self.flipped_edges,
-                "added_triangles": self.added_triangles, "left_open": dict(self.left_open)}
+        return asdict(self)
 
 
 def project_vertices(vertices: np.ndarray, surface) -> tuple[np.ndarray, np.ndarray]:
