@@ -144,7 +144,8 @@ def cmd_remesh(args) -> int:
                            pipeline=pipe, device=dev)
                 out, t = _timed(dev, lambda: remesh(dense.vertices, dense.triangles, resolution=args.res,
                                                     steps=args.steps, seed=args.seed, faces_target=target,
-                                                    sampler=args.sampler, shift=args.shift, pipeline=pipe, device=dev,
+                                                    sampler=args.sampler, shift=args.shift, pipeline=pipe,
+                                                    guidance=args.guidance if target else 1.0, device=dev,
                                                     decode_options=args.decode_options,
                                                     refine=not args.raw))
                 rep = out.report["remesh"]
@@ -334,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=25)
     b.add_argument("--sampler", default="euler")
     b.add_argument("--shift", type=float, default=1.0, help="the sampler's timestep shift (1: uniform)")
+    b.add_argument("--guidance", type=float, default=1.0,
+                   help="CFG scale on the density condition, for the faces_target runs (1: none)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--density-meshes", type=int, default=12, help="meshes of each set also run with faces_target")
     b.add_argument("--density-ratios", type=float, nargs="+", default=[0.5, 2.0])
