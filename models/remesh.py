@@ -311,6 +311,8 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     if f.dim() != 2 or f.shape[1] != 3 or f.shape[0] == 0:
         raise ValueError(f"faces must be a non-empty (F, 3) integer array, got shape {tuple(f.shape)}")
     check_faces(f, v.shape[0])
+    if not (np.isfinite(shift) and shift > 0):
+        raise ValueError(f"shift must be a positive number, got {shift!r}")
     pipeline = pipeline or RemeshPipeline.from_checkpoints(vae_checkpoint, flow_checkpoint, dev)
     lo, hi = v.min(0).values, v.max(0).values
     centre, extent = (lo + hi) / 2, float((hi - lo).max())
@@ -328,8 +330,6 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         raise InsufficientMemoryError(f"remeshing {len(grid)} voxels at resolution {resolution} needs about "
                                       f"{need / 2**30:.2f} GiB on {dev} but {have / 2**30:.2f} GiB is free; "
                                       f"lower the resolution")
-    if not (np.isfinite(shift) and shift > 0):
-        raise ValueError(f"shift must be a positive number, got {shift!r}")
     gen, tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed, faces_target=faces_target,
                                     guidance=guidance, shift=shift, times=times,
                                     on_step=lambda i, n: tick(1, f"sampled {i}/{n}"))
@@ -351,6 +351,5 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
                              "latent_tokens": tokens, "faces_in": int(f.shape[0]),
                              "faces_out": int(mesh.triangles.shape[0] + mesh.quads.shape[0]),
                              "steps": steps, "sampler": sampler, "shift": shift, "seed": seed,
-                             "faces_target": faces_target,
-                             "refine": refined}
+                             "faces_target": faces_target, "refine": refined}
     return mesh
