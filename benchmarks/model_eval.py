@@ -134,12 +134,12 @@ def cmd_remesh(args) -> int:
             grid = bdf_warp.encode(torch.from_numpy(v).to(dev), torch.from_numpy(f).to(dev), resolution=args.res,
                                    aabb=TRELLIS_BOX)
             dense = bdf_warp.decode_dc(grid)                # the dense input: no artist topology visible
-            runs = [("remesh", None)]
+            runs = [] if args.density_only else [("remesh", None)]
             if i < args.density_meshes:
                 runs += [(f"remesh_x{r:g}", r * len(f)) for r in args.density_ratios]
             for label, target in runs:
                 # warm once (kernel compilation, allocator) so that the time is a steady-state one
-                if i == 0 and label == "remesh":
+                if i == 0 and label == runs[0][0]:
                     remesh(dense.vertices, dense.triangles, resolution=args.res, steps=args.steps,
                            pipeline=pipe, device=dev)
                 out, t = _timed(dev, lambda: remesh(dense.vertices, dense.triangles, resolution=args.res,
@@ -340,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--density-meshes", type=int, default=12, help="meshes of each set also run with faces_target")
     b.add_argument("--density-ratios", type=float, nargs="+", default=[0.5, 2.0])
+    b.add_argument("--density-only", action="store_true", help="only the faces_target runs (no plain remesh row)")
     b.add_argument("--raw", action="store_true",
                    help="also keep each output before remesh's refinement (variants <label>_raw)")
     b.add_argument("--decode-options", type=_json_object, default=None, metavar="JSON",
