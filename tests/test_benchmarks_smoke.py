@@ -166,6 +166,9 @@ def test_model_eval_stops_at_a_mesh_boundary_on_its_time_limit(tmp_path, capsys)
     # remesh takes one JSON object (over REMESH_DECODE_OPTIONS)
     assert model_eval.build_parser().parse_args(["remesh", "--flow", "F", "--pack", "s=p", "--out", "o",
                                                  "--decode-options", '{"persistence": 0.2}']).decode_options == {"persistence": 0.2}
+    got = model_eval.build_parser().parse_args(["remesh", "--flow", "F", "--pack", "s=p", "--out", "o", "--density-only",
+                                                "--guidance", "4", "--shift", "3", "--raw"])
+    assert got.density_only and got.guidance == 4.0 and got.shift == 3.0 and got.raw
     for bad in ("[1]", "{"):
         with pytest.raises(ValueError, match="--decode-options"):
             model_eval._json_object(bad)
