@@ -295,7 +295,7 @@ class SurfaceIndex:
 
     def __init__(self, vertices: Any, faces: Any, device: str | torch.device = "cpu"):
         from ._wp import warp_device
-        v, f, _ = _checked_query(vertices, faces, np.zeros((0, 3)), "closest_points")
+        v, f, _ = _checked_query(vertices, faces, np.zeros((0, 3)), "SurfaceIndex")
         self.device = warp_device(torch.device(device))
         self._mesh = _warp_mesh(v, f, self.device)
         n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]).astype(np.float64)
@@ -338,8 +338,6 @@ def closest_points(vertices: Any, faces: Any, points: Any, max_distance: float =
         closest (P, 3) float32 and distance (P,) float32 (-1 where none lies within max_distance).
         For many queries on one mesh, build a ``SurfaceIndex`` once.
     """
-    if not max_distance > 0:
-        raise ValueError(f"max_distance must be positive, got {max_distance}")
     return SurfaceIndex(vertices, faces, device).closest(points, max_distance)
 
 

@@ -356,8 +356,10 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
     v = mesh.vertices.detach().cpu().numpy().astype(np.float32)
     t = mesh.triangles.detach().cpu().numpy().astype(np.int64).reshape(-1, 3)
     q = mesh.quads.detach().cpu().numpy().astype(np.int64).reshape(-1, 4)
-    from bdf_warp.metrics import SurfaceIndex
-    surface = SurfaceIndex(surface_vertices.detach().cpu().numpy(), surface_faces.detach().cpu().numpy(), dev)
+    surface = None
+    if project or flip_voxels > 0:          # the input's BVH, once for both
+        from bdf_warp.metrics import SurfaceIndex
+        surface = SurfaceIndex(surface_vertices.detach().cpu().numpy(), surface_faces.detach().cpu().numpy(), dev)
     if project:
         v, moved = project_vertices(v, surface)
         rep.moved_vertices = int((moved > 0).sum())
