@@ -7,8 +7,9 @@
 #     "vae w_base warm=checkpoints/vae_512.safetensors optim.lr=5e-4" \
 #     "vae s_wide model.enc_channels=[32,64,64,96,96] optim.lr=1e-3" \
 #     "flow flow vae=checkpoints/vae_512.safetensors"
-# A spec: KIND NAME [config=NAME] [warm=CHECKPOINT] [vae=CHECKPOINT] [SECTION.KEY=VALUE ...]; KIND is vae or flow;
-# config= picks a shipped config (models/configs/) for this run, e.g. config=vae_512_big.
+# A spec: KIND NAME [config=NAME] [warm=CHECKPOINT | grow=RELEASE] [vae=CHECKPOINT] [SECTION.KEY=VALUE ...]; KIND is vae or flow;
+# config= picks a shipped config (models/configs/) for this run, e.g. config=vae_512_big; grow= starts a
+# deeper config from a smaller model's release (train_vae --grow).
 set -u
 DATA=${DATA:-.device_data}; RUNS=${RUNS:-/tmp/runs}; OUT=${OUT:-/tmp/out}; WALL=${WALL:-540}
 mkdir -p "$RUNS" "$OUT"
@@ -22,7 +23,7 @@ for spec in "$@"; do
   args=(--set train.ckpt_every=${CKPT_EVERY:-400}); vae=()
   state="$RUNS/$name/state.safetensors"; resume=(); own_cfg=
   for s in "${w[@]:2}"; do
-    case $s in warm=*) resume=(--resume "${s#warm=}") ;; vae=*) vae=(--vae "${s#vae=}") ;; config=*) own_cfg=${s#config=} ;;
+    case $s in warm=*) resume=(--resume "${s#warm=}") ;; grow=*) resume=(--grow "${s#grow=}") ;; vae=*) vae=(--vae "${s#vae=}") ;; config=*) own_cfg=${s#config=} ;;
       *) args+=(--set "$s") ;; esac
   done
   [ -f "$state" ] && resume=(--resume "$state")      # an exact resume beats the warm start

@@ -117,12 +117,28 @@ class Checkpoint:
         """Whether it can resume bit for bit (fp32 weights and the optimiser)."""
         return self.optimizer is not None and self.precision == "fp32"
 
-    def load_model(self, model: torch.nn.Module, use_ema: bool = False) -> None:
-        """Copy the (EMA) weights into ``model`` (cast to its dtype); names must match exactly."""
+    def load_model(self, model: torch.nn.Module, use_ema: bool = False, grow: bool = False) -> list[str]:
+        """Copy the (EMA) weights into ``model`` (cast to its dtype); names must match exactly.
+
+        With ``grow=True`` the model may be larger than the checkpoint's (more residual blocks): every
+        tensor of the file must fit a tensor of the model, and the model's other tensors keep their
+        initial values. Returns the names so left (empty without ``grow``)."""
         source = self.ema if use_ema and self.ema else self.model
         own = model.state_dict()
         missing = sorted(set(own) - set(source))
         unexpected = sorted(set(source) - set(own))
+        if grow and unexpected:
+            raise CheckpointError(f"{self.path}: cannot grow from it: the model has no {unexpected[:5]}"
+                                  f"{'...' if len(unexpected) > 5 else ''} (a grown model keeps every tensor "
+                                  f"of the smaller one, under the same names)")
+        if grow:
+            for name in source:
+                if tuple(source[name].shape) != tuple(own[name].shape):
+                    raise CheckpointError(f"{self.path}: cannot grow from it: {name} is {tuple(source[name].shape)} "
+                                          f"in the file but {tuple(own[name].shape)} in the model (only depth "
+                                          f"grows; widths must match)")
+            model.load_state_dict({k: (source[k].to(own[k].dtype) if k in source else own[k]) for k in own})
+            return missing
         if missing or unexpected:
             raise CheckpointError(f"{self.path}: its weights do not fit this model (missing {missing[:5]}"
                                   f"{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}"
@@ -132,6 +148,7 @@ class Checkpoint:
                 raise CheckpointError(f"{self.path}: {name} is {tuple(source[name].shape)} in the file but "
                                       f"{tuple(t.shape)} in the model (another config?)")
         model.load_state_dict({k: source[k].to(own[k].dtype) for k in own})
+        return []
 
 
 def load_checkpoint(path: str | os.PathLike, kind: str | None = None, *, hint: str = "") -> Checkpoint:

@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", default="vae_512", help="config name (models/configs) or JSON path")
     ap.add_argument("--out", required=True, help="run folder: log.jsonl, state.safetensors, release.safetensors")
     ap.add_argument("--resume", help="a state.safetensors (exact) or release.safetensors (warm restart)")
+    ap.add_argument("--grow", metavar="RELEASE",
+                    help="start a deeper model (more blocks in the config) from a smaller one's release.safetensors")
     ap.add_argument("--steps", type=int, help="stop at this total step count (default: train.steps)")
     add_time_arguments(ap)
     ap.add_argument("--device", help="cpu or cuda (default: cuda when present)")

@@ -144,6 +144,9 @@ class RunConfig:
         ckpt_every: steps between training-state checkpoints (0: only at the end).
         seed: the run's seed (model init, sampling noise; the data order has ``data.seed``).
         amp: "bf16" (autocast on CUDA; ignored on the CPU) or "none".
+        freeze: module names (``"encoder"``, ``"decoder.stages.0"``) whose parameters are not
+            trained: left out of the optimiser and the EMA, so they stay exactly as loaded (a VAE
+            trained with a frozen encoder keeps its latents, and a flow trained on them stays valid).
     """
 
     steps: int = 1000
@@ -152,6 +155,29 @@ class RunConfig:
     ckpt_every: int = 500
     seed: int = 0
     amp: str = "bf16"
+    freeze: tuple = ()
+
+    def __post_init__(self):
+        f = self.freeze
+        if isinstance(f, str) or not all(isinstance(x, str) and x for x in f):
+            raise ValueError(f"train.freeze must be a list of module names, got {f!r}")
+        object.__setattr__(self, "freeze", tuple(f))
+
+
+def freeze_modules(model: nn.Module, names: tuple) -> set[str]:
+    """Turn off the gradients of the parameters under each module name; returns the parameters' names.
+    A name that matches no parameter is an error (a typo would otherwise train everything)."""
+    frozen = set()
+    for prefix in names:
+        hits = [n for n, _ in model.named_parameters() if n == prefix or n.startswith(prefix + ".")]
+        if not hits:
+            tops = sorted({n.split(".")[0] for n, _ in model.named_parameters()})
+            raise ValueError(f"train.freeze: no parameters under {prefix!r} (the model's modules: {tops})")
+        frozen.update(hits)
+    for n, p in model.named_parameters():
+        if n in frozen:
+            p.requires_grad_(False)
+    return frozen
 
 
 class EMA:
@@ -164,9 +190,10 @@ class EMA:
     early on and the last 1/(1 - decay) steps later.
     """
 
-    def __init__(self, model: nn.Module, decay: float):
+    def __init__(self, model: nn.Module, decay: float, frozen: set[str] = frozenset()):
         self.decay = float(decay)
         self.updates = 0
+        self.frozen = set(frozen)          # copied, never averaged: they must stay bit for bit
         self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items()
                        if v.is_floating_point()}
 
@@ -177,7 +204,7 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         d = self.current_decay()
         own = model.state_dict()
-        keys = [k for k in self.shadow if k in own]
+        keys = [k for k in self.shadow if k in own and k not in self.frozen]
         # one multi-tensor launch instead of two kernels a tensor: shadow += (1 - d) (v - shadow)
         torch._foreach_lerp_([self.shadow[k] for k in keys], [own[k].detach().float() for k in keys], 1.0 - d)
         self.updates += 1
@@ -289,14 +316,16 @@ class Trainer:
         self.step = 0
         self.warm_from = 0
         self.oom_skipped, self._oom_streak, self.max_oom_streak = 0, 0, 4
-        self.ema = EMA(model, self.optim_cfg.ema_decay)
+        self.frozen = freeze_modules(model, self.run_cfg.freeze)
+        self.ema = EMA(model, self.optim_cfg.ema_decay, self.frozen)
         self.ddp = None
         if world > 1:
             from torch.nn.parallel import DistributedDataParallel
             self.ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
         decay, no_decay = [], []
         for name, p in model.named_parameters():
-            (no_decay if p.dim() < 2 else decay).append(p)      # no decay on biases and norms
+            if p.requires_grad:
+                (no_decay if p.dim() < 2 else decay).append(p)  # no decay on biases and norms
         o = self.optim_cfg
         self.optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay},
                                             {"params": no_decay, "weight_decay": 0.0}],
@@ -330,11 +359,27 @@ class Trainer:
                                       "ema_updates": self.ema.updates},
                                extra_tensors=extra, precision=precision)
 
-    def resume(self, path: str) -> str:
+    def resume(self, path: str, grow: bool = False) -> str:
         """Continue from a checkpoint. A training state continues bit for bit (weights, EMA,
         optimiser, data position, RNG); a release restores weights and EMA, and the optimiser
-        starts afresh with a new warm-up. Returns "exact" or "warm"."""
+        starts afresh with a new warm-up. Returns "exact" or "warm".
+
+        ``grow=True`` starts a deeper model from a smaller one's release (``Checkpoint.load_model``'s
+        ``grow``): the weights and the EMA both start from the file's EMA weights, the added tensors
+        from their initial values (a ``SparseResBlock`` starts as the identity, so the grown model
+        first computes what the smaller one did). The step count carries on. Returns "grown"."""
         ck = load_checkpoint(path, self.kind)
+        if grow:
+            added = ck.load_model(self.model, use_ema=True, grow=True)
+            own = self.model.state_dict()
+            for k in self.ema.shadow:
+                self.ema.shadow[k].copy_(own[k].float())
+            self.step, self.warm_from = ck.step, ck.step
+            if "data" in ck.state:
+                self.batches.load_state_dict(ck.state["data"])
+            self.log.write({"kind": "grown", "step": self.step, "from": path, "added": len(added),
+                            "added_parameters": int(sum(own[k].numel() for k in added))})
+            return "grown"
         check_model_config(ck, self.config.get("model", {}))
         ck.load_model(self.model)
         for k, v in ck.ema.items():
@@ -351,6 +396,10 @@ class Trainer:
             _set_rng({k[4:]: v for k, v in ck.extra.items() if k.startswith("rng_")}, self.device)
             return "exact"
         self.warm_from = self.step
+        for k in self.frozen:              # frozen tensors stay what was released: the file's EMA
+            if k in ck.ema:
+                self.model.get_parameter(k).data.copy_(ck.ema[k])
+                self.ema.shadow[k].copy_(ck.ema[k].float())
         return "warm"
 
     # -- the loop ---------------------------------------------------------------------------------
@@ -529,10 +578,13 @@ def run_training(trainer: "Trainer", args, meshes_per_rank: int) -> int:
     """The command lines' common tail: resume (``args.resume``), log the start, train until
     ``args.steps`` / ``args.time_limit``, report, and leave the process group. Returns 0."""
     import sys
-    if args.resume:
-        how = trainer.resume(args.resume)
+    grow = getattr(args, "grow", None)
+    if args.resume and grow:
+        raise ValueError("pass --resume or --grow, not both")
+    if args.resume or grow:
+        how = trainer.resume(args.resume or grow, grow=bool(grow))
         if trainer.rank == 0:
-            print(f"resumed from {args.resume} at step {trainer.step} ({how})", file=sys.stderr)
+            print(f"resumed from {args.resume or grow} at step {trainer.step} ({how})", file=sys.stderr)
     trainer.log.write({"kind": "start", "step": trainer.step, "world": trainer.world,
                        "meshes_per_rank": meshes_per_rank, "device": str(trainer.device),
                        "parameters": sum(p.numel() for p in trainer.model.parameters()),

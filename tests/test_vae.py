@@ -157,6 +157,91 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
         _trainer(other, tmp_path / "other").resume(str(tmp_path / "state.safetensors"))
 
 
+def _deeper(cfg, dec_blocks, **train):
+    deep = copy.deepcopy(cfg)
+    deep["model"]["dec_blocks"] = list(dec_blocks)
+    deep["train"].update(train)
+    return deep
+
+
+def test_grow_starts_a_deeper_decoder_as_the_smaller_model(tmp_path):
+    """--grow: a model with more decoder blocks, started from a smaller one's release, computes exactly
+    what the release's EMA weights compute (the added blocks start as the identity), and the release's
+    tensors are all loaded; a width change or a model lacking a tensor of the file is refused."""
+    cfg = tiny_config(steps=3, ckpt_every=0, val_every=0)
+    small = _trainer(cfg, tmp_path / "small")
+    small.run()
+    release = str(tmp_path / "small" / "release.safetensors")
+    ref = BDFVAE(VAEConfig.from_dict(cfg["model"]))
+    load_checkpoint(release, "vae").load_model(ref, use_ema=True)
+    deep_cfg = _deeper(cfg, [2, 2, 3], steps=5)
+    deep = _trainer(deep_cfg, tmp_path / "deep")
+    assert deep.resume(release, grow=True) == "grown" and deep.step == 3 and deep.warm_from == 3
+    own = deep.model.state_dict()
+    for k, v in ref.state_dict().items():
+        assert torch.equal(own[k], v), k
+        assert torch.equal(deep.ema.shadow[k], v.float()), k
+    x = SparseTensor.from_batch(collate(grids("cpu")))
+    ref.eval(), deep.model.eval()
+    with torch.no_grad():
+        a, b = ref(x, sample=False).logits, deep.model(x, sample=False).logits
+    assert torch.equal(a, b)
+    assert any(r["kind"] == "grown" and r["added"] > 0 for r in map(json.loads, open(tmp_path / "deep" / "log.jsonl")))
+    deep.run()                                  # and it trains on
+    assert deep.step == 5
+    wide = copy.deepcopy(cfg)
+    wide["model"]["dec_channels"] = [8, 16, 24]
+    with pytest.raises(CheckpointError, match="only depth grows"):
+        _trainer(wide, tmp_path / "wide").resume(release, grow=True)
+    shallow = _deeper(cfg, [1, 1, 1])
+    deep_release = str(tmp_path / "deep" / "release.safetensors")
+    with pytest.raises(CheckpointError, match="cannot grow from it: the model has no"):
+        _trainer(shallow, tmp_path / "shallow").resume(deep_release, grow=True)
+
+
+def test_frozen_encoder_stays_bit_for_bit_and_resumes_exactly(tmp_path):
+    """train.freeze: the frozen encoder's weights, its EMA and the released encoder stay exactly the
+    loaded ones (so the latents do not move), the decoder trains, and an exact resume of a frozen run
+    matches the straight run; a name that matches nothing is refused."""
+    cfg = tiny_config(steps=2, ckpt_every=0, val_every=0)
+    base = _trainer(cfg, tmp_path / "base")
+    base.run()
+    release = str(tmp_path / "base" / "release.safetensors")
+    rel = load_checkpoint(release, "vae")
+    frozen_cfg = _deeper(cfg, [1, 2, 2], steps=6, freeze=["encoder"], log_every=1)
+    straight = _trainer(frozen_cfg, tmp_path / "straight")
+    straight.resume(release, grow=True)
+    start = {k: v.clone() for k, v in straight.model.state_dict().items()}
+    straight.run()
+    out = load_checkpoint(tmp_path / "straight" / "release.safetensors", "vae")
+    moved = 0
+    for k, v in straight.model.state_dict().items():
+        if k.startswith("encoder."):
+            assert torch.equal(v, start[k]) and torch.equal(straight.ema.shadow[k], start[k].float()), k
+            assert torch.equal(out.ema[k], rel.ema[k]), k       # the release's encoder: the loaded one
+        else:
+            moved += not torch.equal(v, start[k])
+    assert moved > 0
+    half = _trainer(frozen_cfg, tmp_path / "half")
+    half.resume(release, grow=True)
+    half.run(steps=4)
+    again = _trainer(frozen_cfg, tmp_path / "again")
+    assert again.resume(str(tmp_path / "half" / "state.safetensors")) == "exact"
+    again.run()
+    for k, v in straight.model.state_dict().items():
+        assert torch.equal(v, again.model.state_dict()[k]), k
+    # a plain warm start keeps the frozen part at the release's EMA weights too
+    warm = _trainer(_deeper(cfg, [1, 1, 1], freeze=["encoder"]), tmp_path / "warm")
+    assert warm.resume(release) == "warm"
+    for k, v in warm.model.state_dict().items():
+        if k.startswith("encoder."):
+            assert torch.equal(v, rel.ema[k].float()), k
+    with pytest.raises(ValueError, match="no parameters under 'encodr'"):
+        _trainer(_deeper(cfg, [1, 1, 1], freeze=["encodr"]), tmp_path / "typo")
+    with pytest.raises(ValueError, match="list of module names"):
+        _trainer(_deeper(cfg, [1, 1, 1], freeze="encoder"), tmp_path / "str")
+
+
 def test_nan_stops_training_without_overwriting_the_checkpoint(tmp_path):
     cfg = tiny_config(steps=2, ckpt_every=0, val_every=0)
     t = _trainer(cfg, tmp_path)
@@ -413,7 +498,7 @@ def test_decode_option_sets_stay_in_step():
         {k: v for k, v in MODEL_DECODE_OPTIONS.items() if k != "persistence"}
 
 
-@pytest.mark.parametrize("name, params", [("vae_512", 2.65e6), ("vae_512_big", 10.56e6)])
+@pytest.mark.parametrize("name, params", [("vae_512", 2.65e6), ("vae_512_big", 10.56e6), ("vae_512_deepdec", 3.83e6)])
 def test_shipped_512_configs_build_and_run(name, params):
     """The 512³ configs (the recipe and the capacity arm) build the model they describe and run a forward
     pass on a small grid on the CPU; the latent is 2^4 coarser (four stride-2 levels)."""
