@@ -289,18 +289,38 @@ class SurfaceIndex:
     """A triangle mesh's BVH (Warp ``wp.Mesh``), built once for many nearest-point queries.
 
     Args:
-        vertices: (V, 3) float; faces: (F, 3) int (F >= 1); device: where the BVH lives and the
-            queries run ("cpu", "cuda", a torch.device).
+        vertices: (V, 3) float; faces: (F, 3) int (F >= 1), numpy or torch. Torch tensors already on
+            ``device`` are used where they are (no host copy of a dense mesh on CUDA).
+        device: where the BVH lives and the queries run ("cpu", "cuda", a torch.device).
     """
 
     def __init__(self, vertices: Any, faces: Any, device: str | torch.device = "cpu"):
-        from ._wp import warp_device
-        v, f, _ = _checked_query(vertices, faces, np.zeros((0, 3)), "SurfaceIndex")
-        self.device = warp_device(torch.device(device))
-        self._mesh = _warp_mesh(v, f, self.device)
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]).astype(np.float64)
-        #: (F, 3) float64 unit face normals (zero for degenerate faces)
-        self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        import warp as wp
+
+        from ._wp import on_device, wa, warp_device
+        dev = torch.device(device)
+        self.device = warp_device(dev)
+        v = torch.as_tensor(vertices).detach().to(dev, torch.float32).reshape(-1, 3).contiguous()
+        f = torch.as_tensor(faces).detach().to(dev).reshape(-1, 3)
+        if len(f) == 0:
+            raise ValueError("SurfaceIndex needs at least one face")
+        if f.is_floating_point() or f.dtype == torch.bool:
+            raise TypeError(f"faces must be integers, got {f.dtype}")
+        bad = (f < 0) | (f >= len(v))
+        if bool(bad.any()):                          # one read-back for the whole check
+            i = int(torch.nonzero(bad.any(1))[0, 0])
+            raise ValueError(f"faces[{i}] references a vertex outside 0..{len(v) - 1}")
+        self._v, self._f = v, f.to(torch.int32).contiguous()     # the BVH's arrays view these: kept alive
+        with on_device(dev):
+            self._mesh = wp.Mesh(points=wa(self._v, wp.vec3), indices=wa(self._f.reshape(-1), wp.int32))
+
+    def normals(self, faces: Any) -> np.ndarray:
+        """(K, 3) float64 unit normals of the given faces (K,) int (zero for degenerate ones), from the
+        float32 vertices as the BVH has them; only these faces' corners come to the host."""
+        ids = torch.as_tensor(np.asarray(faces, np.int64).reshape(-1), device=self._f.device)
+        corners = self._v[self._f[ids].long()].cpu().numpy()            # (K, 3, 3) float32
+        n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).astype(np.float64)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
     def closest(self, points: Any, max_distance: float = float("inf"), return_faces: bool = False):
         """Each point's nearest surface point: closest (P, 3) float32 and distance (P,) float32, and with

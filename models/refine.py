@@ -258,7 +258,7 @@ def _surface_fit(p: np.ndarray, tris: list, surface) -> tuple[np.ndarray, np.nda
         pts = np.concatenate([(p[x] + p[y] + p[z]) / 3, (2 * p[x] + p[y] + p[z]) / 4,
                               (p[x] + 2 * p[y] + p[z]) / 4, (p[x] + p[y] + 2 * p[z]) / 4])
         _, dist, face = surface.closest(pts, return_faces=True)
-        sn = surface.face_normals[np.maximum(face, 0)].reshape(4, -1, 3)
+        sn = surface.normals(np.maximum(face, 0)).reshape(4, -1, 3)
         agree.append(np.abs((sn * n[None]).sum(-1)).mean(0))
         far.append(dist.reshape(4, -1).max(0))
     return np.mean(agree, 0), np.max(far, 0)
@@ -359,7 +359,7 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
     surface = None
     if project or flip_voxels > 0:          # the input's BVH, once for both
         from bdf_warp.metrics import SurfaceIndex
-        surface = SurfaceIndex(surface_vertices.detach().cpu().numpy(), surface_faces.detach().cpu().numpy(), dev)
+        surface = SurfaceIndex(surface_vertices, surface_faces, dev)     # built where the input is
     if project:
         v, moved = project_vertices(v, surface)
         rep.moved_vertices = int((moved > 0).sum())

@@ -92,10 +92,11 @@ def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
 
 def trained_on_another_vae(ck, vae: BDFVAE) -> bool:
     """Whether the flow checkpoint ``ck`` (a loaded ``Checkpoint``) learnt other latents than ``vae``'s: told
-    by the VAE weights it carries, or, for a flow that carries none, by its VAE's step."""
+    by the encoder weights it carries (the latents are the encoder's: a VAE whose decoder was trained on with
+    the encoder frozen still fits the flow), or, for a flow that carries none, by its VAE's step."""
     carried = bundled_vae(ck, next(vae.parameters()).device)
     if carried is not None:
-        return not same_weights(vae, carried)
+        return not same_weights(vae.encoder, carried.encoder)
     return ck.config.get("vae", {}).get("step") not in (None, vae.checkpoint_step)
 
 
@@ -140,10 +141,15 @@ def load_flow(path: str | None = None, device: Any = None, use_ema: bool = True)
 
 def attach_vae(flow_path: str, vae_path: str, out: str) -> int:
     """Write ``out``: the flow checkpoint ``flow_path`` with the VAE of ``vae_path`` (EMA weights)
-    bundled in, for a flow trained before checkpoints carried their VAE. Returns the file's size."""
+    bundled in, for a flow trained before checkpoints carried their VAE, or in place of the VAE it
+    carries when the two share the encoder (a decoder trained on with the encoder frozen). Returns the
+    file's size. Raises ValueError for a VAE whose encoder differs from the carried one's."""
     from .checkpoint import save_checkpoint
     ck = load_checkpoint(flow_path, "flow", hint=HOW_TO_GET)
     vae = load_vae(vae_path, "cpu")
+    if bundled_vae(ck, "cpu") is not None and trained_on_another_vae(ck, vae):
+        raise ValueError(f"{flow_path} was trained on another encoder's latents than {vae_path}'s; a flow pairs "
+                         f"only with a VAE of the same encoder (train the flow on the new VAE instead)")
     flow = BDFFlow(FlowConfig.from_dict(ck.config.get("model", {})))
     ck.load_model(flow)
     config = dict(ck.config)

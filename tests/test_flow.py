@@ -1,6 +1,7 @@
 """The flow model, its sampler and remesh: tiny configs on the CPU (CUDA too when present)."""
 import json
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from bdf_warp.models.checkpoint import load_checkpoint, save_checkpoint
 from bdf_warp.models.flow import (BDFFlow, FlowConfig, apply_rope, flow_loss, rope_tables, sample,
                                   varlen_attention)
 from bdf_warp.models.remesh import (BUNDLED_VAE, RemeshPipeline, attach_vae, bundled_vae, load_flow, load_vae,
-                                   refine_output, remesh, remesh_units)
+                                   refine_output, remesh, remesh_units, trained_on_another_vae)
 from bdf_warp.models.sparse import SparseTensor
 from bdf_warp.testing import load_bundled
 
@@ -234,6 +235,23 @@ def test_a_flow_warm_started_onto_another_vae_renormalises_its_latents(tiny_chec
                            + data) == 0
     plain_moved = load_checkpoint(tmp_path / "plain_moved" / "release.safetensors", "flow")
     assert not torch.equal(plain_moved.extra["latent_mean"], ck.extra["latent_mean"])
+    # a VAE grown deeper with its encoder frozen makes the same latents: the flow still fits it, so its
+    # statistics are kept and remesh pairs the two without a warning once attach_vae bundles it
+    assert train_vae.main(["--config", "vae_tiny", "--out", str(tmp_path / "deep"), "--device", "cpu", "--no-progress",
+                           "--grow", vae_path, "--steps", str(vck.step + 2), "--set", "model.dec_blocks=[2,2,2]",
+                           "--set", 'train.freeze=["encoder"]'] + data) == 0
+    deep = str(tmp_path / "deep" / "release.safetensors")
+    assert not trained_on_another_vae(ck, load_vae(deep, "cpu"))
+    assert _same_weights(load_vae(deep, "cpu").encoder, load_vae(vae_path, "cpu").encoder)
+    assert trained_on_another_vae(ck, load_vae(vae2, "cpu"))
+    paired = tmp_path / "paired.safetensors"
+    attach_vae(str(flow), deep, str(paired))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pipe = RemeshPipeline.from_checkpoints(deep, str(paired), "cpu")
+    assert pipe.vae.config.dec_blocks == (2, 2, 2)
+    with pytest.raises(ValueError, match="another encoder"):
+        attach_vae(str(flow), vae2, str(tmp_path / "mismatched.safetensors"))
 
 
 def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
