@@ -8,7 +8,8 @@ input surface, so here, in this order:
 
 - ``project_vertices``: every vertex moves to its nearest point of the input (Warp BVH,
   ``bdf_warp.metrics.closest_points``);
-- ``remove_fins``: fins go where the rest of the mesh covers the surface they span;
+- ``remove_fins``: fins, and lone faces (every edge open), go where the rest of the mesh covers the
+  surface they span;
 - ``fill_holes``: every boundary loop of at most ``max_edges`` edges (the shortest first where
   boundaries meet at a vertex) is closed by ear clipping (the smallest ear first), oriented
   against its neighbours, never adding an edge the mesh already has;
@@ -18,7 +19,8 @@ input surface, so here, in this order:
 
 On the 15 val16 meshes the step-7754 flow remeshes on the CPU (``benchmarks/results/models/remesh.md``):
 HD 0.081 -> 0.051, |NC| 0.870 -> 0.901, boundary edges 10.4 % -> 3.2 %, non-manifold edges 56 -> 24 a
-mesh. No vertex is added or removed; ``RefineReport`` counts what moved, what went and what was
+mesh (the shipped step-10429 flow, lone faces removed too: HD 0.046, |NC| 0.910, boundary 3.0 %). No vertex
+is added or removed; ``RefineReport`` counts what moved, what went and what was
 filled, and the boundary edges left in no short loop.
 """
 from __future__ import annotations
@@ -183,9 +185,9 @@ def remove_fins(vertices: np.ndarray, triangles: np.ndarray, quads: np.ndarray, 
                 max_rounds: int = 8, device="cpu"):
     """Remove the fins: faces on an edge of three or more faces that also have a boundary edge (a
     flap hanging off the surface, which makes the edge non-manifold and leaves its own edges open),
-    where the rest of the mesh passes within ``cover_distance`` of the fin's centroid (so a fin that
-    is the only surface there, a thin plank's side, stays). Rounds until none is left (at most
-    ``max_rounds``).
+    and lone faces (every edge open: a stray face the hole filling cannot close), where the rest of
+    the mesh passes within ``cover_distance`` of the face's centroid (so a fin that is the only
+    surface there, a thin plank's side, stays). Rounds until none is left (at most ``max_rounds``).
 
     Args:
         vertices: (V, 3) float; triangles: (T, 3) int; quads: (Q, 4) int; cover_distance: float, the
@@ -206,7 +208,9 @@ def remove_fins(vertices: np.ndarray, triangles: np.ndarray, quads: np.ndarray, 
         _, inv, cnt = np.unique(np.sort(he, 1), axis=0, return_inverse=True, return_counts=True)
         c = cnt[inv.reshape(-1)]
         n_faces = nt + len(quads)
-        fin = (np.bincount(face, c >= 3, n_faces) > 0) & (np.bincount(face, c == 1, n_faces) > 0)
+        open_edges = np.bincount(face, c == 1, n_faces)
+        sides = np.concatenate([np.full(nt, 3), np.full(len(quads), 4)])
+        fin = ((np.bincount(face, c >= 3, n_faces) > 0) & (open_edges > 0)) | (open_edges == sides)
         if fin.any() and not fin.all():
             # a fin the rest of the mesh does not pass near is the only surface there: it stays
             polys = [triangles[fin[:nt]], quads[fin[nt:]]]

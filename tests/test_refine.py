@@ -109,6 +109,26 @@ def test_remove_fins_removes_a_covered_fin_and_keeps_a_lone_one():
     assert removed == 0 and np.array_equal(kept, t)
 
 
+def test_remove_fins_removes_a_covered_stray_face_and_keeps_a_far_one():
+    """A lone face (every edge open) lying on the cube's bottom is covered and goes; one far off is the only
+    surface there and stays; a lone quad counts as well."""
+    def with_stray(corners, quad=False):
+        v = np.concatenate([CUBE_V, np.asarray(corners, np.float32)])
+        if quad:
+            return v, CUBE_F, np.array([[8, 9, 10, 11]])
+        return v, np.concatenate([CUBE_F, [[8, 9, 10]]]), NO_QUADS
+    near = [[0.2, 0.2, 0.01], [0.6, 0.2, 0.01], [0.2, 0.6, 0.01]]
+    v, t, q = with_stray(near)
+    kept, _, removed = remove_fins(v, t, q, cover_distance=0.1)
+    assert removed == 1 and np.array_equal(kept, CUBE_F)
+    v, t, q = with_stray([[3, 3, 3], [3.4, 3, 3], [3, 3.4, 3]])
+    kept, _, removed = remove_fins(v, t, q, cover_distance=0.1)
+    assert removed == 0 and np.array_equal(kept, t)
+    v, t, q = with_stray(near + [[0.6, 0.6, 0.01]], quad=True)
+    kept, kq, removed = remove_fins(v, t, q, cover_distance=0.1)
+    assert removed == 1 and len(kq) == 0 and np.array_equal(kept, CUBE_F)
+
+
 def test_refine_to_surface_projects_removes_and_fills(device):
     rng = np.random.default_rng(1)
     v, t = _cube_with_fin([0.5, 0.02, 0.1])
