@@ -127,11 +127,11 @@ class Checkpoint:
         own = model.state_dict()
         missing = sorted(set(own) - set(source))
         unexpected = sorted(set(source) - set(own))
-        if grow and unexpected:
-            raise CheckpointError(f"{self.path}: cannot grow from it: the model has no {unexpected[:5]}"
-                                  f"{'...' if len(unexpected) > 5 else ''} (a grown model keeps every tensor "
-                                  f"of the smaller one, under the same names)")
         if grow:
+            if unexpected:
+                raise CheckpointError(f"{self.path}: cannot grow from it: the model has no {unexpected[:5]}"
+                                      f"{'...' if len(unexpected) > 5 else ''} (a grown model keeps every tensor "
+                                      f"of the smaller one, under the same names)")
             for name in source:
                 if tuple(source[name].shape) != tuple(own[name].shape):
                     raise CheckpointError(f"{self.path}: cannot grow from it: {name} is {tuple(source[name].shape)} "

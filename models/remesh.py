@@ -147,7 +147,8 @@ def attach_vae(flow_path: str, vae_path: str, out: str) -> int:
     from .checkpoint import save_checkpoint
     ck = load_checkpoint(flow_path, "flow", hint=HOW_TO_GET)
     vae = load_vae(vae_path, "cpu")
-    if bundled_vae(ck, "cpu") is not None and trained_on_another_vae(ck, vae):
+    carries_one = any(k.startswith(BUNDLED_VAE) for k in ck.extra)     # (without building it twice)
+    if carries_one and trained_on_another_vae(ck, vae):
         raise ValueError(f"{flow_path} was trained on another encoder's latents than {vae_path}'s; a flow pairs "
                          f"only with a VAE of the same encoder (train the flow on the new VAE instead)")
     flow = BDFFlow(FlowConfig.from_dict(ck.config.get("model", {})))
