@@ -138,7 +138,7 @@ def test_refine_to_surface_projects_removes_and_fills(device):
                    torch.zeros((0, 4), dtype=torch.int64, device=device), {})
     rep = refine_to_surface(mesh, torch.from_numpy(CUBE_V), torch.from_numpy(CUBE_F), voxel=0.05)
     assert mesh.vertices.device.type == mesh.triangles.device.type == torch.device(device).type   # "cuda:0" != "cuda"
-    _, d = metrics.closest_points(CUBE_V, CUBE_F, mesh.vertices.cpu().numpy())
+    _, d = metrics.closest_points(CUBE_V, CUBE_F, mesh.vertices.cpu().numpy(), device=device)   # no CPU compiler on a GPU-only install
     assert d.max() < 1e-5 and rep.moved_vertices == 9 and rep.max_move > 0 and rep.flipped_edges >= 0
     assert rep.removed_fins == 1 and rep.filled_holes == 1 and rep.added_triangles == 1
     top = _topology(mesh.vertices.cpu().numpy(), mesh.triangles.cpu().numpy())
