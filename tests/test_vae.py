@@ -498,7 +498,8 @@ def test_decode_option_sets_stay_in_step():
         {k: v for k, v in MODEL_DECODE_OPTIONS.items() if k != "persistence"}
 
 
-@pytest.mark.parametrize("name, params", [("vae_512", 2.65e6), ("vae_512_big", 10.56e6), ("vae_512_deepdec", 3.83e6)])
+@pytest.mark.parametrize("name, params", [("vae_512", 2.65e6), ("vae_512_big", 10.56e6), ("vae_512_deepdec", 3.83e6),
+                                          ("vae_512_deep3", 5.02e6)])
 def test_shipped_512_configs_build_and_run(name, params):
     """The 512³ configs (the recipe and the capacity arm) build the model they describe and run a forward
     pass on a small grid on the CPU; the latent is 2^4 coarser (four stride-2 levels)."""
