@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Re-cut ../shared/device/stage.sh's two parts into three that fit beside this project's tree, whose
-# checkpoints (~38 MB) leave too little of the 64 MiB a device call carries for part a (58 MiB):
+# checkpoints (~43 MB) leave too little of the 64 MiB a device call carries for part a (58 MiB):
 #   bash ../shared/device/stage.sh && bash benchmarks/stage_parts.sh
 # then, the checkpoints moved out of the tree for the first two calls (they are tracked, so they travel):
 #   mv checkpoints/*.safetensors /tmp/ck/      call 1: carry .device/p1   mkdir -p /tmp/pay && cp .device/p1/a1 /tmp/pay/

@@ -19,7 +19,7 @@ input surface, so here, in this order:
 
 On the 15 val16 meshes the step-7754 flow remeshes on the CPU (``benchmarks/results/models/remesh.md``):
 HD 0.081 -> 0.051, |NC| 0.870 -> 0.901, boundary edges 10.4 % -> 3.2 %, non-manifold edges 56 -> 24 a
-mesh (the shipped step-10429 flow, lone faces removed too: HD 0.046, |NC| 0.910, boundary 3.0 %). No vertex
+mesh (the step-10429 flow, lone faces removed too: HD 0.046, |NC| 0.910, boundary 3.0 %). No vertex
 is added or removed; ``RefineReport`` counts what moved, what went and what was
 filled, and the boundary edges left in no short loop.
 """
