@@ -122,6 +122,17 @@ def cmd_vae(args) -> int:
     return 0
 
 
+def _faces_tolerance(args):
+    """remesh's ``faces_tolerance`` from ``--faces-tolerance`` (negative: None, no face budget)."""
+    return None if args.faces_tolerance < 0 else args.faces_tolerance
+
+
+def _face_budget_args(args, target) -> tuple:
+    """``refine_output``'s (faces_target, faces_tolerance), as ``remesh`` passes them."""
+    tol = _faces_tolerance(args)
+    return (None, 0.0) if tol is None or not target else (target, tol)
+
+
 def cmd_remesh(args) -> int:
     import bdf_warp
     from bdf_warp.models.remesh import RemeshPipeline, refine_output, remesh
@@ -147,7 +158,7 @@ def cmd_remesh(args) -> int:
                                                     sampler=args.sampler, shift=args.shift, pipeline=pipe,
                                                     guidance=args.guidance if target else 1.0, device=dev,
                                                     decode_options=args.decode_options,
-                                                    refine=not args.raw))
+                                                    refine=not args.raw, faces_tolerance=_faces_tolerance(args)))
                 rep = out.report["remesh"]
                 info = dict(faces_target=target, dense_faces=int(dense.triangles.shape[0]),
                             latent_tokens=rep["latent_tokens"])
@@ -156,7 +167,8 @@ def cmd_remesh(args) -> int:
                           times=rep["times"], **info)
                     times = dict(rep["times"])
                     refined, times["refine"] = _timed(
-                        dev, lambda: refine_output(out, dense.vertices, dense.triangles, args.res))
+                        dev, lambda: refine_output(out, dense.vertices, dense.triangles, args.res,
+                                                   *_face_budget_args(args, target)))
                     t += times["refine"]
                     info["refine"] = refined
                     rep = {"times": times}
@@ -195,7 +207,8 @@ def cmd_refine(args) -> int:
         w.add(f"{var}_raw/{set_name}/{name}", e["vertices"], e["triangles"], e["quads"], **e["info"])
         mesh = BDFMesh(torch.from_numpy(e["vertices"]).to(dev), torch.from_numpy(e["triangles"]).to(dev),
                        torch.from_numpy(e["quads"]).to(dev), {})
-        rep, t = _timed(dev, lambda: refine_output(mesh, dense.vertices, dense.triangles, args.res))
+        rep, t = _timed(dev, lambda: refine_output(mesh, dense.vertices, dense.triangles, args.res,
+                                                   *_face_budget_args(args, e["info"].get("faces_target"))))
         info = dict(e["info"], refine=rep, times={**e["info"].get("times", {}), "refine": t},
                     total_s=e["info"].get("total_s", 0.0) + t)
         w.add(key, mesh.vertices, mesh.triangles, mesh.quads, **info)
@@ -358,6 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--res", type=int, default=512)
     r.add_argument("--device")
     r.add_argument("--out", required=True)
+    for p in (b, r):
+        p.add_argument("--faces-tolerance", type=float, default=0.15,
+                       help="the faces_target runs: decimate or split outputs more than this fraction off the "
+                            "target (models.face_budget; negative: never, the flow's count as it comes)")
     c = sub.add_parser("score", help="metrics tables from bundles (CPU)")
     c.add_argument("--bundle", action="append", required=True)
     c.add_argument("--pack", action="append", required=True)

@@ -109,7 +109,8 @@ def cmd_remesh(args) -> int:
     bar.update(1, f"{len(f)} faces read")
     mesh = remesh(v, f, resolution=args.res, steps=args.steps, seed=args.seed, faces_target=args.faces,
                   sampler=args.sampler, guidance=args.guidance, shift=args.shift, pipeline=pipe, device=device,
-                  refine=not args.no_refine, progress=bar)
+                  refine=not args.no_refine, progress=bar,
+                  faces_tolerance=None if args.faces_tolerance < 0 else args.faces_tolerance)
     bar.close()
     rep = mesh.report["remesh"]
     rows = {"faces in": rep["faces_in"], "faces out": rep["faces_out"], "voxels": rep["voxels"],
@@ -119,6 +120,10 @@ def cmd_remesh(args) -> int:
         r = rep["refine"]
         rows.update({"vertices projected": r["moved_vertices"], "fins removed": r["removed_fins"],
                      "holes filled": r["filled_holes"], "boundary edges left open": r["left_open"]["open_edges"]})
+        b = r.get("face_budget")
+        if b:
+            rows["face budget"] = f"{b['action']}: {b['faces_before']} -> {b['faces_after']} faces" + (
+                f" ({b['note']})" if b["note"] else "")
     _print_table(rows)
     save_mesh(mesh, args.output)
     print(f"wrote {args.output}")
@@ -170,7 +175,10 @@ def add_model_commands(sub) -> None:
     m = sub.add_parser("remesh", help="any mesh -> an artist-style native mesh (flow model + VAE + codec)")
     m.add_argument("mesh")
     m.add_argument("-o", "--output", required=True)
-    m.add_argument("--faces", type=float, help="target face count (the density condition)")
+    m.add_argument("--faces", type=float, help="target face count (the density condition; the refined output is "
+                                               "then decimated or split to within --faces-tolerance of it)")
+    m.add_argument("--faces-tolerance", type=float, default=0.15,
+                   help="with --faces: how far off (a fraction) the flow's count may stay (negative: as it comes)")
     m.add_argument("--steps", type=int, default=25)
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--sampler", choices=["euler", "heun"], default="euler")

@@ -334,7 +334,7 @@ def flip_to_surface(vertices: np.ndarray, triangles: np.ndarray, surface, min_di
 
 def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch.Tensor, voxel: float, *,
                       project: bool = True, fin_cover_voxels: float = 4.0, max_hole_edges: int = 8,
-                      flip_voxels: float = 1.0) -> RefineReport:
+                      flip_voxels: float = 1.0, surface=None) -> RefineReport:
     """Refine a decoded mesh in place against the surface it was generated from: project its
     vertices, remove its fins, fill its small holes, flip the diagonals that cut across the surface
     (in that order; each step reads the last).
@@ -348,6 +348,7 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
         fin_cover_voxels: remove fins the rest of the mesh passes within this many voxels of (0: none).
         max_hole_edges: close boundary loops of up to this many edges (below 3: none).
         flip_voxels: flip triangle pairs more than this many voxels off the surface (0: none).
+        surface: the input's ``bdf_warp.metrics.SurfaceIndex`` when the caller has it (else built here).
     Returns:
         RefineReport (the caller puts ``as_dict()`` in ``mesh.report``).
     """
@@ -360,8 +361,7 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
     v = mesh.vertices.detach().cpu().numpy().astype(np.float32)
     t = mesh.triangles.detach().cpu().numpy().astype(np.int64).reshape(-1, 3)
     q = mesh.quads.detach().cpu().numpy().astype(np.int64).reshape(-1, 4)
-    surface = None
-    if project or flip_voxels > 0:          # the input's BVH, once for both
+    if surface is None and (project or flip_voxels > 0):          # the input's BVH, once for both
         from bdf_warp.metrics import SurfaceIndex
         surface = SurfaceIndex(surface_vertices, surface_faces, dev)     # built where the input is
     if project:

@@ -25,6 +25,7 @@ import torch
 
 from .checkpoint import load_checkpoint
 from .flow import BDFFlow, FlowConfig, sample
+from .face_budget import fit_face_budget
 from .refine import refine_to_surface
 from .sparse import SparseTensor
 from .vae import REMESH_DECODE_OPTIONS, SHAPE_COLUMNS, BDFVAE, VAEConfig, estimate_vae_bytes
@@ -259,19 +260,29 @@ def remesh_units(steps: int, refine: bool = True) -> int:
     return 2 + int(steps) + int(bool(refine))
 
 
-def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution: int) -> dict:
+def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution: int,
+                  faces_target: float | None = None, faces_tolerance: float = 0.15) -> dict:
     """``remesh``'s refinement of its decoded mesh (in the input's frame) against the input, in place:
     also what refines an output made with ``refine=False`` into the one ``remesh`` would return.
 
     Args:
         mesh: bdf_warp.BDFMesh in the input's frame; vertices: Tensor (V, 3) float, faces: (F, 3) int,
         the input mesh; resolution: the grid resolution the output was made at.
+        faces_target: when given, the refined mesh is then brought to within ``faces_tolerance`` of
+            it (``models.face_budget.fit_face_budget``: decimated or split, on the input's surface).
     Returns:
-        the refinement's report (``RefineReport.as_dict()``).
+        the refinement's report (``RefineReport.as_dict()``), with ``face_budget``
+        (``FaceBudgetReport.as_dict()``, or None without a target).
     """
+    from bdf_warp.metrics import SurfaceIndex
     v = vertices.float()
     extent = float((v.max(0).values - v.min(0).values).max())
-    return refine_to_surface(mesh, v, faces, extent / (0.99999 * resolution)).as_dict()
+    surface = SurfaceIndex(v, faces, mesh.vertices.device)       # the input's BVH, for both stages
+    report = refine_to_surface(mesh, v, faces, extent / (0.99999 * resolution), surface=surface).as_dict()
+    report["face_budget"] = None
+    if faces_target is not None:
+        report["face_budget"] = fit_face_budget(mesh, surface, faces_target, tolerance=faces_tolerance).as_dict()
+    return report
 
 
 def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25, seed: int = 0,
@@ -279,7 +290,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
            device: Any = None,
            vae_checkpoint: str | None = None, flow_checkpoint: str | None = None,
            pipeline: RemeshPipeline | None = None, decode_options: dict | None = None, refine: bool = True,
-           progress=None):
+           faces_tolerance: float | None = 0.15, progress=None):
     """Remesh any mesh into an artist-style native mesh.
 
     Args:
@@ -294,7 +305,12 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
         decode_options: options for ``bdf_warp.decode``, over ``vae.REMESH_DECODE_OPTIONS``.
         refine: refine the decoded mesh against the input (``models.refine.refine_to_surface``:
-            vertices projected onto it, fins removed, holes of up to 8 edges filled, diagonals flipped).
+            vertices projected onto it, fins removed, holes of up to 8 edges filled, diagonals flipped),
+            then, with ``faces_target``, bring it to within ``faces_tolerance`` of that count
+            (``models.face_budget``: decimated, or edges split on the input's surface; the flow's
+            density condition alone lands within +-30 % on 2 of 6 low/mid runs).
+        faces_tolerance: the fraction of ``faces_target`` the output may be off by before it is
+            decimated or split (refined outputs only); None: the flow's count as it comes.
         progress: optional bar (``bdf_warp.progress.ProgressBar``: ``update(n, note)``), advanced
             ``remesh_units(steps, refine)`` times: once a stage, once a sampler step.
 
@@ -320,6 +336,8 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     check_faces(f, v.shape[0])
     if not (np.isfinite(shift) and shift > 0):
         raise ValueError(f"shift must be a positive number, got {shift!r}")
+    if faces_tolerance is not None and not (np.isfinite(faces_tolerance) and 0 <= faces_tolerance < 1):
+        raise ValueError(f"faces_tolerance must be None or in [0, 1), got {faces_tolerance!r}")
     pipeline = pipeline or RemeshPipeline.from_checkpoints(vae_checkpoint, flow_checkpoint, dev)
     lo, hi = v.min(0).values, v.max(0).values
     centre, extent = (lo + hi) / 2, float((hi - lo).max())
@@ -351,7 +369,8 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
     refined = None
     if refine:
         t0 = time.perf_counter()
-        refined = refine_output(mesh, v, f, resolution)
+        refined = refine_output(mesh, v, f, resolution, None if faces_tolerance is None else faces_target,
+                                faces_tolerance or 0.0)
         times["refine"] = time.perf_counter() - t0
         tick(1, "refined")
     mesh.report["remesh"] = {"times": times, "total_s": sum(times.values()), "voxels": len(grid),

@@ -270,6 +270,14 @@ def test_remesh_end_to_end_on_the_cpu(tiny_checkpoints):
     assert torch.equal(again.vertices, mesh.vertices) and torch.equal(again.triangles, mesh.triangles)
     # refined by default; the raw output, refined afterwards the same way, is the same mesh
     assert "refine" in rep["times"] and set(rep["refine"]) >= {"moved_vertices", "removed_fins", "filled_holes"}
+    assert rep["refine"]["face_budget"] is None                  # no faces_target: the flow's count as it comes
+    if rep["faces_out"]:                # with one, the refined output is brought within 15 % of it (face_budget)
+        target = 3 * rep["faces_out"]
+        asked = remesh(v * 3.0 + 1.0, f, resolution=32, steps=3, seed=1, pipeline=pipe, device="cpu",
+                       faces_target=target).report["remesh"]
+        b = asked["refine"]["face_budget"]
+        assert b["target"] == target and b["faces_after"] == asked["faces_out"]
+        assert abs(asked["faces_out"] / target - 1) <= 0.15 or b["note"], b
     class Bar:                                      # what remesh reports to a progress bar
         notes = []
 
