@@ -181,9 +181,10 @@ def cmd_remesh(args) -> int:
 
 
 def cmd_refine(args) -> int:
-    """Refine the unrefined outputs of a ``remesh --raw`` run or of a run before the refinement existed:
-    each ``remesh*`` entry becomes ``<variant>_raw`` and its refined mesh ``<variant>``, the refinement
-    reading the same dense input the run remeshed (``refine_output``, as ``remesh`` refines)."""
+    """Refine the unrefined outputs of a run made before the refinement existed: each ``remesh*`` entry
+    becomes ``<variant>_raw`` and its refined mesh ``<variant>``, the refinement reading the same dense
+    input the run remeshed (``refine_output``, as ``remesh`` refines). With ``--again``, the refined
+    entries of a ``--raw`` run are made anew from their ``_raw`` meshes (after a refinement change)."""
     import bdf_warp
     from bdf_warp.models.remesh import refine_output
     from bdf_warp.decoder import BDFMesh
@@ -194,9 +195,12 @@ def cmd_refine(args) -> int:
     dense_of = {}
     for n, (key, e) in enumerate(sorted(entries.items())):
         var, set_name, name = key.split("/", 2)
-        if not var.startswith("remesh") or var.endswith("_raw") or f"{var}_raw/{set_name}/{name}" in entries:
+        raw_key = f"{var}_raw/{set_name}/{name}"
+        if not var.startswith("remesh") or var.endswith("_raw") or (raw_key in entries and not args.again):
             w.add(key, e["vertices"], e["triangles"], e["quads"], **e["info"])
             continue
+        if raw_key in entries:          # --again: refined anew from the kept unrefined output
+            e = entries[raw_key]
         if (set_name, name) not in dense_of:
             pack = packs[set_name]
             v, f = pack.mesh(pack.names.index(name))
@@ -204,7 +208,8 @@ def cmd_refine(args) -> int:
                                    aabb=TRELLIS_BOX)
             dense_of = {(set_name, name): bdf_warp.decode_dc(grid)}      # one mesh's variants are adjacent
         dense = dense_of[(set_name, name)]
-        w.add(f"{var}_raw/{set_name}/{name}", e["vertices"], e["triangles"], e["quads"], **e["info"])
+        if raw_key not in entries:
+            w.add(raw_key, e["vertices"], e["triangles"], e["quads"], **e["info"])
         mesh = BDFMesh(torch.from_numpy(e["vertices"]).to(dev), torch.from_numpy(e["triangles"]).to(dev),
                        torch.from_numpy(e["quads"]).to(dev), {})
         rep, t = _timed(dev, lambda: refine_output(mesh, dense.vertices, dense.triangles, args.res,
@@ -371,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--res", type=int, default=512)
     r.add_argument("--device")
     r.add_argument("--out", required=True)
+    r.add_argument("--again", action="store_true",
+                   help="also refine anew the outputs a --raw run refined, from their unrefined meshes (today's refinement)")
     for p in (b, r):
         p.add_argument("--faces-tolerance", type=float, default=0.15,
                        help="the faces_target runs: decimate or split outputs more than this fraction off the "

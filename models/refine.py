@@ -10,7 +10,7 @@ input surface, so here, in this order:
   ``bdf_warp.metrics.closest_points``);
 - ``remove_fins``: fins, and lone faces (every edge open), go where the rest of the mesh covers the
   surface they span;
-- ``fill_holes``: every boundary loop of at most ``max_edges`` edges (the shortest first where
+- ``fill_holes``: every boundary loop of at most ``max_edges`` (16) edges (the shortest first where
   boundaries meet at a vertex) is closed by ear clipping (the smallest ear first), oriented
   against its neighbours, never adding an edge the mesh already has;
 - ``flip_to_surface``: a pair of triangles whose shared diagonal cuts across the surface (more
@@ -333,7 +333,7 @@ def flip_to_surface(vertices: np.ndarray, triangles: np.ndarray, surface, min_di
 
 
 def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch.Tensor, voxel: float, *,
-                      project: bool = True, fin_cover_voxels: float = 4.0, max_hole_edges: int = 8,
+                      project: bool = True, fin_cover_voxels: float = 4.0, max_hole_edges: int = 16,
                       flip_voxels: float = 1.0, surface=None) -> RefineReport:
     """Refine a decoded mesh in place against the surface it was generated from: project its
     vertices, remove its fins, fill its small holes, flip the diagonals that cut across the surface
@@ -346,7 +346,9 @@ def refine_to_surface(mesh, surface_vertices: torch.Tensor, surface_faces: torch
         voxel: the grid's voxel size in the mesh's units.
         project: move every vertex to its nearest surface point.
         fin_cover_voxels: remove fins the rest of the mesh passes within this many voxels of (0: none).
-        max_hole_edges: close boundary loops of up to this many edges (below 3: none).
+        max_hole_edges: close boundary loops of up to this many edges (below 3: none). 16: on the val16
+            outputs of the step-15200 flow (H100, seeds 0 and 1) boundary edges 3.3 -> 2.7 % and
+            3.0 -> 2.3 % against 8, HD 0.0422 -> 0.0424 and 0.0473 -> 0.0469, |NC| within 0.0003.
         flip_voxels: flip triangle pairs more than this many voxels off the surface (0: none).
         surface: the input's ``bdf_warp.metrics.SurfaceIndex`` when the caller has it (else built here).
     Returns:

@@ -305,7 +305,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         pipeline: a loaded :class:`RemeshPipeline` (skips loading the checkpoints).
         decode_options: options for ``bdf_warp.decode``, over ``vae.REMESH_DECODE_OPTIONS``.
         refine: refine the decoded mesh against the input (``models.refine.refine_to_surface``:
-            vertices projected onto it, fins removed, holes of up to 8 edges filled, diagonals flipped),
+            vertices projected onto it, fins removed, holes of up to 16 edges filled, diagonals flipped),
             then, with ``faces_target``, bring it to within ``faces_tolerance`` of that count
             (``models.face_budget``: decimated, or edges split on the input's surface; the flow's
             density condition alone lands within +-30 % on 2 of 6 low/mid runs).

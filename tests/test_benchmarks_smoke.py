@@ -195,12 +195,18 @@ def test_model_eval_refine_gives_what_remesh_gives(tmp_path):
     w.save(str(tmp_path / "raw.npz"))
     assert model_eval.main(["refine", "--bundle", str(tmp_path / "raw.npz"), "--out", str(tmp_path / "x.npz")]
                            + common) == 0
+    def assert_same_meshes(bundle):
+        assert sorted(bundle) == sorted(got)
+        for key, e in got.items():
+            for part in ("vertices", "triangles", "quads"):
+                assert np.array_equal(bundle[key][part], e[part]), (key, part)
     again = read_bundle(str(tmp_path / "x.npz"))
-    assert sorted(again) == sorted(got)
-    for key, e in got.items():
-        for part in ("vertices", "triangles", "quads"):
-            assert np.array_equal(again[key][part], e[part]), (key, part)
+    assert_same_meshes(again)
     assert again["remesh/s/fox.ply"]["info"]["refine"]["moved_vertices"] >= 0
+    # --again refines the --raw run's refined entries anew from its _raw ones: the same meshes again
+    assert model_eval.main(["refine", "--again", "--bundle", str(tmp_path / "r.npz"), "--out", str(tmp_path / "y.npz")]
+                           + common) == 0
+    assert_same_meshes(read_bundle(str(tmp_path / "y.npz")))
 
 
 def test_conv_kernel_bench_table_matches_the_kernel_maps():
