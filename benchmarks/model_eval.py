@@ -158,10 +158,11 @@ def cmd_remesh(args) -> int:
                                                     sampler=args.sampler, shift=args.shift, pipeline=pipe,
                                                     guidance=args.guidance if target else 1.0, device=dev,
                                                     decode_options=args.decode_options,
-                                                    refine=not args.raw, faces_tolerance=_faces_tolerance(args)))
+                                                    refine=not args.raw, faces_tolerance=_faces_tolerance(args),
+                                                    candidates=args.candidates))
                 rep = out.report["remesh"]
                 info = dict(faces_target=target, dense_faces=int(dense.triangles.shape[0]),
-                            latent_tokens=rep["latent_tokens"])
+                            latent_tokens=rep["latent_tokens"], seed=rep["seed"], candidates=rep["candidates"])
                 if args.raw:        # the decoded mesh as it came, then refined as remesh() refines it
                     w.add(f"{label}_raw/{set_name}/{name}", out.vertices, out.triangles, out.quads, total_s=t,
                           times=rep["times"], **info)
@@ -356,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--guidance", type=float, default=1.0,
                    help="CFG scale on the density condition, for the faces_target runs (1: none)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--candidates", type=int, default=1, help="remesh's candidates: samples made, the closest to the input kept")
     b.add_argument("--density-meshes", type=int, default=12, help="meshes of each set also run with faces_target")
     b.add_argument("--density-ratios", type=float, nargs="+", default=[0.5, 2.0])
     b.add_argument("--density-only", action="store_true", help="only the faces_target runs (no plain remesh row)")

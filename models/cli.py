@@ -102,18 +102,19 @@ def cmd_remesh(args) -> int:
     if args.png:
         _check_output(args.png, (".png",))
     device = _device(args.device)
-    bar = ProgressBar(2 + remesh_units(args.steps, not args.no_refine), "remesh", unit="stage")
+    bar = ProgressBar(2 + remesh_units(args.steps, not args.no_refine, args.candidates), "remesh", unit="stage")
     pipe = RemeshPipeline.from_checkpoints(args.vae, args.flow, device)
     bar.update(1, "models loaded")
     v, f = load_mesh(args.mesh)
     bar.update(1, f"{len(f)} faces read")
     mesh = remesh(v, f, resolution=args.res, steps=args.steps, seed=args.seed, faces_target=args.faces,
                   sampler=args.sampler, guidance=args.guidance, shift=args.shift, pipeline=pipe, device=device,
-                  refine=not args.no_refine, progress=bar,
+                  refine=not args.no_refine, progress=bar, candidates=args.candidates,
                   faces_tolerance=None if args.faces_tolerance < 0 else args.faces_tolerance)
     bar.close()
     rep = mesh.report["remesh"]
     rows = {"faces in": rep["faces_in"], "faces out": rep["faces_out"], "voxels": rep["voxels"],
+            **({"seed kept": rep["seed"]} if rep["candidates"] else {}),
             "latent tokens": rep["latent_tokens"], **{f"{k} s": t for k, t in rep["times"].items()},
             "total s": rep["total_s"]}
     if rep["refine"]:
@@ -181,6 +182,8 @@ def add_model_commands(sub) -> None:
                    help="with --faces: how far off (a fraction) the flow's count may stay (negative: as it comes)")
     m.add_argument("--steps", type=int, default=25)
     m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--candidates", type=int, default=1,
+                   help="make this many samples (seeds --seed, --seed + 1, ...) and keep the one closest to the input")
     m.add_argument("--sampler", choices=["euler", "heun"], default="euler")
     m.add_argument("--guidance", type=float, default=1.0, help="guidance scale on --faces (1: none)")
     m.add_argument("--shift", type=float, default=1.0, help="sampler timestep shift (1: uniform steps)")

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .candidates import hausdorff_to_input
 from .checkpoint import load_checkpoint
 from .flow import BDFFlow, FlowConfig, sample
 from .face_budget import fit_face_budget
@@ -255,9 +256,10 @@ class RemeshPipeline:
                        grid.aabb.clone(), dict(grid.report)), len(cond.structure)
 
 
-def remesh_units(steps: int, refine: bool = True) -> int:
-    """How many times ``remesh`` advances its ``progress`` bar: encode, each sampler step, decode, refine."""
-    return 2 + int(steps) + int(bool(refine))
+def remesh_units(steps: int, refine: bool = True, candidates: int = 1) -> int:
+    """How many times ``remesh`` advances its ``progress`` bar: encode, then for each candidate each
+    sampler step, decode, refine."""
+    return 1 + int(candidates) * (int(steps) + 1 + int(bool(refine)))
 
 
 def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution: int,
@@ -290,7 +292,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
            device: Any = None,
            vae_checkpoint: str | None = None, flow_checkpoint: str | None = None,
            pipeline: RemeshPipeline | None = None, decode_options: dict | None = None, refine: bool = True,
-           faces_tolerance: float | None = 0.15, progress=None):
+           faces_tolerance: float | None = 0.15, candidates: int = 1, progress=None):
     """Remesh any mesh into an artist-style native mesh.
 
     Args:
@@ -311,12 +313,17 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
             density condition alone lands within +-30 % on 2 of 6 low/mid runs).
         faces_tolerance: the fraction of ``faces_target`` the output may be off by before it is
             decimated or split (refined outputs only); None: the flow's count as it comes.
+        candidates: make this many samples (seeds ``seed`` .. ``seed + candidates - 1``) and return
+            the one with the smallest Hausdorff distance to the input (``models.candidates``); each
+            costs a whole sample, decode and refinement.
         progress: optional bar (``bdf_warp.progress.ProgressBar``: ``update(n, note)``), advanced
-            ``remesh_units(steps, refine)`` times: once a stage, once a sampler step.
+            ``remesh_units(steps, refine, candidates)`` times: once a stage, once a sampler step.
 
     Returns:
-        bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s), counts
-        (voxels, latent tokens, input and output faces) and ``refine`` (what the refinement did).
+        bdf_warp.BDFMesh in the input's frame, with ``report["remesh"]``: stage times (s, summed over the
+        candidates), counts (voxels, latent tokens, input and output faces), the seed kept, ``candidates``
+        (each one's seed, distance to the input and faces; None for one) and ``refine`` (what the
+        refinement did).
 
     Raises:
         ValueError / TypeError: bad mesh (empty, NaN, out-of-range faces), bad options.
@@ -338,6 +345,8 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         raise ValueError(f"shift must be a positive number, got {shift!r}")
     if faces_tolerance is not None and not (np.isfinite(faces_tolerance) and 0 <= faces_tolerance < 1):
         raise ValueError(f"faces_tolerance must be None or in [0, 1), got {faces_tolerance!r}")
+    if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or candidates < 1:
+        raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
     pipeline = pipeline or RemeshPipeline.from_checkpoints(vae_checkpoint, flow_checkpoint, dev)
     lo, hi = v.min(0).values, v.max(0).values
     centre, extent = (lo + hi) / 2, float((hi - lo).max())
@@ -355,27 +364,46 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         raise InsufficientMemoryError(f"remeshing {len(grid)} voxels at resolution {resolution} needs about "
                                       f"{need / 2**30:.2f} GiB on {dev} but {have / 2**30:.2f} GiB is free; "
                                       f"lower the resolution")
-    gen, tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed, faces_target=faces_target,
-                                    guidance=guidance, shift=shift, times=times,
-                                    on_step=lambda i, n: tick(1, f"sampled {i}/{n}"))
-    t0 = time.perf_counter()
-    mesh = bdf_warp.decode(gen, {**REMESH_DECODE_OPTIONS, **(decode_options or {})})
-    if dev.type == "cuda":
-        torch.cuda.synchronize(dev)
-    times["decode"] = time.perf_counter() - t0
-    tick(1, "decoded")
-    scale = 0.99999 / extent
-    mesh.vertices = mesh.vertices / scale + centre.to(mesh.vertices.device)
-    refined = None
-    if refine:
+    def candidate(seed_c: int):
+        """One sample decoded (and refined) in the input's frame, with its stage times."""
+        t_c: dict = {}
+        gen, n_tokens = pipeline.generate(grid, steps=steps, sampler=sampler, seed=seed_c, faces_target=faces_target,
+                                          guidance=guidance, shift=shift, times=t_c,
+                                          on_step=lambda i, n: tick(1, f"sampled {i}/{n}"))
         t0 = time.perf_counter()
-        refined = refine_output(mesh, v, f, resolution, None if faces_tolerance is None else faces_target,
+        out = bdf_warp.decode(gen, {**REMESH_DECODE_OPTIONS, **(decode_options or {})})
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t_c["decode"] = time.perf_counter() - t0
+        tick(1, "decoded")
+        out.vertices = out.vertices / (0.99999 / extent) + centre.to(out.vertices.device)
+        rep = None
+        if refine:
+            t0 = time.perf_counter()
+            rep = refine_output(out, v, f, resolution, None if faces_tolerance is None else faces_target,
                                 faces_tolerance or 0.0)
-        times["refine"] = time.perf_counter() - t0
-        tick(1, "refined")
+            t_c["refine"] = time.perf_counter() - t0
+            tick(1, "refined")
+        return out, n_tokens, rep, t_c
+
+    chosen, scores = None, []
+    for c in range(candidates):
+        out, tokens, rep, t_c = candidate(seed + c)
+        for k, x in t_c.items():
+            times[k] = times.get(k, 0.0) + x
+        d = None
+        if candidates > 1:          # keep the sample closest to the input (models/candidates.py)
+            t0 = time.perf_counter()
+            d = hausdorff_to_input(out, v, f, seed=seed)
+            times["choose"] = times.get("choose", 0.0) + time.perf_counter() - t0
+            scores.append({"seed": seed + c, "hd_to_input": d,
+                           "faces": int(out.triangles.shape[0] + out.quads.shape[0])})
+        if chosen is None or d < chosen[0]:
+            chosen = (d, out, rep, seed + c)
+    _, mesh, refined, chosen_seed = chosen
     mesh.report["remesh"] = {"times": times, "total_s": sum(times.values()), "voxels": len(grid),
                              "latent_tokens": tokens, "faces_in": int(f.shape[0]),
                              "faces_out": int(mesh.triangles.shape[0] + mesh.quads.shape[0]),
-                             "steps": steps, "sampler": sampler, "shift": shift, "seed": seed,
-                             "faces_target": faces_target, "refine": refined}
+                             "steps": steps, "sampler": sampler, "shift": shift, "seed": chosen_seed,
+                             "candidates": scores or None, "faces_target": faces_target, "refine": refined}
     return mesh

@@ -290,3 +290,32 @@ def test_decode_stage_profile_reads_meshes_from_a_pack(tmp_path):
     assert all(r["host_reads"] == sum(r["host_read_sites"].values()) > 0 for r in rows)
     with pytest.raises(ValueError, match="--kernels"):
         decode_stage_profile.main(["--kernels", "5", "--device", "cpu", "--out", str(tmp_path)])
+
+
+def test_remesh_candidates_keeps_what_remesh_would(tmp_path):
+    """benchmarks.remesh_candidates on two seeds' runs (shipped models, 32^3, CPU): for each mesh it keeps
+    the seed remesh(candidates=2) keeps, and its means are the kept rows' means."""
+    from bdf_warp import assets
+    from bdf_warp.meshpack import pack_meshes
+    from benchmarks import model_eval, remesh_candidates
+    pack = tmp_path / "p.npz"
+    pack_meshes([assets.path(n) for n in ("flag", "fox")], pack)
+    common = ["--pack", f"s={pack}", "--res", "32"]
+    flow = str(ROOT / "checkpoints" / "flow_512.safetensors")
+    for seed in (0, 1):
+        assert model_eval.main(["remesh", "--flow", flow, "--density-meshes", "0", "--steps", "2", "--seed", str(seed),
+                                "--device", "cpu", "--out", str(tmp_path / f"r{seed}.npz")] + common) == 0
+        assert model_eval.main(["score", "--bundle", str(tmp_path / f"r{seed}.npz"), "--out", str(tmp_path / f"s{seed}.md")]
+                               + common) == 0
+    assert model_eval.main(["remesh", "--flow", flow, "--density-meshes", "0", "--steps", "2", "--candidates", "2",
+                            "--device", "cpu", "--out", str(tmp_path / "both.npz")] + common) == 0
+    assert remesh_candidates.main(["--pack", f"s={pack}", "--bundle", str(tmp_path / "r0.npz"), str(tmp_path / "r1.npz"),
+                                   "--score", str(tmp_path / "s0.json"), str(tmp_path / "s1.json"), "--res", "32",
+                                   "--out", str(tmp_path / "c.json")]) == 0
+    from benchmarks.mesh_bundle import read_bundle
+    got = json.load(open(tmp_path / "c.json"))
+    both = read_bundle(str(tmp_path / "both.npz"))
+    assert got["meshes"] == 2
+    for r in got["rows"]:
+        assert both[f"remesh/s/{r['mesh']}"]["info"]["seed"] == r["kept"]
+    assert got["means"]["hd"]["kept"] == pytest.approx(np.mean([r["hd"][r["kept"]] for r in got["rows"]]))
