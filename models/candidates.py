@@ -32,15 +32,18 @@ def sample_surface_torch(vertices: torch.Tensor, faces: torch.Tensor, n: int, se
     return pts.double().cpu().numpy()
 
 
-def hausdorff_to_input(mesh, vertices: torch.Tensor, faces: torch.Tensor, n: int = 30000, seed: int = 0) -> float:
+def hausdorff_to_input(mesh, vertices: torch.Tensor | None = None, faces: torch.Tensor | None = None,
+                       n: int = 30000, seed: int = 0, input_points: np.ndarray | None = None) -> float:
     """The symmetric Hausdorff distance (in the input's units), estimated from n area-uniform samples
     a side, between a ``BDFMesh`` (its triangles and quads) and the input mesh (vertices (V, 3),
-    faces (F, 3) tensors). inf for an empty mesh."""
+    faces (F, 3) tensors). inf for an empty mesh. ``input_points``: the input's samples
+    (``sample_surface_torch(vertices, faces, n, seed)``) when the caller scores several meshes
+    against one input: drawing them gathers every input face."""
     from scipy.spatial import cKDTree
     tris = mesh.all_triangles()
     if len(tris) == 0:
         return float("inf")
-    pa = sample_surface_torch(vertices, faces, n, seed)
+    pa = sample_surface_torch(vertices, faces, n, seed) if input_points is None else input_points
     pb = sample_surface_torch(mesh.vertices, tris.to(mesh.vertices.device), n, seed)
     if len(pa) == 0 or len(pb) == 0:
         return float("inf")

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .candidates import hausdorff_to_input
+from .candidates import hausdorff_to_input, sample_surface_torch
 from .checkpoint import load_checkpoint
 from .flow import BDFFlow, FlowConfig, sample
 from .face_budget import fit_face_budget
@@ -263,7 +263,7 @@ def remesh_units(steps: int, refine: bool = True, candidates: int = 1) -> int:
 
 
 def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution: int,
-                  faces_target: float | None = None, faces_tolerance: float = 0.15) -> dict:
+                  faces_target: float | None = None, faces_tolerance: float = 0.15, surface=None) -> dict:
     """``remesh``'s refinement of its decoded mesh (in the input's frame) against the input, in place:
     also what refines an output made with ``refine=False`` into the one ``remesh`` would return.
 
@@ -272,6 +272,8 @@ def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution:
         the input mesh; resolution: the grid resolution the output was made at.
         faces_target: when given, the refined mesh is then brought to within ``faces_tolerance`` of
             it (``models.face_budget.fit_face_budget``: decimated or split, on the input's surface).
+        surface: the input's ``bdf_warp.metrics.SurfaceIndex`` when the caller refines several
+            outputs against one input (else built here).
     Returns:
         the refinement's report (``RefineReport.as_dict()``), with ``face_budget``
         (``FaceBudgetReport.as_dict()``, or None without a target).
@@ -279,7 +281,8 @@ def refine_output(mesh, vertices: torch.Tensor, faces: torch.Tensor, resolution:
     from bdf_warp.metrics import SurfaceIndex
     v = vertices.float()
     extent = float((v.max(0).values - v.min(0).values).max())
-    surface = SurfaceIndex(v, faces, mesh.vertices.device)       # the input's BVH, for both stages
+    if surface is None:                                          # the input's BVH, for both stages
+        surface = SurfaceIndex(v, faces, mesh.vertices.device)
     report = refine_to_surface(mesh, v, faces, extent / (0.99999 * resolution), surface=surface).as_dict()
     report["face_budget"] = None
     if faces_target is not None:
@@ -364,6 +367,18 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         raise InsufficientMemoryError(f"remeshing {len(grid)} voxels at resolution {resolution} needs about "
                                       f"{need / 2**30:.2f} GiB on {dev} but {have / 2**30:.2f} GiB is free; "
                                       f"lower the resolution")
+    # built once for all candidates: the input's BVH (refinement) and its samples (the choice)
+    surface, input_points = None, None
+    if refine:
+        from bdf_warp.metrics import SurfaceIndex
+        t0 = time.perf_counter()
+        surface = SurfaceIndex(v, f, dev)
+        times["refine"] = time.perf_counter() - t0
+    if candidates > 1:
+        t0 = time.perf_counter()
+        input_points = sample_surface_torch(v, f, 30000, seed)
+        times["choose"] = time.perf_counter() - t0
+
     def candidate(seed_c: int):
         """One sample decoded (and refined) in the input's frame, with its stage times."""
         t_c: dict = {}
@@ -381,7 +396,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         if refine:
             t0 = time.perf_counter()
             rep = refine_output(out, v, f, resolution, None if faces_tolerance is None else faces_target,
-                                faces_tolerance or 0.0)
+                                faces_tolerance or 0.0, surface=surface)
             t_c["refine"] = time.perf_counter() - t0
             tick(1, "refined")
         return out, n_tokens, rep, t_c
@@ -394,7 +409,7 @@ def remesh(vertices: Any, faces: Any, *, resolution: int = 512, steps: int = 25,
         d = None
         if candidates > 1:          # keep the sample closest to the input (models/candidates.py)
             t0 = time.perf_counter()
-            d = hausdorff_to_input(out, v, f, seed=seed)
+            d = hausdorff_to_input(out, seed=seed, input_points=input_points)
             times["choose"] = times.get("choose", 0.0) + time.perf_counter() - t0
             scores.append({"seed": seed + c, "hd_to_input": d,
                            "faces": int(out.triangles.shape[0] + out.quads.shape[0])})
