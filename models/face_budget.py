@@ -105,14 +105,13 @@ def split_round(v: np.ndarray, t: np.ndarray, q: np.ndarray, surface, target: in
     split = rank < lo
     mid_vertex = np.full(len(edges), -1, np.int64)
     mid_vertex[split] = len(v) + np.arange(int(split.sum()))
-    new_pos = [v, mid_on[split].astype(np.float32)]
-    n_v = len(v) + int(split.sum())
+    pos = np.concatenate([v, mid_on[split].astype(np.float32)])
+    n_v = len(pos)
     keep_t = ~split[te].any(1)
     keep_q = ~split[qe].any(1)
     out_t, out_q, centres = [t[keep_t]], [q[keep_q]], []
-    pos = np.concatenate(new_pos)
     extra_t, extra_q = [], []
-    for face, eids in [(f, e) for f, e in zip(t[~keep_t], te[~keep_t])] + [(f, e) for f, e in zip(q[~keep_q], qe[~keep_q])]:
+    for face, eids in list(zip(t[~keep_t], te[~keep_t])) + list(zip(q[~keep_q], qe[~keep_q])):
         m = mid_vertex[eids]
         k = len(face)
         if k == 3 and (m >= 0).all():
