@@ -452,14 +452,18 @@ def material_at(grid, points: Any, attribute: torch.Tensor | None = None) -> tor
     return out
 
 
-def closest_surface(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closest surface point of a triangle mesh to each point (Warp BVH on the CPU).
+def closest_surface(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                    device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Closest surface point of a triangle mesh to each point (a Warp BVH on ``device``).
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int; points: (P, 3) float (numpy, any device runs them).
 
     Returns:
         (face (P,) int64, barycentrics (P, 3) float64 of that face's three corners).
     """
     from .kernels import materials as K
-    with wp.ScopedDevice(warp_device(torch.device("cpu"))):
+    with wp.ScopedDevice(warp_device(torch.device(device))):
         mesh = wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3),
                        indices=wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32))
         face = wp.empty(len(points), dtype=wp.int32)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 
@@ -116,7 +117,9 @@ def main(argv=None) -> int:
             brow[f"{dev.type}_batch_meshes_per_s"] = len(ts) / t["median_s"]
         batch_rows.append(brow)
     info = machine_info()
-    host = info.get("gpu", "cpu").split()[-1].lower() if "gpu" in info else "cpu"
+    # the GPU's model (H100, H200, A100...), not its memory kind, names the host
+    model = re.search(r"\b[A-Z]+\d{2,4}\b", info.get("gpu", ""))
+    host = model.group(0).lower() if model else ("gpu" if "gpu" in info else "cpu")
     md = [f"# TRELLIS.2's CPU encoder against bdf_warp on the same host ({info.get('cpu')} x{info.get('cpu_count')}"
           + (f", {info['gpu']}" if "gpu" in info else "") + ")", "",
           "TRELLIS.2: its unmodified C++ encoder, single-threaded, `-O3`. bdf_warp: `encode` on each device "

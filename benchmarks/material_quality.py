@@ -56,11 +56,11 @@ def metrics(ref: np.ndarray, got: np.ndarray) -> dict:
             "roughness_mae": float(np.abs(ref[:, 4] - got[:, 4]).mean())}
 
 
-def baked_at(baked, points: np.ndarray) -> np.ndarray:
+def baked_at(baked, points: np.ndarray, device: str = "cpu") -> np.ndarray:
     """Baked texture values (P, 6) at the closest points of the textured mesh."""
     from bdf_warp._naive_materials import bilinear
     from bdf_warp.materials import closest_surface
-    tri, bary = closest_surface(baked.vertices, baked.faces, points)
+    tri, bary = closest_surface(baked.vertices, baked.faces, points, device)
     uv = np.einsum("pk,pkd->pd", bary, baked.uvs[baked.faces[tri]].astype(np.float64))
     base = bilinear(baked.base_color.astype(np.float64) / 255.0, uv, ("clamp", "clamp"))
     mr = bilinear(np.concatenate([baked.metallic_roughness, np.full(baked.metallic_roughness.shape[:2] + (1,), 255,
@@ -91,7 +91,7 @@ def run(path: str, res: int, n_points: int, size: int, device: str, root: str = 
     baked = bake_textures(mesh, grid, size=size)
     sync()
     t_bake = time.perf_counter() - t0
-    rt = baked_at(baked, pts)
+    rt = baked_at(baked, pts, device)
     row = {"mesh": os.path.relpath(path, root), "res": res, "voxels": len(grid), "faces_in": int(len(src.faces)),
            "faces_out": int(len(baked.faces)), "encode_materials_s": t_enc, "bake_s": t_bake,
            "texture": size, "coverage": baked.coverage, "filled": grid.report.get("material_filled"),
@@ -130,7 +130,10 @@ def main(argv=None) -> int:
             try:
                 r = run(p, res, a.points, a.texture, a.device, root)
             except Exception as e:          # a failure is a row, not a silent gap
-                r = {"mesh": os.path.relpath(p, root), "res": res, "error": f"{type(e).__name__}: {e}"}
+                import traceback
+                at = traceback.extract_tb(e.__traceback__)[-1]
+                r = {"mesh": os.path.relpath(p, root), "res": res,
+                     "error": f"{type(e).__name__}: {e} ({os.path.basename(at.filename)}:{at.lineno})"}
             out.append(r)
             print(f"{res}^3 {i + 1}/{len(paths)} {r['mesh']}: " +
                   (f"grid {r['grid_psnr']:.2f} dB, round trip {r['roundtrip_psnr']:.2f} dB" if "error" not in r
