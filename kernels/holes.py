@@ -23,7 +23,8 @@ Pipeline (count -> scan -> write, one thread per boundary edge or hole):
    edges belong to as many different faces, is a hole; it is written walking its first edge
    against the face beside it (consistent orientation);
 3. per (hole, triangle i < m < j), the fit of the triangle to the samples of the hole's vertices
-   (one thread each, ``holes_fit_kernel``); then per hole, the dynamic programme over those fits (objective: squared
+   (one thread per chunk of the hole's samples and triangle, ``holes_chunk_fit_kernel``, the
+   chunks added in order); then per hole, the dynamic programme over those fits (objective: squared
    residuals minus FILL_MAX_MSR per sample covered, so that samples left outside every triangle
    of a fold or sliver do not pay off; degenerate triangles and chords that are already mesh
    edges are not allowed); the hole stays open when no triangulation exists, when the
@@ -40,8 +41,8 @@ from .faces import (_boundary, faces_compact_rows_kernel, faces_copy_tris_kernel
                     faces_traverses)
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, flips_run_total, quad_fits
 from .owners import owner_inputs
-from .primitives import LOW32, PerSample, exclusive_totals, per_sample, voxel_scaled
-from .sparse_hash import find_key, sort_pairs
+from .primitives import LOW32, PerSample, exclusive_total, exclusive_totals, per_sample, voxel_scaled
+from .sparse_hash import find_key, find_segment, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -153,48 +154,103 @@ def holes_write_kernel(bkeys: wp.array(dtype=wp.int64), bface: wp.array(dtype=wp
             holes[o, t] = loop[t]
 
 
+# samples one thread of a hole's triangle fits adds: a hole whose vertices own at most this many is
+# summed as one running sum, a larger one in chunks added in order
+HOLE_CHUNK_N = 256
+HOLE_CHUNK = wp.constant(HOLE_CHUNK_N)
+
+
 @wp.func
-def holes_triangle_fit(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, holes: wp.array2d(dtype=wp.int32),
-                       ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                       orow: wp.array(dtype=wp.int32), max_dist: float) -> wp.vec3:
-    """(sum of squared residuals, samples, 1) of the hole's samples that lie in triangle u v w;
-    (0, 0, 0) for a degenerate triangle (it would cover no sample at no cost). ocross, of: sample
-    positions and BDF in owner order (owners.owner_samples), read as one contiguous run per vertex."""
+def holes_degenerate(u: wp.vec3, v: wp.vec3, w: wp.vec3) -> int:
+    """1 for a triangle too thin to fit (it would cover no sample at no cost)."""
     e = wp.max(wp.length_sq(v - u), wp.max(wp.length_sq(w - v), wp.length_sq(u - w)))
     if wp.length_sq(wp.cross(v - u, w - u)) <= 1.0e-12 * e * e:
-        return wp.vec3(0.0, 0.0, 0.0)
+        return 1
+    return 0
+
+
+@wp.func
+def holes_triangle_sums(u: wp.vec3, v: wp.vec3, w: wp.vec3, hole: int, k: int, holes: wp.array2d(dtype=wp.int32),
+                        ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                        orow: wp.array(dtype=wp.int32), max_dist: float, lo: int, hi: int) -> wp.vec2:
+    """(sum of squared residuals, samples) of the hole's samples lo..hi-1 that lie in triangle
+    u v w; the hole's samples are its vertices' runs one after another (ocross, of: sample
+    positions and BDF in owner order, owners.owner_samples)."""
     ssr = float(0.0)
     cnt = float(0.0)
+    at = int(0)        # where vertex t's run starts in the hole's samples
     for t in range(k):
         o = holes[hole, t]
-        for j in range(orow[o], orow[o + 1]):
+        n = orow[o + 1] - orow[o]
+        for j in range(orow[o] + wp.max(lo - at, 0), orow[o] + wp.min(hi - at, n)):
             b = flips_bary(ocross[j], u, v, w)
             if wp.min(b[0], wp.min(b[1], b[2])) < -1.0e-3 or b[3] > max_dist:
                 continue
             r = float(of[j]) - wp.max(b[0], wp.max(b[1], b[2]))
             ssr += r * r
             cnt += 1.0
-    return wp.vec3(ssr, cnt, 1.0)
+        at += n
+    return wp.vec2(ssr, cnt)
+
+
+@wp.kernel
+def holes_chunk_count_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
+                             orow: wp.array(dtype=wp.int32), chunks: wp.array(dtype=wp.int32)):
+    """chunks[h] = HOLE_CHUNK-sample chunks of hole h's samples (0 for an empty row)."""
+    h = wp.tid()
+    total = int(0)
+    for t in range(sizes[h]):
+        o = holes[h, t]
+        total += orow[o + 1] - orow[o]
+    chunks[h] = (total + HOLE_CHUNK - 1) / HOLE_CHUNK
+
+
+@wp.kernel
+def holes_chunk_fit_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
+                           triples: wp.array(dtype=wp.vec3i), pos: wp.array(dtype=wp.vec3),
+                           ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                           orow: wp.array(dtype=wp.int32), max_dist: float, scale: PerSample,
+                           coffsets: wp.array(dtype=wp.int32), nb: int, partial: wp.array2d(dtype=wp.vec2)):
+    """partial[g, r] = the sums of chunk g (of its hole h) for triangle triples[r] of h. One thread
+    per (chunk, triangle): a low-poly asset's holes have thousands of samples a vertex, and one
+    thread per (hole, triangle) looping over all of them took 14.5 ms on an H100
+    (kenney_city_building at 512^3)."""
+    g, r = wp.tid()
+    h = find_segment(coffsets, nb, g)     # the last hole starting at or before chunk g: its own
+    t = triples[r]
+    k = sizes[h]
+    if t[2] >= k:
+        partial[g, r] = wp.vec2(0.0, 0.0)
+        return
+    lo = (g - coffsets[h]) * HOLE_CHUNK
+    partial[g, r] = holes_triangle_sums(pos[holes[h, t[0]]], pos[holes[h, t[1]]], pos[holes[h, t[2]]], h, k, holes,
+                                        ocross, of, orow, per_sample(max_dist, scale, holes[h, 0], 0), lo,
+                                        lo + HOLE_CHUNK)
 
 
 @wp.kernel
 def holes_fit_kernel(holes: wp.array2d(dtype=wp.int32), sizes: wp.array(dtype=wp.int32),
                      triples: wp.array(dtype=wp.vec3i), pos: wp.array(dtype=wp.vec3),
-                     ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                     orow: wp.array(dtype=wp.int32), max_dist: float, scale: PerSample,
-                     fits: wp.array2d(dtype=wp.vec3)):
-    """fits[h, r] = holes_triangle_fit of triangle triples[r] = (i, m, j) of hole h (zero when j
-    is past the hole's size). One thread per (hole, triangle): a hole's fits are independent, and
-    one thread per hole looping over all of them was latency-bound (99 holes took 8 ms on an
-    H100 for Nefertiti at 1024^3)."""
+                     chunks: wp.array(dtype=wp.int32), coffsets: wp.array(dtype=wp.int32),
+                     partial: wp.array2d(dtype=wp.vec2), fits: wp.array2d(dtype=wp.vec3)):
+    """fits[h, r] = (sum of squared residuals, samples, 1) of hole h's samples in triangle
+    triples[r] = (i, m, j) of it, its chunks' sums added in order; zero when j is past the hole's
+    size or the triangle is degenerate."""
     h, r = wp.tid()
     t = triples[r]
     k = sizes[h]
+    fits[h, r] = wp.vec3(0.0, 0.0, 0.0)
     if t[2] >= k:
-        fits[h, r] = wp.vec3(0.0, 0.0, 0.0)
         return
-    fits[h, r] = holes_triangle_fit(pos[holes[h, t[0]]], pos[holes[h, t[1]]], pos[holes[h, t[2]]], h, k, holes,
-                                    ocross, of, orow, per_sample(max_dist, scale, holes[h, 0], 0))
+    if holes_degenerate(pos[holes[h, t[0]]], pos[holes[h, t[1]]], pos[holes[h, t[2]]]) == 1:
+        return
+    acc = wp.vec2(0.0, 0.0)
+    for c in range(chunks[h]):
+        if c == 0:
+            acc = partial[coffsets[h], r]
+        else:
+            acc = acc + partial[coffsets[h] + c, r]
+    fits[h, r] = wp.vec3(acc[0], acc[1], 1.0)
 
 
 @wp.kernel
@@ -323,8 +379,17 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     triples, triple_rank = _triple_tables(dev)
     fits = wp.empty((nb, len(TRIPLES)), dtype=wp.vec3, device=dev)
     (dist_w, area_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: v * v)
-    wp.launch(holes_fit_kernel, (nb, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
-                                                     dist_w, scale, fits], device=dev)
+    # count -> scan -> one read of the chunk total -> (chunk, triangle) sums -> (hole, triangle) fits
+    chunks = wp.empty(nb, dtype=wp.int32, device=dev)
+    coffsets = wp.empty(nb, dtype=wp.int32, device=dev)
+    wp.launch(holes_chunk_count_kernel, nb, [holes, sizes, orow, chunks], device=dev)
+    total = exclusive_total(chunks, coffsets, nb)
+    partial = wp.empty((max(total, 1), len(TRIPLES)), dtype=wp.vec2, device=dev)
+    if total:
+        wp.launch(holes_chunk_fit_kernel, (total, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
+                                                                  dist_w, scale, coffsets, nb, partial], device=dev)
+    wp.launch(holes_fit_kernel, (nb, len(TRIPLES)), [holes, sizes, triples, pos, chunks, coffsets, partial, fits],
+              device=dev)
     new = wp.empty((nb, MAX_K - 2, 3), dtype=wp.int32, device=dev)
     ntri = wp.empty(nb, dtype=wp.int32, device=dev)
     wp.launch(holes_triangulate_kernel, nb, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],

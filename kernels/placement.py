@@ -12,7 +12,7 @@ import warp as wp
 from .dual_graph import dual_graph_col_kernel
 from .primitives import PerSample, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
 from .seeds import nms_pack
-from .sparse_hash import sort_pairs
+from .sparse_hash import find_segment, sort_pairs
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -262,23 +262,18 @@ def place_sample_face_kernel(x_in: wp.array(dtype=wp.vec3), owner: wp.array(dtyp
 
 
 vec12 = wp.types.vector(length=12, dtype=wp.float32)
+# the running sums of one face fit: M (9, row-major), r (3), sum f^2, normal sum (3), offset sum (3), count
+vec20 = wp.types.vector(length=20, dtype=wp.float32)
+# samples one thread of a face fit adds (``face_fits``): a pair with at most this many samples
+# is summed as one running float32 sum, a larger one in chunks added in order
+PLACE_CHUNK_N = 128
+PLACE_CHUNK = wp.constant(PLACE_CHUNK_N)
 
 
 @wp.func
-def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
-                 opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                 plist: wp.array(dtype=wp.int32), lo: int, hi: int, ncol: wp.array(dtype=wp.int32),
-                 tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
-                 onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
-                 s: int, t: int) -> vec12:
-    """Regression of the BDF over the samples of vertex s in face t (offsets from x_s):
-    (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
-    variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
-    face plane, ``n . d = plane offset``. The sample arrays are in owner order (entry i is node
-    ncol[i], ``owner_ordered_samples``); plist[lo:hi] lists the pair's candidate samples in that
-    order (``pair_samples``), so the sums add the same terms in the same order as a loop over
-    every node of s would."""
-    out = vec12()
+def place_face_axes(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), s: int, t: int) -> wp.mat33:
+    """Rows: the unit normal n of face t, its in-plane axes e1 (toward its next vertex after s) and
+    e2 = n x e1, all seen from its vertex s; all zero when the face or that edge is degenerate."""
     x0 = x_in[s]
     o = place_face_others(tris, t, s)
     a = o[0]
@@ -287,10 +282,27 @@ def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32
     nl = wp.length(n)
     el = wp.length(x_in[a] - x0)
     if nl < 1.0e-20 or el < 1.0e-20:
-        return out
+        return wp.mat33(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     n = n / nl
     e1 = (x_in[a] - x0) / el
     e2 = wp.cross(n, e1)
+    return wp.mat33(n[0], n[1], n[2], e1[0], e1[1], e1[2], e2[0], e2[1], e2[2])
+
+
+@wp.func
+def place_face_sums(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                    opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                    plist: wp.array(dtype=wp.int32), lo: int, hi: int, ncol: wp.array(dtype=wp.int32),
+                    tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
+                    onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, reach: wp.float32,
+                    s: int, t: int) -> vec20:
+    """The regression sums of vertex s in face t over the candidate samples plist[lo:hi] (see
+    place_face_fit), in their order; zeros for a degenerate face."""
+    x0 = x_in[s]
+    ax = place_face_axes(x_in, tris, s, t)
+    n = wp.vec3(ax[0, 0], ax[0, 1], ax[0, 2])
+    e1 = wp.vec3(ax[1, 0], ax[1, 1], ax[1, 2])
+    e2 = wp.vec3(ax[2, 0], ax[2, 1], ax[2, 2])
     # least squares f ~ g1 (d . e1) + g2 (d . e2) + g0: in the corner region of s the BDF is w_s,
     # linear in the face plane, and the noise is in f only, so ordinary least squares is
     # unbiased (the "fit" rule divides by a noisy f instead)
@@ -300,6 +312,8 @@ def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32
     nsum = wp.vec3(0.0, 0.0, 0.0)
     psum = wp.vec3(0.0, 0.0, 0.0)
     cnt = int(0)
+    if wp.length(n) == 0.0:
+        return vec20()
     for k in range(lo, hi):
         i = plist[k]
         if oface[i] != t or of[i] < min_f or ncol[i] == seeds[s]:
@@ -320,6 +334,26 @@ def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32
         nsum = nsum + nu
         psum = psum + d
         cnt += 1
+    return vec20(M[0, 0], M[0, 1], M[0, 2], M[1, 0], M[1, 1], M[1, 2], M[2, 0], M[2, 1], M[2, 2],
+                 r[0], r[1], r[2], ff, nsum[0], nsum[1], nsum[2], psum[0], psum[1], psum[2], float(cnt))
+
+
+@wp.func
+def place_face_solve(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), s: int, t: int,
+                     sums: vec20, min_samples: int) -> vec12:
+    """The face fit (see place_face_fit) from its sums (``place_face_sums``, or their chunks added)."""
+    out = vec12()
+    ax = place_face_axes(x_in, tris, s, t)
+    if wp.length(wp.vec3(ax[0, 0], ax[0, 1], ax[0, 2])) == 0.0:
+        return out
+    e1 = wp.vec3(ax[1, 0], ax[1, 1], ax[1, 2])
+    e2 = wp.vec3(ax[2, 0], ax[2, 1], ax[2, 2])
+    M = wp.mat33(sums[0], sums[1], sums[2], sums[3], sums[4], sums[5], sums[6], sums[7], sums[8])
+    r = wp.vec3(sums[9], sums[10], sums[11])
+    ff = sums[12]
+    nsum = wp.vec3(sums[13], sums[14], sums[15])
+    psum = wp.vec3(sums[16], sums[17], sums[18])
+    cnt = int(sums[19])
     if cnt < min_samples:
         return out
     if wp.abs(wp.determinant(M)) < 1.0e-30:
@@ -338,6 +372,23 @@ def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32
     out = vec12(m[0], m[1], m[2], (1.0 - sol[2]) / gl, gl * gl / (Mi[2, 2] * var),
                 pn[0], pn[1], pn[2], wp.dot(pn, psum / wp.float32(cnt)), wp.float32(cnt), var, gl)
     return out
+
+
+@wp.func
+def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                 opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                 plist: wp.array(dtype=wp.int32), lo: int, hi: int, ncol: wp.array(dtype=wp.int32),
+                 tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
+                 onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
+                 s: int, t: int) -> vec12:
+    """Regression of the BDF over the samples of vertex s in face t (offsets from x_s):
+    (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
+    variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
+    face plane, ``n . d = plane offset``. The sample arrays are in owner order (entry i is node
+    ncol[i], ``owner_ordered_samples``); plist[lo:hi] lists the pair's candidate samples in that
+    order (``pair_samples``). One running sum over them all: ``face_fits`` adds chunks instead."""
+    return place_face_solve(x_in, tris, s, t, place_face_sums(x_in, seeds, opos, of, plist, lo, hi, ncol, tris,
+                                                              oface, onormal, min_f, reach, s, t), min_samples)
 
 
 @wp.kernel
@@ -435,19 +486,50 @@ def place_key_starts_kernel(keys: wp.array(dtype=wp.int32), n: int, start: wp.ar
 
 
 @wp.kernel
-def place_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
-                        opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                        ncol: wp.array(dtype=wp.int32), plist: wp.array(dtype=wp.int32),
-                        pstart: wp.array(dtype=wp.int32), frow: wp.array(dtype=wp.int32),
-                        fkeys: wp.array(dtype=wp.int64), fcol: wp.array(dtype=wp.int32),
-                        tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
-                        onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int,
-                        reach: wp.float32, scale: PerSample, fixed: wp.array(dtype=wp.int32),
-                        fits: wp.array(dtype=vec12)):
-    """fits[j] = the face fit of (vertex, face) pair j of the faces-by-vertex CSR (sorted keys
-    vertex << 32 | face); no fit (zeros) for a fixed vertex. One thread per pair, over the pair's
-    own samples (``pair_samples``): looping over every node of the vertex made the vertices of
-    large faces (10^4-10^5 nodes at 1024^3) set the kernel's time on a GPU."""
+def place_pair_chunks_kernel(fkeys: wp.array(dtype=wp.int64), frow: wp.array(dtype=wp.int32),
+                             fcol: wp.array(dtype=wp.int32), pstart: wp.array(dtype=wp.int32),
+                             fixed: wp.array(dtype=wp.int32), chunks: wp.array(dtype=wp.int32)):
+    """chunks[j] = PLACE_CHUNK-sample chunks of pair j's samples; 0 for a fixed vertex and for a
+    repeat of a (vertex, face) pair (a degenerate face), whose fit is its first entry's."""
+    j = wp.tid()
+    s = wp.int32(fkeys[j] >> wp.int64(32))
+    jf = place_pair_of(frow, fcol, s, fcol[j])
+    chunks[j] = 0
+    if fixed[s] == 0 and jf == j:
+        chunks[j] = (pstart[j + 1] - pstart[j] + PLACE_CHUNK - 1) / PLACE_CHUNK
+
+
+@wp.kernel
+def place_chunk_sums_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
+                            opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                            ncol: wp.array(dtype=wp.int32), plist: wp.array(dtype=wp.int32),
+                            pstart: wp.array(dtype=wp.int32), fkeys: wp.array(dtype=wp.int64),
+                            fcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
+                            oface: wp.array(dtype=wp.int32), onormal: wp.array(dtype=wp.vec3),
+                            min_f: wp.float32, reach: wp.float32, scale: PerSample,
+                            chunks: wp.array(dtype=wp.int32), coffsets: wp.array(dtype=wp.int32), npairs: int,
+                            partial: wp.array(dtype=vec20)):
+    """partial[i] = the sums of chunk i (launched over an upper bound of the chunks: threads past
+    the last chunk return)."""
+    i = wp.tid()
+    if i >= coffsets[npairs - 1] + chunks[npairs - 1]:
+        return
+    j = find_segment(coffsets, npairs, i)     # the last pair starting at or before i: it has chunk i
+    s = wp.int32(fkeys[j] >> wp.int64(32))
+    lo = pstart[j] + (i - coffsets[j]) * PLACE_CHUNK
+    hi = wp.min(lo + PLACE_CHUNK, pstart[j + 1])
+    partial[i] = place_face_sums(x_in, seeds, opos, of, plist, lo, hi, ncol, tris, oface, onormal, min_f,
+                                 per_sample(reach, scale, s, 0), s, fcol[j])
+
+
+@wp.kernel
+def place_pair_solve_kernel(x_in: wp.array(dtype=wp.vec3), fkeys: wp.array(dtype=wp.int64),
+                            frow: wp.array(dtype=wp.int32), fcol: wp.array(dtype=wp.int32),
+                            tris: wp.array2d(dtype=wp.int32), fixed: wp.array(dtype=wp.int32), min_samples: int,
+                            chunks: wp.array(dtype=wp.int32), coffsets: wp.array(dtype=wp.int32),
+                            partial: wp.array(dtype=vec20), fits: wp.array(dtype=vec12)):
+    """fits[j] = the face fit of pair j from its chunks' sums, added in order (one chunk: exactly
+    the running sum over its samples); no fit (zeros) for a fixed vertex."""
     j = wp.tid()
     s = wp.int32(fkeys[j] >> wp.int64(32))
     if fixed[s] != 0:
@@ -455,8 +537,13 @@ def place_pair_fit_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=w
         return
     t = fcol[j]
     jf = place_pair_of(frow, fcol, s, t)
-    fits[j] = place_face_fit(x_in, seeds, opos, of, plist, pstart[jf], pstart[jf + 1], ncol, tris, oface, onormal,
-                           min_f, min_samples, per_sample(reach, scale, s, 0), s, t)
+    acc = vec20()
+    for c in range(chunks[jf]):
+        if c == 0:
+            acc = partial[coffsets[jf]]
+        else:
+            acc = acc + partial[coffsets[jf] + c]
+    fits[j] = place_face_solve(x_in, tris, s, t, acc, min_samples)
 
 
 @wp.kernel
@@ -467,7 +554,7 @@ def place_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp
                        reg: wp.float32, radius: wp.float32, noise_radius: wp.float32,
                        fixed: wp.array(dtype=wp.int32), scale: PerSample):
     """One round of the regression placement of vertex s (see place_vertices, mode "regress"),
-    from the face fits of place_pair_fit_kernel; a fixed vertex keeps its position. ``scale``
+    from the face fits of ``face_fits``; a fixed vertex keeps its position. ``scale``
     columns 1, 2: the radius and plane_sigma per sample (voxel_scaled)."""
     s = wp.tid()
     radius = per_sample(radius, scale, s, 1)
@@ -605,9 +692,25 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
         frow = wp.empty(nrow.shape[0], dtype=wp.int32, device=dev)     # the faces of each vertex
         wp.launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
     plist, pstart = pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt, fixed, min_f, reach, scale)
-    wp.launch(place_pair_fit_kernel, 3 * nt, [x, seeds, opos, of, ncol, plist, pstart, frow, fkeys, fcol, tris,
-                                            oface, onormal, float(min_f), int(min_samples), float(reach), scale, fixed,
-                                            fits], device=dev)
+    # Each pair's samples in chunks of PLACE_CHUNK, one thread a chunk, then one thread a pair adds
+    # its chunks in order and solves. Why: one thread per pair left a low-poly asset's few pairs
+    # with 10^3-10^5 samples setting the kernel's time (kenney_city_building at 512^3: 3.8 ms a
+    # round on an H100, 2.4k pairs). The chunk count is bounded without a host read: each
+    # candidate sample is in one pair's run, so chunks <= nq / PLACE_CHUNK + pairs.
+    npairs = 3 * nt
+    if npairs == 0:
+        return
+    chunks = wp.empty(npairs, dtype=wp.int32, device=dev)
+    coffsets = wp.empty(npairs, dtype=wp.int32, device=dev)
+    wp.launch(place_pair_chunks_kernel, npairs, [fkeys, frow, fcol, pstart, fixed, chunks], device=dev)
+    wp.utils.array_scan(chunks, coffsets, inclusive=False)
+    bound = nq // PLACE_CHUNK_N + npairs
+    partial = wp.empty(max(bound, 1), dtype=vec20, device=dev)
+    wp.launch(place_chunk_sums_kernel, bound, [x, seeds, opos, of, ncol, plist, pstart, fkeys, fcol, tris, oface,
+                                               onormal, float(min_f), float(reach), scale, chunks, coffsets, npairs,
+                                               partial], device=dev)
+    wp.launch(place_pair_solve_kernel, npairs, [x, fkeys, frow, fcol, tris, fixed, int(min_samples), chunks, coffsets,
+                                                partial, fits], device=dev)
 
 
 def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fixed, min_f: float, reach: float,
@@ -664,7 +767,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
     voxel of the true vertex, by the encoder's peak rule) and is reset there when the solution
     moves more than ``radius_voxels`` away or has fewer than 3 samples.
 
-    ``mode="regress"`` (kernels ``place_sample_face_kernel``, ``place_pair_fit_kernel``, ``place_regress_kernel``) fits,
+    ``mode="regress"`` (kernels ``place_sample_face_kernel``, ``place_chunk_sums_kernel``, ``place_regress_kernel``) fits,
     per face of s, f ~ g . (p - x_s) + g0 by ordinary least squares over the samples that lie in
     the face and in the corner region of s (where f = w_s is linear), and puts x_s where the
     level lines f = 1 of its faces meet, on the faces' planes (mean DC normal of the samples).

@@ -454,13 +454,29 @@ def test_regression_steps_match_naive(noise, device):
     ``face_fit_naive``) on the fox's decoded vertices and faces: the face chosen per sample, and
     every (vertex, face) fit. A sample on the edge between two faces or a fit sample at the normal
     or reach bound can go either way in float32, so a few rows may differ."""
+    from bdf_warp.evaluate import add_bdf_noise
+    _, _, g = grid_of("fox", 128, device)
+    _assert_regression_matches_naive(add_bdf_noise(g, noise, clamp=False))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_regression_fits_of_large_faces_match_naive(device):
+    """The unit cube at 256^3: its corners' (vertex, face) pairs hold thousands of samples, so
+    ``face_fits`` adds them in PLACE_CHUNK chunks (a pair within one chunk is one running sum)."""
+    from bdf_warp.kernels import placement as K_place
+    v, f = T.unit_cube(0.0, 1.0)
+    g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=256)
+    most = _assert_regression_matches_naive(g, min_fitted=24)
+    assert most > 8 * K_place.PLACE_CHUNK_N, most
+
+
+def _assert_regression_matches_naive(g, min_fitted=100) -> int:
+    """The regression placement's kernels on the decoded vertices of grid g against float64 numpy
+    (see test_regression_steps_match_naive); returns the most samples a fitted pair used."""
     import warp as wp
     from bdf_warp._naive_decode import face_fit_naive, sample_faces_naive
-    from bdf_warp.evaluate import add_bdf_noise
     from bdf_warp.kernels import owners as K_owners
     from bdf_warp.kernels import placement as K_place
-    _, _, g = grid_of("fox", 128, device)
-    g = add_bdf_noise(g, noise, clamp=False)
     # the placement's own positions (the output refit, a second placement pass, moves some)
     st = decode_stages(g, {**DEFAULTS, "refit_min_samples": 0})
     nq, ns, nt = st["nq"], st["ns"], st["faces"]["nt"]
@@ -506,7 +522,8 @@ def test_regression_steps_match_naive(noise, device):
         assert abs(got[j][10] - want[10]) < 3e-4
         if want[10] > 1e-3:
             np.testing.assert_allclose(got[j][[4, 10]], want[[4, 10]], rtol=0.1)
-    assert fitted > 100 and same > 0.99 * fitted, (fitted, same)
+    assert fitted >= min_fitted and same > 0.99 * fitted, (fitted, same)
+    return int(got[:, 9].max())
 
 
 @pytest.mark.parametrize("device", DEVICES)
