@@ -57,8 +57,11 @@ def host_profile(fn, device, top=25):
     prof.disable()
     stats = pstats.Stats(prof, stream=io.StringIO())
     rows = sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:top]
-    counts["top_own_time"] = [{"function": f"{os.path.basename(k[0])}:{k[1]}({k[2]})", "calls": v[1],
-                               "own_s": v[2], "cumulative_s": v[3]} for k, v in rows]
+    row = lambda k, v: {"function": f"{os.path.basename(k[0])}:{k[1]}({k[2]})", "calls": v[1], "own_s": v[2],
+                        "cumulative_s": v[3]}
+    counts["top_own_time"] = [row(k, v) for k, v in rows]
+    # the cumulative view names the decoder's own steps (which stage's Python costs what)
+    counts["top_cumulative"] = [row(k, v) for k, v in sorted(stats.stats.items(), key=lambda kv: -kv[1][3])[:2 * top]]
     return counts
 
 
