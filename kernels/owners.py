@@ -7,7 +7,7 @@ both, computing what the caller does not already have.
 import warp as wp
 
 from .primitives import csr_row_kernel
-from .sparse_hash import sort_pairs
+from .sparse_hash import sort_group_keys
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -34,7 +34,7 @@ def owner_csr(owner, nq: int, ns: int):
     okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
     onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
     wp.launch(owners_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
-    sort_pairs(okeys, onode, nq, key_bits=63)
+    sort_group_keys(okeys, onode, nq, ns)     # owner <= ns
     orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
     wp.launch(csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
     return orow, onode

@@ -12,7 +12,7 @@ import warp as wp
 from .dual_graph import dual_graph_col_kernel
 from .primitives import PerSample, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
 from .seeds import nms_pack
-from .sparse_hash import find_segment, sort_pairs
+from .sparse_hash import find_segment, sort_group_keys
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -618,10 +618,11 @@ def place_regress_kernel(x_in: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp
     x_out[s] = xn
 
 
-def _csr(keys, vals, count: int, n_groups: int):
-    """Sort (group << 32 | item) keys and return (row (n_groups+1,), col (count,)) int32."""
+def _csr(keys, vals, count: int, n_groups: int, max_group: int = 2147483647):
+    """Sort (group << 32 | item) keys, written in item order, group <= max_group; return
+    (row (n_groups+1,), col (count,)) int32."""
     dev = keys.device
-    sort_pairs(keys, vals, count, key_bits=63)
+    sort_group_keys(keys, vals, count, max_group)
     row = wp.empty(n_groups + 1, dtype=wp.int32, device=dev)
     col = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
     wp.launch(csr_row_kernel, n_groups + 1, [keys, count, row], device=dev)
@@ -637,7 +638,7 @@ def faces_by_vertex(tris, nt: int, ns: int):
     fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
     fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
     wp.launch(place_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
-    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns)
+    frow, fcol = _csr(fkeys, fvals, 3 * nt, ns, max_group=ns)      # keys[3t+c]: in face order
     return frow, fcol, fkeys
 
 

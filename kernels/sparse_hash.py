@@ -192,10 +192,19 @@ def sparse_compact_runs_count_kernel(keys: wp.array(dtype=wp.int64), flags: wp.a
         run_start[o] = t
 
 
-def sort_pairs(keys: wp.array, values: wp.array, count: int, key_bits: int = KEY_BITS) -> None:
-    """Stable radix sort of ``(keys, values)[0:count]``; both need room for ``2 * count``."""
+def sort_pairs(keys: wp.array, values: wp.array, count: int, key_bits: int = KEY_BITS, begin_bit: int = 0) -> None:
+    """Stable radix sort of ``(keys, values)[0:count]`` on key bits begin_bit..key_bits-1; both need
+    room for ``2 * count``."""
     if count > 0:
-        wp.utils.radix_sort_pairs(keys, values, count, 0, key_bits)
+        wp.utils.radix_sort_pairs(keys, values, count, begin_bit, key_bits)
+
+
+def sort_group_keys(keys: wp.array, values: wp.array, count: int, max_group: int) -> None:
+    """Sort ``group << 32 | i`` keys (group <= max_group) written in the order of i, with their
+    values: the same result as sorting all 64 bits, in the passes of the group's bits only. A
+    stable sort by group keeps each group's entries in their order of i, which is what the low
+    half would sort (the owner CSR of 1.4e7 nodes: 2 radix passes instead of 8)."""
+    sort_pairs(keys, values, count, 32 + max(int(max_group).bit_length(), 1), begin_bit=32)
 
 
 def unique_sorted(keys: wp.array, count: int):
