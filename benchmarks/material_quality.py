@@ -159,7 +159,7 @@ def main(argv=None) -> int:
                      f"{r['roundtrip_psnr']:.2f} | {r['roundtrip_delta_e']:.2f} | {r['roundtrip_metallic_mae']:.3f} | "
                      f"{r['roundtrip_roughness_mae']:.3f} | {r['faces_in']}/{r['faces_out']} | "
                      f"{r['encode_materials_s'] * 1e3:.0f} ms | {r['bake_s'] * 1e3:.0f} ms |")
-    open(a.out, "w").write("\n".join(lines) + "\n")
+    open(os.path.splitext(a.out)[0] + ".md", "w").write("\n".join(lines) + "\n")     # --out X.md or X.json: both
     print("\n".join(lines))
     return 0
 

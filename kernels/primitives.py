@@ -27,17 +27,70 @@ def csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=w
     row[u] = wp.int32(lo)
 
 
+vec8i = wp.types.vector(length=8, dtype=wp.int32)
+
+
+@wp.func
+def _slot_value(a0: wp.array(dtype=wp.int32), a1: wp.array(dtype=wp.int32), a2: wp.array(dtype=wp.int32),
+                a3: wp.array(dtype=wp.int32), a4: wp.array(dtype=wp.int32), a5: wp.array(dtype=wp.int32),
+                a6: wp.array(dtype=wp.int32), a7: wp.array(dtype=wp.int32), s: int, i: int) -> wp.int32:
+    if s == 0:
+        return a0[i]
+    if s == 1:
+        return a1[i]
+    if s == 2:
+        return a2[i]
+    if s == 3:
+        return a3[i]
+    if s == 4:
+        return a4[i]
+    if s == 5:
+        return a5[i]
+    if s == 6:
+        return a6[i]
+    return a7[i]
+
+
+@wp.kernel
+def read_slices_kernel(a0: wp.array(dtype=wp.int32), a1: wp.array(dtype=wp.int32), a2: wp.array(dtype=wp.int32),
+                       a3: wp.array(dtype=wp.int32), a4: wp.array(dtype=wp.int32), a5: wp.array(dtype=wp.int32),
+                       a6: wp.array(dtype=wp.int32), a7: wp.array(dtype=wp.int32), start: vec8i, at: vec8i,
+                       nparts: int, buf: wp.array(dtype=wp.int32)):
+    """buf[i] = entry i of the concatenated slices: part s is a_s[start[s]:...], placed at at[s]."""
+    i = wp.tid()
+    s = int(0)
+    for k in range(1, nparts):
+        if i >= at[k]:
+            s = k
+    buf[i] = _slot_value(a0, a1, a2, a3, a4, a5, a6, a7, s, start[s] + i - at[s])
+
+
 def read_slices(*parts):
     """The entries ``array[start:start + count]`` of every ``(array, start, count)`` of ``parts``
-    (one dtype), concatenated as one numpy array, in one host read: they are copied on the device into one buffer
-    first, since every separate read costs a sync."""
+    (one dtype), concatenated as one numpy array, in one host read: they are gathered on the device
+    into one buffer first, since every separate read costs a sync. Up to 8 int32 parts take one
+    gather launch (a copy a part cost about as much host time as a launch: ~70 a decode)."""
     first = parts[0][0]
-    buf = wp.empty(sum(c for _, _, c in parts), dtype=first.dtype, device=first.device)
+    total = sum(c for _, _, c in parts)
+    buf = wp.empty(max(total, 1), dtype=first.dtype, device=first.device)
+    if len(parts) <= 8 and all(a.dtype == wp.int32 and a.ndim == 1 for a, _, _ in parts):
+        arrays = [a for a, _, _ in parts] + [first] * (8 - len(parts))
+        at, starts, pos = [], [], 0
+        for _, start, count in parts:
+            at.append(pos)
+            starts.append(start)
+            pos += count
+        if total:
+            wp.launch(read_slices_kernel, total, [*arrays, vec8i(*(starts + [0] * (8 - len(parts)))),
+                                                  vec8i(*(at + [total] * (8 - len(parts)))), len(parts), buf],
+                      device=first.device)
+        return buf.numpy()[:total]
     at = 0
     for a, start, count in parts:
-        wp.copy(buf, a, at, start, count)
+        if count:           # wp.copy reads count 0 as "all the rest"
+            wp.copy(buf, a, at, start, count)
         at += count
-    return buf.numpy()
+    return buf.numpy()[:total]
 
 
 def last_sum(offsets: wp.array, counts: wp.array, i: int) -> int:
