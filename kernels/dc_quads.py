@@ -18,6 +18,7 @@ import warp as wp
 
 from .primitives import exclusive_totals, frame_arrays, frame_of_index
 from .sparse_hash import find_voxel_near, sort_pairs
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -260,7 +261,7 @@ def voxel_keys(coords: wp.array, read: bool = True) -> tuple:
     order = wp.empty(max(n, 1), dtype=wp.int32, device=dev)
     bad = wp.zeros(1, dtype=wp.int32, device=dev)
     if n:
-        wp.launch(dc_quads_keys_kernel, n, [coords, keys, order, bad], device=dev)
+        launch(dc_quads_keys_kernel, n, [coords, keys, order, bad], device=dev)
     return keys, (int(bad.numpy()[0]) if read else bad)
 
 
@@ -296,7 +297,7 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
     missing = wp.zeros(1, dtype=wp.int32, device=dev)
     quad_of_edge = wp.full(max(m, 1), -1, dtype=wp.int32, device=dev)
     if m:
-        wp.launch(dc_quads_count_kernel, m, [coords, keys, n, resolution, intersected, flags, missing], device=dev)
+        launch(dc_quads_count_kernel, m, [coords, keys, n, resolution, intersected, flags, missing], device=dev)
     later = [a for a in (unsorted, restored) if isinstance(a, wp.array)]
     (nq,), (n_missing, *rest) = exclusive_totals((flags, offsets, m), extra=[(missing, 0, 1)] +
                                                  [(a, 0, 1) for a in later])   # one read
@@ -312,16 +313,16 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
     crossing = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     sign = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
-        wp.launch(dc_quads_write_kernel, m, [coords, keys, n, resolution, flags, offsets, bdf,
+        launch(dc_quads_write_kernel, m, [coords, keys, n, resolution, flags, offsets, bdf,
                                              quad_vox, quad_edge, quad_bdf, quad_of_edge], device=dev)
         lo_of, h_of = frame_arrays(lo, h, dev)
-        wp.launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo_of, h_of, stride, center, normal,
+        launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo_of, h_of, stride, center, normal,
                                                  crossing], device=dev)
         line_keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-        wp.launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, line_keys, order], device=dev)
+        launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, line_keys, order], device=dev)
         sort_pairs(line_keys, order, nq, key_bits=62)
-        wp.launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, quad_edge, normal, sign], device=dev)
+        launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, quad_edge, normal, sign], device=dev)
     return dict(quad_vox=quad_vox, quad_edge=quad_edge, quad_bdf=quad_bdf, quad_of_edge=quad_of_edge,
                 center=center, normal=normal, crossing=crossing, sign=sign, missing=int(n_missing), nq=nq,
                 unsorted=0, restored=n_restored)
@@ -332,5 +333,5 @@ def triangulate(quad_vox, split, sign, nq: int):
     dev = quad_vox.device
     tris = wp.empty((max(2 * nq, 1), 3), dtype=wp.int64, device=dev)
     if nq:
-        wp.launch(dc_quads_triangulate_kernel, nq, [quad_vox, split, sign, tris], device=dev)
+        launch(dc_quads_triangulate_kernel, nq, [quad_vox, split, sign, tris], device=dev)
     return tris

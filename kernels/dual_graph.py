@@ -20,6 +20,7 @@ import warp as wp
 
 from .primitives import LOW32, csr_row_kernel, read_slices
 from .sparse_hash import find_voxel_near, sort_pairs
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -286,10 +287,10 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         degree = wp.zeros(nq if rescue else 1, dtype=wp.int32, device=dev)
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, mode, w3, w4,
+        launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, mode, w3, w4,
                                                int(rescue), pairs, counts, stats, degree], device=dev)
         if rescue:
-            wp.launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree,
+            launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree,
                                                     pairs, counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         # the edge total and the side statistics in one host read
@@ -299,14 +300,14 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         st = stats.numpy()
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
     if ne:
-        wp.launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys],
+        launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys],
                   device=dev)
         perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
         sort_pairs(edge_keys, perm, ne, key_bits=63)
     row = wp.empty(nq + 1, dtype=wp.int32, device=dev)
     col = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
-    wp.launch(csr_row_kernel, nq + 1, [edge_keys, ne, row], device=dev)
+    launch(csr_row_kernel, nq + 1, [edge_keys, ne, row], device=dev)
     if ne:
-        wp.launch(dual_graph_col_kernel, ne, [edge_keys, col], device=dev)
+        launch(dual_graph_col_kernel, ne, [edge_keys, col], device=dev)
     return dict(row=row, col=col, ne=ne, boundary_sides=int(st[STAT_BOUNDARY]),
                 nonmanifold_sides=int(st[STAT_NONMANIFOLD]))

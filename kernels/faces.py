@@ -24,6 +24,7 @@ import warp as wp
 from .device_loop import loop_round_kernel, run_while
 from .primitives import LOW32, csr_row_kernel, exclusive_total, exclusive_totals
 from .sparse_hash import find_key, sort_pairs, unique_sorted, unique_sorted_on_device
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -407,7 +408,7 @@ def _sort(keys: wp.array, count: int):
     dev = keys.device
     perm = wp.empty(max(2 * count, 1), dtype=wp.int32, device=dev)
     if count:
-        wp.launch(faces_iota_kernel, count, [perm], device=dev)
+        launch(faces_iota_kernel, count, [perm], device=dev)
         sort_pairs(keys, perm, count, key_bits=63)
     return perm
 
@@ -439,18 +440,18 @@ def mesh_edges(row, col, owner, nq: int, read_count: bool = True) -> dict:
     offsets = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     total = 0
     if nq:
-        wp.launch(faces_edge_count_kernel, nq, [row, col, owner, counts], device=dev)
+        launch(faces_edge_count_kernel, nq, [row, col, owner, counts], device=dev)
         total = exclusive_total(counts, offsets, nq)
     keys = wp.empty(max(2 * total, 1), dtype=wp.int64, device=dev)
     if total == 0:
         return dict(keys=wp.empty(0, dtype=wp.int64, device=dev), mult=wp.empty(1, dtype=wp.int32, device=dev),
                     count=wp.zeros(1, dtype=wp.int32, device=dev), ne=0 if read_count else None)
-    wp.launch(faces_edge_write_kernel, nq, [row, col, owner, offsets, keys], device=dev)
+    launch(faces_edge_write_kernel, nq, [row, col, owner, offsets, keys], device=dev)
     _sort(keys, total)
     # the unique count stays on the device: the runs are laid out for the front edges
     unique, run_start, count = unique_sorted_on_device(keys, total)
     mult = wp.empty(total, dtype=wp.int32, device=dev)
-    wp.launch(faces_run_length_kernel, total, [run_start, count, mult], device=dev)
+    launch(faces_run_length_kernel, total, [run_start, count, mult], device=dev)
     return dict(keys=unique, mult=mult, count=count, ne=int(count.numpy()[0]) if read_count else None)
 
 
@@ -480,7 +481,7 @@ def extract_faces(row, col, owner, edge_keys, ne, normal, sign, pos, nq: int) ->
     tri_offsets = wp.empty(n, dtype=wp.int32, device=dev)
     quad_offsets = wp.empty(n, dtype=wp.int32, device=dev)
     if nq:
-        wp.launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, n_edges, tri_counts, quad_counts,
+        launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, n_edges, tri_counts, quad_counts,
                                                      stats], device=dev)
     # both totals, the junction statistics (final after the count kernel) and the edge count in one read
     (ntc, nqc), st = exclusive_totals((tri_counts, tri_offsets, nq), (quad_counts, quad_offsets, nq),
@@ -492,7 +493,7 @@ def extract_faces(row, col, owner, edge_keys, ne, normal, sign, pos, nq: int) ->
     quad_cycle = wp.empty(max(nqc, 1), dtype=wp.vec4i, device=dev)
     quad_votes = wp.empty(max(nqc, 1), dtype=wp.int32, device=dev)
     if ntc or nqc:
-        wp.launch(faces_candidate_write_kernel, nq,
+        launch(faces_candidate_write_kernel, nq,
                   [row, col, owner, edge_keys, n_edges, normal, sign, pos, tri_counts, tri_offsets, quad_counts,
                    quad_offsets, tri_keys, tri_votes, quad_hi, quad_lo, quad_cycle, quad_votes], device=dev)
     # triangles: dedup by key, orientation by vote sum
@@ -500,28 +501,28 @@ def extract_faces(row, col, owner, edge_keys, ne, normal, sign, pos, nq: int) ->
     tris = wp.empty((max(nt, 1), 3), dtype=wp.int32, device=dev)
     support = wp.empty(max(nt, 1), dtype=wp.int32, device=dev)
     if nt:
-        wp.launch(faces_tri_emit_kernel, nt, [tri_keys, perm, run_start, tri_votes, tris, support], device=dev)
+        launch(faces_tri_emit_kernel, nt, [tri_keys, perm, run_start, tri_votes, tris, support], device=dev)
     # quads: lexicographic (hi, lo) by two stable passes, low key first
     nquads = 0
     quads = wp.empty((1, 4), dtype=wp.int32, device=dev)
     if nqc:
         lo_orig = wp.clone(quad_lo)          # the first pass sorts quad_lo in place
         perm = wp.empty(2 * nqc, dtype=wp.int32, device=dev)
-        wp.launch(faces_iota_kernel, nqc, [perm], device=dev)
+        launch(faces_iota_kernel, nqc, [perm], device=dev)
         sort_pairs(quad_lo, perm, nqc, key_bits=63)
         hi_sorted = wp.empty(2 * nqc, dtype=wp.int64, device=dev)
-        wp.launch(faces_gather_i64_kernel, nqc, [quad_hi, perm, hi_sorted], device=dev)
+        launch(faces_gather_i64_kernel, nqc, [quad_hi, perm, hi_sorted], device=dev)
         sort_pairs(hi_sorted, perm, nqc, key_bits=63)
         lo_sorted = wp.empty(nqc, dtype=wp.int64, device=dev)
-        wp.launch(faces_gather_i64_kernel, nqc, [lo_orig, perm, lo_sorted], device=dev)
+        launch(faces_gather_i64_kernel, nqc, [lo_orig, perm, lo_sorted], device=dev)
         flags = wp.empty(nqc, dtype=wp.int32, device=dev)
         offs = wp.empty(nqc, dtype=wp.int32, device=dev)
-        wp.launch(faces_pair_run_kernel, nqc, [hi_sorted, lo_sorted, flags], device=dev)
+        launch(faces_pair_run_kernel, nqc, [hi_sorted, lo_sorted, flags], device=dev)
         nquads = exclusive_total(flags, offs, nqc)
         rs = wp.full(nquads + 1, nqc, dtype=wp.int32, device=dev)
-        wp.launch(faces_pair_compact_kernel, nqc, [flags, offs, rs], device=dev)
+        launch(faces_pair_compact_kernel, nqc, [flags, offs, rs], device=dev)
         quads = wp.empty((nquads, 4), dtype=wp.int32, device=dev)
-        wp.launch(faces_quad_emit_kernel, nquads, [perm, rs, quad_cycle, quad_votes, quads], device=dev)
+        launch(faces_quad_emit_kernel, nquads, [perm, rs, quad_cycle, quad_votes, quads], device=dev)
     return dict(tris=tris, support=support, nt=nt, quads=quads, nquads=nquads, ne=int(st[STAT_SLOTS]),
                 junction3=int(st[STAT_JUNCTION3]), junction4=int(st[STAT_JUNCTION4]),
                 junction5=int(st[STAT_JUNCTION5]), open3=int(st[STAT_OPEN3]), k4=int(st[STAT_K4]))
@@ -554,11 +555,11 @@ def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=No
         return result([0] * (2 * B), [0] * B)
     keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
-    wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+    launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
     # runs measured on the sorted keys themselves: no unique count to read first
     flags = wp.empty(m, dtype=wp.int32, device=dev)
-    wp.launch(faces_edge_use_stats_kernel, m, [keys, m, vs, per, stats, flags], device=dev)
+    launch(faces_edge_use_stats_kernel, m, [keys, m, vs, per, stats, flags], device=dev)
     st = stats.numpy()
     nb = int(st[0::2].sum())
     holes = [0] * B
@@ -571,7 +572,7 @@ def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=No
 
         def start():
             label.fill_(-1)
-            wp.launch(faces_boundary_write_kernel, m, [keys, flags, offs, ea, eb, label], device=dev)
+            launch(faces_boundary_write_kernel, m, [keys, flags, offs, ea, eb, label], device=dev)
 
         start()
         changed = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -580,10 +581,10 @@ def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=No
         max_rounds = 4 * nb + 4     # hooking + jumping converges in O(log) rounds in practice
 
         def hook_round():
-            wp.launch(faces_loop_hook_kernel, nb, [ea, eb, label, changed], device=dev)
+            launch(faces_loop_hook_kernel, nb, [ea, eb, label, changed], device=dev)
             for _ in range(2):
-                wp.launch(faces_loop_jump_kernel, nv, [label], device=dev)
-            wp.launch(loop_round_kernel, 1, [changed, rounds, max_rounds, cond], device=dev)
+                launch(faces_loop_jump_kernel, nv, [label], device=dev)
+            launch(loop_round_kernel, 1, [changed, rounds, max_rounds, cond], device=dev)
 
         def reset():
             start()
@@ -593,7 +594,7 @@ def face_edge_stats(tris, nt: int, quads, nquads: int, nv: int, vertex_sample=No
 
         run_while(cond, hook_round, dev, [sys.modules[__name__]], "boundary loops", use_graph, reset)
         count = wp.zeros(B, dtype=wp.int32, device=dev)
-        wp.launch(faces_loop_count_kernel, nv, [label, vs, per, count], device=dev)
+        launch(faces_loop_count_kernel, nv, [label, vs, per, count], device=dev)
         holes = count.numpy()
     return result(st, holes)
 
@@ -762,14 +763,14 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
         return None
     keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
-    wp.launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+    launch(faces_face_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
     # the edge and boundary edge counts in one read, from flags on the sorted keys
     starts = wp.empty(m, dtype=wp.int32, device=dev)
     soffs = wp.empty(m, dtype=wp.int32, device=dev)
     flags = wp.empty(m, dtype=wp.int32, device=dev)
     offs = wp.empty(m, dtype=wp.int32, device=dev)
-    wp.launch(faces_edge_runs_kernel, m, [keys, m, starts, flags], device=dev)
+    launch(faces_edge_runs_kernel, m, [keys, m, starts, flags], device=dev)
     (nu, nb), _ = exclusive_totals((starts, soffs, m), (flags, offs, m))
     if nb < 3:
         return None
@@ -778,13 +779,13 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     bface = wp.empty(nb, dtype=wp.int32, device=dev)
     vkeys = wp.empty(4 * nb, dtype=wp.int64, device=dev)
     vvals = wp.empty(4 * nb, dtype=wp.int32, device=dev)
-    wp.launch(faces_boundary_compact_kernel, m, [keys, vals, starts, soffs, flags, offs, edges, bkeys, bface, vkeys,
+    launch(faces_boundary_compact_kernel, m, [keys, vals, starts, soffs, flags, offs, edges, bkeys, bface, vkeys,
                                                  vvals], device=dev)
     sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
     vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
     vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)
-    wp.launch(csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
-    wp.launch(faces_csr_col_kernel, 2 * nb, [vkeys, vcol], device=dev)
+    launch(csr_row_kernel, nv + 1, [vkeys, 2 * nb, vrow], device=dev)
+    launch(faces_csr_col_kernel, 2 * nb, [vkeys, vcol], device=dev)
     return dict(bkeys=bkeys, bface=bface, nb=nb, vrow=vrow, vcol=vcol, edges=edges, ne=nu)
 
 

@@ -42,6 +42,7 @@ from .faces import faces_pair_key
 from .owners import owner_inputs
 from .primitives import PerSample, exclusive_totals, no_per_sample, per_sample, read_slices, voxel_scaled
 from .sparse_hash import find_key, sort_pairs, unique_sorted_on_device
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -227,15 +228,15 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         return fits if extra is None else (fits, read_slices(*extra))
     chunks = wp.empty(n, dtype=wp.int32, device=dev)
     offsets = wp.empty(n, dtype=wp.int32, device=dev)
-    wp.launch(flips_chunk_count_kernel, n, [nsamp, chunks], device=dev)
+    launch(flips_chunk_count_kernel, n, [nsamp, chunks], device=dev)
     (total,), vals = exclusive_totals((chunks, offsets, n), extra=extra or ())
     partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
     if total:
         item = wp.empty(total, dtype=wp.int32, device=dev)
-        wp.launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
-        wp.launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
+        launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
+        launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
                                                   float(max_dist), scale, partial], device=dev)
-    wp.launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
+    launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
     return fits if extra is None else (fits, vals)
 
 
@@ -525,7 +526,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
     for rnd in range(rounds):
         keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
         vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
-        wp.launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+        launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
         sort_pairs(keys, vals, m, key_bits=63)
         # the edge count stays on the device until the fits read their chunk total: the candidate
         # arrays are laid out for the m half-edges, and the count comes back with that total
@@ -534,32 +535,32 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         corners = wp.empty(m, dtype=wp.vec4i, device=dev)
         nsamp = wp.empty(m, dtype=wp.int32, device=dev)
         status = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(flips_candidate_kernel, m, [run_start, vals, unique, n_unique, tris, nt, pos, orow,
+        launch(flips_candidate_kernel, m, [run_start, vals, unique, n_unique, tris, nt, pos, orow,
                                               fold_w, scale, owners, corners, nsamp, status], device=dev)
         reuse = None
         if prev is not None:
             # only the quads around the last round's flips changed: the others keep their fits
             # (same values, so the same decisions; the fits are most of the stage's time)
             reuse = wp.empty(m, dtype=wp.int32, device=dev)
-            wp.launch(flips_reuse_kernel, m, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
+            launch(flips_reuse_kernel, m, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
                                               prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
         fits, (nu,) = quad_fits(owners, corners, nsamp, m, pos, ocross, of, orow, dist_w, scale,
                                 extra=[(n_unique, 0, 1)])
         nu = int(nu)
         if reuse is not None:
-            wp.launch(flips_reuse_fits_kernel, nu, [reuse, prev["fits"], fits], device=dev)
+            launch(flips_reuse_fits_kernel, nu, [reuse, prev["fits"], fits], device=dev)
         gain = wp.empty(nu, dtype=wp.float32, device=dev)
-        wp.launch(flips_gain_kernel, nu, [status, fits, float(rel_margin), float(abs_margin), float(z),
+        launch(flips_gain_kernel, nu, [status, fits, float(rel_margin), float(abs_margin), float(z),
                                           int(min_samples), gain], device=dev)
         stats = wp.zeros(2, dtype=wp.int32, device=dev)
-        wp.launch(flips_status_count_kernel, (nu + STATUS_SPAN - 1) // STATUS_SPAN, [status, nu, stats], device=dev)
+        launch(flips_status_count_kernel, (nu + STATUS_SPAN - 1) // STATUS_SPAN, [status, nu, stats], device=dev)
         # flip before reading whether there is any candidate (without one, no edge wins and nothing
         # flips): the read then has this round's flips too, and no read is left after the last round
         new_keys = wp.empty(2 * nu, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nu, dtype=wp.int32, device=dev)
-        wp.launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
+        launch(flips_select_kernel, nu, [run_start, vals, unique, nu, tris, gain, new_keys, order], device=dev)
         sort_pairs(new_keys, order, nu, key_bits=63)
-        wp.launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, pos, flipped], device=dev)
+        launch(flips_apply_kernel, nu, [new_keys, order, run_start, vals, tris, pos, flipped], device=dev)
         st = read_slices((stats, 0, 2), (flipped, 0, 1))
         if rnd == 0:
             examined = int(st[0])

@@ -43,6 +43,7 @@ from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, fl
 from .owners import owner_inputs
 from .primitives import LOW32, PerSample, exclusive_total, exclusive_totals, per_sample, voxel_scaled
 from .sparse_hash import find_key, find_segment, sort_pairs
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -367,13 +368,13 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     bkeys, bface, nb, vrow, vcol = bd["bkeys"], bd["bface"], bd["nb"], bd["vrow"], bd["vcol"]
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
     hoffs = wp.empty(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_count_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), counts], device=dev)
+    launch(holes_count_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), counts], device=dev)
     wp.utils.array_scan(counts, hoffs, inclusive=False)
     # at most one hole an edge: the holes are laid out for nb, and the rows past the hole count
     # keep size 0 (no fit, no triangle), so the count is read once, with the added triangles
     holes = wp.empty((nb, MAX_K), dtype=wp.int32, device=dev)
     sizes = wp.zeros(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
+    launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
               device=dev)
     orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, nv)
     triples, triple_rank = _triple_tables(dev)
@@ -382,20 +383,20 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     # count -> scan -> one read of the chunk total -> (chunk, triangle) sums -> (hole, triangle) fits
     chunks = wp.empty(nb, dtype=wp.int32, device=dev)
     coffsets = wp.empty(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_chunk_count_kernel, nb, [holes, sizes, orow, chunks], device=dev)
+    launch(holes_chunk_count_kernel, nb, [holes, sizes, orow, chunks], device=dev)
     total = exclusive_total(chunks, coffsets, nb)
     partial = wp.empty((max(total, 1), len(TRIPLES)), dtype=wp.vec2, device=dev)
     if total:
-        wp.launch(holes_chunk_fit_kernel, (total, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
+        launch(holes_chunk_fit_kernel, (total, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
                                                                   dist_w, scale, coffsets, nb, partial], device=dev)
-    wp.launch(holes_fit_kernel, (nb, len(TRIPLES)), [holes, sizes, triples, pos, chunks, coffsets, partial, fits],
+    launch(holes_fit_kernel, (nb, len(TRIPLES)), [holes, sizes, triples, pos, chunks, coffsets, partial, fits],
               device=dev)
     new = wp.empty((nb, MAX_K - 2, 3), dtype=wp.int32, device=dev)
     ntri = wp.empty(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_triangulate_kernel, nb, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
+    launch(holes_triangulate_kernel, nb, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
                                              float(max_msr), area_w, scale, new, ntri], device=dev)
     filled = wp.zeros(1, dtype=wp.int32, device=dev)
-    wp.launch(holes_filled_kernel, nb, [ntri, filled], device=dev)
+    launch(holes_filled_kernel, nb, [ntri, filled], device=dev)
     toffs = wp.empty(nb, dtype=wp.int32, device=dev)
     (added,), st = exclusive_totals((ntri, toffs, nb), extra=[(hoffs, nb - 1, 1), (counts, nb - 1, 1), (filled, 0, 1)])
     nh = int(st[0]) + int(st[1])
@@ -403,8 +404,8 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
         return tris, nt, 0, nh
     out = wp.empty((nt + added, 3), dtype=wp.int32, device=dev)
     if nt:
-        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
-    wp.launch(holes_append_kernel, nb, [new, ntri, toffs, nt, out], device=dev)
+        launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
+    launch(holes_append_kernel, nb, [new, ntri, toffs, nt, out], device=dev)
     return out, nt + added, int(st[2]), nh
 
 
@@ -539,7 +540,7 @@ def _append_kept(tris, nt: int, nb: int, per_hole: int, write):
         return tris, nt, 0, vals[1:]
     out = wp.empty((nt + per_hole * nk, 3), dtype=wp.int32, device=dev)
     if nt:
-        wp.launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
+        launch(faces_copy_tris_kernel, nt, [tris, out], device=dev)
     emit(koffs, out)
     return out, nt + per_hole * nk, nk, vals[1:]
 
@@ -607,23 +608,23 @@ def _closed_boundary(bd: dict, hole_edges, keep, cap: int):
     dev = keep.device
     nb, nv = bd["nb"], bd["vrow"].shape[0] - 1
     alive = wp.ones(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_close_edges_kernel, cap, [hole_edges, keep, alive], device=dev)
+    launch(holes_close_edges_kernel, cap, [hole_edges, keep, alive], device=dev)
     aoffs = _hole_rows(alive, nb)
 
     def finish(nb2: int, nt: int, shift: int) -> dict:
         if nb2 < 3:
             return dict(nb=nb2)
         entry = wp.empty(2 * nb, dtype=wp.int32, device=dev)
-        wp.launch(holes_entry_alive_kernel, 2 * nb, [bd["vcol"], alive, entry], device=dev)
+        launch(holes_entry_alive_kernel, 2 * nb, [bd["vcol"], alive, entry], device=dev)
         eoffs = _hole_rows(entry, 2 * nb)
         bkeys = wp.empty(nb2, dtype=wp.int64, device=dev)
         bface = wp.empty(nb2, dtype=wp.int32, device=dev)
-        wp.launch(holes_boundary_shrink_kernel, nb, [bd["bkeys"], bd["bface"], alive, aoffs, nt, shift, bkeys,
+        launch(holes_boundary_shrink_kernel, nb, [bd["bkeys"], bd["bface"], alive, aoffs, nt, shift, bkeys,
                                                      bface], device=dev)
         vcol = wp.empty(2 * nb2, dtype=wp.int32, device=dev)
-        wp.launch(holes_csr_shrink_kernel, 2 * nb, [bd["vcol"], entry, eoffs, aoffs, vcol], device=dev)
+        launch(holes_csr_shrink_kernel, 2 * nb, [bd["vcol"], entry, eoffs, aoffs, vcol], device=dev)
         vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
-        wp.launch(holes_row_shrink_kernel, nv + 1, [bd["vrow"], eoffs, vrow], device=dev)
+        launch(holes_row_shrink_kernel, nv + 1, [bd["vrow"], eoffs, vrow], device=dev)
         return dict(bkeys=bkeys, bface=bface, nb=nb2, vrow=vrow, vcol=vcol, edges=bd["edges"], ne=bd["ne"])
 
     return finish, (aoffs, nb, 1)
@@ -651,24 +652,24 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int, next_boundary: bool 
         return (tris, nt, 0, dict(nb=0)) if next_boundary else (tris, nt, 0)
     bkeys, bface, nb, vrow, vcol = bd["bkeys"], bd["bface"], bd["nb"], bd["vrow"], bd["vcol"]
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
+    launch(holes_hole3_count_kernel, nb, [bkeys, bface, nb, vrow, vcol, counts], device=dev)
     hoffs = _hole_rows(counts, nb)
 
     def write(cap):
         holes = wp.empty((cap, 3), dtype=wp.int32, device=dev)
         hole_edges = wp.empty((cap, 3), dtype=wp.int32, device=dev)
         edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
-        wp.launch(holes_hole3_write_kernel, nb,
+        launch(holes_hole3_write_kernel, nb,
                   [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
         keep = wp.empty(cap, dtype=wp.int32, device=dev)
-        wp.launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
+        launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
         parts = [(hoffs, nb, 1)]
         if next_boundary:
             finish[0], part = _closed_boundary(bd, hole_edges, keep, cap)
             parts.append(part)
 
         def emit(koffs, out):
-            wp.launch(faces_compact_rows_kernel, cap, [holes, keep, koffs, 0, nt, out], device=dev)
+            launch(faces_compact_rows_kernel, cap, [holes, keep, koffs, 0, nt, out], device=dev)
 
         return keep, emit, parts
 
@@ -852,27 +853,27 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos, boundary=None):
     bkeys, bface, nb, vrow, vcol, edges, ne = (bd[k] for k in ("bkeys", "bface", "nb", "vrow", "vcol", "edges",
                                                                "ne"))
     counts = wp.empty(nb, dtype=wp.int32, device=dev)
-    wp.launch(holes_hole4_count_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, counts], device=dev)
+    launch(holes_hole4_count_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, counts], device=dev)
     hoffs = _hole_rows(counts, nb)
 
     def write(cap):
         holes = wp.empty((cap, 4), dtype=wp.int32, device=dev)
         hole_edges = wp.empty((cap, 4), dtype=wp.int32, device=dev)
         edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
-        wp.launch(holes_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs,
+        launch(holes_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs,
                                                  holes, hole_edges, edge_use], device=dev)
         keep = wp.empty(cap, dtype=wp.int32, device=dev)
-        wp.launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
+        launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
         # and none of its diagonals is another candidate's (both would add that diagonal); the rows
         # past the count get distinct keys above every diagonal's, so they sort last and meet none
         dkeys = wp.empty(4 * cap, dtype=wp.int64, device=dev)
         dvals = wp.empty(4 * cap, dtype=wp.int32, device=dev)
-        wp.launch(holes_hole4_diagonal_keys_kernel, cap, [holes, hoffs, nb, dkeys, dvals], device=dev)
+        launch(holes_hole4_diagonal_keys_kernel, cap, [holes, hoffs, nb, dkeys, dvals], device=dev)
         sort_pairs(dkeys, dvals, 2 * cap, key_bits=63)
-        wp.launch(holes_hole4_shared_diagonal_kernel, 2 * cap, [dkeys, dvals, 2 * cap, keep], device=dev)
+        launch(holes_hole4_shared_diagonal_kernel, 2 * cap, [dkeys, dvals, 2 * cap, keep], device=dev)
 
         def emit(koffs, out):
-            wp.launch(holes_hole4_emit_kernel, cap, [holes, keep, koffs, nt, pos, out], device=dev)
+            launch(holes_hole4_emit_kernel, cap, [holes, keep, koffs, nt, pos, out], device=dev)
 
         return keep, emit, [(hoffs, nb, 1)]
 
@@ -967,10 +968,10 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, ns)
     quads = wp.empty(n_holes, dtype=wp.vec4i, device=dev)
     nsamp = wp.empty(n_holes, dtype=wp.int32, device=dev)
-    wp.launch(holes_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
+    launch(holes_fill_quads_kernel, n_holes, [tris, first, orow, quads, nsamp], device=dev)
     (dist_w, area_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: v * v)
     fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, dist_w, scale)
-    wp.launch(holes_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
+    launch(holes_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
                                                     area_w, scale, changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
     (kept,), (switched,) = exclusive_totals((keep, offsets, nt), extra=[(changed, 0, 1)])   # one read
@@ -978,5 +979,5 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     if kept == nt:
         return tris, nt, switched, 0
     out = wp.empty((max(kept, 1), 3), dtype=wp.int32, device=dev)
-    wp.launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out], device=dev)
+    launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out], device=dev)
     return out, kept, switched, (nt - kept) // 2

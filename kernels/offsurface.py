@@ -23,6 +23,7 @@ import warp as wp
 from .faces import faces_compact_rows_kernel
 from .primitives import exclusive_total, exclusive_totals, frame_arrays
 from .sparse_hash import find_segment, find_voxel
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -183,9 +184,9 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
         vertex_sample = off     # unread (batched 0): any int32 array
     rows = wp.empty(ntri, dtype=wp.int32, device=dev)
     row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
-    wp.launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo_of, h_of, vertex_sample, batched, rows], device=dev)
+    launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo_of, h_of, vertex_sample, batched, rows], device=dev)
     total = exclusive_total(rows, row_offsets, ntri)
-    wp.launch(offsurface_test_kernel, total, [tris, nt, quads, ntri, row_offsets, pos, lo_of, h_of, vertex_sample,
+    launch(offsurface_test_kernel, total, [tris, nt, quads, ntri, row_offsets, pos, lo_of, h_of, vertex_sample,
                                               batched, stride, keys, nkeys, resolution, off], device=dev)
     return off
 
@@ -204,7 +205,7 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     off = off_surface_flags(tris, nt, quads, nquads, pos, keys, nkeys, resolution, lo, h, vertex_sample, stride)
     keep = wp.empty(nf, dtype=wp.int32, device=dev)
     offsets = wp.empty(nf, dtype=wp.int32, device=dev)
-    wp.launch(offsurface_keep_kernel, nf, [off, keep], device=dev)
+    launch(offsurface_keep_kernel, nf, [off, keep], device=dev)
     # the kept total and the kept triangles (the scan at the first quad) in one read
     (total,), at_quads = exclusive_totals((keep, offsets, nf), extra=[(offsets, nt, 1)] if nquads else ())
     if total == nf:
@@ -214,7 +215,7 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     out_t = wp.empty((max(nt2, 1), 3), dtype=wp.int32, device=dev)
     out_q = wp.empty((max(nq2, 1), 4), dtype=wp.int32, device=dev)
     if nt:
-        wp.launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out_t], device=dev)
+        launch(faces_compact_rows_kernel, nt, [tris, keep, offsets, 0, 0, out_t], device=dev)
     if nquads:
-        wp.launch(faces_compact_rows_kernel, nquads, [quads, keep, offsets, nt, 0, out_q], device=dev)
+        launch(faces_compact_rows_kernel, nquads, [quads, keep, offsets, nt, 0, out_q], device=dev)
     return out_t, nt2, out_q, nq2, nf - total

@@ -42,6 +42,7 @@ from .device_loop import loop_round_kernel, run_while
 from .flips import flips_half_edges_kernel
 from .primitives import read_slices
 from .sparse_hash import sort_pairs, unique_sorted_on_device
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -312,7 +313,7 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     read by the caller with its own counts (one host read)."""
     dev = parity.device
     label = wp.empty(nf, dtype=wp.int32, device=dev)
-    wp.launch(orient_iota_kernel, nf, [label], device=dev)
+    launch(orient_iota_kernel, nf, [label], device=dev)
     rel = wp.zeros(nf, dtype=wp.int32, device=dev)
     label2 = wp.empty_like(label)
     rel2 = wp.empty_like(rel)
@@ -325,23 +326,23 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     def jump_twice():
         # label -> label2 -> label: the body leaves the labels where it found them (a graph
         # replays the same arrays every iteration)
-        wp.launch(orient_jump_kernel, nf, [label, rel, label2, rel2, changed], device=dev)
-        wp.launch(orient_jump_kernel, nf, [label2, rel2, label, rel, changed], device=dev)
+        launch(orient_jump_kernel, nf, [label, rel, label2, rel2, changed], device=dev)
+        launch(orient_jump_kernel, nf, [label2, rel2, label, rel, changed], device=dev)
 
     best.fill_(NO_OFFER_VALUE)
 
     def hook_round():
-        wp.launch(orient_hook_kernel, nu, edge_args + [rel, best], device=dev)
-        wp.launch(orient_adopt_kernel, nf, [best, label, rel, changed], device=dev)
+        launch(orient_hook_kernel, nu, edge_args + [rel, best], device=dev)
+        launch(orient_adopt_kernel, nf, [best, label, rel, changed], device=dev)
         jump_twice()
-        wp.launch(loop_round_kernel, 1, [changed, rounds, int(max_rounds), cond], device=dev)
+        launch(loop_round_kernel, 1, [changed, rounds, int(max_rounds), cond], device=dev)
 
     def finish_round():     # finish the jumps: every face points at its root
         jump_twice()
-        wp.launch(loop_round_kernel, 1, [changed, rounds, 2147483647, cond], device=dev)
+        launch(loop_round_kernel, 1, [changed, rounds, 2147483647, cond], device=dev)
 
     def reset():
-        wp.launch(orient_iota_kernel, nf, [label], device=dev)
+        launch(orient_iota_kernel, nf, [label], device=dev)
         rel.zero_()
         rounds.zero_()
         changed.zero_()
@@ -355,15 +356,15 @@ def unify_patches(run_start, vals, nu: int, tris, nt: int, quads, parity, nf: in
     edge_args[-1] = label
     opposite = wp.zeros(nf, dtype=wp.int32, device=dev)
     size = wp.zeros(nf, dtype=wp.int32, device=dev)
-    wp.launch(orient_count_kernel, nf, [label, rel, opposite, size], device=dev)
+    launch(orient_count_kernel, nf, [label, rel, opposite, size], device=dev)
     bad_before = wp.zeros(nf, dtype=wp.int32, device=dev)
-    wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_before], device=dev)
+    launch(orient_patch_edges_kernel, nu, edge_args + [bad_before], device=dev)
     flipped = wp.zeros(nf, dtype=wp.int32, device=dev)
     n_flipped = wp.zeros(1, dtype=wp.int32, device=dev)
-    wp.launch(orient_unify_kernel, nf, [label, rel, opposite, size, parity, flipped, n_flipped], device=dev)
+    launch(orient_unify_kernel, nf, [label, rel, opposite, size, parity, flipped, n_flipped], device=dev)
     bad_after = wp.zeros(nf, dtype=wp.int32, device=dev)
-    wp.launch(orient_patch_edges_kernel, nu, edge_args + [bad_after], device=dev)
-    wp.launch(orient_undo_kernel, nf, [label, bad_before, bad_after, flipped, parity, n_flipped], device=dev)
+    launch(orient_patch_edges_kernel, nu, edge_args + [bad_after], device=dev)
+    launch(orient_undo_kernel, nf, [label, bad_before, bad_after, flipped, parity, n_flipped], device=dev)
     return n_flipped
 
 
@@ -390,7 +391,7 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
         return 0, 0, 0
     keys = wp.empty(2 * m, dtype=wp.int64, device=dev)
     vals = wp.empty(2 * m, dtype=wp.int32, device=dev)
-    wp.launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
+    launch(flips_half_edges_kernel, nt + nquads, [tris, nt, quads, keys, vals], device=dev)
     sort_pairs(keys, vals, m, key_bits=63)
     # the edge count is never read: the edge kernels run for all m runs, the empty ones past the
     # count skipped (``orient_edge_pair`` takes runs of two faces only)
@@ -410,17 +411,17 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
     def vote(step: int):
         agree.zero_()
         disagree.zero_()
-        wp.launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
-        wp.launch(orient_round_kernel, 1, [counts, step, int(rounds), ctrl], device=dev)
+        launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
+        launch(orient_round_kernel, 1, [counts, step, int(rounds), ctrl], device=dev)
 
     def start():
-        wp.launch(orient_ctrl_init_kernel, 1, [ctrl], device=dev)
+        launch(orient_ctrl_init_kernel, 1, [ctrl], device=dev)
         vote(0)
 
     def majority_round():
         blocked.zero_()
-        wp.launch(orient_block_kernel, nu, edge_args + [blocked], device=dev)
-        wp.launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, counts], device=dev)
+        launch(orient_block_kernel, nu, edge_args + [blocked], device=dev)
+        launch(orient_toggle_kernel, nf, [agree, disagree, blocked, parity, counts], device=dev)
         vote(1)
 
     def reset():
@@ -437,9 +438,9 @@ def repair_orientation(tris, nt: int, quads, nquads: int, rounds: int = 8, unify
         counts.zero_()
         agree.zero_()
         disagree.zero_()
-        wp.launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
+        launch(orient_vote_kernel, nu, edge_args + [counts], device=dev)
         now, n_unified = (int(x) for x in read_slices((counts, 0, 1), (unified, 0, 1)))   # one read
     else:
         n_unified = 0
-    wp.launch(orient_rewrite_kernel, nf, [tris, nt, quads, parity], device=dev)
+    launch(orient_rewrite_kernel, nf, [tris, nt, quads, parity], device=dev)
     return total_reversed + n_unified, now, before

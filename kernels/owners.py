@@ -8,6 +8,7 @@ import warp as wp
 
 from .primitives import csr_row_kernel
 from .sparse_hash import sort_group_keys
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -33,10 +34,10 @@ def owner_csr(owner, nq: int, ns: int):
     dev = owner.device
     okeys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
     onode = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-    wp.launch(owners_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
+    launch(owners_keys_kernel, nq, [owner, ns, okeys, onode], device=dev)
     sort_group_keys(okeys, onode, nq, ns)     # owner <= ns
     orow = wp.empty(ns + 1, dtype=wp.int32, device=dev)
-    wp.launch(csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
+    launch(csr_row_kernel, ns + 1, [okeys, nq, orow], device=dev)
     return orow, onode
 
 
@@ -58,7 +59,7 @@ def owner_samples(onode, crossing, f, nq: int):
     ocross = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     of = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
     if nq:
-        wp.launch(owners_gather_samples_kernel, nq, [onode, crossing, f, ocross, of], device=dev)
+        launch(owners_gather_samples_kernel, nq, [onode, crossing, f, ocross, of], device=dev)
     return ocross, of
 
 

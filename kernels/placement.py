@@ -13,6 +13,7 @@ from .dual_graph import dual_graph_col_kernel
 from .primitives import PerSample, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
 from .seeds import nms_pack
 from .sparse_hash import find_segment, sort_group_keys
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -86,7 +87,7 @@ def fitted_vertices(x, seeds, ns: int, crossing, start=None) -> wp.array:
     starts or falls back (the seed's crossing, or ``start``'s: a reset, or fewer than two usable faces)."""
     out = wp.empty(max(ns, 1), dtype=wp.int32, device=x.device)
     if ns:
-        wp.launch(place_fitted_kernel, ns, [x, seeds, seeds if start is None else start, crossing, out], device=x.device)
+        launch(place_fitted_kernel, ns, [x, seeds, seeds if start is None else start, crossing, out], device=x.device)
     return out
 
 
@@ -420,7 +421,7 @@ def owner_ordered_samples(ncol, crossing, f, normal, nq: int) -> tuple:
     of = wp.empty(max(nq, 1), dtype=wp.float32, device=dev)
     onormal = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     if nq:
-        wp.launch(place_owner_samples_kernel, nq, [ncol, crossing, f, normal, opos, of, onormal], device=dev)
+        launch(place_owner_samples_kernel, nq, [ncol, crossing, f, normal, opos, of, onormal], device=dev)
     return opos, of, onormal
 
 
@@ -625,9 +626,9 @@ def _csr(keys, vals, count: int, n_groups: int, max_group: int = 2147483647):
     sort_group_keys(keys, vals, count, max_group)
     row = wp.empty(n_groups + 1, dtype=wp.int32, device=dev)
     col = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
-    wp.launch(csr_row_kernel, n_groups + 1, [keys, count, row], device=dev)
+    launch(csr_row_kernel, n_groups + 1, [keys, count, row], device=dev)
     if count:
-        wp.launch(dual_graph_col_kernel, count, [keys, col], device=dev)
+        launch(dual_graph_col_kernel, count, [keys, col], device=dev)
     return row, col
 
 
@@ -637,7 +638,7 @@ def faces_by_vertex(tris, nt: int, ns: int):
     dev = tris.device
     fkeys = wp.empty(6 * nt, dtype=wp.int64, device=dev)
     fvals = wp.empty(6 * nt, dtype=wp.int32, device=dev)
-    wp.launch(place_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
+    launch(place_face_keys_kernel, nt, [tris, fkeys, fvals], device=dev)
     frow, fcol = _csr(fkeys, fvals, 3 * nt, ns, max_group=ns)      # keys[3t+c]: in face order
     return frow, fcol, fkeys
 
@@ -658,8 +659,8 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
     dev = x.device
     frames = wp.empty(max(fcol.shape[0], 1), dtype=wp.vec4, device=dev)
     # one thread per vertex of the CSR (x may hold a placeholder row when there are none)
-    wp.launch(place_fan_frames_kernel, frow.shape[0] - 1, [x, frow, fcol, tris, frames], device=dev)
-    wp.launch(place_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
+    launch(place_fan_frames_kernel, frow.shape[0] - 1, [x, frow, fcol, tris, frames], device=dev)
+    launch(place_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
               device=dev)
 
 
@@ -688,10 +689,10 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     opos, of, onormal = ordered
     oface = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
-        wp.launch(place_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
+        launch(place_owner_faces_kernel, nq, [ncol, face_of, oface], device=dev)
     if frow is None:
         frow = wp.empty(nrow.shape[0], dtype=wp.int32, device=dev)     # the faces of each vertex
-        wp.launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
+        launch(csr_row_kernel, nrow.shape[0], [fkeys, 3 * nt, frow], device=dev)
     plist, pstart = pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt, fixed, min_f, reach, scale)
     # Each pair's samples in chunks of PLACE_CHUNK, one thread a chunk, then one thread a pair adds
     # its chunks in order and solves. Why: one thread per pair left a low-poly asset's few pairs
@@ -703,14 +704,14 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
         return
     chunks = wp.empty(npairs, dtype=wp.int32, device=dev)
     coffsets = wp.empty(npairs, dtype=wp.int32, device=dev)
-    wp.launch(place_pair_chunks_kernel, npairs, [fkeys, frow, fcol, pstart, fixed, chunks], device=dev)
+    launch(place_pair_chunks_kernel, npairs, [fkeys, frow, fcol, pstart, fixed, chunks], device=dev)
     wp.utils.array_scan(chunks, coffsets, inclusive=False)
     bound = nq // PLACE_CHUNK_N + npairs
     partial = wp.empty(max(bound, 1), dtype=vec20, device=dev)
-    wp.launch(place_chunk_sums_kernel, bound, [x, seeds, opos, of, ncol, plist, pstart, fkeys, fcol, tris, oface,
+    launch(place_chunk_sums_kernel, bound, [x, seeds, opos, of, ncol, plist, pstart, fkeys, fcol, tris, oface,
                                                onormal, float(min_f), float(reach), scale, chunks, coffsets, npairs,
                                                partial], device=dev)
-    wp.launch(place_pair_solve_kernel, npairs, [x, fkeys, frow, fcol, tris, fixed, int(min_samples), chunks, coffsets,
+    launch(place_pair_solve_kernel, npairs, [x, fkeys, frow, fcol, tris, fixed, int(min_samples), chunks, coffsets,
                                                 partial, fits], device=dev)
 
 
@@ -733,10 +734,10 @@ def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fix
     if nq == 0 or ns == 0:
         pstart.zero_()
         return plist, pstart
-    wp.launch(place_sample_pair_kernel, nq, [nrow, ns, ncol, seeds, x, opos, of, oface, frow, fcol, fixed,
+    launch(place_sample_pair_kernel, nq, [nrow, ns, ncol, seeds, x, opos, of, oface, frow, fcol, fixed,
                                            float(min_f), float(reach), scale, npairs, keys, plist], device=dev)
     wp.utils.radix_sort_pairs(keys, plist, nq, 0, max(npairs.bit_length(), 1))
-    wp.launch(place_key_starts_kernel, npairs + 1, [keys, nq, pstart], device=dev)
+    launch(place_key_starts_kernel, npairs + 1, [keys, nq, pstart], device=dev)
     return plist, pstart
 
 
@@ -819,16 +820,16 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
         return x
     # the fallback (``anchor``) is the crossing of ``start`` when given (noisy fields: a seed moved
     # uphill on a smoothed field), else the seed's own; the fit always starts at the seed
-    wp.launch(place_init_pos_kernel, ns, [seeds if start is None else start, crossing, x], device=dev)
+    launch(place_init_pos_kernel, ns, [seeds if start is None else start, crossing, x], device=dev)
     if iterations <= 0 or nt == 0 or nq == 0:
         return x
     anchor = wp.clone(x)
     if start is not None:
-        wp.launch(place_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
+        launch(place_init_pos_kernel, ns, [seeds, crossing, x], device=dev)
     if owner_rows is None:
         keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         vals = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-        wp.launch(place_group_keys_kernel, nq, [owner, keys, vals], device=dev)
+        launch(place_group_keys_kernel, nq, [owner, keys, vals], device=dev)
         nrow, ncol = _csr(keys, vals, nq, ns)
     else:
         nrow, ncol = owner_rows
@@ -839,7 +840,7 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             mask = wp.zeros(ns, dtype=wp.int32, device=dev)
         else:
             fixed_pos, mask = fixed
-            wp.launch(place_fix_kernel, ns, [mask, fixed_pos, x], device=dev)
+            launch(place_fix_kernel, ns, [mask, fixed_pos, x], device=dev)
         face_of = wp.empty(nq, dtype=wp.int32, device=dev)
         fits = wp.empty(3 * nt, dtype=vec12, device=dev)
         ordered = owner_ordered_samples(ncol, crossing, f, normal, nq)
@@ -847,13 +848,13 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             sample_faces(x, owner, crossing, nq, frow, fcol, tris, min_bary, face_of)
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
                       reach, fits, ordered, fixed=mask, frow=frow, scale=scale)
-            wp.launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, plane_sigma,
+            launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, plane_sigma,
                                                float(outlier), float(reg), radius,
                                                float(noise_radius), mask, scale], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):
-        wp.launch(place_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
+        launch(place_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
                                           float(min_f), float(min_bary), float(reg), radius, scale], device=dev)
         x, y = y, x
     return x
@@ -894,6 +895,6 @@ def anchor_nodes(row, col, f_smooth, owner, seeds, ns: int, hops: int) -> wp.arr
     """
     out = wp.empty(max(ns, 1), dtype=wp.int32, device=seeds.device)
     if ns:
-        wp.launch(place_anchor_climb_kernel, ns, [row, col, f_smooth, owner, seeds, int(hops), out],
+        launch(place_anchor_climb_kernel, ns, [row, col, f_smooth, owner, seeds, int(hops), out],
                   device=seeds.device)
     return out

@@ -20,6 +20,7 @@ import warp as wp
 
 from .primitives import exclusive_total
 from .sparse_hash import find_key, find_voxel, sort_pairs
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -216,21 +217,21 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
         return intersected, bdf, 0
     m = resolution + 2
     fkeys = wp.empty(8 * ne, dtype=wp.int64, device=device)
-    wp.launch(repair_face_keys_kernel, ne, [coords, slots, m, fkeys], device=device)
+    launch(repair_face_keys_kernel, ne, [coords, slots, m, fkeys], device=device)
     vals = wp.empty(8 * ne, dtype=wp.int32, device=device)
     sort_pairs(fkeys, vals, 4 * ne, int(3 * m ** 3 - 1).bit_length())
     odd = wp.empty(4 * ne, dtype=wp.int32, device=device)
-    wp.launch(repair_odd_runs_kernel, 4 * ne, [fkeys, 4 * ne, odd], device=device)
+    launch(repair_odd_runs_kernel, 4 * ne, [fkeys, 4 * ne, odd], device=device)
     offsets = wp.empty(4 * ne, dtype=wp.int32, device=device)
     n_odd = exclusive_total(odd, offsets, 4 * ne)
     if n_odd == 0:
         return intersected, bdf, 0
     odd_faces = wp.empty(n_odd, dtype=wp.int64, device=device)
-    wp.launch(repair_odd_write_kernel, 4 * ne, [fkeys, odd, offsets, odd_faces], device=device)
+    launch(repair_odd_write_kernel, 4 * ne, [fkeys, odd, offsets, odd_faces], device=device)
     out_i = wp.clone(intersected)
     out_b = wp.clone(bdf)
     restored = wp.zeros(1, dtype=wp.int32, device=device)
-    wp.launch(repair_restore_kernel, n_odd,
+    launch(repair_restore_kernel, n_odd,
               [odd_faces, n_odd, keys, n_vox, resolution, intersected, bdf, out_i, out_b, restored], device=device)
     if not read:
         return out_i, out_b, restored

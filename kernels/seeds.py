@@ -16,6 +16,7 @@ import warp as wp
 
 from .device_loop import loop_round_kernel, run_while
 from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample, read_slices
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -87,7 +88,7 @@ def smooth(f, row, col, nq: int, rounds: int):
     a = wp.clone(f)
     b = wp.empty_like(f)
     for _ in range(rounds):
-        wp.launch(nms_smooth_kernel, nq, [row, col, a, b], device=f.device)
+        launch(nms_smooth_kernel, nq, [row, col, a, b], device=f.device)
         a, b = b, a
     return a
 
@@ -228,8 +229,8 @@ def _jump(ptr, tmp, n: int):
     it shortens the paths of the threads still to come), then a read-only climb into ``tmp``. The
     roots are unique, so the result does not depend on how the halving raced on a GPU, nor on the
     device (was: ceil(log2 n) + 1 launches of synchronous pointer jumping)."""
-    wp.launch(nms_halve_kernel, n, [ptr], device=ptr.device)
-    wp.launch(nms_root_kernel, n, [ptr, tmp], device=ptr.device)
+    launch(nms_halve_kernel, n, [ptr], device=ptr.device)
+    launch(nms_root_kernel, n, [ptr, tmp], device=ptr.device)
     return tmp, ptr
 
 
@@ -275,11 +276,11 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
         test_of_node = no_per_sample()
     ptr = wp.empty(nq, dtype=wp.int32, device=dev)
     tmp = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
+    launch(nms_ascend_kernel, nq, [row, col, f, protect, ptr], device=dev)
     basin, tmp = _jump(ptr, tmp, nq)
     flags = wp.empty(nq, dtype=wp.int32, device=dev)
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_root_count_kernel, nq, [f, basin, -1.0e30, flags], device=dev)
+    launch(nms_root_count_kernel, nq, [f, basin, -1.0e30, flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
     # the local maxima's count is read with the seeds' below (flags and offsets are reused first)
     maxima = wp.empty(2, dtype=wp.int32, device=dev)
@@ -294,16 +295,16 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
     def merge_round():
         # a round without merges leaves every peak its own parent, so its jump and relabelling
         # change nothing: the body needs no branch, and the merges run as a device loop
-        wp.launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
+        launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
                                           float(persistence_test or 0.0), test_of_node, best],
                   device=dev)
-        wp.launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
+        launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
         _jump(parent, tmp, nq)      # roots into tmp: the same arrays every round (a graph replays them)
-        wp.launch(nms_relabel_kernel, nq, [basin, tmp], device=dev)
-        wp.launch(loop_round_kernel, 1, [merged, rounds, int(max_rounds), cond], device=dev)
+        launch(nms_relabel_kernel, nq, [basin, tmp], device=dev)
+        launch(loop_round_kernel, 1, [merged, rounds, int(max_rounds), cond], device=dev)
 
     def reset():
-        wp.launch(nms_ascend_kernel, nq, [row, col, f, protect, tmp], device=dev)
+        launch(nms_ascend_kernel, nq, [row, col, f, protect, tmp], device=dev)
         _jump(tmp, basin, nq)
         best.fill_(-1)
         merged.zero_()
@@ -311,15 +312,15 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
         cond.fill_(1 if max_rounds > 0 else 0)
 
     run_while(cond, merge_round, dev, [sys.modules[__name__]], "seed merges", use_graph, reset)
-    wp.launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
+    launch(nms_root_count_kernel, nq, [f, basin, float(threshold), flags], device=dev)
     wp.utils.array_scan(flags, offsets, inclusive=False)
     a, b, c, d, r = (int(x) for x in read_slices((offsets, nq - 1, 1), (flags, nq - 1, 1), (maxima, 0, 2),
                                                  (rounds, 0, 1)))
     ns, local_maxima, rounds = a + b, c + d, r
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
-    wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
+    launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     basin_seed = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_basin_seed_kernel, nq, [basin, seed_of_node, basin_seed], device=dev)
+    launch(nms_basin_seed_kernel, nq, [basin, seed_of_node, basin_seed], device=dev)
     return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns, merge_rounds=rounds, local_maxima=local_maxima,
                 basin=basin, basin_seed=basin_seed)
 
@@ -367,23 +368,23 @@ def find_seeds(f, row, col, nq: int, k: int, threshold: float, f_peak=None, clim
         return dict(seeds=wp.empty(1, dtype=wp.int32, device=dev), seed_of_node=seed_of_node, ns=0)
     a = wp.empty(nq, dtype=wp.int64, device=dev)
     b = wp.empty(nq, dtype=wp.int64, device=dev)
-    wp.launch(nms_init_kernel, nq, [f, a], device=dev)
+    launch(nms_init_kernel, nq, [f, a], device=dev)
     for _ in range(k):
-        wp.launch(nms_dilate_kernel, nq, [row, col, a, b], device=dev)
+        launch(nms_dilate_kernel, nq, [row, col, a, b], device=dev)
         a, b = b, a
     flags = wp.empty(nq, dtype=wp.int32, device=dev)
     offsets = wp.empty(nq, dtype=wp.int32, device=dev)
-    wp.launch(nms_count_kernel, nq, [f, a, float(threshold), flags], device=dev)
+    launch(nms_count_kernel, nq, [f, a, float(threshold), flags], device=dev)
     if f_peak is not None and climb > 0:
         other = wp.empty_like(flags)
         for _ in range(climb):
             other.zero_()
-            wp.launch(nms_climb_kernel, nq, [row, col, f_peak, flags, other], device=dev)
+            launch(nms_climb_kernel, nq, [row, col, f_peak, flags, other], device=dev)
             flags, other = other, flags
     wp.utils.array_scan(flags, offsets, inclusive=False)
     ns = last_sum(offsets, flags, nq - 1)
     seeds = wp.empty(max(ns, 1), dtype=wp.int32, device=dev)
-    wp.launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
+    launch(nms_write_kernel, nq, [flags, offsets, seeds, seed_of_node], device=dev)
     return dict(seeds=seeds, seed_of_node=seed_of_node, ns=ns)
 
 
@@ -400,5 +401,5 @@ def seed_centers(seeds, ns: int, center) -> wp.array:
     dev = center.device
     out = wp.empty(max(ns, 1), dtype=wp.vec3, device=dev)
     if ns:
-        wp.launch(nms_place_kernel, ns, [seeds, center, out], device=dev)
+        launch(nms_place_kernel, ns, [seeds, center, out], device=dev)
     return out

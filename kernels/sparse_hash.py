@@ -6,6 +6,7 @@ binary searches (O(log N), branch-light, deterministic on every device).
 import warp as wp
 
 from .primitives import last_sum
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -219,12 +220,12 @@ def unique_sorted(keys: wp.array, count: int):
         return wp.empty(0, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.int32, device=device), 0
     flags = wp.empty(count, dtype=wp.int32, device=device)
     offsets = wp.empty(count, dtype=wp.int32, device=device)
-    wp.launch(sparse_run_start_kernel, count, [keys, flags], device=device)
+    launch(sparse_run_start_kernel, count, [keys, flags], device=device)
     wp.utils.array_scan(flags, offsets, inclusive=False)
     n_unique = last_sum(offsets, flags, count - 1)
     unique = wp.empty(n_unique, dtype=wp.int64, device=device)
     run_start = wp.empty(n_unique + 1, dtype=wp.int32, device=device)
-    wp.launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
+    launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
               device=device)
     return unique, run_start, n_unique
 
@@ -238,11 +239,11 @@ def unique_sorted_on_device(keys: wp.array, count: int):
     device = keys.device
     flags = wp.empty(count, dtype=wp.int32, device=device)
     offsets = wp.empty(count, dtype=wp.int32, device=device)
-    wp.launch(sparse_run_start_kernel, count, [keys, flags], device=device)
+    launch(sparse_run_start_kernel, count, [keys, flags], device=device)
     wp.utils.array_scan(flags, offsets, inclusive=False)
     unique = wp.empty(count, dtype=wp.int64, device=device)
     run_start = wp.full(count + 1, count, dtype=wp.int32, device=device)
     n_unique = wp.empty(1, dtype=wp.int32, device=device)
-    wp.launch(sparse_compact_runs_count_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
+    launch(sparse_compact_runs_count_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
               device=device)
     return unique, run_start, n_unique

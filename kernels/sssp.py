@@ -32,6 +32,7 @@ import warp as wp
 
 from .device_loop import run_while
 from .primitives import LOW32
+from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -233,7 +234,7 @@ def edge_weights(row, col, f, nq: int, ne: int, alpha: float) -> wp.array:
     """Directed CSR weights (E,) float32."""
     w = wp.empty(max(ne, 1), dtype=wp.float32, device=f.device)
     if nq and ne:
-        wp.launch(sssp_weights_kernel, nq, [row, col, f, float(alpha), w], device=f.device)
+        launch(sssp_weights_kernel, nq, [row, col, f, float(alpha), w], device=f.device)
     return w
 
 
@@ -279,36 +280,36 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
 
     def start_sources():
         if source_owner is None:
-            wp.launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
+            launch(sssp_seed_kernel, ns, [seeds, label, pa], device=dev)
         else:
-            wp.launch(sssp_source_kernel, nq, [source_owner, label, pa], device=dev)
+            launch(sssp_source_kernel, nq, [source_owner, label, pa], device=dev)
 
     if nq:
-        wp.launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
+        launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
         if ns:
             start_sources()
-            wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
+            launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
 
             def body():
                 # two half-steps so the label and pending buffers swap back inside one body;
                 # the final labels are in ``label`` whichever half-step finished
                 wp.copy(label_b, label)
-                wp.launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, visits],
+                launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, visits],
                           device=dev)
-                wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
+                launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
                 wp.copy(label, label_b)
-                wp.launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, visits],
+                launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, visits],
                           device=dev)
-                wp.launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
+                launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
 
             def reset():
-                wp.launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
+                launch(sssp_init_kernel, nq, [label, pa, pb, visits], device=dev)
                 start_sources()
-                wp.launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
+                launch(sssp_ctrl_init_kernel, 1, [ctrl, cond], device=dev)
 
             ran_graph = run_while(cond, body, dev, [sys.modules[__name__]], "flood fill", use_graph, reset)
-        wp.launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
-        wp.launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN,
+        launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
+        launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN,
                   [row, visits, nq, ctrl, relax], device=dev)
     r = relax.numpy()
     return dict(label=label, dist=dist, owner=owner, iterations=int(r[1]), relaxations=int(r[0]),

@@ -1,0 +1,55 @@
+"""kernels/launch.py: a recorded launch replayed with new arguments gives what wp.launch gives."""
+import numpy as np
+import pytest
+import warp as wp
+
+from bdf_warp.kernels.launch import launch
+from bdf_warp.testing import devices
+
+DEVICES = devices()
+
+
+@wp.kernel
+def _affine_kernel(x: wp.array(dtype=wp.float32), scale: float, shift: int, offset: wp.vec3,
+                   out: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    out[i] = x[i] * scale + float(shift) + offset[1]
+
+
+@wp.kernel
+def _grid_kernel(out: wp.array2d(dtype=wp.int32), base: int):
+    i, j = wp.tid()
+    out[i, j] = base + 10 * i + j
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_replayed_launches_take_their_new_arguments(device):
+    rng = np.random.default_rng(0)
+    for n, scale, shift in [(5, 2.0, 1), (9, -0.5, 7), (3, 3, -2), (9, 1.5, 0)]:     # int for a float too
+        x = rng.standard_normal(n).astype(np.float32)
+        xa = wp.array(x, dtype=wp.float32, device=device)
+        got = wp.zeros(n, dtype=wp.float32, device=device)
+        want = wp.zeros(n, dtype=wp.float32, device=device)
+        args = [xa, scale, shift, wp.vec3(0.0, 0.25 * n, 0.0)]
+        launch(_affine_kernel, n, [*args, got], device=device)
+        wp.launch(_affine_kernel, n, [*args, want], device=device)
+        assert np.array_equal(got.numpy(), want.numpy())
+    for shape, base in [((2, 3), 100), ((4, 1), -5)]:
+        out = wp.zeros(shape, dtype=wp.int32, device=device)
+        launch(_grid_kernel, shape, [out, base], device=device)
+        i, j = np.indices(shape)
+        assert np.array_equal(out.numpy(), base + 10 * i + j)
+    launch(_grid_kernel, (0, 3), [out, 1], device=device)          # nothing to launch: out unchanged
+    assert np.array_equal(out.numpy(), -5 + 10 * np.indices((4, 1))[0])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_mismatched_arguments_get_warps_errors(device):
+    x = wp.zeros(4, dtype=wp.float32, device=device)
+    out = wp.zeros(4, dtype=wp.float32, device=device)
+    launch(_affine_kernel, 4, [x, 1.0, 0, wp.vec3(), out], device=device)
+    with pytest.raises(RuntimeError, match="dtype"):
+        launch(_affine_kernel, 4, [wp.zeros(4, dtype=wp.int32, device=device), 1.0, 0, wp.vec3(), out],
+               device=device)
+    with pytest.raises(RuntimeError, match="arguments"):
+        launch(_affine_kernel, 4, [x, 1.0, out], device=device)
