@@ -5,7 +5,7 @@ MODULES = ["primitives", "device_loop", "sparse_hash", "intersect", "intersect_b
            "repair", "dc_quads", "dual_graph", "seeds", "placement", "sssp", "faces", "owners", "flips", "holes", "orient", "offsurface",
            "proximity", "kernel_maps", "materials"]
 #: Modules of host helpers that define no kernels (nothing to compile).
-HELPERS = []
+HELPERS = ["launch"]
 #: Modules whose kernels are built per shape by a factory (``module="unique"``); the tools that
 #: compile every module skip them (``benchmarks/precompile_cuda.py --conv-tiles`` builds the
 #: shapes the benchmark uses).
