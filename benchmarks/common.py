@@ -84,20 +84,23 @@ def counted(fn) -> dict:
     (``int(tensor)``, ``.tolist()``) and Warp's library calls (radix sort, scan) are not counted."""
     import warp as wp
     counts = {"launches": 0, "fills": 0, "host_reads": 0}
-    launch, numpy, zeros, full = wp.launch, wp.array.numpy, wp.zeros, wp.full
+    launch, numpy, zeros, full, replay = wp.launch, wp.array.numpy, wp.zeros, wp.full, wp.Launch.launch
 
     def counting(fn_, key):
         def wrapped(*a, **k):
-            counts[key] += 1
+            if not k.get("record_cmd"):       # a recorded launch counts when it is replayed
+                counts[key] += 1
             return fn_(*a, **k)
         return wrapped
 
-    wp.launch, wp.array.numpy = counting(launch, "launches"), counting(numpy, "host_reads")
+    # kernels/launch.py replays recorded launches (wp.Launch.launch) instead of calling wp.launch
+    wp.launch, wp.array.numpy, wp.Launch.launch = (counting(launch, "launches"), counting(numpy, "host_reads"),
+                                                   counting(replay, "launches"))
     wp.zeros, wp.full = counting(zeros, "fills"), counting(full, "fills")
     try:
         fn()
     finally:
-        wp.launch, wp.array.numpy, wp.zeros, wp.full = launch, numpy, zeros, full
+        wp.launch, wp.array.numpy, wp.zeros, wp.full, wp.Launch.launch = launch, numpy, zeros, full, replay
     return counts
 
 
