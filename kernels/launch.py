@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import warp as wp
 
-_RECORDED: dict = {}        # (id(kernel), device alias) -> (wp.Launch, _signature(kernel))
+_RECORDED: dict = {}        # (id(kernel), device alias) -> [wp.Launch, _signature(kernel), its dim]
 
 
 _INT_TYPES = (wp.int32, int)
@@ -78,11 +78,14 @@ def launch(kernel, dim, inputs, device=None) -> None:
         # recorded from a first wp.launch of these very arguments (its checks, its packing), then
         # its array arguments swapped for descriptors so that it holds no array alive
         cmd = wp.launch(kernel, dim, inputs, device=dev, record_cmd=True)
-        entry = _RECORDED[key] = (cmd, _signature(kernel))
-    cmd, sig = entry
+        entry = _RECORDED[key] = [cmd, _signature(kernel), dim if isinstance(dim, int) else tuple(dim)]
+    cmd, sig, last_dim = entry
     if not _set_params(cmd, sig, inputs):
         _RECORDED.pop(key, None)      # may still hold some of these arrays: record anew next time
         wp.launch(kernel, dim, inputs, device=dev)      # its checks and errors
         return
-    cmd.set_dim(dim)
+    shape = dim if isinstance(dim, int) else tuple(dim)
+    if shape != last_dim:   # set_dim validates the shape anew: a fifth of a replay's time
+        cmd.set_dim(dim)
+        entry[2] = shape
     cmd.launch()

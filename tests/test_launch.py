@@ -25,7 +25,7 @@ def _grid_kernel(out: wp.array2d(dtype=wp.int32), base: int):
 @pytest.mark.parametrize("device", DEVICES)
 def test_replayed_launches_take_their_new_arguments(device):
     rng = np.random.default_rng(0)
-    for n, scale, shift in [(5, 2.0, 1), (9, -0.5, 7), (3, 3, -2), (9, 1.5, 0)]:     # int for a float too
+    for n, scale, shift in [(5, 2.0, 1), (9, -0.5, 7), (9, 1.5, 0), (3, 3, -2)]:     # int for a float too
         x = rng.standard_normal(n).astype(np.float32)
         xa = wp.array(x, dtype=wp.float32, device=device)
         got = wp.zeros(n, dtype=wp.float32, device=device)
