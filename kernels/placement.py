@@ -670,8 +670,9 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     over its samples (``place_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
 
-    The samples are read in owner order, and each pair's thread loops over its own candidate
-    samples only (``pair_samples``). Why: a loop over every node of the vertex made the few
+    The samples are read in owner order, and each pair's sums run over its own candidate samples
+    only (``pair_samples``), in chunks of PLACE_CHUNK, one thread a chunk (see the comment below).
+    Why its own: a loop over every node of the vertex made the few
     vertices with many nodes set the kernel's time on a GPU: ~1.5k nodes on Nefertiti at 1024^3
     (2.3 ms a round on an H100 when each step also gathered through ncol), and 10^4-10^5 on
     low-poly assets, whose large faces give one vertex a whole corner of samples. fixed: optional
