@@ -729,7 +729,7 @@ def sample_faces_naive(positions, owner, crossing, triangles, min_bary):
 
 def face_fit_naive(positions, s, t, triangles, seeds, crossing, f, owner, face_of, normal, min_f, min_samples,
                    reach, normal_agree=0.95):
-    """The 12 numbers of kernels/placement.py ``place_face_fit`` for vertex s in face t, in float64: ordinary
+    """The 12 numbers of kernels/placement.py ``place_face_solve`` for vertex s in face t, in float64: ordinary
     least squares f ~ g1 (d . e1) + g2 (d . e2) + g0 over the samples of s in face t (d = sample - x_s,
     e1, e2 in the face plane) with f >= min_f, a DC normal within ``normal_agree`` of the face's and
     |d| <= reach; then (unit gradient m (3), level offset (1 - g0) / |g|, level weight, mean sample

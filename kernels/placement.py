@@ -297,8 +297,10 @@ def place_face_sums(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int3
                     tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
                     onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, reach: wp.float32,
                     s: int, t: int) -> vec20:
-    """The regression sums of vertex s in face t over the candidate samples plist[lo:hi] (see
-    place_face_fit), in their order; zeros for a degenerate face."""
+    """The regression sums of vertex s in face t over the candidate samples plist[lo:hi], in their
+    order (see place_face_solve); zeros for a degenerate face. The sample arrays are in owner order
+    (entry i is node ncol[i], ``owner_ordered_samples``); plist[lo:hi] lists candidate samples of
+    the pair in that order (``pair_samples``)."""
     x0 = x_in[s]
     ax = place_face_axes(x_in, tris, s, t)
     n = wp.vec3(ax[0, 0], ax[0, 1], ax[0, 2])
@@ -342,7 +344,10 @@ def place_face_sums(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int3
 @wp.func
 def place_face_solve(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32), s: int, t: int,
                      sums: vec20, min_samples: int) -> vec12:
-    """The face fit (see place_face_fit) from its sums (``place_face_sums``, or their chunks added)."""
+    """Regression of the BDF over the samples of vertex s in face t (offsets from x_s), from their
+    sums (``place_face_sums``, or its chunks added in order): (m (3), level offset, level weight,
+    plane normal (3), plane offset, samples, residual variance, |gradient| (0: no fit)). The vertex
+    lies on the level line f = 1, ``m . d = offset``, and on the face plane, ``n . d = plane offset``."""
     out = vec12()
     ax = place_face_axes(x_in, tris, s, t)
     if wp.length(wp.vec3(ax[0, 0], ax[0, 1], ax[0, 2])) == 0.0:
@@ -373,23 +378,6 @@ def place_face_solve(x_in: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.in
     out = vec12(m[0], m[1], m[2], (1.0 - sol[2]) / gl, gl * gl / (Mi[2, 2] * var),
                 pn[0], pn[1], pn[2], wp.dot(pn, psum / wp.float32(cnt)), wp.float32(cnt), var, gl)
     return out
-
-
-@wp.func
-def place_face_fit(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype=wp.int32),
-                 opos: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                 plist: wp.array(dtype=wp.int32), lo: int, hi: int, ncol: wp.array(dtype=wp.int32),
-                 tris: wp.array2d(dtype=wp.int32), oface: wp.array(dtype=wp.int32),
-                 onormal: wp.array(dtype=wp.vec3), min_f: wp.float32, min_samples: int, reach: wp.float32,
-                 s: int, t: int) -> vec12:
-    """Regression of the BDF over the samples of vertex s in face t (offsets from x_s):
-    (m (3), level offset, level weight, plane normal (3), plane offset, samples, residual
-    variance, |gradient| (0: no fit)). The vertex lies on the level line f = 1, ``m . d = offset``, and on the
-    face plane, ``n . d = plane offset``. The sample arrays are in owner order (entry i is node
-    ncol[i], ``owner_ordered_samples``); plist[lo:hi] lists the pair's candidate samples in that
-    order (``pair_samples``). One running sum over them all: ``face_fits`` adds chunks instead."""
-    return place_face_solve(x_in, tris, s, t, place_face_sums(x_in, seeds, opos, of, plist, lo, hi, ncol, tris,
-                                                              oface, onormal, min_f, reach, s, t), min_samples)
 
 
 @wp.kernel
@@ -444,7 +432,7 @@ def place_sample_pair_kernel(nrow: wp.array(dtype=wp.int32), ns: int, ncol: wp.a
                            min_f: wp.float32, reach: wp.float32, scale: PerSample, none_key: int,
                            keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
     """keys[i] = the (vertex, face) pair whose fit may use sample i (owner order), none_key when
-    no fit can: the sample's face and the tests of place_face_fit that need no face frame (BDF,
+    no fit can: the sample's face and the tests of place_face_sums that need no face frame (BDF,
     not the seed, within reach). vals[i] = i."""
     i = wp.tid()
     vals[i] = i
@@ -667,7 +655,7 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
               min_samples: int, reach: float, fits, ordered=None, fixed=None, frow=None, scale=None) -> None:
     """fits (3 nt,) vec12: the BDF regression of every (vertex, face) pair of ``faces_by_vertex``
-    over its samples (``place_face_fit``; reach in world units). nrow, ncol: the nodes of each seed;
+    over its samples (``place_face_sums`` / ``place_face_solve``; reach in world units). nrow, ncol: the nodes of each seed;
     ordered: ``owner_ordered_samples`` when the caller keeps it across rounds.
 
     The samples are read in owner order, and each pair's sums run over its own candidate samples
