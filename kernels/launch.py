@@ -11,9 +11,13 @@ goes through ``wp.launch``, with its checks and errors. The kernels see the same
 """
 from __future__ import annotations
 
+import threading
+
 import warp as wp
 
-_RECORDED: dict = {}        # (id(kernel), device alias) -> [wp.Launch, _signature(kernel), its dim]
+# per thread (a recorded launch is filled, then launched: two threads must not share one):
+# (id(kernel), device alias) -> [wp.Launch, _signature(kernel), its dim]
+_LOCAL = threading.local()
 
 
 _INT_TYPES = (wp.int32, int)
@@ -72,16 +76,19 @@ def launch(kernel, dim, inputs, device=None) -> None:
     if kernel.is_generic:
         wp.launch(kernel, dim, inputs, device=dev)
         return
+    recorded = getattr(_LOCAL, "recorded", None)
+    if recorded is None:
+        recorded = _LOCAL.recorded = {}
     key = (id(kernel), dev.alias)      # a Device is not hashable; kernels live for the process
-    entry = _RECORDED.get(key)
+    entry = recorded.get(key)
     if entry is None:
         # recorded from a first wp.launch of these very arguments (its checks, its packing), then
         # its array arguments swapped for descriptors so that it holds no array alive
         cmd = wp.launch(kernel, dim, inputs, device=dev, record_cmd=True)
-        entry = _RECORDED[key] = [cmd, _signature(kernel), dim if isinstance(dim, int) else tuple(dim)]
+        entry = recorded[key] = [cmd, _signature(kernel), dim if isinstance(dim, int) else tuple(dim)]
     cmd, sig, last_dim = entry
     if not _set_params(cmd, sig, inputs):
-        _RECORDED.pop(key, None)      # may still hold some of these arrays: record anew next time
+        recorded.pop(key, None)       # may still hold some of these arrays: record anew next time
         wp.launch(kernel, dim, inputs, device=dev)      # its checks and errors
         return
     shape = dim if isinstance(dim, int) else tuple(dim)

@@ -53,3 +53,26 @@ def test_mismatched_arguments_get_warps_errors(device):
                device=device)
     with pytest.raises(RuntimeError, match="arguments"):
         launch(_affine_kernel, 4, [x, 1.0, out], device=device)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_threads_replay_their_own_launches(device):
+    """Each thread fills and launches its own recorded launch (a shared one could launch another
+    thread's arguments)."""
+    import threading
+    outs = {}
+
+    def work(base):
+        out = wp.zeros((3, 4), dtype=wp.int32, device=device)
+        for _ in range(50):
+            launch(_grid_kernel, (3, 4), [out, base], device=device)
+        outs[base] = out.numpy()
+
+    threads = [threading.Thread(target=work, args=(b,)) for b in (0, 1000, 2000, 3000)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    i, j = np.indices((3, 4))
+    for base, got in outs.items():
+        assert np.array_equal(got, base + 10 * i + j)
