@@ -80,11 +80,13 @@ def write_results(name: str, payload: dict, markdown: str, out_dir: Path | None 
 
 def counted(fn) -> dict:
     """Warp kernel launches, filled allocations (``wp.zeros`` / ``wp.full``: a memset launch each
-    on CUDA) and Warp host reads (``wp.array.numpy``) of one ``fn()``; torch's own size reads
+    on CUDA), allocations (those and ``wp.empty`` / ``empty_like`` / ``zeros_like`` / ``clone``: a
+    host cost each) and Warp host reads (``wp.array.numpy``) of one ``fn()``; torch's own size reads
     (``int(tensor)``, ``.tolist()``) and Warp's library calls (radix sort, scan) are not counted."""
     import warp as wp
-    counts = {"launches": 0, "fills": 0, "host_reads": 0}
+    counts = {"launches": 0, "fills": 0, "host_reads": 0, "allocations": 0}
     launch, numpy, zeros, full, replay = wp.launch, wp.array.numpy, wp.zeros, wp.full, wp.Launch.launch
+    allocators = {name: getattr(wp, name) for name in ("empty", "empty_like", "zeros_like", "clone")}
 
     def counting(fn_, key):
         def wrapped(*a, **k):
@@ -96,11 +98,15 @@ def counted(fn) -> dict:
     # kernels/launch.py replays recorded launches (wp.Launch.launch) instead of calling wp.launch
     wp.launch, wp.array.numpy, wp.Launch.launch = (counting(launch, "launches"), counting(numpy, "host_reads"),
                                                    counting(replay, "launches"))
-    wp.zeros, wp.full = counting(zeros, "fills"), counting(full, "fills")
+    wp.zeros, wp.full = counting(counting(zeros, "fills"), "allocations"), counting(counting(full, "fills"), "allocations")
+    for name, f in allocators.items():
+        setattr(wp, name, counting(f, "allocations"))
     try:
         fn()
     finally:
         wp.launch, wp.array.numpy, wp.zeros, wp.full, wp.Launch.launch = launch, numpy, zeros, full, replay
+        for name, f in allocators.items():
+            setattr(wp, name, f)
     return counts
 
 

@@ -55,10 +55,11 @@ def mesh_sources(pack: str | None):
 
 def count_syncs(fn, device: torch.device) -> dict:
     """Of one ``fn()``: ``syncs``, the host reads (Warp's array.numpy, plus torch's syncs on
-    CUDA), and ``launches``, Warp's kernel launches plus its filled allocations (``counted``)."""
+    CUDA), ``launches``, Warp's kernel launches plus its filled allocations, and ``allocations``
+    (``counted``)."""
     if device.type != "cuda":
         c = counted(fn)
-        return {"syncs": c["host_reads"], "launches": c["launches"] + c["fills"]}
+        return {"syncs": c["host_reads"], "launches": c["launches"] + c["fills"], "allocations": c["allocations"]}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         torch.cuda.set_sync_debug_mode("warn")
@@ -67,7 +68,8 @@ def count_syncs(fn, device: torch.device) -> dict:
         finally:
             torch.cuda.set_sync_debug_mode(0)
     torch_syncs = sum("synchroniz" in str(w.message) for w in caught)
-    return {"syncs": c["host_reads"] + torch_syncs, "launches": c["launches"] + c["fills"]}
+    return {"syncs": c["host_reads"] + torch_syncs, "launches": c["launches"] + c["fills"],
+            "allocations": c["allocations"]}
 
 
 def main(argv=None) -> int:
