@@ -26,11 +26,11 @@ from .kernels import hermite as K_hermite
 from .kernels import intersect as K_intersect
 from .kernels import intersect_bvh as K_bvh
 from .kernels import peaks as K_peaks
+from .kernels.launch import launch
 from .kernels.primitives import scan_with_total
 from .kernels import qef as K_qef
 from .kernels import sparse_hash as K_hash
 from .kernels import split as K_split
-from .kernels.launch import launch
 
 # Conservative budget: crossing records + sort scratch + voxel keys. Measured on the Stanford bunny
 # at 1024^3 (CPU, 3.58M crossings): peak +0.89 GiB against an estimate of 2.26 GiB.
@@ -509,12 +509,12 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
         edge_multi = torch.empty(n_edges, dtype=torch.int32, device=device)
         cr_edge = torch.empty(n_cross, dtype=torch.int32, device=device)
         launch(K_hermite.hermite_pick_kernel, n_edges,
-                  [edge_run, wa(order), wa(cr_bdf), wa(cr_face), wa(edge_kept), wa(edge_multi), wa(cr_edge)])
+               [edge_run, wa(order), wa(cr_bdf), wa(cr_face), wa(edge_kept), wa(edge_multi), wa(cr_edge)])
         # the four voxels of every edge's quad; values 4*edge + d survive the sort, so each
         # voxel's run lists the quads it belongs to (used by QEF and split, no lookups)
         vkeys = torch.empty(8 * n_edges, dtype=torch.int64, device=device)
         launch(K_hermite.hermite_voxel_keys_kernel, n_edges,
-                  [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), R, wa(vkeys)])
+               [wa(edge_kept), wa(cr_voxel, wp.vec3i), wa(cr_axis), R, wa(vkeys)])
         entries = torch.arange(8 * n_edges, dtype=torch.int32, device=device)
         K_hash.sort_pairs(wa(vkeys), wa(entries), 4 * n_edges, int(np.ceil(np.log2(float(R) ** 3 * B + 1))))
         linear_keys, voxel_run, n_vox = K_hash.unique_sorted(wa(vkeys), 4 * n_edges)
@@ -531,21 +531,21 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
         edge_voxel = torch.empty(n_edges, dtype=torch.int32, device=device)
         edge_axis = torch.empty(n_edges, dtype=torch.int32, device=device)
         launch(K_hermite.hermite_write_edges_kernel, n_edges,
-                  [wa(edge_kept), wa(cr_axis), wa(cr_bdf), wa(quads), wa(intersected), wa(bdf), wa(edge_voxel),
-                   wa(edge_axis)])
+               [wa(edge_kept), wa(cr_axis), wa(cr_bdf), wa(quads), wa(intersected), wa(bdf), wa(edge_voxel),
+                wa(edge_axis)])
 
     # -- vertex peaks ----------------------------------------------------------------------
     with timer("peaks"):
         best = torch.full((n_welded,), K_peaks.NO_PEAK, dtype=torch.int64, device=device)
         inv_voxel = torch.tensor([1.0 / float(h.max()) for h in pk.h32], dtype=torch.float64, device=device)
         launch(K_peaks.peaks_candidates_kernel, n_cross,
-                  [wa(cr_face), wa(cr_point, wp.vec3d), wa(cr_edge), faces_w, points, wa(weld), face_mesh_w,
-                   wa(inv_voxel), wa(best)])
+               [wa(cr_face), wa(cr_point, wp.vec3d), wa(cr_edge), faces_w, points, wa(weld), face_mesh_w,
+                wa(inv_voxel), wa(best)])
         votes = torch.zeros(n_edges, dtype=torch.int32, device=device)
         launch(K_peaks.peaks_count_kernel, n_welded, [wa(best), wa(votes)])
         counts = torch.zeros((B, 3), dtype=torch.int32, device=device)
         launch(K_peaks.peaks_write_kernel, n_welded,
-                  [wa(best), wa(votes), wa(edge_voxel), wa(edge_axis), wa(used), wa(weld_mesh), wa(bdf), wa(counts)])
+               [wa(best), wa(votes), wa(edge_voxel), wa(edge_axis), wa(used), wa(weld_mesh), wa(bdf), wa(counts)])
 
     # -- QEF dual vertices -------------------------------------------------------------------
     with timer("qef"):
@@ -562,25 +562,25 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
         if boundary_weight > 0 and n_seg:
             seg_counts = torch.empty(n_seg, dtype=torch.int32, device=device)
             launch(K_qef.qef_boundary_count_kernel, n_seg,
-                      [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), wa(seg_mesh), hs, wa(seg_counts)])
+                   [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), wa(seg_mesh), hs, wa(seg_counts)])
             seg_offsets = torch.zeros(n_seg + 1, dtype=torch.int32, device=device)
             n_rec = scan_with_total(wa(seg_counts), wa(seg_offsets))
             rec_voxel = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             rec_seg = torch.empty(2 * max(n_rec, 1), dtype=torch.int32, device=device)
             if n_rec:
                 launch(K_qef.qef_boundary_write_kernel, n_rec,
-                          [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), wa(seg_mesh), hs, voxel_keys, n_vox, R,
-                           wa(seg_offsets), n_seg, wa(rec_voxel), wa(rec_seg)])
+                       [wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d), wa(seg_mesh), hs, voxel_keys, n_vox, R,
+                        wa(seg_offsets), n_seg, wa(rec_voxel), wa(rec_seg)])
                 # stable sort by voxel: each voxel's boundary records in segment order (-1 first)
                 K_hash.sort_pairs(wa(rec_voxel), wa(rec_seg), n_rec, 32)
         planes = wp.empty(max(n_faces, 1), dtype=wp.vec4d, device=wdev)
         launch(K_qef.qef_face_planes_kernel, n_faces, [points, faces_w, planes])
         dual = torch.empty((n_vox, 3), dtype=torch.float32, device=device)
         launch(K_qef.qef_solve_kernel, n_vox,
-                  [voxel_keys, n_vox, R, hs, voxel_run, wa(entries), edge_run, wa(order), wa(cr_face),
-                   wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), planes, bvh_ids, wa(face_offset),
-                   wa(rec_voxel), wa(rec_seg), n_rec, wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d),
-                   float(face_weight), float(boundary_weight), float(regularization_weight), wa(dual)])
+               [voxel_keys, n_vox, R, hs, voxel_run, wa(entries), edge_run, wa(order), wa(cr_face),
+                wa(cr_point, wp.vec3d), points, faces_w, wa(degenerate), planes, bvh_ids, wa(face_offset),
+                wa(rec_voxel), wa(rec_seg), n_rec, wa(seg_a, wp.vec3d), wa(seg_b, wp.vec3d),
+                float(face_weight), float(boundary_weight), float(regularization_weight), wa(dual)])
 
     # -- split weights ---------------------------------------------------------------------
     with timer("split"):
@@ -590,16 +590,16 @@ def _encode_packed(pk: _Packed, timer: "_Timer", face_weight: float, boundary_we
             pref = torch.empty(n_edges, dtype=torch.int32, device=device)
             hmax = pk.h32.max(dim=1).values.double()
             launch(K_split.split_preference_kernel, n_edges,
-                      [wa(quads, wp.vec4i), wa(coords), wa(dual), R, wa(pk.h32.to(device).contiguous(), wp.vec3f),
-                       bvh_ids, wa((SPLIT_QUERY_VOXELS * hmax).float().to(device)),
-                       wa((SPLIT_TIE_VOXELS * hmax).float().to(device)), wa(pref)])
+                   [wa(quads, wp.vec4i), wa(coords), wa(dual), R, wa(pk.h32.to(device).contiguous(), wp.vec3f),
+                    bvh_ids, wa((SPLIT_QUERY_VOXELS * hmax).float().to(device)),
+                    wa((SPLIT_TIE_VOXELS * hmax).float().to(device)), wa(pref)])
             nvotes = torch.zeros(n_vox, dtype=torch.int32, device=device)
             for _ in range(split_rounds):
                 nxt = nvotes.clone()
                 launch(K_split.split_vote_kernel, n_edges, [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(nxt)])
                 nvotes = nxt
             launch(K_split.split_agreement_kernel, n_edges,
-                      [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(coords), R, wa(agree)])
+                   [wa(quads, wp.vec4i), wa(pref), wa(nvotes), wa(coords), R, wa(agree)])
             launch(K_split.split_write_kernel, n_vox, [wa(nvotes), wa(split)])
         del bvhs
 
@@ -647,7 +647,7 @@ def _crossings(points, faces_w, face_mesh, hs, R: int, n_faces: int, device: tor
     degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
     row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
     launch(K_intersect.intersect_count_rows_kernel, n_faces,
-              [points, faces_w, face_mesh, hs, R, wa(degenerate), wa(row_counts)])
+           [points, faces_w, face_mesh, hs, R, wa(degenerate), wa(row_counts)])
     row_offsets = torch.zeros(3 * n_faces + 1, dtype=torch.int32, device=device)
     n_rows = scan_with_total(wa(row_counts), wa(row_offsets))
     row_pair = torch.empty(n_rows, dtype=torch.int32, device=device)
@@ -656,7 +656,7 @@ def _crossings(points, faces_w, face_mesh, hs, R: int, n_faces: int, device: tor
     row_ncols = torch.empty_like(row_pair)
     if n_rows:
         launch(K_intersect.intersect_write_rows_kernel, 3 * n_faces,
-                  [points, faces_w, face_mesh, hs, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0), wa(row_ncols)])
+               [points, faces_w, face_mesh, hs, R, wa(row_offsets), wa(row_pair), wa(row_y), wa(row_col0), wa(row_ncols)])
     col_offsets = torch.zeros(n_rows + 1, dtype=torch.int32, device=device)
     n_cand = scan_with_total(wa(row_ncols), wa(col_offsets)) if n_rows else 0
     hits = torch.empty(n_cand, dtype=torch.int32, device=device)
@@ -669,9 +669,9 @@ def _crossings(points, faces_w, face_mesh, hs, R: int, n_faces: int, device: tor
     out.update(rows=n_rows, candidates=n_cand)
     if n_cross:
         launch(K_intersect.intersect_write_kernel, n_cand,
-                  row_args + [wa(hits), wa(hit_offsets), wa(out["face"]), wa(out["axis"]),
-                              wa(out["voxel"], wp.vec3i), wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d),
-                              wa(out["bdf"]), wa(out["edge_key"])])
+               row_args + [wa(hits), wa(hit_offsets), wa(out["face"]), wa(out["axis"]),
+                           wa(out["voxel"], wp.vec3i), wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d),
+                           wa(out["bdf"]), wa(out["edge_key"])])
     return out
 
 
@@ -680,7 +680,7 @@ def _crossings_bvh(q, points, faces_w, face_mesh, hs, h32, R: int, n_faces: int,
     degenerate = torch.empty(n_faces, dtype=torch.int32, device=device)
     row_counts = torch.empty(3 * n_faces, dtype=torch.int32, device=device)
     launch(K_intersect.intersect_count_rows_kernel, n_faces,
-              [points, faces_w, face_mesh, hs, R, wa(degenerate), wa(row_counts)])
+           [points, faces_w, face_mesh, hs, R, wa(degenerate), wa(row_counts)])
     h = wp.vec3d(*[float(x) for x in h32.tolist()])
     del row_counts
     qmin = q.min(dim=0).values.double().cpu().numpy()
@@ -706,8 +706,8 @@ def _crossings_bvh(q, points, faces_w, face_mesh, hs, h32, R: int, n_faces: int,
     out = _crossing_buffers(n_cross, degenerate, device)
     if n_cross:
         launch(K_bvh.intersect_bvh_write_kernel, n_lines,
-                  geom + [wa(offsets), wa(out["face"]), wa(out["axis"]), wa(out["voxel"], wp.vec3i),
-                          wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d), wa(out["bdf"]), wa(out["edge_key"])])
+               geom + [wa(offsets), wa(out["face"]), wa(out["axis"]), wa(out["voxel"], wp.vec3i),
+                       wa(out["point"], wp.vec3d), wa(out["weights"], wp.vec3d), wa(out["bdf"]), wa(out["edge_key"])])
         # the scan emits crossings face by face; match its order so both variants are bit-identical
         order = torch.sort(out["face"], stable=True).indices
         for k in ("face", "axis", "voxel", "point", "weights", "bdf", "edge_key"):

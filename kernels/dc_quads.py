@@ -16,9 +16,9 @@ a heuristic elsewhere (open or self-intersecting surfaces, edges crossed twice).
 """
 import warp as wp
 
+from .launch import launch
 from .primitives import exclusive_totals, frame_arrays, frame_of_index
 from .sparse_hash import find_voxel_near, sort_pairs
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -314,10 +314,10 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
     sign = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
         launch(dc_quads_write_kernel, m, [coords, keys, n, resolution, flags, offsets, bdf,
-                                             quad_vox, quad_edge, quad_bdf, quad_of_edge], device=dev)
+                                          quad_vox, quad_edge, quad_bdf, quad_of_edge], device=dev)
         lo_of, h_of = frame_arrays(lo, h, dev)
         launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo_of, h_of, stride, center, normal,
-                                                 crossing], device=dev)
+                                              crossing], device=dev)
         line_keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nq, dtype=wp.int32, device=dev)
         launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, line_keys, order], device=dev)

@@ -18,9 +18,9 @@ The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sor
 """
 import warp as wp
 
+from .launch import launch
 from .primitives import LOW32, csr_row_kernel, read_slices
 from .sparse_hash import find_voxel_near, sort_pairs
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -288,10 +288,10 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
         launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, mode, w3, w4,
-                                               int(rescue), pairs, counts, stats, degree], device=dev)
+                                            int(rescue), pairs, counts, stats, degree], device=dev)
         if rescue:
             launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree,
-                                                    pairs, counts], device=dev)
+                                                 pairs, counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         # the edge total and the side statistics in one host read
         host = read_slices((offsets, m - 1, 1), (counts, m - 1, 1), (stats, 0, STAT_SLOTS))
@@ -301,7 +301,7 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
     edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
     if ne:
         launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys],
-                  device=dev)
+               device=dev)
         perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
         sort_pairs(edge_keys, perm, ne, key_bits=63)
     row = wp.empty(nq + 1, dtype=wp.int32, device=dev)

@@ -22,9 +22,9 @@ import sys
 import warp as wp
 
 from .device_loop import loop_round_kernel, run_while
+from .launch import launch
 from .primitives import LOW32, csr_row_kernel, exclusive_total, exclusive_totals
 from .sparse_hash import find_key, sort_pairs, unique_sorted, unique_sorted_on_device
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -482,7 +482,7 @@ def extract_faces(row, col, owner, edge_keys, ne, normal, sign, pos, nq: int) ->
     quad_offsets = wp.empty(n, dtype=wp.int32, device=dev)
     if nq:
         launch(faces_candidate_count_kernel, nq, [row, col, owner, edge_keys, n_edges, tri_counts, quad_counts,
-                                                     stats], device=dev)
+                                                  stats], device=dev)
     # both totals, the junction statistics (final after the count kernel) and the edge count in one read
     (ntc, nqc), st = exclusive_totals((tri_counts, tri_offsets, nq), (quad_counts, quad_offsets, nq),
                                       extra=[(stats, 0, STAT_SLOTS), (n_edges, 0, 1)])
@@ -494,8 +494,8 @@ def extract_faces(row, col, owner, edge_keys, ne, normal, sign, pos, nq: int) ->
     quad_votes = wp.empty(max(nqc, 1), dtype=wp.int32, device=dev)
     if ntc or nqc:
         launch(faces_candidate_write_kernel, nq,
-                  [row, col, owner, edge_keys, n_edges, normal, sign, pos, tri_counts, tri_offsets, quad_counts,
-                   quad_offsets, tri_keys, tri_votes, quad_hi, quad_lo, quad_cycle, quad_votes], device=dev)
+               [row, col, owner, edge_keys, n_edges, normal, sign, pos, tri_counts, tri_offsets, quad_counts,
+                quad_offsets, tri_keys, tri_votes, quad_hi, quad_lo, quad_cycle, quad_votes], device=dev)
     # triangles: dedup by key, orientation by vote sum
     perm, unique, run_start, nt = _unique(tri_keys, ntc)
     tris = wp.empty((max(nt, 1), 3), dtype=wp.int32, device=dev)
@@ -780,7 +780,7 @@ def _boundary(tris, nt: int, quads, nquads: int, nv: int):
     vkeys = wp.empty(4 * nb, dtype=wp.int64, device=dev)
     vvals = wp.empty(4 * nb, dtype=wp.int32, device=dev)
     launch(faces_boundary_compact_kernel, m, [keys, vals, starts, soffs, flags, offs, edges, bkeys, bface, vkeys,
-                                                 vvals], device=dev)
+                                              vvals], device=dev)
     sort_pairs(vkeys, vvals, 2 * nb, key_bits=63)
     vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
     vcol = wp.empty(2 * nb, dtype=wp.int32, device=dev)

@@ -39,10 +39,10 @@ from __future__ import annotations
 import warp as wp
 
 from .faces import faces_pair_key
+from .launch import launch
 from .owners import owner_inputs
 from .primitives import PerSample, exclusive_totals, no_per_sample, per_sample, read_slices, voxel_scaled
 from .sparse_hash import find_key, sort_pairs, unique_sorted_on_device
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -235,7 +235,7 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         item = wp.empty(total, dtype=wp.int32, device=dev)
         launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
         launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
-                                                  float(max_dist), scale, partial], device=dev)
+                                               float(max_dist), scale, partial], device=dev)
     launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
     return fits if extra is None else (fits, vals)
 
@@ -536,14 +536,14 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
         nsamp = wp.empty(m, dtype=wp.int32, device=dev)
         status = wp.empty(m, dtype=wp.int32, device=dev)
         launch(flips_candidate_kernel, m, [run_start, vals, unique, n_unique, tris, nt, pos, orow,
-                                              fold_w, scale, owners, corners, nsamp, status], device=dev)
+                                           fold_w, scale, owners, corners, nsamp, status], device=dev)
         reuse = None
         if prev is not None:
             # only the quads around the last round's flips changed: the others keep their fits
             # (same values, so the same decisions; the fits are most of the stage's time)
             reuse = wp.empty(m, dtype=wp.int32, device=dev)
             launch(flips_reuse_kernel, m, [unique, status, owners, corners, nsamp, prev["unique"], prev["nu"],
-                                              prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
+                                           prev["status"], prev["owners"], prev["corners"], reuse], device=dev)
         fits, (nu,) = quad_fits(owners, corners, nsamp, m, pos, ocross, of, orow, dist_w, scale,
                                 extra=[(n_unique, 0, 1)])
         nu = int(nu)
@@ -551,7 +551,7 @@ def flip_edges(tris, nt: int, quads, nquads: int, pos, crossing, f, owner, nq: i
             launch(flips_reuse_fits_kernel, nu, [reuse, prev["fits"], fits], device=dev)
         gain = wp.empty(nu, dtype=wp.float32, device=dev)
         launch(flips_gain_kernel, nu, [status, fits, float(rel_margin), float(abs_margin), float(z),
-                                          int(min_samples), gain], device=dev)
+                                       int(min_samples), gain], device=dev)
         stats = wp.zeros(2, dtype=wp.int32, device=dev)
         launch(flips_status_count_kernel, (nu + STATUS_SPAN - 1) // STATUS_SPAN, [status, nu, stats], device=dev)
         # flip before reading whether there is any candidate (without one, no edge wins and nothing

@@ -40,10 +40,10 @@ import warp as wp
 from .faces import (_boundary, faces_compact_rows_kernel, faces_copy_tris_kernel, faces_has_edge, faces_pair_key,
                     faces_traverses)
 from .flips import FILL_MAX_MSR, FILL_MIN_AREA, FILL_MIN_DENSITY, flips_bary, flips_run_total, quad_fits
+from .launch import launch
 from .owners import owner_inputs
 from .primitives import LOW32, PerSample, exclusive_total, exclusive_totals, per_sample, voxel_scaled
 from .sparse_hash import find_key, find_segment, sort_pairs
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -375,7 +375,7 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     holes = wp.empty((nb, MAX_K), dtype=wp.int32, device=dev)
     sizes = wp.zeros(nb, dtype=wp.int32, device=dev)
     launch(holes_write_kernel, nb, [bkeys, bface, vrow, vcol, int(max_k), tris, nt, quads, hoffs, holes, sizes],
-              device=dev)
+           device=dev)
     orow, ocross, of = owner_inputs(owner_rows, samples, owner, crossing, f, nq, nv)
     triples, triple_rank = _triple_tables(dev)
     fits = wp.empty((nb, len(TRIPLES)), dtype=wp.vec3, device=dev)
@@ -388,13 +388,13 @@ def fill_holes_k(tris, nt: int, quads, nquads: int, nv: int, pos, crossing, f, o
     partial = wp.empty((max(total, 1), len(TRIPLES)), dtype=wp.vec2, device=dev)
     if total:
         launch(holes_chunk_fit_kernel, (total, len(TRIPLES)), [holes, sizes, triples, pos, ocross, of, orow,
-                                                                  dist_w, scale, coffsets, nb, partial], device=dev)
+                                                               dist_w, scale, coffsets, nb, partial], device=dev)
     launch(holes_fit_kernel, (nb, len(TRIPLES)), [holes, sizes, triples, pos, chunks, coffsets, partial, fits],
-              device=dev)
+           device=dev)
     new = wp.empty((nb, MAX_K - 2, 3), dtype=wp.int32, device=dev)
     ntri = wp.empty(nb, dtype=wp.int32, device=dev)
     launch(holes_triangulate_kernel, nb, [holes, sizes, pos, fits, triple_rank, bd["edges"], bd["ne"],
-                                             float(max_msr), area_w, scale, new, ntri], device=dev)
+                                          float(max_msr), area_w, scale, new, ntri], device=dev)
     filled = wp.zeros(1, dtype=wp.int32, device=dev)
     launch(holes_filled_kernel, nb, [ntri, filled], device=dev)
     toffs = wp.empty(nb, dtype=wp.int32, device=dev)
@@ -620,7 +620,7 @@ def _closed_boundary(bd: dict, hole_edges, keep, cap: int):
         bkeys = wp.empty(nb2, dtype=wp.int64, device=dev)
         bface = wp.empty(nb2, dtype=wp.int32, device=dev)
         launch(holes_boundary_shrink_kernel, nb, [bd["bkeys"], bd["bface"], alive, aoffs, nt, shift, bkeys,
-                                                     bface], device=dev)
+                                                  bface], device=dev)
         vcol = wp.empty(2 * nb2, dtype=wp.int32, device=dev)
         launch(holes_csr_shrink_kernel, 2 * nb, [bd["vcol"], entry, eoffs, aoffs, vcol], device=dev)
         vrow = wp.empty(nv + 1, dtype=wp.int32, device=dev)
@@ -660,7 +660,7 @@ def fill_holes3(tris, nt: int, quads, nquads: int, nv: int, next_boundary: bool 
         hole_edges = wp.empty((cap, 3), dtype=wp.int32, device=dev)
         edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
         launch(holes_hole3_write_kernel, nb,
-                  [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
+               [bkeys, bface, nb, vrow, vcol, tris, nt, quads, hoffs, holes, hole_edges, edge_use], device=dev)
         keep = wp.empty(cap, dtype=wp.int32, device=dev)
         launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
         parts = [(hoffs, nb, 1)]
@@ -861,7 +861,7 @@ def fill_holes4(tris, nt: int, quads, nquads: int, nv: int, pos, boundary=None):
         hole_edges = wp.empty((cap, 4), dtype=wp.int32, device=dev)
         edge_use = wp.zeros(nb, dtype=wp.int32, device=dev)
         launch(holes_hole4_write_kernel, nb, [bkeys, bface, nb, edges, ne, vrow, vcol, tris, nt, quads, hoffs,
-                                                 holes, hole_edges, edge_use], device=dev)
+                                              holes, hole_edges, edge_use], device=dev)
         keep = wp.empty(cap, dtype=wp.int32, device=dev)
         launch(holes_hole_keep_kernel, cap, [hole_edges, edge_use, hoffs, nb, keep], device=dev)
         # and none of its diagonals is another candidate's (both would add that diagonal); the rows
@@ -972,7 +972,7 @@ def choose_fill_diagonals(tris, nt: int, first: int, n_holes: int, pos, crossing
     (dist_w, area_w), scale = voxel_scaled(voxel, lambda v: max_dist * v, lambda v: v * v)
     fits = quad_fits(quads, quads, nsamp, n_holes, pos, ocross, of, orow, dist_w, scale)
     launch(holes_fill_diagonal_kernel, n_holes, [tris, first, pos, quads, fits, int(min_samples), float(max_msr),
-                                                    area_w, scale, changed, keep], device=dev)
+                                                 area_w, scale, changed, keep], device=dev)
     offsets = wp.empty(nt, dtype=wp.int32, device=dev)
     (kept,), (switched,) = exclusive_totals((keep, offsets, nt), extra=[(changed, 0, 1)])   # one read
     switched = int(switched)

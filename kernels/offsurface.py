@@ -21,9 +21,9 @@ from __future__ import annotations
 import warp as wp
 
 from .faces import faces_compact_rows_kernel
+from .launch import launch
 from .primitives import exclusive_total, exclusive_totals, frame_arrays
 from .sparse_hash import find_segment, find_voxel
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -187,7 +187,7 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
     launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo_of, h_of, vertex_sample, batched, rows], device=dev)
     total = exclusive_total(rows, row_offsets, ntri)
     launch(offsurface_test_kernel, total, [tris, nt, quads, ntri, row_offsets, pos, lo_of, h_of, vertex_sample,
-                                              batched, stride, keys, nkeys, resolution, off], device=dev)
+                                           batched, stride, keys, nkeys, resolution, off], device=dev)
     return off
 
 

@@ -40,9 +40,9 @@ import warp as wp
 
 from .device_loop import loop_round_kernel, run_while
 from .flips import flips_half_edges_kernel
+from .launch import launch
 from .primitives import read_slices
 from .sparse_hash import sort_pairs, unique_sorted_on_device
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time

@@ -6,9 +6,9 @@ both, computing what the caller does not already have.
 """
 import warp as wp
 
+from .launch import launch
 from .primitives import csr_row_kernel
 from .sparse_hash import sort_group_keys
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time

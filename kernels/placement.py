@@ -10,10 +10,10 @@ import math
 import warp as wp
 
 from .dual_graph import dual_graph_col_kernel
+from .launch import launch
 from .primitives import PerSample, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
 from .seeds import nms_pack
 from .sparse_hash import find_segment, sort_group_keys
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -649,7 +649,7 @@ def sample_faces(x, owner, crossing, nq: int, frow, fcol, tris, min_bary: float,
     # one thread per vertex of the CSR (x may hold a placeholder row when there are none)
     launch(place_fan_frames_kernel, frow.shape[0] - 1, [x, frow, fcol, tris, frames], device=dev)
     launch(place_sample_face_kernel, nq, [x, owner, crossing, frow, fcol, frames, tris, float(min_bary), face_of],
-              device=dev)
+           device=dev)
 
 
 def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, face_of, normal, min_f: float,
@@ -698,10 +698,10 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     bound = nq // PLACE_CHUNK_N + npairs
     partial = wp.empty(max(bound, 1), dtype=vec20, device=dev)
     launch(place_chunk_sums_kernel, bound, [x, seeds, opos, of, ncol, plist, pstart, fkeys, fcol, tris, oface,
-                                               onormal, float(min_f), float(reach), scale, chunks, coffsets, npairs,
-                                               partial], device=dev)
+                                            onormal, float(min_f), float(reach), scale, chunks, coffsets, npairs,
+                                            partial], device=dev)
     launch(place_pair_solve_kernel, npairs, [x, fkeys, frow, fcol, tris, fixed, int(min_samples), chunks, coffsets,
-                                                partial, fits], device=dev)
+                                             partial, fits], device=dev)
 
 
 def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fixed, min_f: float, reach: float,
@@ -724,7 +724,7 @@ def pair_samples(x, seeds, nrow, ncol, opos, of, oface, frow, fcol, nt: int, fix
         pstart.zero_()
         return plist, pstart
     launch(place_sample_pair_kernel, nq, [nrow, ns, ncol, seeds, x, opos, of, oface, frow, fcol, fixed,
-                                           float(min_f), float(reach), scale, npairs, keys, plist], device=dev)
+                                        float(min_f), float(reach), scale, npairs, keys, plist], device=dev)
     wp.utils.radix_sort_pairs(keys, plist, nq, 0, max(npairs.bit_length(), 1))
     launch(place_key_starts_kernel, npairs + 1, [keys, nq, pstart], device=dev)
     return plist, pstart
@@ -838,13 +838,13 @@ def place_vertices(seeds, ns: int, crossing, f, owner, nq: int, tris, nt: int, v
             face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt, face_of, normal, min_f, min_samples,
                       reach, fits, ordered, fixed=mask, frow=frow, scale=scale)
             launch(place_regress_kernel, ns, [x, y, anchor, seeds, crossing, frow, fits, plane_sigma,
-                                               float(outlier), float(reg), radius,
-                                               float(noise_radius), mask, scale], device=dev)
+                                            float(outlier), float(reg), radius,
+                                            float(noise_radius), mask, scale], device=dev)
             x, y = y, x
         return x
     for _ in range(iterations):
         launch(place_refine_kernel, ns, [x, y, anchor, seeds, crossing, f, nrow, ncol, frow, fcol, tris,
-                                          float(min_f), float(min_bary), float(reg), radius, scale], device=dev)
+                                       float(min_f), float(min_bary), float(reg), radius, scale], device=dev)
         x, y = y, x
     return x
 
@@ -885,5 +885,5 @@ def anchor_nodes(row, col, f_smooth, owner, seeds, ns: int, hops: int) -> wp.arr
     out = wp.empty(max(ns, 1), dtype=wp.int32, device=seeds.device)
     if ns:
         launch(place_anchor_climb_kernel, ns, [row, col, f_smooth, owner, seeds, int(hops), out],
-                  device=seeds.device)
+               device=seeds.device)
     return out

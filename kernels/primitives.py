@@ -5,6 +5,7 @@ host sync reads the total), and every adjacency built from sorted ``(u << 32) | 
 row starts from :data:`csr_row_kernel`.
 """
 import warp as wp
+
 from .launch import launch
 
 #: Low 32 bits of a packed ``(high << 32) | low`` int64 key.
@@ -83,8 +84,8 @@ def read_slices(*parts):
             pos += count
         if total:
             launch(read_slices_kernel, total, [*arrays, vec8i(*(starts + [0] * (8 - len(parts)))),
-                                                  vec8i(*(at + [total] * (8 - len(parts)))), len(parts), buf],
-                      device=first.device)
+                                               vec8i(*(at + [total] * (8 - len(parts)))), len(parts), buf],
+                   device=first.device)
         return buf.numpy()[:total]
     at = 0
     for a, start, count in parts:

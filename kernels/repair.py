@@ -18,9 +18,9 @@ its first face), so the writes need no atomics and the result is deterministic.
 """
 import warp as wp
 
+from .launch import launch
 from .primitives import exclusive_total
 from .sparse_hash import find_key, find_voxel, sort_pairs
-from .launch import launch
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -232,7 +232,7 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
     out_b = wp.clone(bdf)
     restored = wp.zeros(1, dtype=wp.int32, device=device)
     launch(repair_restore_kernel, n_odd,
-              [odd_faces, n_odd, keys, n_vox, resolution, intersected, bdf, out_i, out_b, restored], device=device)
+           [odd_faces, n_odd, keys, n_vox, resolution, intersected, bdf, out_i, out_b, restored], device=device)
     if not read:
         return out_i, out_b, restored
     count = int(restored.numpy()[0])

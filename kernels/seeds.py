@@ -15,8 +15,8 @@ import sys
 import warp as wp
 
 from .device_loop import loop_round_kernel, run_while
-from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample, read_slices
 from .launch import launch
+from .primitives import LOW32, PerSample, last_sum, no_per_sample, per_sample, read_slices
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -296,8 +296,8 @@ def persistent_seeds(f, row, col, nq: int, threshold: float, persistence: float,
         # a round without merges leaves every peak its own parent, so its jump and relabelling
         # change nothing: the body needs no branch, and the merges run as a device loop
         launch(nms_saddle_kernel, nq, [row, col, f, basin, float(persistence), protect, f_test,
-                                          float(persistence_test or 0.0), test_of_node, best],
-                  device=dev)
+                                       float(persistence_test or 0.0), test_of_node, best],
+               device=dev)
         launch(nms_merge_kernel, nq, [best, parent, merged], device=dev)
         _jump(parent, tmp, nq)      # roots into tmp: the same arrays every round (a graph replays them)
         launch(nms_relabel_kernel, nq, [basin, tmp], device=dev)

@@ -5,8 +5,8 @@ binary searches (O(log N), branch-light, deterministic on every device).
 """
 import warp as wp
 
-from .primitives import last_sum
 from .launch import launch
+from .primitives import last_sum
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -226,7 +226,7 @@ def unique_sorted(keys: wp.array, count: int):
     unique = wp.empty(n_unique, dtype=wp.int64, device=device)
     run_start = wp.empty(n_unique + 1, dtype=wp.int32, device=device)
     launch(sparse_compact_runs_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
-              device=device)
+           device=device)
     return unique, run_start, n_unique
 
 
@@ -245,5 +245,5 @@ def unique_sorted_on_device(keys: wp.array, count: int):
     run_start = wp.full(count + 1, count, dtype=wp.int32, device=device)
     n_unique = wp.empty(1, dtype=wp.int32, device=device)
     launch(sparse_compact_runs_count_kernel, count, [keys, flags, offsets, unique, run_start, n_unique, count],
-              device=device)
+           device=device)
     return unique, run_start, n_unique

@@ -31,8 +31,8 @@ import sys
 import warp as wp
 
 from .device_loop import run_while
-from .primitives import LOW32
 from .launch import launch
+from .primitives import LOW32
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -295,11 +295,11 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
                 # the final labels are in ``label`` whichever half-step finished
                 wp.copy(label_b, label)
                 launch(sssp_relax_kernel, nq, [row, col, w, label, label_b, pa, pb, inv_delta, ctrl, visits],
-                          device=dev)
+                       device=dev)
                 launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
                 wp.copy(label, label_b)
                 launch(sssp_relax_kernel, nq, [row, col, w, label_b, label, pb, pa, inv_delta, ctrl, visits],
-                          device=dev)
+                       device=dev)
                 launch(sssp_advance_kernel, 1, [ctrl, cap, cond], device=dev)
 
             def reset():
@@ -310,7 +310,7 @@ def flood_fill(row, col, w, seeds, nq: int, ns: int, delta: float = float("inf")
             ran_graph = run_while(cond, body, dev, [sys.modules[__name__]], "flood fill", use_graph, reset)
         launch(sssp_unpack_kernel, nq, [label, dist, owner], device=dev)
         launch(sssp_relax_count_kernel, (nq + RELAX_SUM_SPAN - 1) // RELAX_SUM_SPAN,
-                  [row, visits, nq, ctrl, relax], device=dev)
+               [row, visits, nq, ctrl, relax], device=dev)
     r = relax.numpy()
     return dict(label=label, dist=dist, owner=owner, iterations=int(r[1]), relaxations=int(r[0]),
                 capped=int(r[2]), graph=ran_graph)
