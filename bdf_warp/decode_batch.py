@@ -137,17 +137,28 @@ def _check_grids(grids) -> list:
 
 def _chunks(grids, idx, res, intersected):
     """Runs of ``idx`` that fit one lattice (line keys hold 20 bits an axis) and the free memory
-    (``decoder.estimate_decode_bytes`` from the intersected-edge counts)."""
+    (``decoder.estimate_decode_bytes`` from the intersected-edge counts).
+
+    The free memory is read once a chunk, and again only when a grid would not fit what was read:
+    nothing is allocated between two grids of a chunk, and a read (``cudaMemGetInfo``) is a driver
+    call that cost more than the checks it guards when made twice a grid."""
     from .encoder import InsufficientMemoryError, free_bytes_for
     most = max(1, K_quads.MAX_LINE_RES // (res + 2) - 1)
     device = grids[idx[0]].device
-    chunk, need = [], 0
+    chunk, need, have = [], 0, None
+
+    def fits(total: int) -> bool:
+        nonlocal have
+        if have is None or total > have:
+            have = free_bytes_for(device, total)
+        return total <= have
+
     for i in idx:
         n = estimate_decode_bytes(grids[i], intersected[i])
-        if chunk and (len(chunk) == most or need + n > free_bytes_for(device, need + n)):
+        if chunk and (len(chunk) == most or not fits(need + n)):
             yield chunk
-            chunk, need = [], 0
-        if n > free_bytes_for(device, n):
+            chunk, need, have = [], 0, None    # the pass just run freed its memory: read again
+        if not fits(n):
             raise InsufficientMemoryError(
                 f"decode_batch: grids[{i}] ({len(grids[i])} voxels) needs about {n / 2**30:.2f} GiB on {device}, "
                 f"more than is free")

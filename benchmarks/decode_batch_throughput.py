@@ -5,10 +5,13 @@
 
 The grids are the fewest-face meshes of the pack (the bundled assets without one), cycled to fill
 each batch, exact and with BDF noise (sigma 0.05, decoded with the model options, as a VAE's
-output is). Each row: ``grids_per_s`` (batch) and ``loop_grids_per_s`` (one ``decode`` a grid),
+output is). ``--category low`` keeps the meshes that ``INDEX.tsv`` (``--index``) calls low-poly, as the
+issue's target states it ("32 low-poly grids"); without it the batch cycles every low/mid mesh. Each row: ``grids_per_s`` (batch) and ``loop_grids_per_s`` (one ``decode`` a grid),
 the median of ``--repeats`` after a warm-up, the host syncs and the ``wp.launch`` kernel launches of
 one call of each, and
-``identical``: the samples whose batched mesh equals ``decode``'s bit for bit.
+``identical``: the samples whose batched mesh equals ``decode``'s bit for bit; ``stage_ms_batch``: the
+batched pass's stage times. ``--kernels N`` (CUDA) adds a kernel profile of one batched call
+(``decode_stage_profile.kernel_profile``: GPU busy time against wall time, the N costliest kernels).
 Writes ``{"gpu": ..., "rows": [...]}`` after every row.
 """
 from __future__ import annotations
@@ -23,7 +26,7 @@ import torch
 
 import bdf_warp
 from bdf_warp.evaluate import add_bdf_noise
-from benchmarks.common import machine_info, sync
+from benchmarks.common import MESHES, machine_info, sync
 from benchmarks.decode_latency import count_syncs, mesh_sources
 
 
@@ -40,6 +43,16 @@ def timed(fn, device, repeats: int) -> float:
     return statistics.median(times)
 
 
+def categories(index) -> dict:
+    """{file: category} of an ``INDEX.tsv`` (its fourth column)."""
+    out = {}
+    for line in open(index).read().splitlines()[1:]:
+        cols = line.split("\t")
+        if len(cols) > 3:
+            out[cols[0]] = cols[3]
+    return out
+
+
 def same(a, b) -> bool:
     return torch.equal(a.vertices, b.vertices) and torch.equal(a.triangles, b.triangles) and torch.equal(a.quads, b.quads)
 
@@ -52,12 +65,21 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", type=int, nargs="+", default=[8, 32])
     ap.add_argument("--meshes", type=int, default=32, help="distinct meshes, fewest faces first")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--category", help="only the meshes INDEX.tsv puts in this category (e.g. low)")
+    ap.add_argument("--index", default=str(MESHES / "INDEX.tsv"), help="the INDEX.tsv --category reads")
+    ap.add_argument("--kernels", type=int, default=0, metavar="N",
+                    help="CUDA: a kernel profile of one batched call, its N costliest kernels")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     sources = sorted(mesh_sources(args.pack), key=lambda s: s[2].shape[0])
     if args.pack:
         sources = [s for s in sources if not s[0].startswith("assets/")] or sources
+    if args.category:
+        cat = categories(args.index)
+        sources = [s for s in sources if cat.get(s[0]) == args.category]
+        if not sources:
+            raise ValueError(f"no mesh of category {args.category!r} in {args.index} and the pack")
     sources = sources[:args.meshes]
     exact = [bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=args.res)
              for _, v, f in sources]
@@ -68,6 +90,7 @@ def main(argv=None) -> int:
     rows = []
     payload = {"gpu": machine_info().get("gpu") if device.type == "cuda" else None, "device": device.type,
                "command": "python -m benchmarks.decode_batch_throughput " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "category": args.category,
                "meshes": [(n, int(f.shape[0])) for n, _, f in sources], "model_options": kinds[
                    "noisy0.05_model_options"][1], "rows": rows}
     for kind, (pool, opts) in kinds.items():
@@ -84,7 +107,11 @@ def main(argv=None) -> int:
                                                              device).items()},
                    "passes": batched[0].report["batch"]["passes"],
                    "identical": sum(same(a, b) for a, b in zip(alone, batched)),
-                   "faces_out": sum(int(m.report["faces"]) for m in batched)}
+                   "faces_out": sum(int(m.report["faces"]) for m in batched),
+                   "stage_ms_batch": {k: 1e3 * float(t) for k, t in batched[0].report["batch"]["times"].items()}}
+            if args.kernels:
+                from benchmarks.decode_stage_profile import kernel_profile
+                row["kernel_profile"] = kernel_profile(lambda: bdf_warp.decode_batch(grids, opts), args.kernels)
             rows.append(row)
             with open(args.out, "w") as fh:
                 json.dump(payload, fh, indent=1)

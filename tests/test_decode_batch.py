@@ -102,6 +102,30 @@ def test_decode_batch_rejects_bad_input():
             bdf_warp.decode_batch([g, g.to("cuda")])
 
 
+def test_decode_batch_splits_passes_by_free_memory(monkeypatch):
+    """Grids that do not fit the free memory together go in several passes (the same meshes); the free
+    memory is read once a pass, and a grid that alone does not fit is refused by index."""
+    from bdf_warp import encoder
+    from bdf_warp.decoder import estimate_decode_bytes
+    v, f = T.unit_cube(0.1, 0.9)
+    grids = [bdf_warp.encode(v * s + 0.05, f, resolution=32) for s in (1.0, 0.9, 0.8, 0.7)]
+    need = [estimate_decode_bytes(g) for g in grids]
+    reads = []
+
+    def free(device, n):
+        reads.append(n)
+        return need[0] + need[1]          # room for two of these grids at a time
+
+    monkeypatch.setattr(encoder, "free_bytes_for", free)
+    got = bdf_warp.decode_batch(grids)
+    assert len(reads) == 2 + 1        # once a pass, and again where the third grid did not fit
+    assert got[0].report["batch"]["passes"] == 2
+    _assert_same([bdf_warp.decode(g) for g in grids], got)
+    monkeypatch.setattr(encoder, "free_bytes_for", lambda device, n: need[0] // 2)
+    with pytest.raises(encoder.InsufficientMemoryError, match=r"grids\[0\]"):
+        bdf_warp.decode_batch(grids)
+
+
 def test_decode_batch_vertex_materials():
     v, f = T.unit_cube(0.1, 0.9)
     g = bdf_warp.encode(v, f, resolution=32)
