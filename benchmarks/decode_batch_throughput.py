@@ -11,7 +11,9 @@ the median of ``--repeats`` after a warm-up, the host syncs and the ``wp.launch`
 one call of each, and
 ``identical``: the samples whose batched mesh equals ``decode``'s bit for bit; ``stage_ms_batch``: the
 batched pass's stage times. ``--kernels N`` (CUDA) adds a kernel profile of one batched call
-(``decode_stage_profile.kernel_profile``: GPU busy time against wall time, the N costliest kernels).
+(``decode_stage_profile.kernel_profile``: GPU busy time against wall time, the N costliest kernels);
+``--host`` a cProfile of one batched call (``profile_codec.host_profile``: where the host's time goes,
+the pass's own steps by cumulative time).
 Writes ``{"gpu": ..., "rows": [...]}`` after every row.
 """
 from __future__ import annotations
@@ -69,6 +71,7 @@ def main(argv=None) -> int:
     ap.add_argument("--index", default=str(MESHES / "INDEX.tsv"), help="the INDEX.tsv --category reads")
     ap.add_argument("--kernels", type=int, default=0, metavar="N",
                     help="CUDA: a kernel profile of one batched call, its N costliest kernels")
+    ap.add_argument("--host", action="store_true", help="a cProfile of one batched call")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
@@ -112,6 +115,9 @@ def main(argv=None) -> int:
             if args.kernels:
                 from benchmarks.decode_stage_profile import kernel_profile
                 row["kernel_profile"] = kernel_profile(lambda: bdf_warp.decode_batch(grids, opts), args.kernels)
+            if args.host:
+                from benchmarks.profile_codec import host_profile
+                row["host_profile"] = host_profile(lambda: bdf_warp.decode_batch(grids, opts), device)
             rows.append(row)
             with open(args.out, "w") as fh:
                 json.dump(payload, fh, indent=1)

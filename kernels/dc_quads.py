@@ -24,10 +24,17 @@ from .sparse_hash import find_voxel_near, sort_pairs
 # adjoints (forward-only kernels), which halves compile time
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
-# Line keys for parity: axis (2 bits) | the two other coords (20 bits each) | position (20 bits).
+# Line keys for parity: axis (2 bits) | the two other coords | position, each coordinate in the
+# bits a coordinate of the lattice needs (line_key_bits), at most 20.
 LINE_BITS = 20
 MAX_LINE_RES = 1 << LINE_BITS
-LINE_POS_MASK = wp.constant(wp.int64(MAX_LINE_RES - 1))
+
+
+def line_key_bits(resolution: int) -> int:
+    """Bits a line key gives a coordinate of a lattice of ``resolution``: the radix sort of the keys
+    then sorts 3 bits + 2 of them (32 at 512^3, 8 -> 4 radix passes) and orders them as 20-bit
+    fields would, since every coordinate fits."""
+    return max(1, int(resolution - 1).bit_length())
 
 
 @wp.func
@@ -153,28 +160,29 @@ def dc_quads_geometry_kernel(coords: wp.array2d(dtype=wp.int32), dual: wp.array2
 
 
 @wp.kernel
-def dc_quads_line_key_kernel(coords: wp.array2d(dtype=wp.int32), quad_edge: wp.array(dtype=wp.int32),
+def dc_quads_line_key_kernel(coords: wp.array2d(dtype=wp.int32), quad_edge: wp.array(dtype=wp.int32), bits: int,
                              line_keys: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int32)):
-    """Key (axis, other two coords, position along the axis) of each quad's lattice line."""
+    """Key (axis, other two coords, position along the axis) of each quad's lattice line, ``bits`` a coordinate."""
     q = wp.tid()
     e = quad_edge[q]
     v = e // 3
     a = e - 3 * v
     b = (a + 1) % 3
     c = (a + 2) % 3
-    line_keys[q] = ((wp.int64(a) << wp.int64(60)) | (wp.int64(coords[v, b]) << wp.int64(40))
-                    | (wp.int64(coords[v, c]) << wp.int64(20)) | wp.int64(coords[v, a]))
+    w = wp.int64(bits)
+    line_keys[q] = ((wp.int64(a) << (w * wp.int64(3))) | (wp.int64(coords[v, b]) << (w * wp.int64(2)))
+                    | (wp.int64(coords[v, c]) << w) | wp.int64(coords[v, a]))
     order[q] = q
 
 
 @wp.kernel
 def dc_quads_parity_kernel(line_keys: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int32), nq: int,
-                           quad_edge: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
+                           bits: int, quad_edge: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
                            sign: wp.array(dtype=wp.int32)):
     """Orient each quad outward by ray parity; sign[q] = +1 keeps corner order 0-1-2-3, -1 flips it."""
     s = wp.tid()
     key = line_keys[s]
-    start_key = key & ~LINE_POS_MASK
+    start_key = key & ~((wp.int64(1) << wp.int64(bits)) - wp.int64(1))
     # lower bound of the line's first key: rank of this crossing along its line
     lo = int(0)
     hi = s
@@ -320,9 +328,10 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
                                               crossing], device=dev)
         line_keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-        launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, line_keys, order], device=dev)
-        sort_pairs(line_keys, order, nq, key_bits=62)
-        launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, quad_edge, normal, sign], device=dev)
+        bits = line_key_bits(resolution)
+        launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, bits, line_keys, order], device=dev)
+        sort_pairs(line_keys, order, nq, key_bits=3 * bits + 2)
+        launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, bits, quad_edge, normal, sign], device=dev)
     return dict(quad_vox=quad_vox, quad_edge=quad_edge, quad_bdf=quad_bdf, quad_of_edge=quad_of_edge,
                 center=center, normal=normal, crossing=crossing, sign=sign, missing=int(n_missing), nq=nq,
                 unsorted=0, restored=n_restored)

@@ -13,14 +13,16 @@ The matching can leave a quad with no edge at all; with ``rescue`` such a quad j
 cheapest partner at each of its non-manifold sides. Each side's pairs are chosen once
 (``dual_graph_pairs_kernel``, which also counts degrees), patched by the rescue, then written.
 
-The graph is stored in CSR form, rows sorted by (node, neighbour): the radix sort of 64-bit
-(u << 32 | v) keys makes the layout deterministic on every device.
+The graph is stored in CSR form, rows sorted by (node, neighbour), the layout deterministic on
+every device: the edges are counted per node, scattered into their rows and each row sorted
+(``primitives.csr_from_degrees``; a radix sort of the 64-bit (u << 32 | v) keys gave the same
+layout in 8 passes over all the edges).
 """
 import warp as wp
 
 from .launch import launch
-from .primitives import LOW32, csr_row_kernel, read_slices
-from .sparse_hash import find_voxel_near, sort_pairs
+from .primitives import csr_from_degrees, read_slices
+from .sparse_hash import find_voxel_near
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -218,8 +220,9 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
 def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
                             pairs: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
-                            edge_keys: wp.array(dtype=wp.int64)):
-    """Write both directions of every connected quad pair on a side as (u << 32 | v) keys."""
+                            edge_keys: wp.array(dtype=wp.int64), degree: wp.array(dtype=wp.int32)):
+    """Write both directions of every connected quad pair on a side as (u << 32 | v) keys, and
+    count each quad's edges."""
     t = wp.tid()
     mask = pairs[t] & PAIR_BITS
     if mask == 0:
@@ -234,15 +237,10 @@ def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
             if (mask >> bit) & 1 == 1:
                 edge_keys[o] = (wp.int64(s[x]) << wp.int64(32)) | wp.int64(s[y])
                 edge_keys[o + 1] = (wp.int64(s[y]) << wp.int64(32)) | wp.int64(s[x])
+                wp.atomic_add(degree, s[x], 1)
+                wp.atomic_add(degree, s[y], 1)
                 o += 2
             bit += 1
-
-
-@wp.kernel
-def dual_graph_col_kernel(edge_keys: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int32)):
-    """col[e] = low 32 bits of the sorted key e."""
-    e = wp.tid()
-    col[e] = wp.int32(edge_keys[e] & LOW32)
 
 
 def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=None, match: bool = False,
@@ -298,16 +296,11 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         ne, st = int(host[0]) + int(host[1]), host[2:]
     else:
         st = stats.numpy()
-    edge_keys = wp.empty(max(2 * ne, 1), dtype=wp.int64, device=dev)
+    edge_keys = wp.empty(max(ne, 1), dtype=wp.int64, device=dev)
+    degree = wp.zeros(nq + 1, dtype=wp.int32, device=dev)
     if ne:
-        launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys],
-               device=dev)
-        perm = wp.empty(2 * ne, dtype=wp.int32, device=dev)   # values ride along; unused
-        sort_pairs(edge_keys, perm, ne, key_bits=63)
-    row = wp.empty(nq + 1, dtype=wp.int32, device=dev)
-    col = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
-    launch(csr_row_kernel, nq + 1, [edge_keys, ne, row], device=dev)
-    if ne:
-        launch(dual_graph_col_kernel, ne, [edge_keys, col], device=dev)
+        launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys,
+                                            degree], device=dev)
+    row, col = csr_from_degrees(edge_keys, ne, degree)
     return dict(row=row, col=col, ne=ne, boundary_sides=int(st[STAT_BOUNDARY]),
                 nonmanifold_sides=int(st[STAT_NONMANIFOLD]))

@@ -9,9 +9,8 @@ import math
 
 import warp as wp
 
-from .dual_graph import dual_graph_col_kernel
 from .launch import launch
-from .primitives import PerSample, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
+from .primitives import PerSample, csr_col_kernel, csr_row_kernel, no_per_sample, per_sample, voxel_scaled
 from .seeds import nms_pack
 from .sparse_hash import find_segment, sort_group_keys
 
@@ -616,7 +615,7 @@ def _csr(keys, vals, count: int, n_groups: int, max_group: int = 2147483647):
     col = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
     launch(csr_row_kernel, n_groups + 1, [keys, count, row], device=dev)
     if count:
-        launch(dual_graph_col_kernel, count, [keys, col], device=dev)
+        launch(csr_col_kernel, count, [keys, col], device=dev)
     return row, col
 
 

@@ -2,7 +2,7 @@
 
 Every count -> scan -> write step of the codec ends in one of the scan helpers here (its single
 host sync reads the total), and every adjacency built from sorted ``(u << 32) | v`` keys gets its
-row starts from :data:`csr_row_kernel`.
+row starts from :data:`csr_row_kernel` (or, from unsorted keys and row degrees, :func:`csr_from_degrees`).
 """
 import warp as wp
 
@@ -27,6 +27,57 @@ def csr_row_kernel(keys: wp.array(dtype=wp.int64), n: int, row: wp.array(dtype=w
         else:
             hi = mid
     row[u] = wp.int32(lo)
+
+
+@wp.kernel
+def csr_col_kernel(keys: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int32)):
+    """col[e] = low 32 bits of the sorted ``(u << 32) | v`` key e."""
+    e = wp.tid()
+    col[e] = wp.int32(keys[e] & LOW32)
+
+
+@wp.kernel
+def csr_scatter_kernel(keys: wp.array(dtype=wp.int64), row: wp.array(dtype=wp.int32),
+                       cursor: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32)):
+    """Each ``(u << 32) | v`` key's v into a free slot of row u (slots taken in any order)."""
+    e = wp.tid()
+    k = keys[e]
+    u = int(k >> wp.int64(32))
+    col[row[u] + wp.atomic_add(cursor, u, 1)] = wp.int32(k & LOW32)
+
+
+@wp.kernel
+def csr_sort_rows_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32)):
+    """Sort each row's columns ascending (insertion sort: rows are short)."""
+    u = wp.tid()
+    lo = row[u]
+    hi = row[u + 1]
+    for i in range(lo + 1, hi):
+        x = col[i]
+        j = i - 1
+        while j >= lo and col[j] > x:
+            col[j + 1] = col[j]
+            j -= 1
+        col[j + 1] = x
+
+
+def csr_from_degrees(keys: wp.array, ne: int, degree: wp.array):
+    """CSR of ``ne`` unsorted ``(u << 32) | v`` keys without sorting them: row starts scanned from
+    ``degree`` ((rows + 1,) int32, each row's key count, 0 in the last slot), the keys scattered
+    into their rows, each row sorted. The same ``row``, ``col`` as :data:`csr_row_kernel` over the
+    keys sorted by a radix sort of all 64 bits, when no key repeats, in O(ne) work: no 8-pass sort
+    of 64-bit keys (the dual graph's, 2.3e6 keys for 16 low-poly grids at 128^3, was a third of a
+    batched decode's sort work). Returns ``(row (rows + 1,), col (max(ne, 1),))`` int32."""
+    dev = degree.device
+    rows = degree.shape[0] - 1
+    row = wp.empty(rows + 1, dtype=wp.int32, device=dev)
+    wp.utils.array_scan(degree, row, inclusive=False)
+    col = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
+    if ne:
+        cursor = wp.zeros(max(rows, 1), dtype=wp.int32, device=dev)
+        launch(csr_scatter_kernel, ne, [keys, row, cursor, col], device=dev)
+        launch(csr_sort_rows_kernel, rows, [row, col], device=dev)
+    return row, col
 
 
 vec8i = wp.types.vector(length=8, dtype=wp.int32)

@@ -1348,3 +1348,25 @@ def test_read_slices_gathers_every_part_in_order(device):
         assert np.array_equal(read_slices(*parts), np.concatenate(want))
     f = wp.array(np.arange(6, dtype=np.float32), device=device)
     assert np.array_equal(read_slices((f, 1, 3), (f, 5, 1)), np.float32([1, 2, 3, 5]))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_csr_from_degrees_matches_a_sorted_csr(device):
+    """``primitives.csr_from_degrees`` (count, scan, scatter, sort each row) against the CSR of the
+    keys sorted with numpy: rows of 0 to 40 entries (the insertion sort's longest), empty rows,
+    no keys at all."""
+    import warp as wp
+    from bdf_warp.kernels.primitives import csr_from_degrees
+    rng = np.random.default_rng(3)
+    for rows, ne in ((1, 0), (7, 0), (1, 40), (50, 300), (2000, 9000)):
+        pairs = {(int(rng.integers(0, rows)), int(rng.integers(0, 10 ** 6))) for _ in range(ne)}
+        pairs = np.array(sorted(pairs, key=lambda p: rng.random()), dtype=np.int64).reshape(-1, 2)
+        keys = (pairs[:, 0] << 32) | pairs[:, 1]
+        degree = np.bincount(pairs[:, 0], minlength=rows + 1).astype(np.int32) if len(pairs) else \
+            np.zeros(rows + 1, np.int32)
+        row, col = csr_from_degrees(wp.array(keys if len(keys) else np.zeros(1, np.int64), dtype=wp.int64,
+                                             device=device), len(keys), wp.array(degree, device=device))
+        s = np.sort(keys)
+        want_row = np.searchsorted(s >> 32, np.arange(rows + 1), side="left")
+        assert np.array_equal(row.numpy(), want_row)
+        assert np.array_equal(col.numpy()[:len(s)], (s & 0xFFFFFFFF).astype(np.int32))
