@@ -218,7 +218,7 @@ def _split_meshes(st, union, voxels, keep_isolated):
     """Cut the union's output apart: one BDFMesh a sample, as ``mesh_from_stages`` builds it alone."""
     B, dev = union.count, union.device
     report = st["report"]
-    nodes = (torch.bincount(union.node_sample, minlength=B) if union.node_sample is not None
+    nodes = (union.node_starts().diff() if union.node_sample is not None
              else torch.zeros(B, dtype=torch.long, device=dev))
     empty = "faces" not in st
     if empty:

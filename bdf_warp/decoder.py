@@ -305,7 +305,8 @@ def _union_persistence_test(union, f, row, col, nq: int, passes: int, sigmas: fl
     ``persistence``, as it would alone. Sets ``union.noise_sigma``."""
     fq = wp.to_torch(f)[:nq]
     d = (fq - wp.to_torch(K_seeds.smooth(f, row, col, nq, 1))[:nq]).abs()
-    sig = [_sigma_of_mad(x) for x in (1.4826 * _segment_lower_median(d, union.node_sample, union.count)).tolist()]
+    mad = _segment_lower_median(d, union.node_sample, union.count, union.node_starts().diff())
+    sig = [_sigma_of_mad(x) for x in (1.4826 * mad).tolist()]
     union.noise_sigma = sig
     low = torch.tensor([x < MIN_NOISE_SIGMA for x in sig], device=fq.device)
     smoothed = wp.to_torch(K_seeds.smooth(f, row, col, nq, passes))[:nq]
@@ -566,6 +567,14 @@ class _Union:
     keep_alive: tuple = ()
     _vertex_voxels: object = None
 
+    def node_starts(self) -> torch.Tensor:
+        """(B + 1,) int64: sample b's nodes are ``node_starts[b]:node_starts[b + 1]``. The nodes (quads)
+        are in the order of their voxels, and a sample's voxels are one run of the sorted union (its
+        lattice block), so ``node_sample`` does not decrease: a binary search per sample, where a
+        ``bincount`` of the (Q,) samples serialised on a few bins' atomics (~0.7 ms a call at 32 grids)."""
+        want = torch.arange(self.count + 1, device=self.node_sample.device)
+        return torch.searchsorted(self.node_sample, want)
+
     def vertex_sample(self, out: dict) -> torch.Tensor:
         """(S,) int32: the sample of each vertex (its seed node's), once the seeds are found."""
         seed_nodes = wp.to_torch(out["seeds"]["seeds"])[:out["ns"]].long()
@@ -589,12 +598,14 @@ class MixedNoiseVerdicts(Exception):
         self.verdicts = verdicts
 
 
-def _segment_lower_median(values: torch.Tensor, segment: torch.Tensor, count: int) -> torch.Tensor:
+def _segment_lower_median(values: torch.Tensor, segment: torch.Tensor, count: int, sizes=None) -> torch.Tensor:
     """(count,) the lower median of ``values`` in each segment (as ``Tensor.median``; 0 where a
-    segment is empty): a stable sort by value, then by segment, then the middle of each run."""
+    segment is empty): a stable sort by value, then by segment, then the middle of each run.
+    ``sizes``: the (count,) segment sizes when the caller has them (else a bincount)."""
     order = torch.sort(values, stable=True).indices
     order = order[torch.sort(segment[order], stable=True).indices]
-    sizes = torch.bincount(segment, minlength=count)
+    if sizes is None:
+        sizes = torch.bincount(segment, minlength=count)
     starts = torch.cumsum(sizes, 0) - sizes
     pick = (starts + (sizes - 1).clamp(min=0) // 2).clamp(max=max(values.numel() - 1, 0))
     med = values[order[pick]] if values.numel() else torch.zeros(count, dtype=values.dtype, device=values.device)
@@ -660,8 +671,9 @@ def _stage_dual_graph(d: _Decode) -> bool:
         d.noisy = out_of_range > NOISY_SHARE if opt["noisy"] == "auto" else bool(opt["noisy"])
     else:     # the same share and verdict for each sample alone
         u = d.union
-        per = torch.stack([torch.bincount(u.node_sample[outside], minlength=u.count),
-                           torch.bincount(u.node_sample, minlength=u.count)]).tolist()
+        starts = u.node_starts()
+        outside_before = torch.nn.functional.pad(torch.cumsum(outside, 0), (1, 0))
+        per = torch.stack([outside_before[starts[1:]] - outside_before[starts[:-1]], starts.diff()]).tolist()
         u.out_of_range = [a / b if b else 0.0 for a, b in zip(*per)]
         verdicts = {x > NOISY_SHARE for x, b in zip(u.out_of_range, per[1]) if b}
         if opt["noisy"] == "auto" and len(verdicts) > 1:
