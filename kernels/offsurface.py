@@ -23,7 +23,7 @@ import warp as wp
 from .faces import faces_compact_rows_kernel
 from .launch import launch
 from .primitives import exclusive_total, exclusive_totals, frame_arrays
-from .sparse_hash import find_segment, find_voxel
+from .sparse_hash import KeyTable, find_segment, key_table, table_find_voxel
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -33,20 +33,22 @@ MAX_STEPS = 1024     # lattice steps an edge: spacing <= 1.7 voxels up to R = 10
 
 
 @wp.func
-def near_surface_voxel(keys: wp.array(dtype=wp.int64), n: int, resolution: int, p: wp.vec3, off: int) -> wp.vec3i:
+def near_surface_voxel(keys: wp.array(dtype=wp.int64), table: KeyTable, resolution: int, p: wp.vec3,
+                       off: int) -> wp.vec3i:
     """A grid voxel among the one holding ``p`` (voxel units of its sample, whose lattice block
     starts at ``off``) and its 26 neighbours, the holder first, in the sample's indices;
-    (-2, -2, -2) when there is none (p is off the surface)."""
+    (-2, -2, -2) when there is none (p is off the surface). Lookups by the grid's key table."""
     i = int(wp.floor(p[0]))
     j = int(wp.floor(p[1]))
     k = int(wp.floor(p[2]))
-    if find_voxel(keys, n, wp.int32(i + off), wp.int32(j + off), wp.int32(k + off), wp.int32(resolution)) >= 0:
+    if table_find_voxel(keys, table, wp.int32(i + off), wp.int32(j + off), wp.int32(k + off),
+                        wp.int32(resolution)) >= 0:
         return wp.vec3i(i, j, k)
     for di in range(-1, 2):
         for dj in range(-1, 2):
             for dk in range(-1, 2):
-                if find_voxel(keys, n, wp.int32(i + di + off), wp.int32(j + dj + off), wp.int32(k + dk + off),
-                              wp.int32(resolution)) >= 0:
+                if table_find_voxel(keys, table, wp.int32(i + di + off), wp.int32(j + dj + off),
+                                    wp.int32(k + dk + off), wp.int32(resolution)) >= 0:
                     return wp.vec3i(i + di, j + dj, k + dk)
     return wp.vec3i(-2, -2, -2)
 
@@ -128,7 +130,8 @@ def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.
                            row_offsets: wp.array(dtype=wp.int32), pos: wp.array(dtype=wp.vec3),
                            lo_of: wp.array(dtype=wp.vec3), h_of: wp.array(dtype=wp.vec3),
                            vertex_sample: wp.array(dtype=wp.int32), batched: int, stride: int,
-                           keys: wp.array(dtype=wp.int64), nkeys: int, resolution: int, off: wp.array(dtype=wp.int32)):
+                           keys: wp.array(dtype=wp.int64), table: KeyTable, resolution: int,
+                           off: wp.array(dtype=wp.int32)):
     """Thread r = lattice row u of lattice triangle t; off[face] = 1 at its first sample off the surface."""
     r = wp.tid()
     t = find_segment(row_offsets, ntri, r)
@@ -151,7 +154,7 @@ def offsurface_test_kernel(tris: wp.array2d(dtype=wp.int32), nt: int, quads: wp.
         x = a + (b - a) * (float(u) * inv) + (c - a) * (float(v) * inv)
         if found[0] != -2 and beside(x, found) == 1:
             continue
-        found = near_surface_voxel(keys, nkeys, resolution, x, block)
+        found = near_surface_voxel(keys, table, resolution, x, block)
         if found[0] == -2:
             off[fid] = 1
             return
@@ -185,9 +188,10 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
     rows = wp.empty(ntri, dtype=wp.int32, device=dev)
     row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
     launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo_of, h_of, vertex_sample, batched, rows], device=dev)
+    table = key_table(keys, nkeys)      # ~1 probe a lookup instead of a ~20-step binary search
     total = exclusive_total(rows, row_offsets, ntri)
     launch(offsurface_test_kernel, total, [tris, nt, quads, ntri, row_offsets, pos, lo_of, h_of, vertex_sample,
-                                           batched, stride, keys, nkeys, resolution, off], device=dev)
+                                           batched, stride, keys, table, resolution, off], device=dev)
     return off
 
 

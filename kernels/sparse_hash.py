@@ -1,7 +1,9 @@
 """Sparse voxel hashing: 64-bit coordinate keys, sort + unique, and binary-search lookup.
 
 Warp has no hash map, so a sparse grid is a sorted array of 64-bit keys; lookups are
-binary searches (O(log N), branch-light, deterministic on every device).
+binary searches (O(log N), branch-light, deterministic on every device), or, for kernels that
+look up at random many times a voxel, a hash table of indices into the sorted keys
+(:func:`key_table`, the same answers).
 """
 import warp as wp
 
@@ -206,6 +208,71 @@ def sort_group_keys(keys: wp.array, values: wp.array, count: int, max_group: int
     stable sort by group keeps each group's entries in their order of i, which is what the low
     half would sort (the owner CSR of 1.4e7 nodes: 2 radix passes instead of 8)."""
     sort_pairs(keys, values, count, 32 + max(int(max_group).bit_length(), 1), begin_bit=32)
+
+
+# -- a hash table over the sorted keys: the same answers as find_key in ~1 probe ------------------------
+# Why: a kernel that looks up millions of voxels at random (the off-surface test: a search per one
+# or two lattice samples of every output triangle) spends most of its time in the ~20 dependent
+# reads of each binary search. The table maps a key to its index in the sorted array by open
+# addressing (linear probing, at most half full); it stores indices only, and a probe compares the
+# key at that index, so a lookup returns exactly ``find_key``'s index whatever order the inserts ran in.
+HASH_MUL = wp.constant(wp.uint64(0x9E3779B97F4A7C15))     # Fibonacci hashing: 2^64 / golden ratio
+
+
+@wp.struct
+class KeyTable:
+    """Slots of a hash table over a sorted key array: -1 or an index into it; ``bits``: log2 slots."""
+
+    slots: wp.array(dtype=wp.int32)
+    bits: int
+
+
+@wp.func
+def key_slot(key: wp.int64, bits: int) -> int:
+    return int((wp.uint64(key) * HASH_MUL) >> wp.uint64(64 - bits))
+
+
+@wp.kernel
+def key_table_insert_kernel(keys: wp.array(dtype=wp.int64), table: KeyTable):
+    t = wp.tid()
+    mask = (1 << table.bits) - 1
+    s = key_slot(keys[t], table.bits)
+    while wp.atomic_cas(table.slots, s, -1, t) != -1:
+        s = (s + 1) & mask
+
+
+@wp.func
+def table_find(keys: wp.array(dtype=wp.int64), table: KeyTable, key: wp.int64) -> int:
+    """``find_key(keys, n, key)`` by the table: the index of ``key`` or -1."""
+    mask = (1 << table.bits) - 1
+    s = key_slot(key, table.bits)
+    while True:
+        i = table.slots[s]
+        if i < 0:
+            return -1
+        if keys[i] == key:
+            return int(i)
+        s = (s + 1) & mask
+    return -1
+
+
+@wp.func
+def table_find_voxel(keys: wp.array(dtype=wp.int64), table: KeyTable, i: wp.int32, j: wp.int32, k: wp.int32,
+                     resolution: wp.int32) -> int:
+    """``find_voxel`` by the table."""
+    if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
+        return -1
+    return table_find(keys, table, voxel_key(i, j, k))
+
+
+def key_table(keys: wp.array, n: int) -> KeyTable:
+    """The :class:`KeyTable` of the distinct keys ``keys[0:n]``: 2^bits >= 2n slots (4 bytes each)."""
+    table = KeyTable()
+    table.bits = max(4, int(2 * n - 1).bit_length())
+    table.slots = wp.full(1 << table.bits, -1, dtype=wp.int32, device=keys.device)
+    if n:
+        launch(key_table_insert_kernel, n, [keys, table], device=keys.device)
+    return table
 
 
 def unique_sorted(keys: wp.array, count: int):

@@ -113,6 +113,37 @@ def test_repair_crossings_closes_the_holes_of_dropped_flags(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_key_table_matches_searchsorted(device):
+    """``sparse_hash.key_table`` lookups (the off-surface test's) give the sorted array's index or -1,
+    as a binary search does: keys present, absent between and beyond them, a dense run of keys (the
+    probes' worst case), negative keys, one key, none."""
+    import warp as wp
+    from bdf_warp.kernels.sparse_hash import KeyTable, key_table, table_find
+
+    @wp.kernel
+    def lookup(keys: wp.array(dtype=wp.int64), table: KeyTable, query: wp.array(dtype=wp.int64),
+               out: wp.array(dtype=wp.int32)):
+        t = wp.tid()
+        out[t] = wp.int32(table_find(keys, table, query[t]))
+
+    rng = np.random.default_rng(1)
+    sets = [np.unique(rng.integers(0, 1 << 60, 20000)), np.arange(1000, 5000), np.array([7]), np.array([], np.int64)]
+    for keys in sets:
+        keys = np.sort(np.concatenate([keys, [-3]]) if len(keys) > 1 else keys).astype(np.int64)
+        n = len(keys)
+        query = np.concatenate([keys, keys + 1, keys - 1, [0, -1, 1 << 61, -(1 << 61)]]).astype(np.int64)
+        pos = np.searchsorted(keys, query)
+        want = np.where((pos < n) & (keys[np.minimum(pos, max(n - 1, 0))] == query if n else False), pos, -1)
+        with wp.ScopedDevice(device):
+            karr = wp.array(keys if n else np.zeros(1, np.int64), dtype=wp.int64)
+            table = key_table(karr, n)
+            assert (1 << table.bits) >= 2 * n
+            out = wp.empty(len(query), dtype=wp.int32)
+            wp.launch(lookup, len(query), [karr, table, wp.array(query), out])
+            np.testing.assert_array_equal(out.numpy(), want)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_find_key_near_matches_searchsorted(device):
     """The galloping lookup of the quad and dual-graph stages, from every kind of hint (first,
     last, near, far), for keys present, absent between keys and beyond both ends."""
