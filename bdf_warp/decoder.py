@@ -40,6 +40,7 @@ from .kernels import flips as K_flips
 from .kernels import holes as K_holes
 from .kernels import placement as K_place
 from .kernels import seeds as K_seeds
+from .kernels import sparse_hash as K_hash
 from .kernels import offsurface as K_offsurface
 from .kernels import orient as K_orient
 from .kernels import owners as K_owners
@@ -207,6 +208,7 @@ def _quads_and_keys(grid, w, repair: bool = False, union=None):
     """Sorted voxel keys and the DC quads; ``repair`` first restores dropped crossings
     (kernels/repair.py), counted in ``q["restored"]``. ``union``: a :class:`_Union` (decode_batch)."""
     keys, unsorted = K_quads.voxel_keys(w["coords"], read=False)     # read with the quad count
+    table = K_hash.key_table(keys, len(grid))     # the voxel lookups of the quad, graph and off-surface stages
     lo, h, stride = (union.lo, union.h, union.stride) if union is not None else (*_frame(grid), 0)
     intersected, bdf, restored = w["intersected"], w["bdf"], 0
     if repair:
@@ -214,17 +216,18 @@ def _quads_and_keys(grid, w, repair: bool = False, union=None):
         intersected, bdf, restored = K_repair.restore_dropped_crossings(
             w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots), read=False)
     q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h, stride,
-                            unsorted=unsorted, restored=restored)    # both counts read with the quads'
+                            unsorted=unsorted, restored=restored, table=table)    # both counts read with the quads'
     if q["unsorted"]:
         raise ValueError(f"grid.coords must be strictly increasing in lexicographic order "
                          f"(found {q['unsorted']} out-of-order or repeated rows)")
+    q["key_table"] = table
     return keys, q
 
 
 # Peak device bytes per intersected edge (= dual-graph node) of decode(): 176-212 B measured (host
 # RSS high-water, bunny 512/1024^3, Nefertiti 1024^3); twice that, so the check errs on the safe side.
 DECODE_BYTES_PER_EDGE = 420
-DECODE_BYTES_PER_VOXEL = 48
+DECODE_BYTES_PER_VOXEL = 48 + 16      # + the voxel key table (sparse_hash.key_table: <= 4 slots of 4 B a voxel)
 
 
 def estimate_decode_bytes(grid: BDFGrid, n_edges: int | None = None) -> int:
@@ -686,7 +689,7 @@ def _stage_dual_graph(d: _Decode) -> bool:
         bend = NONMANIFOLD_BEND_NOISY if d.noisy else NONMANIFOLD_BEND
     g = K_graph.build_dual_graph(d.out["views"]["coords"], d.out["keys"], q["quad_of_edge"], d.grid.resolution, nq,
                                  f=q["quad_bdf"], match=opt["nonmanifold"] == "match", rescue=opt["rescue_isolated"],
-                                 normal=q["normal"], bend=bend)
+                                 normal=q["normal"], bend=bend, table=q["key_table"])
     d.out["graph"] = g
     d.report.update(graph_edges=g["ne"] // 2, boundary_sides=g["boundary_sides"], nonmanifold_sides=g["nonmanifold_sides"])
     return True
@@ -832,7 +835,8 @@ def _stage_cleanup(d: _Decode) -> bool:
             vertex_sample, stride = d.union.sample_voxels(d.out).vertex_sample, d.union.stride
         fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.report["off_surface_faces"] = \
             K_offsurface.drop_off_surface(fc["tris"], fc["nt"], fc["quads"], fc["nquads"], d.out["pos"],
-                                          d.out["keys"], len(d.grid), d.grid.resolution, lo, h, vertex_sample, stride)
+                                          d.out["keys"], len(d.grid), d.grid.resolution, lo, h, vertex_sample, stride,
+                                          d.out["quads"]["key_table"])
     return True
 
 

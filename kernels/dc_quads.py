@@ -18,7 +18,7 @@ import warp as wp
 
 from .launch import launch
 from .primitives import exclusive_totals, frame_arrays, frame_of_index
-from .sparse_hash import find_voxel_near, sort_pairs
+from .sparse_hash import KeyTable, key_table, sort_pairs, table_find_voxel
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -67,7 +67,7 @@ def dc_corner_offset(axis: int, corner: int) -> wp.vec3i:
 
 
 @wp.kernel
-def dc_quads_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dc_quads_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                           resolution: wp.int32, intersected: wp.array2d(dtype=wp.bool),
                           flags: wp.array(dtype=wp.int32), missing: wp.array(dtype=wp.int32)):
     """flags[3v+a] = 1 where edge (v, a) is intersected and its four voxels exist."""
@@ -80,8 +80,8 @@ def dc_quads_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dty
     ok = int(1)
     for corner in range(1, 4):
         o = dc_corner_offset(a, corner)
-        if find_voxel_near(keys, n, coords[v, 0] + o[0], coords[v, 1] + o[1], coords[v, 2] + o[2], resolution,
-                           v) < 0:
+        if table_find_voxel(keys, table, coords[v, 0] + o[0], coords[v, 1] + o[1], coords[v, 2] + o[2],
+                            resolution) < 0:
             ok = 0
     if ok == 1:
         flags[t] = 1
@@ -90,7 +90,7 @@ def dc_quads_count_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dty
 
 
 @wp.kernel
-def dc_quads_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dc_quads_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                           resolution: wp.int32, flags: wp.array(dtype=wp.int32),
                           offsets: wp.array(dtype=wp.int32), bdf: wp.array2d(dtype=wp.float32),
                           quad_vox: wp.array2d(dtype=wp.int32), quad_edge: wp.array(dtype=wp.int32),
@@ -109,8 +109,8 @@ def dc_quads_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dty
     quad_vox[q, 0] = v
     for corner in range(1, 4):
         o = dc_corner_offset(a, corner)
-        quad_vox[q, corner] = wp.int32(find_voxel_near(keys, n, coords[v, 0] + o[0], coords[v, 1] + o[1],
-                                                       coords[v, 2] + o[2], resolution, v))
+        quad_vox[q, corner] = wp.int32(table_find_voxel(keys, table, coords[v, 0] + o[0], coords[v, 1] + o[1],
+                                                        coords[v, 2] + o[2], resolution))
 
 
 @wp.func
@@ -274,7 +274,7 @@ def voxel_keys(coords: wp.array, read: bool = True) -> tuple:
 
 
 def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, stride: int = 0,
-                unsorted=None, restored=None) -> dict:
+                unsorted=None, restored=None, table=None) -> dict:
     """All DC quads of a sorted sparse grid.
 
     Args:
@@ -296,16 +296,19 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
         one of their four voxels), ``nq`` (host int), and ``unsorted`` / ``restored`` (host ints):
         the device counts of ``voxel_keys`` / ``repair.restore_dropped_crossings`` given as these
         arguments (a host int passes through), read here with the quad count (0 when not given).
+        ``table``: the keys' ``sparse_hash.key_table`` when the caller has it (else built here).
     """
     n = coords.shape[0]
     dev = coords.device
     m = 3 * n
+    if table is None:
+        table = key_table(keys, n)
     flags = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
     offsets = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
     missing = wp.zeros(1, dtype=wp.int32, device=dev)
     quad_of_edge = wp.full(max(m, 1), -1, dtype=wp.int32, device=dev)
     if m:
-        launch(dc_quads_count_kernel, m, [coords, keys, n, resolution, intersected, flags, missing], device=dev)
+        launch(dc_quads_count_kernel, m, [coords, keys, table, resolution, intersected, flags, missing], device=dev)
     later = [a for a in (unsorted, restored) if isinstance(a, wp.array)]
     (nq,), (n_missing, *rest) = exclusive_totals((flags, offsets, m), extra=[(missing, 0, 1)] +
                                                  [(a, 0, 1) for a in later])   # one read
@@ -321,7 +324,7 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
     crossing = wp.empty(max(nq, 1), dtype=wp.vec3, device=dev)
     sign = wp.empty(max(nq, 1), dtype=wp.int32, device=dev)
     if nq:
-        launch(dc_quads_write_kernel, m, [coords, keys, n, resolution, flags, offsets, bdf,
+        launch(dc_quads_write_kernel, m, [coords, keys, table, resolution, flags, offsets, bdf,
                                           quad_vox, quad_edge, quad_bdf, quad_of_edge], device=dev)
         lo_of, h_of = frame_arrays(lo, h, dev)
         launch(dc_quads_geometry_kernel, nq, [coords, dual, quad_vox, quad_edge, lo_of, h_of, stride, center, normal,

@@ -22,7 +22,7 @@ import warp as wp
 
 from .launch import launch
 from .primitives import csr_from_degrees, read_slices
-from .sparse_hash import find_voxel_near
+from .sparse_hash import KeyTable, key_table, table_find_voxel
 
 # no FMA contraction, so CUDA rounds as the CPU backend does (the same mesh on both), and no
 # adjoints (forward-only kernels), which halves compile time
@@ -39,7 +39,7 @@ SIDE_COUNT_SHIFT = wp.constant(8)
 
 
 @wp.func
-def dual_side_quads(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dual_side_quads(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                     resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32), p: int, d: int) -> wp.vec4i:
     """Quads (or -1) on the 4 edges of the square face between voxel p and p + e_d."""
     b = (d + 1) % 3
@@ -54,26 +54,26 @@ def dual_side_quads(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.
     ob[b] = 1
     oc = wp.vec3i(0, 0, 0)
     oc[c] = 1
-    pc = find_voxel_near(keys, n, i - oc[0], j - oc[1], k - oc[2], resolution, p)
+    pc = table_find_voxel(keys, table, i - oc[0], j - oc[1], k - oc[2], resolution)
     if pc >= 0:
         out[2] = quad_of_edge[3 * pc + b]
-    pb = find_voxel_near(keys, n, i - ob[0], j - ob[1], k - ob[2], resolution, p)
+    pb = table_find_voxel(keys, table, i - ob[0], j - ob[1], k - ob[2], resolution)
     if pb >= 0:
         out[3] = quad_of_edge[3 * pb + c]
     return out
 
 
 @wp.func
-def dual_side_at(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dual_side_at(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                  resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32), t: int) -> wp.vec4i:
     """Quads on side t = 3p + d (voxel p and p + e_d); all -1 when p + e_d is not a voxel."""
     p = t // 3
     d = t - 3 * p
     o = wp.vec3i(0, 0, 0)
     o[d] = 1
-    if find_voxel_near(keys, n, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution, p) < 0:
+    if table_find_voxel(keys, table, coords[p, 0] + o[0], coords[p, 1] + o[1], coords[p, 2] + o[2], resolution) < 0:
         return wp.vec4i(-1, -1, -1, -1)
-    return dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
+    return dual_side_quads(coords, keys, table, resolution, quad_of_edge, p, d)
 
 
 @wp.func
@@ -155,7 +155,7 @@ def dual_popcount6(mask: int) -> int:
 
 
 @wp.kernel
-def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
                             f: wp.array(dtype=wp.float32), nrm: wp.array(dtype=wp.vec3), match: int,
                             bend3: float, bend4: float, count_degree: int,
@@ -165,7 +165,7 @@ def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
     bits 0-5) | its number of quads << SIDE_COUNT_SHIFT, counts[t] = directed graph edges (2 per
     pair); with count_degree, degree[q] += 1 per pair of q."""
     t = wp.tid()
-    sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
+    sq = dual_side_at(coords, keys, table, resolution, quad_of_edge, t)
     m = dual_side_count(sq)
     mask = dual_side_pairs(sq, f, nrm, match, bend3, bend4)
     pairs[t] = mask | (m << SIDE_COUNT_SHIFT)
@@ -185,7 +185,7 @@ def dual_graph_pairs_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
 
 
 @wp.kernel
-def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                              resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
                              f: wp.array(dtype=wp.float32), nrm: wp.array(dtype=wp.vec3), bend: float,
                              degree: wp.array(dtype=wp.int32),
@@ -195,7 +195,7 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
     t = wp.tid()
     if pairs[t] >> SIDE_COUNT_SHIFT <= 2:     # the side's quad count, from the pairs kernel
         return
-    sq = dual_side_at(coords, keys, n, resolution, quad_of_edge, t)
+    sq = dual_side_at(coords, keys, table, resolution, quad_of_edge, t)
     e = int(0)
     for x in range(4):
         if sq[x] >= 0 and degree[sq[x]] == 0:
@@ -217,7 +217,7 @@ def dual_graph_rescue_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(
 
 
 @wp.kernel
-def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), n: int,
+def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), table: KeyTable,
                             resolution: wp.int32, quad_of_edge: wp.array(dtype=wp.int32),
                             pairs: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
                             edge_keys: wp.array(dtype=wp.int64), degree: wp.array(dtype=wp.int32)):
@@ -229,7 +229,7 @@ def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
         return
     p = t // 3
     d = t - 3 * p
-    s = dual_side_quads(coords, keys, n, resolution, quad_of_edge, p, d)
+    s = dual_side_quads(coords, keys, table, resolution, quad_of_edge, p, d)
     o = offsets[t]
     bit = int(0)
     for x in range(4):
@@ -244,7 +244,7 @@ def dual_graph_write_kernel(coords: wp.array2d(dtype=wp.int32), keys: wp.array(d
 
 
 def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=None, match: bool = False,
-                     rescue: bool = True, normal=None, bend=(0.0, 0.0)) -> dict:
+                     rescue: bool = True, normal=None, bend=(0.0, 0.0), table=None) -> dict:
     """Dual graph of the quads in CSR form.
 
     Args:
@@ -260,6 +260,7 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         bend: (w3, w4) weights of the bend term at sides of 3 and 4 quads (0, 0: BDF alone).
         rescue: with ``match``, reconnect the quads the matching left with no edge
             (``dual_graph_rescue_kernel``).
+        table: the keys' ``sparse_hash.key_table`` when the caller has it (else built here).
 
     Returns:
         dict with ``row`` (nq+1,) int32, ``col`` (E,) int32 (both directions of every edge,
@@ -281,14 +282,16 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
         normal = wp.zeros(1, dtype=wp.vec3, device=dev)
     pairs = wp.zeros(max(m, 1), dtype=wp.int32, device=dev)
     if m and nq:
+        if table is None:
+            table = key_table(keys, n)
         rescue = bool(rescue and mode == 1)
         degree = wp.zeros(nq if rescue else 1, dtype=wp.int32, device=dev)
         counts = wp.empty(m, dtype=wp.int32, device=dev)
         offsets = wp.empty(m, dtype=wp.int32, device=dev)
-        launch(dual_graph_pairs_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, mode, w3, w4,
+        launch(dual_graph_pairs_kernel, m, [coords, keys, table, resolution, quad_of_edge, f, normal, mode, w3, w4,
                                             int(rescue), pairs, counts, stats, degree], device=dev)
         if rescue:
-            launch(dual_graph_rescue_kernel, m, [coords, keys, n, resolution, quad_of_edge, f, normal, w3, degree,
+            launch(dual_graph_rescue_kernel, m, [coords, keys, table, resolution, quad_of_edge, f, normal, w3, degree,
                                                  pairs, counts], device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         # the edge total and the side statistics in one host read
@@ -299,7 +302,7 @@ def build_dual_graph(coords, keys, quad_of_edge, resolution: int, nq: int, f=Non
     edge_keys = wp.empty(max(ne, 1), dtype=wp.int64, device=dev)
     degree = wp.zeros(nq + 1, dtype=wp.int32, device=dev)
     if ne:
-        launch(dual_graph_write_kernel, m, [coords, keys, n, resolution, quad_of_edge, pairs, offsets, edge_keys,
+        launch(dual_graph_write_kernel, m, [coords, keys, table, resolution, quad_of_edge, pairs, offsets, edge_keys,
                                             degree], device=dev)
     row, col = csr_from_degrees(edge_keys, ne, degree)
     return dict(row=row, col=col, ne=ne, boundary_sides=int(st[STAT_BOUNDARY]),

@@ -167,11 +167,12 @@ def offsurface_keep_kernel(off: wp.array(dtype=wp.int32), keep: wp.array(dtype=w
 
 
 def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h,
-                      vertex_sample=None, stride: int = 0):
+                      vertex_sample=None, stride: int = 0, table=None):
     """Per output face (triangles, then quads): 1 when a lattice sample has no grid voxel within
     one voxel. ``pos`` (V,) vec3 world; ``keys`` the grid's sorted voxel keys; ``lo``, ``h``
     (wp.vec3) its origin and voxel size. For a union of grids (primitives.frame_of_index):
     ``lo``, ``h`` (B,) vec3 arrays, ``vertex_sample`` (V,) int32 each vertex's sample, ``stride``.
+    ``table``: the keys' ``sparse_hash.key_table`` when the caller has it (else built here).
 
     Returns:
         wp.array (max(nt + nquads, 1),) int32.
@@ -188,7 +189,8 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
     rows = wp.empty(ntri, dtype=wp.int32, device=dev)
     row_offsets = wp.empty(ntri, dtype=wp.int32, device=dev)
     launch(offsurface_rows_kernel, ntri, [tris, nt, quads, pos, lo_of, h_of, vertex_sample, batched, rows], device=dev)
-    table = key_table(keys, nkeys)      # ~1 probe a lookup instead of a ~20-step binary search
+    if table is None:       # ~1 probe a lookup instead of a ~20-step binary search
+        table = key_table(keys, nkeys)
     total = exclusive_total(rows, row_offsets, ntri)
     launch(offsurface_test_kernel, total, [tris, nt, quads, ntri, row_offsets, pos, lo_of, h_of, vertex_sample,
                                            batched, stride, keys, table, resolution, off], device=dev)
@@ -196,7 +198,7 @@ def off_surface_flags(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, 
 
 
 def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, resolution: int, lo, h,
-                     vertex_sample=None, stride: int = 0):
+                     vertex_sample=None, stride: int = 0, table=None):
     """Remove the off-surface faces (see the module docstring); arguments as :func:`off_surface_flags`.
 
     Returns:
@@ -206,7 +208,8 @@ def drop_off_surface(tris, nt: int, quads, nquads: int, pos, keys, nkeys: int, r
     nf = nt + nquads
     if nf == 0:
         return tris, nt, quads, nquads, 0
-    off = off_surface_flags(tris, nt, quads, nquads, pos, keys, nkeys, resolution, lo, h, vertex_sample, stride)
+    off = off_surface_flags(tris, nt, quads, nquads, pos, keys, nkeys, resolution, lo, h, vertex_sample, stride,
+                            table)
     keep = wp.empty(nf, dtype=wp.int32, device=dev)
     offsets = wp.empty(nf, dtype=wp.int32, device=dev)
     launch(offsurface_keep_kernel, nf, [off, keep], device=dev)
