@@ -10,6 +10,14 @@ import warp as wp
 _init_lock = threading.Lock()
 _initialised = False
 
+#: Bytes each CUDA device's memory pool keeps after frees (``BDF_WARP_POOL_KEEP_BYTES``; 0 keeps
+#: CUDA's default). Why: Warp allocates from the device's default pool (``cudaMallocAsync``),
+#: whose release threshold is 0, so every host read of a decode (a sync) hands the decode's freed
+#: blocks back to the driver, and the next allocations map memory anew. A pool that keeps up to
+#: this much turns the ~380 allocations of a decode into pool hits. Set only where the threshold
+#: is still CUDA's 0, so a caller's own setting stands.
+POOL_KEEP_BYTES = int(os.environ.get("BDF_WARP_POOL_KEEP_BYTES", 2 << 30))
+
 
 def init_warp() -> None:
     """Initialise Warp once, quietly, honouring ``WARP_CACHE_PATH`` when it is set."""
@@ -25,6 +33,10 @@ def init_warp() -> None:
         if cache:
             wp.config.kernel_cache_dir = cache
         wp.init()
+        if POOL_KEEP_BYTES > 0:
+            for d in wp.get_cuda_devices():
+                if d.is_mempool_supported and wp.get_mempool_release_threshold(d) == 0:
+                    wp.set_mempool_release_threshold(d, min(POOL_KEEP_BYTES, d.total_memory // 4))
         _initialised = True
 
 
