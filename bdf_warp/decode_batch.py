@@ -22,6 +22,7 @@ tests/test_decode_batch.py; throughput: benchmarks/decode_latency.py ``--batch``
 """
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 
 import numpy as np
@@ -120,14 +121,18 @@ def _check_grids(grids) -> list:
         if g.resolution > K_quads.MAX_LINE_RES:
             raise ValueError(f"grids[{i}]: decode supports resolution <= {K_quads.MAX_LINE_RES}, got {g.resolution}")
         if len(g) == 0:
-            flags.append(torch.zeros(2, dtype=torch.long, device=g.device))
+            flags.append(torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0], dtype=torch.float64, device=g.device))
             continue
-        bad = ((g.coords.min() < 0) | (g.coords.max() >= g.resolution) | (g.split <= 0).any()
-               | ~torch.isfinite(g.bdf).all() | ~torch.isfinite(g.dual).all() | ~torch.isfinite(g.split).all())
-        flags.append(torch.stack([bad.long(), g.intersected.sum()]))
-    bad, intersected = torch.stack(flags).t().tolist()
-    for i, b in enumerate(bad):
-        if b:
+        # a few reductions a grid (each a kernel launch): the coordinate range, a sum that is not
+        # finite if any value is not (or, rarely, if huge values overflow it: then the grid is only
+        # checked again alone), the smallest split, the intersected edges
+        cmin, cmax = torch.aminmax(g.coords)
+        flags.append(torch.stack([cmin.double(), cmax.double(), (g.bdf.sum() + g.dual.sum() + g.split.sum()).double(),
+                                  g.split.min().double(), g.intersected.sum().double()]))
+    rows = torch.stack(flags).tolist()
+    intersected = [int(r[4]) for r in rows]
+    for i, (cmin, cmax, total, smin, _) in enumerate(rows):
+        if cmin < 0 or cmax >= grids[i].resolution or not math.isfinite(total) or smin <= 0:
             try:
                 _check_grid(grids[i])
             except (TypeError, ValueError) as e:
