@@ -31,9 +31,9 @@ MAX_LINE_RES = 1 << LINE_BITS
 
 
 def line_key_bits(resolution: int) -> int:
-    """Bits a line key gives a coordinate of a lattice of ``resolution``: the radix sort of the keys
-    then sorts 3 bits + 2 of them (32 at 512^3, 8 -> 4 radix passes) and orders them as 20-bit
-    fields would, since every coordinate fits."""
+    """Bits a line key gives a coordinate of a lattice of ``resolution``. The radix sort of the keys
+    then sorts ``3 * bits + 2`` bits (32 at 512^3: 4 radix passes instead of 8) and orders them as
+    20-bit fields would, since every coordinate fits."""
     return max(1, int(resolution - 1).bit_length())
 
 

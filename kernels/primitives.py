@@ -55,8 +55,11 @@ def csr_sort_rows_kernel(row: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.i
     for i in range(lo + 1, hi):
         x = col[i]
         j = i - 1
-        while j >= lo and col[j] > x:
-            col[j + 1] = col[j]
+        while j >= lo:
+            y = col[j]
+            if y <= x:
+                break
+            col[j + 1] = y
             j -= 1
         col[j + 1] = x
 

@@ -92,10 +92,16 @@ def find_key_near(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64, hint: i
 
 
 @wp.func
+def in_lattice(i: wp.int32, j: wp.int32, k: wp.int32, resolution: wp.int32) -> bool:
+    """Whether voxel (i, j, k) lies in the lattice [0, resolution)^3."""
+    return i >= 0 and j >= 0 and k >= 0 and i < resolution and j < resolution and k < resolution
+
+
+@wp.func
 def find_voxel_near(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
                     resolution: wp.int32, hint: int) -> int:
     """``find_voxel`` searching out from index ``hint`` (``find_key_near``)."""
-    if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
+    if not in_lattice(i, j, k, resolution):
         return -1
     return find_key_near(keys, n, voxel_key(i, j, k), hint)
 
@@ -104,7 +110,7 @@ def find_voxel_near(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.i
 def find_voxel(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
                resolution: wp.int32) -> int:
     """Index of voxel (i, j, k) in the sorted key array, or -1 (also when out of the grid)."""
-    if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
+    if not in_lattice(i, j, k, resolution):
         return -1
     return find_key(keys, n, voxel_key(i, j, k))
 
@@ -260,7 +266,7 @@ def table_find(keys: wp.array(dtype=wp.int64), table: KeyTable, key: wp.int64) -
 def table_find_voxel(keys: wp.array(dtype=wp.int64), table: KeyTable, i: wp.int32, j: wp.int32, k: wp.int32,
                      resolution: wp.int32) -> int:
     """``find_voxel`` by the table."""
-    if i < 0 or j < 0 or k < 0 or i >= resolution or j >= resolution or k >= resolution:
+    if not in_lattice(i, j, k, resolution):
         return -1
     return table_find(keys, table, voxel_key(i, j, k))
 
