@@ -68,9 +68,15 @@ for s in $sections; do
       timeout "${T_IDENTITY:-80}" python3 -m benchmarks.decode_identity --device cuda --encode-device cuda ${IDENTITY_MESHES:+--shared "$IDENTITY_MESHES"} \
         --check benchmarks/results/decode_identity_cpu.json > "$out/decode_identity_cuda.txt" 2>&1
       tail -1 "$out/decode_identity_cuda.txt" ;;
-    decode-batch)  # decode_batch against a loop of decode: 8 and 32 low-poly grids at 512^3, exact and noisy
+    decode-batch)  # decode_batch against a loop of decode: 8 and 32 low/mid grids at 512^3, exact and noisy; with
+                   # INDEX (an INDEX.tsv) also the 32 low-poly grids, with the pass's kernel and host profiles
       timeout "${T_DECODE_BATCH:-120}" python3 -m benchmarks.decode_batch_throughput --device cuda ${PACK:+--pack "$PACK"} \
-        --res 512 --batches 8 32 --out "$out/decode_batch.json" 2>&1 | tail -4 ;;
+        --res 512 --batches 8 32 --out "$out/decode_batch.json" 2>&1 | tail -4
+      if [ -n "${INDEX:-}" ]; then
+        timeout "${T_DECODE_BATCH:-120}" python3 -m benchmarks.decode_batch_throughput --device cuda ${PACK:+--pack "$PACK"} \
+          --res 512 --batches 32 --category low --index "$INDEX" --kernels 40 --host --out "$out/decode_batch_low.json" \
+          2>&1 | tail -4
+      fi ;;
     remesh-time)   # remesh per mesh on CUDA, unrefined and refined rows (--raw): the low/mid meshes, the shipped flow;
                    # score the bundle on the CPU (model_eval score --decimate); stage times are in its rows
       timeout "${T_REMESH_TIME:-240}" python3 -m benchmarks.model_eval remesh --flow checkpoints/flow_512.safetensors \

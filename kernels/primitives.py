@@ -38,12 +38,13 @@ def csr_col_kernel(keys: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int32)
 
 @wp.kernel
 def csr_scatter_kernel(keys: wp.array(dtype=wp.int64), row: wp.array(dtype=wp.int32),
-                       cursor: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32)):
-    """Each ``(u << 32) | v`` key's v into a free slot of row u (slots taken in any order)."""
+                       left: wp.array(dtype=wp.int32), col: wp.array(dtype=wp.int32)):
+    """Each ``(u << 32) | v`` key's v into a free slot of row u (slots taken in any order, counting
+    row u's ``left`` down to 0)."""
     e = wp.tid()
     k = keys[e]
     u = int(k >> wp.int64(32))
-    col[row[u] + wp.atomic_add(cursor, u, 1)] = wp.int32(k & LOW32)
+    col[row[u] + wp.atomic_sub(left, u, 1) - 1] = wp.int32(k & LOW32)
 
 
 @wp.kernel
@@ -70,15 +71,15 @@ def csr_from_degrees(keys: wp.array, ne: int, degree: wp.array):
     into their rows, each row sorted. The same ``row``, ``col`` as :data:`csr_row_kernel` over the
     keys sorted by a radix sort of all 64 bits, when no key repeats, in O(ne) work: no 8-pass sort
     of 64-bit keys (the dual graph's, 2.3e6 keys for 16 low-poly grids at 128^3, was a third of a
-    batched decode's sort work). Returns ``(row (rows + 1,), col (max(ne, 1),))`` int32."""
+    batched decode's sort work). Returns ``(row (rows + 1,), col (max(ne, 1),))`` int32; ``degree``
+    is used up (counted down to 0 as the rows fill)."""
     dev = degree.device
     rows = degree.shape[0] - 1
     row = wp.empty(rows + 1, dtype=wp.int32, device=dev)
     wp.utils.array_scan(degree, row, inclusive=False)
     col = wp.empty(max(ne, 1), dtype=wp.int32, device=dev)
     if ne:
-        cursor = wp.zeros(max(rows, 1), dtype=wp.int32, device=dev)
-        launch(csr_scatter_kernel, ne, [keys, row, cursor, col], device=dev)
+        launch(csr_scatter_kernel, ne, [keys, row, degree, col], device=dev)
         launch(csr_sort_rows_kernel, rows, [row, col], device=dev)
     return row, col
 
