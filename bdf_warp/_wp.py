@@ -16,7 +16,15 @@ _initialised = False
 #: blocks back to the driver, and the next allocations map memory anew. A pool that keeps up to
 #: this much turns the ~380 allocations of a decode into pool hits. Set only where the threshold
 #: is still CUDA's 0, so a caller's own setting stands.
-POOL_KEEP_BYTES = int(os.environ.get("BDF_WARP_POOL_KEEP_BYTES", 2 << 30))
+def _pool_keep_bytes() -> int:
+    raw = os.environ.get("BDF_WARP_POOL_KEEP_BYTES", str(2 << 30))
+    try:
+        return int(raw)
+    except ValueError:
+        raise ValueError(f"BDF_WARP_POOL_KEEP_BYTES must be a whole number of bytes, got {raw!r}") from None
+
+
+POOL_KEEP_BYTES = _pool_keep_bytes()
 
 
 def init_warp() -> None:
