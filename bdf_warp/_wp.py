@@ -14,8 +14,9 @@ _initialised = False
 #: CUDA's default). Why: Warp allocates from the device's default pool (``cudaMallocAsync``),
 #: whose release threshold is 0, so every host read of a decode (a sync) hands the decode's freed
 #: blocks back to the driver, and the next allocations map memory anew. A pool that keeps up to
-#: this much turns the ~380 allocations of a decode into pool hits. Set only where the threshold
-#: is still CUDA's 0, so a caller's own setting stands.
+#: this much turns the ~380 allocations of a decode into pool hits. Capped at an eighth of the card
+#: (what the pool keeps is not free for torch's allocator), and set only where the threshold is
+#: still CUDA's 0, so a caller's own setting stands.
 def _pool_keep_bytes() -> int:
     raw = os.environ.get("BDF_WARP_POOL_KEEP_BYTES", str(2 << 30))
     try:
@@ -44,7 +45,7 @@ def init_warp() -> None:
         if POOL_KEEP_BYTES > 0:
             for d in wp.get_cuda_devices():
                 if d.is_mempool_supported and wp.get_mempool_release_threshold(d) == 0:
-                    wp.set_mempool_release_threshold(d, min(POOL_KEEP_BYTES, d.total_memory // 4))
+                    wp.set_mempool_release_threshold(d, min(POOL_KEEP_BYTES, d.total_memory // 8))
         _initialised = True
 
 

@@ -82,11 +82,11 @@ def test_threads_replay_their_own_launches(device):
                          [pytest.param("cuda", marks=pytest.mark.skip(reason="no CUDA device"))])
 def test_init_warp_keeps_freed_memory_in_the_pool(device):
     """init_warp raises a CUDA device's pool release threshold from CUDA's 0 (every sync handing
-    freed blocks back to the driver) to ``POOL_KEEP_BYTES``, capped at a quarter of the card."""
+    freed blocks back to the driver) to ``POOL_KEEP_BYTES``, capped at an eighth of the card."""
     from bdf_warp import _wp
     _wp.init_warp()
     d = wp.get_device(device)
     if not d.is_mempool_supported or _wp.POOL_KEEP_BYTES <= 0:
         pytest.skip("no memory pools on this device, or BDF_WARP_POOL_KEEP_BYTES=0")
-    want = min(_wp.POOL_KEEP_BYTES, d.total_memory // 4)
+    want = min(_wp.POOL_KEEP_BYTES, d.total_memory // 8)
     assert wp.get_mempool_release_threshold(d) >= want > 0
