@@ -569,14 +569,18 @@ class _Union:
     noise_sigma: list | None = None
     keep_alive: tuple = ()
     _vertex_voxels: object = None
+    _node_starts: torch.Tensor | None = None
 
     def node_starts(self) -> torch.Tensor:
         """(B + 1,) int64: sample b's nodes are ``node_starts[b]:node_starts[b + 1]``. The nodes (quads)
         are in the order of their voxels, and a sample's voxels are one run of the sorted union (its
         lattice block), so ``node_sample`` does not decrease: a binary search per sample, where a
-        ``bincount`` of the (Q,) samples serialised on a few bins' atomics (~0.7 ms a call at 32 grids)."""
-        want = torch.arange(self.count + 1, device=self.node_sample.device)
-        return torch.searchsorted(self.node_sample, want)
+        ``bincount`` of the (Q,) samples serialised on a few bins' atomics (~0.7 ms a call at 32 grids).
+        Computed once (three stages ask)."""
+        if self._node_starts is None:
+            want = torch.arange(self.count + 1, device=self.node_sample.device)
+            self._node_starts = torch.searchsorted(self.node_sample, want)
+        return self._node_starts
 
     def vertex_sample(self, out: dict) -> torch.Tensor:
         """(S,) int32: the sample of each vertex (its seed node's), once the seeds are found."""
