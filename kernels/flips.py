@@ -57,8 +57,9 @@ FILL_MAX_MSR = 0.015
 FILL_MIN_AREA = wp.constant(4.0)
 FILL_MIN_DENSITY = wp.constant(0.5)
 NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
-# the most samples one thread of ``quad_fits`` sums
-FIT_CHUNK = wp.constant(256)
+# the most samples one thread of ``quad_fits`` sums (a launch argument, read at each call, so a
+# benchmark can compare chunk sizes in one process: benchmarks/decode_batch_throughput --fit-chunk)
+FIT_CHUNK = 256
 
 
 @wp.func
@@ -160,10 +161,10 @@ def flips_run_total(o: wp.vec4i, orow: wp.array(dtype=wp.int32)) -> int:
 
 
 @wp.kernel
-def flips_chunk_count_kernel(nsamp: wp.array(dtype=wp.int32), chunks: wp.array(dtype=wp.int32)):
-    """chunks[r] = how many FIT_CHUNK-sample chunks quad r's samples take."""
+def flips_chunk_count_kernel(nsamp: wp.array(dtype=wp.int32), chunk: int, chunks: wp.array(dtype=wp.int32)):
+    """chunks[r] = how many chunks of ``chunk`` samples quad r's samples take."""
     r = wp.tid()
-    chunks[r] = (nsamp[r] + FIT_CHUNK - 1) / FIT_CHUNK
+    chunks[r] = (nsamp[r] + chunk - 1) / chunk
 
 
 @wp.kernel
@@ -180,15 +181,15 @@ def flips_chunk_fit_kernel(item: wp.array(dtype=wp.int32), offsets: wp.array(dty
                            owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
                            pos: wp.array(dtype=wp.vec3), ocross: wp.array(dtype=wp.vec3),
                            of: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32), max_dist: float,
-                           scale: PerSample, partial: wp.array(dtype=wp.vec4)):
-    """partial[i] = the quad fit of chunk i's samples (its quad's samples c FIT_CHUNK .. (c + 1) FIT_CHUNK - 1);
+                           scale: PerSample, chunk: int, partial: wp.array(dtype=wp.vec4)):
+    """partial[i] = the quad fit of chunk i's samples (its quad's samples c chunk .. (c + 1) chunk - 1);
     ``scale`` column 0: max_dist per sample (a batched decode)."""
     i = wp.tid()
     r = item[i]
-    lo = (i - offsets[r]) * FIT_CHUNK
+    lo = (i - offsets[r]) * chunk
     q = corners[r]
     partial[i] = flips_quad_fit(owners[r], pos[q[0]], pos[q[1]], pos[q[2]], pos[q[3]], ocross, of, orow,
-                                per_sample(max_dist, scale, q[0], 0), lo, lo + FIT_CHUNK)
+                                per_sample(max_dist, scale, q[0], 0), lo, lo + chunk)
 
 
 @wp.kernel
@@ -228,14 +229,17 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         return fits if extra is None else (fits, read_slices(*extra))
     chunks = wp.empty(n, dtype=wp.int32, device=dev)
     offsets = wp.empty(n, dtype=wp.int32, device=dev)
-    launch(flips_chunk_count_kernel, n, [nsamp, chunks], device=dev)
+    chunk = int(FIT_CHUNK)
+    if chunk < 1:
+        raise ValueError(f"flips.FIT_CHUNK must be a positive int, got {FIT_CHUNK!r}")
+    launch(flips_chunk_count_kernel, n, [nsamp, chunk, chunks], device=dev)
     (total,), vals = exclusive_totals((chunks, offsets, n), extra=extra or ())
     partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
     if total:
         item = wp.empty(total, dtype=wp.int32, device=dev)
         launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
         launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
-                                               float(max_dist), scale, partial], device=dev)
+                                               float(max_dist), scale, chunk, partial], device=dev)
     launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
     return fits if extra is None else (fits, vals)
 

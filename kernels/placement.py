@@ -265,9 +265,9 @@ vec12 = wp.types.vector(length=12, dtype=wp.float32)
 # the running sums of one face fit: M (9, row-major), r (3), sum f^2, normal sum (3), offset sum (3), count
 vec20 = wp.types.vector(length=20, dtype=wp.float32)
 # samples one thread of a face fit adds (``face_fits``): a pair with at most this many samples
-# is summed as one running float32 sum, a larger one in chunks added in order
-PLACE_CHUNK_N = 128
-PLACE_CHUNK = wp.constant(PLACE_CHUNK_N)
+# is summed as one running float32 sum, a larger one in chunks added in order. A launch argument,
+# read at each call, so a benchmark can compare sizes in one process (decode_batch_throughput --place-chunk)
+PLACE_CHUNK = 128
 
 
 @wp.func
@@ -476,15 +476,15 @@ def place_key_starts_kernel(keys: wp.array(dtype=wp.int32), n: int, start: wp.ar
 @wp.kernel
 def place_pair_chunks_kernel(fkeys: wp.array(dtype=wp.int64), frow: wp.array(dtype=wp.int32),
                              fcol: wp.array(dtype=wp.int32), pstart: wp.array(dtype=wp.int32),
-                             fixed: wp.array(dtype=wp.int32), chunks: wp.array(dtype=wp.int32)):
-    """chunks[j] = PLACE_CHUNK-sample chunks of pair j's samples; 0 for a fixed vertex and for a
+                             fixed: wp.array(dtype=wp.int32), chunk: int, chunks: wp.array(dtype=wp.int32)):
+    """chunks[j] = chunks of ``chunk`` samples that pair j's samples take; 0 for a fixed vertex and for a
     repeat of a (vertex, face) pair (a degenerate face), whose fit is its first entry's."""
     j = wp.tid()
     s = wp.int32(fkeys[j] >> wp.int64(32))
     jf = place_pair_of(frow, fcol, s, fcol[j])
     chunks[j] = 0
     if fixed[s] == 0 and jf == j:
-        chunks[j] = (pstart[j + 1] - pstart[j] + PLACE_CHUNK - 1) / PLACE_CHUNK
+        chunks[j] = (pstart[j + 1] - pstart[j] + chunk - 1) / chunk
 
 
 @wp.kernel
@@ -495,8 +495,8 @@ def place_chunk_sums_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype
                             fcol: wp.array(dtype=wp.int32), tris: wp.array2d(dtype=wp.int32),
                             oface: wp.array(dtype=wp.int32), onormal: wp.array(dtype=wp.vec3),
                             min_f: wp.float32, reach: wp.float32, scale: PerSample,
-                            chunks: wp.array(dtype=wp.int32), coffsets: wp.array(dtype=wp.int32), npairs: int,
-                            partial: wp.array(dtype=vec20)):
+                            chunk: int, chunks: wp.array(dtype=wp.int32), coffsets: wp.array(dtype=wp.int32),
+                            npairs: int, partial: wp.array(dtype=vec20)):
     """partial[i] = the sums of chunk i (launched over an upper bound of the chunks: threads past
     the last chunk return)."""
     i = wp.tid()
@@ -504,8 +504,8 @@ def place_chunk_sums_kernel(x_in: wp.array(dtype=wp.vec3), seeds: wp.array(dtype
         return
     j = find_segment(coffsets, npairs, i)     # the last pair starting at or before i: it has chunk i
     s = wp.int32(fkeys[j] >> wp.int64(32))
-    lo = pstart[j] + (i - coffsets[j]) * PLACE_CHUNK
-    hi = wp.min(lo + PLACE_CHUNK, pstart[j + 1])
+    lo = pstart[j] + (i - coffsets[j]) * chunk
+    hi = wp.min(lo + chunk, pstart[j + 1])
     partial[i] = place_face_sums(x_in, seeds, opos, of, plist, lo, hi, ncol, tris, oface, onormal, min_f,
                                  per_sample(reach, scale, s, 0), s, fcol[j])
 
@@ -690,15 +690,18 @@ def face_fits(x, seeds, crossing, f, nrow, ncol, fkeys, fcol, tris, nt: int, fac
     npairs = 3 * nt
     if npairs == 0:
         return
+    chunk = int(PLACE_CHUNK)
+    if chunk < 1:
+        raise ValueError(f"placement.PLACE_CHUNK must be a positive int, got {PLACE_CHUNK!r}")
     chunks = wp.empty(npairs, dtype=wp.int32, device=dev)
     coffsets = wp.empty(npairs, dtype=wp.int32, device=dev)
-    launch(place_pair_chunks_kernel, npairs, [fkeys, frow, fcol, pstart, fixed, chunks], device=dev)
+    launch(place_pair_chunks_kernel, npairs, [fkeys, frow, fcol, pstart, fixed, chunk, chunks], device=dev)
     wp.utils.array_scan(chunks, coffsets, inclusive=False)
-    bound = nq // PLACE_CHUNK_N + npairs
+    bound = nq // chunk + npairs
     partial = wp.empty(max(bound, 1), dtype=vec20, device=dev)
     launch(place_chunk_sums_kernel, bound, [x, seeds, opos, of, ncol, plist, pstart, fkeys, fcol, tris, oface,
-                                            onormal, float(min_f), float(reach), scale, chunks, coffsets, npairs,
-                                            partial], device=dev)
+                                            onormal, float(min_f), float(reach), scale, chunk, chunks, coffsets,
+                                            npairs, partial], device=dev)
     launch(place_pair_solve_kernel, npairs, [x, fkeys, frow, fcol, tris, fixed, int(min_samples), chunks, coffsets,
                                              partial, fits], device=dev)
 

@@ -498,7 +498,7 @@ def test_regression_fits_of_large_faces_match_naive(device):
     v, f = T.unit_cube(0.0, 1.0)
     g = bdf_warp.encode(torch.from_numpy(v).to(device), torch.from_numpy(f).to(device), resolution=256)
     most = _assert_regression_matches_naive(g, min_fitted=24)
-    assert most > 8 * K_place.PLACE_CHUNK_N, most
+    assert most > 8 * K_place.PLACE_CHUNK, most
 
 
 def _assert_regression_matches_naive(g, min_fitted=100) -> int:
@@ -994,14 +994,17 @@ def _quad_samples(verts, tri_true, n=24):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_quad_fits_match_naive_across_chunks(device):
-    """The chunked quad fits (at most FIT_CHUNK samples a thread) give the float64 reference's
-    sums over quads whose owners hold from a few to several chunks of samples, and a quad with
-    no samples gives zeros."""
+@pytest.mark.parametrize("chunk", [None, 32])
+def test_quad_fits_match_naive_across_chunks(device, chunk, monkeypatch):
+    """The chunked quad fits (at most FIT_CHUNK samples a thread; the default and a smaller size,
+    a launch argument) give the float64 reference's sums over quads whose owners hold from a few
+    to several chunks of samples, and a quad with no samples gives zeros."""
     import warp as wp
     from bdf_warp._naive_decode import quad_fit_naive
     from bdf_warp._wp import init_warp, on_device
     from bdf_warp.kernels import flips as K_flips
+    if chunk is not None:
+        monkeypatch.setattr(K_flips, "FIT_CHUNK", chunk)
     init_warp()
     rng = np.random.default_rng(7)
     nv = 12
