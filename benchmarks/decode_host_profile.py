@@ -12,6 +12,9 @@ launch that the CPU backend shows cannot account for it all. Per mesh and resolu
   runtime / driver call (``cuLaunchKernel``, ``cuMemAllocAsync``, the synchronising copies...): calls
   and self time, the calls that block on the GPU named apart (``blocking_ms``);
 - ``busy_ms``: the GPU's kernel and copy time in the same decode;
+- ``syncs`` / ``launches`` / ``allocations`` of one decode (``decode_latency.count_syncs``);
+- a row per ``--host-rounds`` value (``device_loop.HOST_ROUNDS``: a device loop's first rounds on
+  the host, the rest captured), the same decode each;
 - ``python``: cProfile own time by source file (Warp's, torch's, bdf_warp's modules), and the
   functions with the most own time.
 The CPU backend gives the Python part only (its kernels run inline on the host).
@@ -32,7 +35,9 @@ import torch
 
 import bdf_warp
 from benchmarks.common import machine_info, sync
+from benchmarks.decode_latency import count_syncs
 from benchmarks.decode_stage_profile import _meshes
+from bdf_warp.kernels import device_loop
 
 # CUDA API calls that wait for the GPU (or for a copy to the host's pageable memory)
 BLOCKING = ("Synchronize", "cudaMemcpy", "cuMemcpyDtoH", "cuMemcpyDtoH_v2", "cuMemcpy_v2", "cuEventSynchronize")
@@ -106,10 +111,13 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--host-rounds", type=int, nargs="+", default=[device_loop.HOST_ROUNDS],
+                    help="device_loop.HOST_ROUNDS values to compare (a row each)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     rows = []
+    default = device_loop.HOST_ROUNDS
     payload = {"gpu": machine_info().get("gpu") if device.type == "cuda" else None, "device": device.type,
                "command": "python -m benchmarks.decode_host_profile " + " ".join(argv if argv is not None else sys.argv[1:]),
                "rows": rows}
@@ -118,26 +126,36 @@ def main(argv=None) -> int:
         for res in args.res:
             grid = bdf_warp.encode(vt, ft, resolution=res)
             fn = lambda: bdf_warp.decode(grid)
-            fn()
-            walls = []
-            for _ in range(args.repeats):
-                sync(device)
-                t0 = time.perf_counter()
-                fn()
-                sync(device)
-                walls.append(time.perf_counter() - t0)
-            row = {"mesh": name, "faces": int(f.shape[0]), "res": res, "wall_ms": 1e3 * statistics.median(walls),
-                   "python": python_profile(fn, device, args.top)}
-            if device.type == "cuda":
-                row["driver"] = driver_profile(fn, args.top)
-            rows.append(row)
-            with open(args.out, "w") as fh:
-                json.dump(payload, fh, indent=1)
-            d = row.get("driver", {})
-            print(f"{name} @{res}: wall {row['wall_ms']:.1f} ms, python {row['python']['total_ms']:.1f} ms (profiled)"
-                  + (f", driver calls {d['api_calls']} taking {d['api_ms']:.1f} ms host ({d['blocking_ms']:.1f} blocking), "
-                     f"GPU busy {d['busy_ms']:.1f} ms" if d else ""), file=sys.stderr, flush=True)
+            for rounds in args.host_rounds:
+                try:
+                    device_loop.HOST_ROUNDS = rounds
+                    rows.append(_row(name, int(f.shape[0]), res, rounds, fn, device, args))
+                finally:
+                    device_loop.HOST_ROUNDS = default
+                with open(args.out, "w") as fh:
+                    json.dump(payload, fh, indent=1)
     return 0
+
+
+def _row(name, faces, res, rounds, fn, device, args) -> dict:
+    fn()
+    walls = []
+    for _ in range(args.repeats):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        walls.append(time.perf_counter() - t0)
+    row = {"mesh": name, "faces": faces, "res": res, "host_rounds": rounds, "wall_ms": 1e3 * statistics.median(walls),
+           **count_syncs(fn, device), "python": python_profile(fn, device, args.top)}
+    if device.type == "cuda":
+        row["driver"] = driver_profile(fn, args.top)
+    d = row.get("driver", {})
+    print(f"{name} @{res} host rounds {rounds}: wall {row['wall_ms']:.1f} ms, {row['syncs']} syncs, "
+          f"python {row['python']['total_ms']:.1f} ms (profiled)"
+          + (f", driver calls {d['api_calls']} taking {d['api_ms']:.1f} ms host ({d['blocking_ms']:.1f} blocking), "
+             f"GPU busy {d['busy_ms']:.1f} ms" if d else ""), file=sys.stderr, flush=True)
+    return row
 
 
 if __name__ == "__main__":

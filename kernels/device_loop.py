@@ -28,6 +28,12 @@ def loop_round_kernel(changed: wp.array(dtype=wp.int32), rounds: wp.array(dtype=
     changed[0] = 0
 
 
+# rounds run as a host loop (one read of cond each) before the rest is captured: a capture costs
+# its instantiation and teardown, which a loop of one to three rounds (most loops of a low-poly
+# decode) may not repay. 0: always capture. A benchmark knob (decode_host_profile --host-rounds);
+# the rounds run are the same either way, in the same order.
+HOST_ROUNDS = 0
+
 _CAPTURE_STREAMS = {}
 _WARNED = set()
 
@@ -54,8 +60,15 @@ def run_while(cond, body, dev, modules, what: str, use_graph: bool = True, reset
     is captured and launched as one graph; ``modules`` (the Python modules whose kernels the body
     launches) are loaded first, since nothing may load while capturing. If the capture fails,
     ``reset()`` (optional) restores the loop's start state, a warning names ``what``, and the
-    host loop runs instead. Returns whether a graph ran."""
-    if dev.is_cuda and use_graph and wp.is_conditional_graph_supported():
+    host loop runs instead. The first ``HOST_ROUNDS`` rounds run as a host loop before any
+    capture (none when the loop ends within them). Returns whether a graph ran."""
+    graph = dev.is_cuda and use_graph and wp.is_conditional_graph_supported()
+    if graph and HOST_ROUNDS > 0:
+        for _ in range(int(HOST_ROUNDS)):
+            if int(cond.numpy()[0]) == 0:
+                return False
+            body()
+    if graph:
         try:
             for m in [*modules, sys.modules[__name__]]:     # loop_round_kernel's too
                 wp.load_module(module=m, device=dev)

@@ -743,6 +743,20 @@ def test_cuda_graph_failure_falls_back_to_the_host_loop(monkeypatch):
     assert (want["iterations"], want["relaxations"]) == (got["iterations"], got["relaxations"])
 
 
+@pytest.mark.skipif("cuda" not in DEVICES, reason="needs CUDA")
+@pytest.mark.parametrize("host_rounds", [1, 3])
+def test_host_rounds_before_the_capture_give_the_same_mesh(host_rounds, monkeypatch):
+    """device_loop.HOST_ROUNDS: the first rounds of each device loop as a host loop, the rest (if
+    any) captured, decode Bob to the same mesh bit for bit as capturing every loop whole."""
+    from bdf_warp.kernels import device_loop
+    _, _, g = grid_of("spaceship_bob", 128, "cuda")
+    want = bdf_warp.decode(g)
+    monkeypatch.setattr(device_loop, "HOST_ROUNDS", host_rounds)
+    got = bdf_warp.decode(g)
+    for a, b in ((want.vertices, got.vertices), (want.triangles, got.triangles), (want.quads, got.quads)):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_fill_holes3_closes_three_edge_holes_only(device):
     import warp as wp
