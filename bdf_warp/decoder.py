@@ -214,7 +214,8 @@ def _quads_and_keys(grid, w, repair: bool = False, union=None):
     if repair:
         slots = torch.nonzero(wp.to_torch(intersected).reshape(-1)).reshape(-1)
         intersected, bdf, restored = K_repair.restore_dropped_crossings(
-            w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots), read=False)
+            w["coords"], keys, len(grid), intersected, bdf, grid.resolution, wa(slots), read=False,
+            stride=stride, samples=union.count if union is not None else 1)
     q = K_quads.build_quads(w["coords"], keys, intersected, bdf, w["dual"], grid.resolution, lo, h, stride,
                             unsorted=unsorted, restored=restored, table=table)    # both counts read with the quads'
     if q["unsorted"]:

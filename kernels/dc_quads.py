@@ -31,9 +31,10 @@ MAX_LINE_RES = 1 << LINE_BITS
 
 
 def line_key_bits(resolution: int) -> int:
-    """Bits a line key gives a coordinate of a lattice of ``resolution``. The radix sort of the keys
-    then sorts ``3 * bits + 2`` bits (32 at 512^3: 4 radix passes instead of 8) and orders them as
-    20-bit fields would, since every coordinate fits."""
+    """Bits a line key gives a coordinate of a lattice of ``resolution`` (a batch: one grid's
+    lattice, its stride). The radix sort of the keys then sorts ``3 * bits + 2`` bits for one grid
+    (29 at 512^3: 4 radix passes instead of 8), plus the sample count's in a batch, and orders them
+    as 20-bit fields would, since every coordinate fits."""
     return max(1, int(resolution - 1).bit_length())
 
 
@@ -161,17 +162,24 @@ def dc_quads_geometry_kernel(coords: wp.array2d(dtype=wp.int32), dual: wp.array2
 
 @wp.kernel
 def dc_quads_line_key_kernel(coords: wp.array2d(dtype=wp.int32), quad_edge: wp.array(dtype=wp.int32), bits: int,
-                             line_keys: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int32)):
-    """Key (axis, other two coords, position along the axis) of each quad's lattice line, ``bits`` a coordinate."""
+                             stride: int, line_keys: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int32)):
+    """Key (sample, axis, other two coords, position along the axis) of each quad's lattice line,
+    ``bits`` a coordinate. stride: a batch's lattice (sample s's voxels at + s stride,
+    primitives.frame_of_index): the coordinates are the sample's own, and a line lies in one sample's
+    block, so ordering by sample first groups the same lines; 0 for one grid (sample 0)."""
     q = wp.tid()
     e = quad_edge[q]
     v = e // 3
     a = e - 3 * v
     b = (a + 1) % 3
     c = (a + 2) % 3
+    smp = int(0)
+    if stride > 0:
+        smp = coords[v, 0] // stride
+    o = smp * stride
     w = wp.int64(bits)
-    line_keys[q] = ((wp.int64(a) << (w * wp.int64(3))) | (wp.int64(coords[v, b]) << (w * wp.int64(2)))
-                    | (wp.int64(coords[v, c]) << w) | wp.int64(coords[v, a]))
+    line_keys[q] = ((wp.int64(3 * smp + a) << (w * wp.int64(3))) | (wp.int64(coords[v, b] - o) << (w * wp.int64(2)))
+                    | (wp.int64(coords[v, c] - o) << w) | wp.int64(coords[v, a] - o))
     order[q] = q
 
 
@@ -331,9 +339,11 @@ def build_quads(coords, keys, intersected, bdf, dual, resolution: int, lo, h, st
                                               crossing], device=dev)
         line_keys = wp.empty(2 * nq, dtype=wp.int64, device=dev)
         order = wp.empty(2 * nq, dtype=wp.int32, device=dev)
-        bits = line_key_bits(resolution)
-        launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, bits, line_keys, order], device=dev)
-        sort_pairs(line_keys, order, nq, key_bits=3 * bits + 2)
+        # a batch's keys: one grid's coordinates and the sample (stride > 0: resolution = samples * stride)
+        samples = resolution // stride if stride else 1
+        bits = line_key_bits(stride if stride else resolution)
+        launch(dc_quads_line_key_kernel, nq, [coords, quad_edge, bits, stride, line_keys, order], device=dev)
+        sort_pairs(line_keys, order, nq, key_bits=3 * bits + max(int(3 * samples - 1).bit_length(), 2))
         launch(dc_quads_parity_kernel, nq, [line_keys, order, nq, bits, quad_edge, normal, sign], device=dev)
     return dict(quad_vox=quad_vox, quad_edge=quad_edge, quad_bdf=quad_bdf, quad_of_edge=quad_of_edge,
                 center=center, normal=normal, crossing=crossing, sign=sign, missing=int(n_missing), nq=nq,

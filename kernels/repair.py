@@ -28,28 +28,35 @@ wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 @wp.func
 def face_key(n: int, qx: int, qy: int, qz: int, m: int) -> wp.int64:
-    """Face (normal n, min corner q), -1 <= q <= R per axis, as the mixed-radix number
-    ((n m + qx + 1) m + qy + 1) m + qz + 1 with m = R + 2: non-negative, ordered by normal
-    first, and below 3 m^3 < 2^62 for every resolution the grid allows (R <= 2^20)."""
+    """Face (normal n, min corner q) as the mixed-radix number (((3 b + n) m + x) m + y) m + z, where
+    m = R + 2 is one grid's lattice stride, b = (qx + 1) // m its sample's block on a batch's lattice
+    (0 for one grid; kernels/primitives.frame_of_index) and (x, y, z) = q + 1 - b m, each in [0, m):
+    non-negative, ordered by sample, then normal, and below 3 B m^3 < 2^62 for every resolution and
+    batch the decoder allows. Sample-major, so a batch's keys need the bits of its sample count plus
+    one grid's, not those of the batch's whole lattice (B^3 m^3)."""
     mm = wp.int64(m)
-    return ((wp.int64(n) * mm + wp.int64(qx + 1)) * mm + wp.int64(qy + 1)) * mm + wp.int64(qz + 1)
+    b = (qx + 1) // m
+    o = b * m
+    return (((wp.int64(3 * b + n) * mm + wp.int64(qx + 1 - o)) * mm + wp.int64(qy + 1 - o)) * mm
+            + wp.int64(qz + 1 - o))
 
 
 @wp.func
 def face_normal(key: wp.int64, m: int) -> int:
     """The normal axis of a face key."""
     mm = wp.int64(m)
-    return int(key // (mm * mm * mm))
+    return int((key // (mm * mm * mm)) % wp.int64(3))
 
 
 @wp.func
 def face_corner(key: wp.int64, axis: int, m: int) -> int:
-    """One axis of a face key's min corner."""
+    """One axis of a face key's min corner (on the lattice the key's sample lies on)."""
     mm = wp.int64(m)
     d = wp.int64(1)
     for _ in range(2 - axis):
         d = d * mm
-    return int((key // d) % mm) - 1
+    b = int(key // (wp.int64(3) * mm * mm * mm))
+    return int((key // d) % mm) - 1 + b * m
 
 
 @wp.func
@@ -129,7 +136,7 @@ def repair_odd_write_kernel(faces: wp.array(dtype=wp.int64), odd: wp.array(dtype
 
 @wp.kernel
 def repair_restore_kernel(odd_faces: wp.array(dtype=wp.int64), n_odd: int, keys: wp.array(dtype=wp.int64),
-                          n_vox: int, resolution: int, intersected: wp.array2d(dtype=wp.bool),
+                          n_vox: int, resolution: int, m: int, intersected: wp.array2d(dtype=wp.bool),
                           bdf: wp.array2d(dtype=wp.float32), out_intersected: wp.array2d(dtype=wp.bool),
                           out_bdf: wp.array2d(dtype=wp.float32), restored: wp.array(dtype=wp.int32)):
     """Each odd face examines the two edges that start at its min corner; an edge is handled
@@ -137,7 +144,6 @@ def repair_restore_kernel(odd_faces: wp.array(dtype=wp.int64), n_odd: int, keys:
     intersected and its 4 voxels exist. Reads the input flags, writes the copies."""
     u = wp.tid()
     key = odd_faces[u]
-    m = resolution + 2
     n = face_normal(key, m)
     q = wp.vec3i(face_corner(key, 0, m), face_corner(key, 1, m), face_corner(key, 2, m))
     inplane = other_axes(n)
@@ -196,11 +202,14 @@ def repair_restore_kernel(odd_faces: wp.array(dtype=wp.int64), n_odd: int, keys:
         wp.atomic_add(restored, 0, 1)
 
 
-def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolution: int, slots, read: bool = True):
+def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolution: int, slots, read: bool = True,
+                              stride: int = 0, samples: int = 1):
     """Restore intersected edges whose 4 lattice faces are odd (module docstring).
 
     Args:
         coords: (N, 3) int32 voxel coords; keys: their sorted voxel keys (N,) int64.
+        resolution: the lattice of ``coords`` and ``keys``; stride, samples: a batch's lattice
+            (decode_batch: ``samples`` grids, one every ``stride`` voxels), 0 for one grid.
         intersected: (N, 3) bool, bdf: (N, 3) float32: the grid's flags and values (read only).
         slots: (E,) int64, ``3 * row + axis`` of every intersected edge.
 
@@ -215,11 +224,11 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
     ne = int(slots.shape[0])
     if ne == 0 or n_vox == 0:
         return intersected, bdf, 0
-    m = resolution + 2
+    m = stride if stride else resolution + 2      # one grid's face lattice
     fkeys = wp.empty(8 * ne, dtype=wp.int64, device=device)
     launch(repair_face_keys_kernel, ne, [coords, slots, m, fkeys], device=device)
     vals = wp.empty(8 * ne, dtype=wp.int32, device=device)
-    sort_pairs(fkeys, vals, 4 * ne, int(3 * m ** 3 - 1).bit_length())
+    sort_pairs(fkeys, vals, 4 * ne, int(3 * max(samples, 1) * m ** 3 - 1).bit_length())
     odd = wp.empty(4 * ne, dtype=wp.int32, device=device)
     launch(repair_odd_runs_kernel, 4 * ne, [fkeys, 4 * ne, odd], device=device)
     offsets = wp.empty(4 * ne, dtype=wp.int32, device=device)
@@ -232,7 +241,7 @@ def restore_dropped_crossings(coords, keys, n_vox: int, intersected, bdf, resolu
     out_b = wp.clone(bdf)
     restored = wp.zeros(1, dtype=wp.int32, device=device)
     launch(repair_restore_kernel, n_odd,
-           [odd_faces, n_odd, keys, n_vox, resolution, intersected, bdf, out_i, out_b, restored], device=device)
+           [odd_faces, n_odd, keys, n_vox, resolution, m, intersected, bdf, out_i, out_b, restored], device=device)
     if not read:
         return out_i, out_b, restored
     count = int(restored.numpy()[0])

@@ -54,6 +54,19 @@ def test_decode_batch_is_bit_identical_to_decode(grids, options):
     assert sum(m.triangles.shape[0] for m in batched) > 1000      # the meshes are not trivial
 
 
+def test_decode_batch_restores_dropped_crossings_as_decode(grids):
+    """Grids with 2 % of their intersected flags dropped (as a model misses them): the batch's
+    repair (sample-major face keys on the batch's lattice) restores the same edges as each grid
+    alone, so every sample decodes to the same mesh."""
+    from bdf_warp.evaluate import drop_intersected
+    dropped = [drop_intersected(g, 0.02, seed=i)[0] for i, g in enumerate(grids[0::2])]
+    alone = [bdf_warp.decode(g) for g in dropped]
+    batched = bdf_warp.decode_batch(dropped)
+    _assert_same(alone, batched)
+    restored = sum(m.report["restored_crossings"] for m in alone)
+    assert restored > 0 and batched[0].report["batch"]["restored_crossings"] == restored
+
+
 def test_decode_batch_passes(grids):
     """One pass for fields of one kind; noisy="auto" over mixed fields: one pass for each kind."""
     clean = grids[0::2]
