@@ -49,6 +49,28 @@ def init_warp() -> None:
         _initialised = True
 
 
+def release_pool(device: torch.device) -> None:
+    """Hand the freed blocks that Warp's memory pool on a CUDA ``device`` keeps (``POOL_KEEP_BYTES``)
+    back to the driver: a sync under a release threshold of 0, then the threshold restored. A
+    memory check before a large allocation calls it when short, since the driver counts what the
+    pool keeps as taken and torch cannot allocate it. Nothing to do on the CPU."""
+    device = torch.device(device)
+    if device.type != "cuda":
+        return
+    init_warp()
+    d = wp.get_device(warp_device(device))
+    if not d.is_mempool_supported:
+        return
+    keep = wp.get_mempool_release_threshold(d)
+    if keep == 0:
+        return
+    wp.set_mempool_release_threshold(d, 0)
+    try:
+        wp.synchronize_device(d)         # the pool trims to its threshold at a sync
+    finally:
+        wp.set_mempool_release_threshold(d, keep)
+
+
 def warp_device(device: torch.device) -> str:
     """Map a torch device to a Warp device string (``"cpu"`` or ``"cuda:N"``)."""
     init_warp()

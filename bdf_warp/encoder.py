@@ -115,14 +115,20 @@ def available_bytes(device: torch.device) -> int:
 
 
 def free_bytes_for(device: torch.device, need: int) -> int:
-    """Free bytes on ``device``; on CUDA, when short of ``need``, first hands torch's cached blocks back.
+    """Free bytes on ``device``; on CUDA, when short of ``need``, first hands torch's cached blocks
+    and the blocks Warp's memory pool keeps back to the driver.
 
-    The driver counts blocks that torch's caching allocator holds but does not use as taken, and
-    Warp's allocations cannot use them; a training step before the call leaves many of them.
+    The driver counts both as taken: torch's caching allocator holds blocks it does not use (a
+    training step before the call leaves many of them), which Warp's allocations cannot use, and
+    Warp's pool keeps up to ``_wp.POOL_KEEP_BYTES`` of freed blocks, which torch cannot use and
+    which a read of the driver's free memory does not show as free.
     """
     have = available_bytes(device)
-    if need > have and device.type == "cuda" and torch.cuda.memory_reserved(device) > 0:
-        torch.cuda.empty_cache()
+    if need > have and device.type == "cuda":
+        from ._wp import release_pool
+        if torch.cuda.memory_reserved(device) > 0:
+            torch.cuda.empty_cache()
+        release_pool(device)
         have = available_bytes(device)
     return have
 

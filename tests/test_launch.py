@@ -90,3 +90,28 @@ def test_init_warp_keeps_freed_memory_in_the_pool(device):
         pytest.skip("no memory pools on this device, or BDF_WARP_POOL_KEEP_BYTES=0")
     want = min(_wp.POOL_KEEP_BYTES, d.total_memory // 8)
     assert wp.get_mempool_release_threshold(d) >= want > 0
+
+
+@pytest.mark.parametrize("device", [d for d in devices() if d.startswith("cuda")] or
+                         [pytest.param("cuda", marks=pytest.mark.skip(reason="no CUDA device"))])
+def test_memory_check_counts_what_the_pool_keeps_as_free(device):
+    """A freed Warp array stays in the pool (the driver reports it taken); a memory check that
+    comes up short (``free_bytes_for``) hands it back first, and the pool's threshold is restored."""
+    import torch
+
+    from bdf_warp import _wp
+    from bdf_warp.encoder import available_bytes, free_bytes_for
+    _wp.init_warp()
+    d = wp.get_device(device)
+    keep = wp.get_mempool_release_threshold(d)
+    if not d.is_mempool_supported or keep < (256 << 20):
+        pytest.skip("the pool keeps less than 256 MiB here")
+    dev = torch.device(device)
+    a = wp.empty(keep // 2 // 4, dtype=wp.float32, device=d)
+    wp.synchronize_device(d)
+    del a
+    wp.synchronize_device(d)      # under the threshold: the pool keeps the block
+    before = available_bytes(dev)
+    got = free_bytes_for(dev, d.total_memory + 1)      # more than there is: a check that comes up short
+    assert got >= before + keep // 2 * 9 // 10
+    assert wp.get_mempool_release_threshold(d) == keep
