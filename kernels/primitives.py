@@ -4,6 +4,8 @@ Every count -> scan -> write step of the codec ends in one of the scan helpers h
 host sync reads the total), and every adjacency built from sorted ``(u << 32) | v`` keys gets its
 row starts from :data:`csr_row_kernel` (or, from unsorted keys and row degrees, :func:`csr_from_degrees`).
 """
+import threading
+
 import warp as wp
 
 from .launch import launch
@@ -122,14 +124,51 @@ def read_slices_kernel(a0: wp.array(dtype=wp.int32), a1: wp.array(dtype=wp.int32
     buf[i] = _slot_value(a0, a1, a2, a3, a4, a5, a6, a7, s, start[s] + i - at[s])
 
 
+# per thread: (device alias, dtype) -> (device buffer, pinned host buffer) that read_slices reuses
+_STAGING = threading.local()
+
+
+def _staging(device, dtype, n: int):
+    """A device buffer and a pinned host buffer of at least n entries for ``read_slices`` on a CUDA
+    device, kept per thread and grown by doubling: a read is synchronous, so the next read may
+    reuse them. Why: two allocations a read (~25 reads a decode), and a copy to pageable memory,
+    which the driver stages through a pinned buffer of its own."""
+    cache = getattr(_STAGING, "buffers", None)
+    if cache is None:
+        cache = _STAGING.buffers = {}
+    key = (device.alias, dtype)
+    got = cache.get(key)
+    if got is None or got[0].shape[0] < n:
+        size = max(64, 1 << (max(n, 1) - 1).bit_length())
+        got = cache[key] = (wp.empty(size, dtype=dtype, device=device),
+                            wp.empty(size, dtype=dtype, device="cpu", pinned=True))
+    return got
+
+
+def _read_back(buf, total: int, host=None):
+    """buf[:total] as a numpy array of its own: through the pinned ``host`` buffer on CUDA (one
+    copy and a sync of the device's stream), else ``numpy()``."""
+    if host is None:
+        return buf.numpy()[:total]
+    if total:
+        wp.copy(host, buf, 0, 0, total)
+        wp.synchronize_stream(wp.get_stream(buf.device))
+    return host.numpy()[:total].copy()
+
+
 def read_slices(*parts):
     """The entries ``array[start:start + count]`` of every ``(array, start, count)`` of ``parts``
     (one dtype), concatenated as one numpy array, in one host read: they are gathered on the device
     into one buffer first, since every separate read costs a sync. Up to 8 int32 parts take one
-    gather launch (a copy a part cost about as much host time as a launch: ~70 a decode)."""
+    gather launch (a copy a part cost about as much host time as a launch: ~70 a decode). On CUDA
+    the gather and the host copy reuse this thread's staging buffers (``_staging``)."""
     first = parts[0][0]
     total = sum(c for _, _, c in parts)
-    buf = wp.empty(max(total, 1), dtype=first.dtype, device=first.device)
+    dev = first.device
+    if dev.is_cuda:
+        buf, host = _staging(dev, first.dtype, total)
+    else:
+        buf, host = wp.empty(max(total, 1), dtype=first.dtype, device=dev), None
     if len(parts) <= 8 and all(a.dtype == wp.int32 and a.ndim == 1 for a, _, _ in parts):
         arrays = [a for a, _, _ in parts] + [first] * (8 - len(parts))
         at, starts, pos = [], [], 0
@@ -140,14 +179,14 @@ def read_slices(*parts):
         if total:
             launch(read_slices_kernel, total, [*arrays, vec8i(*(starts + [0] * (8 - len(parts)))),
                                                vec8i(*(at + [total] * (8 - len(parts)))), len(parts), buf],
-                   device=first.device)
-        return buf.numpy()[:total]
+                   device=dev)
+        return _read_back(buf, total, host)
     at = 0
     for a, start, count in parts:
         if count:           # wp.copy reads count 0 as "all the rest"
             wp.copy(buf, a, at, start, count)
         at += count
-    return buf.numpy()[:total]
+    return _read_back(buf, total, host)
 
 
 def last_sum(offsets: wp.array, counts: wp.array, i: int) -> int:

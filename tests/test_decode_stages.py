@@ -1381,11 +1381,13 @@ def test_mesh_edges_and_fill_holes3_match_naive(device, name, res, noise):
 @pytest.mark.parametrize("device", DEVICES)
 def test_read_slices_gathers_every_part_in_order(device):
     """``primitives.read_slices`` against numpy slicing: 1-8 int32 parts (one gather launch),
-    empty parts among them, and more than 8 parts or another dtype (the copy path)."""
+    empty parts among them, and more than 8 parts or another dtype (the copy path); each result
+    keeps its values after later reads (which reuse the CUDA staging buffers, grown on the way)."""
     import warp as wp
     from bdf_warp.kernels.primitives import read_slices
     rng = np.random.default_rng(0)
-    for n in list(range(1, 9)) * 4 + [9, 12]:
+    kept = []
+    for n in list(range(1, 9)) * 4 + [9, 12, 40]:
         parts, want = [], []
         for _ in range(n):
             a = rng.integers(-1000, 1000, size=int(rng.integers(1, 20))).astype(np.int32)
@@ -1393,7 +1395,10 @@ def test_read_slices_gathers_every_part_in_order(device):
             count = int(rng.integers(0, len(a) - start + 1))
             parts.append((wp.array(a, dtype=wp.int32, device=device), start, count))
             want.append(a[start:start + count])
-        assert np.array_equal(read_slices(*parts), np.concatenate(want))
+        got = read_slices(*parts)
+        assert np.array_equal(got, np.concatenate(want))
+        kept.append((got, np.concatenate(want)))
+    assert all(np.array_equal(g, w) for g, w in kept)
     f = wp.array(np.arange(6, dtype=np.float32), device=device)
     assert np.array_equal(read_slices((f, 1, 3), (f, 5, 1)), np.float32([1, 2, 3, 5]))
 
