@@ -58,7 +58,7 @@ FILL_MIN_AREA = wp.constant(4.0)
 FILL_MIN_DENSITY = wp.constant(0.5)
 NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 # the most samples one thread of ``quad_fits`` sums (a launch argument, read at each call, so a
-# benchmark can compare chunk sizes in one process: benchmarks/decode_batch_throughput --fit-chunk)
+# benchmark can compare chunk sizes in one process: benchmarks/chunk_sweep --fit)
 FIT_CHUNK = 256
 
 

@@ -266,7 +266,7 @@ vec12 = wp.types.vector(length=12, dtype=wp.float32)
 vec20 = wp.types.vector(length=20, dtype=wp.float32)
 # samples one thread of a face fit adds (``face_fits``): a pair with at most this many samples
 # is summed as one running float32 sum, a larger one in chunks added in order. A launch argument,
-# read at each call, so a benchmark can compare sizes in one process (decode_batch_throughput --place-chunk)
+# read at each call, so a benchmark can compare sizes in one process (benchmarks/chunk_sweep --place)
 PLACE_CHUNK = 128
 
 
