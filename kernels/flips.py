@@ -60,6 +60,11 @@ NO_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 # the most samples one thread of ``quad_fits`` sums (a launch argument, read at each call, so a
 # benchmark can compare chunk sizes in one process: benchmarks/chunk_sweep --fit)
 FIT_CHUNK = 256
+# whether ``quad_fits`` tests which samples lie in their quad in a pass of its own (one thread a
+# sample) before the ordered sums: None = on CUDA only (a CUDA chunk thread reading 256 samples of
+# its own run left neighbouring threads reading far-apart memory; on the CPU backend, one thread
+# runs everything and the separate pass costs ~2.5x the flips stage). Same floats either way.
+INSIDE_PASS = None
 
 
 @wp.func
@@ -100,47 +105,85 @@ def flips_side(a: wp.vec3, b: wp.vec3, p: wp.vec3, n: wp.vec3) -> float:
     return wp.dot(wp.cross(b - a, p - a), n)
 
 
+@wp.struct
+class QuadFrame:
+    """What every sample test of one quad q0 q1 q2 q3 shares: its bounding box grown by the
+    plane distance and 1e-2 of its extent, and its four triangles' normals (both splits)."""
+    bmin: wp.vec3
+    bmax: wp.vec3
+    n012: wp.vec3
+    n023: wp.vec3
+    n123: wp.vec3
+    n130: wp.vec3
+
+
 @wp.func
-def flips_quad_fit(o: wp.vec4i, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3,
-                   ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
-                   orow: wp.array(dtype=wp.int32), max_dist: float, lo: int, hi: int) -> wp.vec4:
-    """Over the samples of seeds o[0..3] that lie in quad q0 q1 q2 q3 (inside under both splits,
-    within max_dist of their planes): (sum of squared residuals split along q0-q2, the same
-    along q1-q3, sum of squared differences of the two predictions, number of samples).
-    Only samples lo..hi-1 of the four seeds' runs, taken one after the other, are summed (one
-    chunk of ``quad_fits``). ocross, of: sample positions and BDF in owner order (``owner_samples``)."""
-    ssr02 = float(0.0)
-    ssr13 = float(0.0)
-    dd = float(0.0)
-    cnt = float(0.0)
-    # a sample that passes both tests below lies in the quad's bounding box grown by max_dist (the
-    # plane distance) and 1e-2 of its extent (more than the barycentric tolerance): most samples of the four
-    # seeds lie in their other faces, and this cheap test skips them (same result, ~3x faster)
+def flips_quad_frame(q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, max_dist: float) -> QuadFrame:
+    fr = QuadFrame()
+    # a sample that passes both tests of flips_in_quad lies in the quad's bounding box grown by
+    # max_dist (the plane distance) and 1e-2 of its extent (more than the barycentric tolerance): most
+    # samples of the four seeds lie in their other faces, and this cheap test skips them (~3x faster)
     bmin = wp.min(wp.min(q0, q1), wp.min(q2, q3))
     bmax = wp.max(wp.max(q0, q1), wp.max(q2, q3))
     ext = bmax - bmin
     pad = max_dist + 1.0e-2 * wp.max(ext[0], wp.max(ext[1], ext[2]))
-    bmin = bmin - wp.vec3(pad, pad, pad)
-    bmax = bmax + wp.vec3(pad, pad, pad)
-    n012 = wp.cross(q1 - q0, q2 - q0)
-    n023 = wp.cross(q2 - q0, q3 - q0)
-    n123 = wp.cross(q2 - q1, q3 - q1)
-    n130 = wp.cross(q3 - q1, q0 - q1)
+    fr.bmin = bmin - wp.vec3(pad, pad, pad)
+    fr.bmax = bmax + wp.vec3(pad, pad, pad)
+    fr.n012 = wp.cross(q1 - q0, q2 - q0)
+    fr.n023 = wp.cross(q2 - q0, q3 - q0)
+    fr.n123 = wp.cross(q2 - q1, q3 - q1)
+    fr.n130 = wp.cross(q3 - q1, q0 - q1)
+    return fr
+
+
+@wp.func
+def flips_in_quad(p: wp.vec3, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, fr: QuadFrame,
+                  max_dist: float) -> int:
+    """1 when sample p lies in the quad under both splits (min barycentric >= -1e-3, within
+    max_dist of the planes), else 0."""
+    if p[0] < fr.bmin[0] or p[1] < fr.bmin[1] or p[2] < fr.bmin[2] or p[0] > fr.bmax[0] or p[1] > fr.bmax[1] or (
+            p[2] > fr.bmax[2]):
+        return 0
+    s02 = flips_pred(p, q0, q1, q2, q3, fr.n012, fr.n023)
+    if s02[1] < -1.0e-3 or s02[2] > max_dist:
+        return 0    # outside under the first split: the second needs no test
+    s13 = flips_pred(p, q1, q2, q3, q0, fr.n123, fr.n130)
+    if s13[1] < -1.0e-3 or s13[2] > max_dist:
+        return 0
+    return 1
+
+
+@wp.func
+def flips_quad_fit(o: wp.vec4i, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3,
+                   ocross: wp.array(dtype=wp.vec3), of: wp.array(dtype=wp.float32),
+                   orow: wp.array(dtype=wp.int32), max_dist: float, lo: int, hi: int,
+                   inside: wp.array(dtype=wp.uint8), at: int) -> wp.vec4:
+    """Over the samples of seeds o[0..3] that lie in quad q0 q1 q2 q3 (``flips_in_quad``): (sum of
+    squared residuals split along q0-q2, the same along q1-q3, sum of squared differences of the two
+    predictions, number of samples). Only samples lo..hi-1 of the four seeds' runs, taken one after
+    the other, are summed (one chunk of ``quad_fits``), in order. at >= 0: ``inside[at:]`` holds the
+    test's answers for the quad's samples (``flips_inside_kernel``); at < 0: the test runs here.
+    ocross, of: sample positions and BDF in owner order (``owner_samples``)."""
+    ssr02 = float(0.0)
+    ssr13 = float(0.0)
+    dd = float(0.0)
+    cnt = float(0.0)
+    fr = flips_quad_frame(q0, q1, q2, q3, max_dist)
     base = int(0)
     for k in range(4):
         r0 = orow[o[k]]
         n = orow[o[k] + 1] - r0
         for jj in range(wp.max(lo - base, 0), wp.min(hi - base, n)):
+            if at >= 0:
+                if inside[at + base + jj] == wp.uint8(0):
+                    continue
             j = r0 + jj
             p = ocross[j]
-            if p[0] < bmin[0] or p[1] < bmin[1] or p[2] < bmin[2] or p[0] > bmax[0] or p[1] > bmax[1] or p[2] > bmax[2]:
-                continue
-            s02 = flips_pred(p, q0, q1, q2, q3, n012, n023)
-            if s02[1] < -1.0e-3 or s02[2] > max_dist:
-                continue    # outside under the first split: the second needs no test
-            s13 = flips_pred(p, q1, q2, q3, q0, n123, n130)
-            if s13[1] < -1.0e-3 or s13[2] > max_dist:
-                continue
+            if at < 0:
+                if flips_in_quad(p, q0, q1, q2, q3, fr, max_dist) == 0:
+                    continue
+            s02 = flips_pred(p, q0, q1, q2, q3, fr.n012, fr.n023)
+            s13 = flips_pred(p, q1, q2, q3, q0, fr.n123, fr.n130)
             fv = float(of[j])
             e02 = fv - s02[0]
             e13 = fv - s13[0]
@@ -177,19 +220,61 @@ def flips_chunk_map_kernel(chunks: wp.array(dtype=wp.int32), offsets: wp.array(d
 
 
 @wp.kernel
+def flips_inside_kernel(soff: wp.array(dtype=wp.int32), n: int, owners: wp.array(dtype=wp.vec4i),
+                        corners: wp.array(dtype=wp.vec4i), pos: wp.array(dtype=wp.vec3),
+                        ocross: wp.array(dtype=wp.vec3), orow: wp.array(dtype=wp.int32), max_dist: float,
+                        scale: PerSample, inside: wp.array(dtype=wp.uint8)):
+    """inside[t] = ``flips_in_quad`` of slot t: sample t - soff[r] of quad r's four owner runs
+    taken one after the other, r the last quad with soff[r] <= t (soff: the exclusive scan of the
+    quads' sample counts). One thread a sample, so neighbouring threads read neighbouring samples."""
+    t = wp.tid()
+    lo = int(0)
+    hi = n
+    while hi - lo > 1:       # the last r with soff[r] <= t
+        mid = (lo + hi) // 2
+        if soff[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    r = lo
+    k = t - soff[r]
+    o = owners[r]
+    j = int(-1)
+    base = int(0)
+    for c in range(4):
+        r0 = orow[o[c]]
+        m = orow[o[c] + 1] - r0
+        if j < 0 and k < base + m:
+            j = r0 + k - base
+        base += m
+    q = corners[r]
+    d = per_sample(max_dist, scale, q[0], 0)
+    q0 = pos[q[0]]
+    q1 = pos[q[1]]
+    q2 = pos[q[2]]
+    q3 = pos[q[3]]
+    inside[t] = wp.uint8(flips_in_quad(ocross[j], q0, q1, q2, q3, flips_quad_frame(q0, q1, q2, q3, d), d))
+
+
+@wp.kernel
 def flips_chunk_fit_kernel(item: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
                            owners: wp.array(dtype=wp.vec4i), corners: wp.array(dtype=wp.vec4i),
                            pos: wp.array(dtype=wp.vec3), ocross: wp.array(dtype=wp.vec3),
                            of: wp.array(dtype=wp.float32), orow: wp.array(dtype=wp.int32), max_dist: float,
-                           scale: PerSample, chunk: int, partial: wp.array(dtype=wp.vec4)):
+                           scale: PerSample, chunk: int, inside: wp.array(dtype=wp.uint8),
+                           soff: wp.array(dtype=wp.int32), partial: wp.array(dtype=wp.vec4)):
     """partial[i] = the quad fit of chunk i's samples (its quad's samples c chunk .. (c + 1) chunk - 1);
-    ``scale`` column 0: max_dist per sample (a batched decode)."""
+    ``scale`` column 0: max_dist per sample (a batched decode); ``inside``: flips_inside_kernel's, or
+    empty (the test runs in the sum)."""
     i = wp.tid()
     r = item[i]
     lo = (i - offsets[r]) * chunk
     q = corners[r]
+    at = int(-1)
+    if inside.shape[0] > 0:
+        at = soff[r]
     partial[i] = flips_quad_fit(owners[r], pos[q[0]], pos[q[1]], pos[q[2]], pos[q[3]], ocross, of, orow,
-                                per_sample(max_dist, scale, q[0], 0), lo, lo + chunk)
+                                per_sample(max_dist, scale, q[0], 0), lo, lo + chunk, inside, at)
 
 
 @wp.kernel
@@ -229,17 +314,26 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         return fits if extra is None else (fits, read_slices(*extra))
     chunks = wp.empty(n, dtype=wp.int32, device=dev)
     offsets = wp.empty(n, dtype=wp.int32, device=dev)
+    soff = wp.empty(n, dtype=wp.int32, device=dev)
     chunk = int(FIT_CHUNK)
     if chunk < 1:
         raise ValueError(f"flips.FIT_CHUNK must be a positive int, got {FIT_CHUNK!r}")
     launch(flips_chunk_count_kernel, n, [nsamp, chunk, chunks], device=dev)
-    (total,), vals = exclusive_totals((chunks, offsets, n), extra=extra or ())
+    (total, samples), vals = exclusive_totals((chunks, offsets, n), (nsamp, soff, n), extra=extra or ())
     partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
     if total:
+        # which samples lie in their quad, one thread a sample; then the ordered sums over them, one
+        # thread a chunk: the same terms in the same order as testing inside the sum, so the same
+        # floats. Only where threads run side by side: on the CPU backend the test in the sum is cheaper.
+        two_pass = dev.is_cuda if INSIDE_PASS is None else bool(INSIDE_PASS)
+        inside = wp.empty(samples if two_pass else 0, dtype=wp.uint8, device=dev)
+        if two_pass:
+            launch(flips_inside_kernel, samples, [soff, n, owners, corners, pos, ocross, orow, float(max_dist),
+                                                  scale, inside], device=dev)
         item = wp.empty(total, dtype=wp.int32, device=dev)
         launch(flips_chunk_map_kernel, n, [chunks, offsets, item], device=dev)
         launch(flips_chunk_fit_kernel, total, [item, offsets, owners, corners, pos, ocross, of, orow,
-                                               float(max_dist), scale, chunk, partial], device=dev)
+                                               float(max_dist), scale, chunk, inside, soff, partial], device=dev)
     launch(flips_chunk_sum_kernel, n, [chunks, offsets, partial, fits], device=dev)
     return fits if extra is None else (fits, vals)
 

@@ -1012,7 +1012,8 @@ def _quad_samples(verts, tri_true, n=24):
 def test_quad_fits_match_naive_across_chunks(device, chunk, monkeypatch):
     """The chunked quad fits (at most FIT_CHUNK samples a thread; the default and a smaller size,
     a launch argument) give the float64 reference's sums over quads whose owners hold from a few
-    to several chunks of samples, and a quad with no samples gives zeros."""
+    to several chunks of samples, and a quad with no samples gives zeros; the inside test in a pass
+    of its own or in the sums gives the same floats."""
     import warp as wp
     from bdf_warp._naive_decode import quad_fit_naive
     from bdf_warp._wp import init_warp, on_device
@@ -1041,9 +1042,13 @@ def test_quad_fits_match_naive_across_chunks(device, chunk, monkeypatch):
     assert len(empty) and nsamp.max() > 3 * K_flips.FIT_CHUNK
     with on_device(device):
         W = lambda a, t: wp.array(a, dtype=t, device=device)
-        got = K_flips.quad_fits(W(quads, wp.vec4i), W(corners, wp.vec4i), W(nsamp, wp.int32), len(quads),
-                                W(pos, wp.vec3), W(samples, wp.vec3), W(f, wp.float32), W(orow, wp.int32),
-                                2.0).numpy()
+        args = (W(quads, wp.vec4i), W(corners, wp.vec4i), W(nsamp, wp.int32), len(quads), W(pos, wp.vec3),
+                W(samples, wp.vec3), W(f, wp.float32), W(orow, wp.int32), 2.0)
+        got = K_flips.quad_fits(*args).numpy()
+        # the inside test in a pass of its own (CUDA's way) or in the sums (the CPU's): the same floats
+        for two_pass in (True, False):
+            monkeypatch.setattr(K_flips, "INSIDE_PASS", two_pass)
+            np.testing.assert_array_equal(K_flips.quad_fits(*args).numpy(), got)
     want = quad_fit_naive(quads, corners, pos, samples, owner, f, 2.0)
     assert want[:, 3].sum() > 1000
     # counts may differ where a sample sits within float32 rounding of a barycentric bound
