@@ -326,6 +326,8 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         # thread a chunk: the same terms in the same order as testing inside the sum, so the same
         # floats. Only where threads run side by side: on the CPU backend the test in the sum is cheaper.
         two_pass = dev.is_cuda if INSIDE_PASS is None else bool(INSIDE_PASS)
+        # the samples' int32 scan (soff) holds at most total * chunk; past 2^31 the sums test inline
+        two_pass = two_pass and total * chunk < 2 ** 31
         inside = wp.empty(samples if two_pass else 0, dtype=wp.uint8, device=dev)
         if two_pass:
             launch(flips_inside_kernel, samples, [soff, n, owners, corners, pos, ocross, orow, float(max_dist),
