@@ -138,19 +138,19 @@ def flips_quad_frame(q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, max_dis
 
 @wp.func
 def flips_in_quad(p: wp.vec3, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, fr: QuadFrame,
-                  max_dist: float) -> int:
-    """1 when sample p lies in the quad under both splits (min barycentric >= -1e-3, within
-    max_dist of the planes), else 0."""
+                  max_dist: float) -> wp.vec3:
+    """(1, predicted BDF split along q0-q2, the same along q1-q3) when sample p lies in the quad
+    under both splits (min barycentric >= -1e-3, within max_dist of the planes), else (0, 0, 0)."""
     if p[0] < fr.bmin[0] or p[1] < fr.bmin[1] or p[2] < fr.bmin[2] or p[0] > fr.bmax[0] or p[1] > fr.bmax[1] or (
             p[2] > fr.bmax[2]):
-        return 0
+        return wp.vec3(0.0, 0.0, 0.0)
     s02 = flips_pred(p, q0, q1, q2, q3, fr.n012, fr.n023)
     if s02[1] < -1.0e-3 or s02[2] > max_dist:
-        return 0    # outside under the first split: the second needs no test
+        return wp.vec3(0.0, 0.0, 0.0)    # outside under the first split: the second needs no test
     s13 = flips_pred(p, q1, q2, q3, q0, fr.n123, fr.n130)
     if s13[1] < -1.0e-3 or s13[2] > max_dist:
-        return 0
-    return 1
+        return wp.vec3(0.0, 0.0, 0.0)
+    return wp.vec3(1.0, s02[0], s13[0])
 
 
 @wp.func
@@ -178,18 +178,16 @@ def flips_quad_fit(o: wp.vec4i, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3, q3: wp.ve
                 if inside[at + base + jj] == wp.uint8(0):
                     continue
             j = r0 + jj
-            p = ocross[j]
-            if at < 0:
-                if flips_in_quad(p, q0, q1, q2, q3, fr, max_dist) == 0:
-                    continue
-            s02 = flips_pred(p, q0, q1, q2, q3, fr.n012, fr.n023)
-            s13 = flips_pred(p, q1, q2, q3, q0, fr.n123, fr.n130)
+            # (after the mask: the test again, for its two predictions; the same answer)
+            t = flips_in_quad(ocross[j], q0, q1, q2, q3, fr, max_dist)
+            if t[0] == 0.0:
+                continue
             fv = float(of[j])
-            e02 = fv - s02[0]
-            e13 = fv - s13[0]
+            e02 = fv - t[1]
+            e13 = fv - t[2]
             ssr02 += e02 * e02
             ssr13 += e13 * e13
-            dp = s02[0] - s13[0]
+            dp = t[1] - t[2]
             dd += dp * dp
             cnt += 1.0
         base += n
@@ -253,7 +251,7 @@ def flips_inside_kernel(soff: wp.array(dtype=wp.int32), n: int, owners: wp.array
     q1 = pos[q[1]]
     q2 = pos[q[2]]
     q3 = pos[q[3]]
-    inside[t] = wp.uint8(flips_in_quad(ocross[j], q0, q1, q2, q3, flips_quad_frame(q0, q1, q2, q3, d), d))
+    inside[t] = wp.uint8(int(flips_in_quad(ocross[j], q0, q1, q2, q3, flips_quad_frame(q0, q1, q2, q3, d), d)[0]))
 
 
 @wp.kernel
