@@ -9,7 +9,8 @@
 # decode-profile times the decode stages of low-poly assets beside a dense scan; decode-latency writes
 # decode_latency.json (ms and host syncs per mesh, before / after with OLD_TREE) and checks CUDA decodes
 # against the CPU identity hashes (IDENTITY_MESHES: a folder with the six shared meshes); decode-batch times
-# decode_batch against the per-grid loop (PACK: the low/mid mesh pack); remesh-time times remesh on CUDA
+# decode_batch against the per-grid loop (PACK: the low/mid mesh pack); decode-host profiles a low-poly decode's
+# host time and sweeps the fits' chunk sizes (PACK, INDEX); remesh-time times remesh on CUDA
 # before and after its refinement (DATA: the packs of benchmarks/make_device_data.sh); conv checks and
 # measures the fused sparse convolution (DATA: the packs of benchmarks/make_device_data.sh).
 # Each section has its own time limit (T_<SECTION> seconds) so one slow part cannot eat the call.
@@ -76,6 +77,16 @@ for s in $sections; do
         timeout "${T_DECODE_BATCH:-120}" python3 -m benchmarks.decode_batch_throughput --device cuda ${PACK:+--pack "$PACK"} \
           --res 512 --batches 32 --category low --index "$INDEX" --kernels 40 --host --out "$out/decode_batch_low.json" \
           2>&1 | tail -4
+      fi ;;
+    decode-host)   # where a low-poly decode's host time goes (driver calls, Python, GPU busy), with and without
+                   # host rounds before the device loops' captures; the flip / face fit chunk sizes and the flip
+                   # fits' inside pass against each other (INDEX: the INDEX.tsv whose low meshes batch)
+      timeout "${T_DECODE_HOST:-120}" python3 -m benchmarks.decode_host_profile --device cuda ${PACK:+--pack "$PACK"} \
+        --meshes kenney/kenney_plat_flag.glb quat_spaceship_Bob.glb c3d_cow.obj --res 512 1024 --host-rounds 0 1 3 \
+        --out "$out/decode_host_profile.json" 2>&1 | tail -18
+      if [ -n "${INDEX:-}" ]; then
+        timeout "${T_CHUNK_SWEEP:-150}" python3 -m benchmarks.chunk_sweep --device cuda ${PACK:+--pack "$PACK"} --index "$INDEX" \
+          --configs 256:128:a 256:128:0 64:128:a 32:128:a 256:32:a 64:32:a --out "$out/chunk_sweep.json" 2>&1 | tail -6
       fi ;;
     remesh-time)   # remesh per mesh on CUDA, unrefined and refined rows (--raw): the low/mid meshes, the shipped flow;
                    # score the bundle on the CPU (model_eval score --decimate); stage times are in its rows
