@@ -98,15 +98,6 @@ def in_lattice(i: wp.int32, j: wp.int32, k: wp.int32, resolution: wp.int32) -> b
 
 
 @wp.func
-def find_voxel_near(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
-                    resolution: wp.int32, hint: int) -> int:
-    """``find_voxel`` searching out from index ``hint`` (``find_key_near``)."""
-    if not in_lattice(i, j, k, resolution):
-        return -1
-    return find_key_near(keys, n, voxel_key(i, j, k), hint)
-
-
-@wp.func
 def find_voxel(keys: wp.array(dtype=wp.int64), n: int, i: wp.int32, j: wp.int32, k: wp.int32,
                resolution: wp.int32) -> int:
     """Index of voxel (i, j, k) in the sorted key array, or -1 (also when out of the grid)."""
