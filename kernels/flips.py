@@ -312,21 +312,22 @@ def quad_fits(owners, corners, nsamp, n: int, pos, ocross, of, orow, max_dist: f
         return fits if extra is None else (fits, read_slices(*extra))
     chunks = wp.empty(n, dtype=wp.int32, device=dev)
     offsets = wp.empty(n, dtype=wp.int32, device=dev)
-    soff = wp.empty(n, dtype=wp.int32, device=dev)
     chunk = int(FIT_CHUNK)
     if chunk < 1:
         raise ValueError(f"flips.FIT_CHUNK must be a positive int, got {FIT_CHUNK!r}")
     launch(flips_chunk_count_kernel, n, [nsamp, chunk, chunks], device=dev)
-    (total, samples), vals = exclusive_totals((chunks, offsets, n), (nsamp, soff, n), extra=extra or ())
+    # which samples lie in their quad, one thread a sample, then the ordered sums over them, one
+    # thread a chunk: the same terms in the same order as testing inside the sum, so the same
+    # floats. Only where threads run side by side: on the CPU backend the test in the sum is cheaper.
+    two_pass = dev.is_cuda if INSIDE_PASS is None else bool(INSIDE_PASS)
+    soff = wp.empty(n if two_pass else 1, dtype=wp.int32, device=dev)     # the quads' first samples
+    scans = ((chunks, offsets, n), (nsamp, soff, n)) if two_pass else ((chunks, offsets, n),)
+    (total, *samples), vals = exclusive_totals(*scans, extra=extra or ())
     partial = wp.empty(max(total, 1), dtype=wp.vec4, device=dev)
     if total:
-        # which samples lie in their quad, one thread a sample; then the ordered sums over them, one
-        # thread a chunk: the same terms in the same order as testing inside the sum, so the same
-        # floats. Only where threads run side by side: on the CPU backend the test in the sum is cheaper.
-        two_pass = dev.is_cuda if INSIDE_PASS is None else bool(INSIDE_PASS)
         # the samples' int32 scan (soff) holds at most total * chunk; past 2^31 the sums test inline
         two_pass = two_pass and total * chunk < 2 ** 31
-        inside = wp.empty(samples if two_pass else 0, dtype=wp.uint8, device=dev)
+        inside = wp.empty(samples[0] if two_pass else 0, dtype=wp.uint8, device=dev)
         if two_pass:
             launch(flips_inside_kernel, samples, [soff, n, owners, corners, pos, ocross, orow, float(max_dist),
                                                   scale, inside], device=dev)
