@@ -20,7 +20,7 @@ import torch
 import warp as wp
 
 from . import validate as V
-from ._wp import init_warp, on_device, wa
+from ._wp import init_warp, on_device, release_pool, wa
 from .grid import BDFGrid, GridBatch
 from .kernels import hermite as K_hermite
 from .kernels import intersect as K_intersect
@@ -125,7 +125,6 @@ def free_bytes_for(device: torch.device, need: int) -> int:
     """
     have = available_bytes(device)
     if need > have and device.type == "cuda":
-        from ._wp import release_pool
         if torch.cuda.memory_reserved(device) > 0:
             torch.cuda.empty_cache()
         release_pool(device)
